@@ -1,0 +1,237 @@
+"""The ``ilctrack`` command line. Commands parse arguments and call the library."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+from rich.table import Table
+
+from ilctrack.config import ExperimentConfig, MPCController
+from ilctrack.load import ConfigError, apply_override, load_config, validate
+from ilctrack.paper import COMPARED, paper_config
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Trajectory tracking with MPC and iterative learning control under model mismatch.",
+)
+out = Console()
+err = Console(stderr=True, highlight=False, soft_wrap=True)
+
+Overrides = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override a dotted config key: --set controller.tolerance=0.001"),
+]
+ResultsDir = Annotated[
+    Path, typer.Option("--results-dir", help="Where result folders are written.")
+]
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    err.print(f"error: {message}", markup=False)
+    return typer.Exit(code)
+
+
+def _load(path: str, overrides: list[str] | None) -> ExperimentConfig:
+    try:
+        return load_config(path, overrides or [])
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+
+
+def _check_writable(results_dir: Path) -> None:
+    try:
+        results_dir.mkdir(parents=True, exist_ok=True)
+        probe = results_dir / ".ilctrack-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise fail(f"--results-dir {results_dir}: cannot write there ({exc.strerror})") from None
+
+
+def _planned_trials(cfg: ExperimentConfig) -> int:
+    params = cfg.controller
+    if isinstance(params, MPCController):
+        return params.iterations
+    return getattr(params, "max_iterations", 0) + 1
+
+
+def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
+    from ilctrack.runner import run_experiment
+
+    if quiet:
+        return run_experiment(cfg)
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("error {task.fields[error]}")]
+    with Progress(*columns, console=err, transient=True) as progress:
+        task = progress.add_task(cfg.name, total=_planned_trials(cfg), error="-")
+        result = run_experiment(
+            cfg, on_trial=lambda k, e: progress.update(task, completed=k + 1, error=f"{e:.3g}")
+        )
+    return result
+
+
+def _summary(results) -> Table:
+    table = Table(title="ilctrack results")
+    for column in ("name", "controller", "status", "iterations", "final error", "plant trials",
+                   "time [s]"):
+        table.add_column(column)
+    for result in results:
+        final = f"{result.error_history[-1]:.4g}" if result.error_history else "n/a"
+        table.add_row(
+            result.config.name,
+            result.config.controller.kind,
+            result.status,
+            "-" if result.iterations is None else str(result.iterations),
+            f"{final} ({result.config.controller.norm})",
+            str(result.plant_trials),
+            f"{result.wall_time_s:.2f}",
+        )
+    return table
+
+
+@app.command()
+def run(
+    config: Annotated[str, typer.Argument(help="Experiment config (YAML).")],
+    results_dir: ResultsDir = Path("results"),
+    set_: Overrides = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Run one experiment and write its result folder."""
+    from ilctrack.results import write_run
+
+    cfg = _load(config, set_)
+    _check_writable(results_dir)
+    result = _run_with_progress(cfg, quiet)
+    folder = write_run(result, results_dir)
+    out.print(_summary([result]))
+    out.print(f"written: {folder}", markup=False)
+    if result.message:
+        err.print(f"{result.status}: {result.message}", markup=False)
+
+
+@app.command()
+def compare(
+    configs: Annotated[
+        list[str] | None, typer.Argument(help="Configs; none: the paper's four controllers.")
+    ] = None,
+    results_dir: ResultsDir = Path("results"),
+    set_: Overrides = None,
+) -> None:
+    """Run several experiments and print the paper's Table 1 with measured columns."""
+    from ilctrack.compare import table_markdown, table_rows
+    from ilctrack.plotting import plot_compare
+    from ilctrack.results import AtomicFolder, new_run_folder, write_json, write_run
+
+    if configs:
+        cfgs = [_load(path, set_) for path in configs]
+    else:
+        cfgs = []
+        for kind in COMPARED:
+            data = paper_config(kind)
+            try:
+                for override in set_ or []:
+                    apply_override(data, override)
+                cfgs.append(validate(data, f"paper setup ({kind})"))
+            except ConfigError as exc:
+                raise fail(str(exc)) from None
+    _check_writable(results_dir)
+    results = [_run_with_progress(cfg) for cfg in cfgs]
+    folder = new_run_folder(results_dir, "compare")
+    with AtomicFolder(folder) as tmp:
+        runs = [write_run(result, tmp / "runs") for result in results]
+        rows = table_rows(results)
+        (tmp / "table.md").write_text(table_markdown(rows))
+        plot_compare(results, tmp / "error_vs_iteration.png")
+        write_json(tmp / "compare.json", {"rows": rows, "runs": [p.name for p in runs]})
+    table = Table(title="Table 1, measured")
+    for column in ("controller", "model required", "paper", "measured", "final error",
+                   "plant trials"):
+        table.add_column(column)
+    for row in rows:
+        final = "n/a" if row["final_error"] is None else f"{row['final_error']:.3g}"
+        table.add_row(row["controller"], row["model_required"], row["paper_convergence"],
+                      row["convergence"], final, str(row["plant_trials"]))
+    out.print(table)
+    out.print(f"written: {folder}")
+
+
+@app.command("check-contraction")
+def check_contraction_cmd(
+    config: Annotated[str, typer.Argument(help="Experiment config (YAML).")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    set_: Overrides = None,
+) -> None:
+    """Paper eq. 47: is ||I - G_actual G_nominal^-1|| < 1? Exit 0 if so (2-norm), else 1."""
+    from ilctrack.contraction import GUARANTEES, check_contraction
+
+    cfg = _load(config, set_)
+    report = check_contraction(cfg)
+    if as_json:
+        typer.echo(json.dumps(report.to_dict(), indent=2))
+    else:
+        table = Table(title="||I - G_actual G_nominal^-1||  (paper eq. 47)")
+        table.add_column("measure")
+        table.add_column("value", justify="right")
+        table.add_column("what it guarantees")
+        for key, value in (("norm_2", report.paper.norm_2), ("norm_inf", report.paper.norm_inf),
+                           ("spectral_radius", report.paper.spectral_radius)):
+            table.add_row(key, f"{value:.6g}", GUARANTEES[key])
+        out.print(table)
+        if report.law_operator is not None:
+            law = report.law_operator
+            out.print(f"the {report.law} law itself, ||I - G_actual L||: 2-norm {law.norm_2:.6g}, "
+                      f"inf-norm {law.norm_inf:.6g}, spectral radius {law.spectral_radius:.6g}")
+        verdict = "guaranteed" if report.guaranteed else "NOT guaranteed"
+        out.print(f"monotonic convergence of ILC-QP in the 2-norm: {verdict}")
+    raise typer.Exit(0 if report.guaranteed else 1)
+
+
+@app.command("validate")
+def validate_cmd(
+    config: Annotated[str, typer.Argument(help="Experiment config (YAML).")],
+    set_: Overrides = None,
+) -> None:
+    """Check a config without running it."""
+    cfg = _load(config, set_)
+    out.print(f"{config}: valid ({cfg.controller.kind}, N = {cfg.steps}, "
+              f"{cfg.plant.nstates} states, {cfg.plant.ninputs} inputs, "
+              f"{cfg.plant.noutputs} outputs)", markup=False)
+
+
+@app.command()
+def schema() -> None:
+    """Print the JSON Schema of experiment configs."""
+    typer.echo(json.dumps(ExperimentConfig.model_json_schema(), indent=2))
+
+
+@app.command()
+def figure(
+    name: Annotated[str, typer.Argument(help="fig3 | fig4 | fig5 | fig6 | fig7 | table1")],
+    configs: Annotated[list[str], typer.Argument(help="The config(s) behind it.")],
+    out_path: Annotated[Path, typer.Option("--out", help="File to write.")],
+    set_: Overrides = None,
+) -> None:
+    """Regenerate one figure or table of the paper (used by `make reproduce-paper`)."""
+    from ilctrack.figures import FIGURES, make_figure
+
+    if name not in FIGURES:
+        raise fail(f"figure: unknown name {name!r}; one of {', '.join(FIGURES)}")
+    cfgs = [_load(path, set_) for path in configs]
+    try:
+        written = make_figure(name, cfgs, out_path, run=_run_with_progress)
+    except ValueError as exc:
+        raise fail(f"figure {name}: {exc}") from None
+    for path in written:
+        out.print(f"written: {path}", markup=False)
+
+
+def main() -> None:
+    app()
+

@@ -1,0 +1,89 @@
+"""The convergence criterion for model-based ILC (paper section 4.2, eq. 44-47).
+
+With du_k = L e_k the error of the next trial is e_{k+1} = (I - G_actual L) e_k (eq. 44).
+ILC-QP has L = G_nominal^{-1} (eq. 45-46), so the paper's criterion is
+||I - G_actual G_nominal^{-1}|| < 1 (eq. 47). ILC-LQR has L = -K, a different operator,
+reported too when the config's controller is ilc_lqr.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ilctrack.config import ExperimentConfig, ILCLQRController, weight_matrix
+from ilctrack.controllers.ilc import lqr_gain
+from ilctrack.runner import discretize
+
+GUARANTEES = {
+    "norm_2": "below 1: ||e||_2 falls at every trial, by at least this factor (monotonic)",
+    "norm_inf": "below 1: max |e| falls at every trial, by at least this factor (monotonic)",
+    "spectral_radius": "below 1: e -> 0 as trials go on (asymptotic only; it may grow first); "
+    "at or above 1: some error grows without bound",
+}
+
+
+@dataclass(frozen=True)
+class OperatorNorms:
+    """Norms of an iteration operator M, e_{k+1} = M e_k."""
+
+    norm_2: float  # induced 2-norm, the largest singular value
+    norm_inf: float  # induced inf-norm, the largest absolute row sum
+    spectral_radius: float  # the largest |eigenvalue|
+
+    @classmethod
+    def of(cls, M: np.ndarray) -> OperatorNorms:
+        return cls(
+            norm_2=float(np.linalg.norm(M, 2)),
+            norm_inf=float(np.linalg.norm(M, np.inf)),
+            spectral_radius=float(np.max(np.abs(np.linalg.eigvals(M)))),
+        )
+
+
+@dataclass(frozen=True)
+class ContractionReport:
+    paper: OperatorNorms  # I - G_actual G_nominal^{-1}, eq. 47
+    law: str  # the controller the law operator belongs to
+    law_operator: OperatorNorms | None  # I - G_actual L for the config's own law, if linear
+
+    @property
+    def guaranteed(self) -> bool:
+        """Eq. 47 in the induced 2-norm: monotonic convergence of ||e||_2 for ILC-QP."""
+        return self.paper.norm_2 < 1
+
+    def to_dict(self) -> dict:
+        out = {**asdict(self.paper), "guaranteed": self.guaranteed, "law": self.law}
+        if self.law_operator is not None:
+            out["law_operator"] = {
+                **asdict(self.law_operator),
+                "guaranteed": self.law_operator.norm_2 < 1,
+            }
+        out["meaning"] = GUARANTEES
+        return out
+
+
+def iteration_operator(G_actual: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """M = I - G_actual L, so that e_{k+1} = M e_k for du_k = L e_k (eq. 44)."""
+    return np.eye(G_actual.shape[0]) - G_actual @ L
+
+
+def paper_operator(G_actual: np.ndarray, G_nominal: np.ndarray) -> np.ndarray:
+    """I - G_actual G_nominal^{-1} (eq. 46), without forming the inverse."""
+    # G_a G_n^{-1} = (G_n^{-T} G_a^T)^T
+    return np.eye(G_actual.shape[0]) - np.linalg.solve(G_nominal.T, G_actual.T).T
+
+
+def check_contraction(cfg: ExperimentConfig) -> ContractionReport:
+    N = cfg.steps
+    G_actual = discretize(cfg.plant, cfg.dt).lifted(N)
+    nominal = discretize(cfg.nominal, cfg.dt)
+    G_nominal = nominal.lifted(N)
+    paper = OperatorNorms.of(paper_operator(G_actual, G_nominal))
+    params = cfg.controller
+    law_operator = None
+    if isinstance(params, ILCLQRController):
+        Q = weight_matrix(params.Q, nominal.noutputs, N)
+        R = weight_matrix(params.R, nominal.ninputs, N)
+        law_operator = OperatorNorms.of(iteration_operator(G_actual, -lqr_gain(G_nominal, Q, R)))
+    return ContractionReport(paper=paper, law=params.kind, law_operator=law_operator)

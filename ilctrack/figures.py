@@ -1,0 +1,67 @@
+"""The paper's figures and Table 1, each written to a fixed path with its numbers beside it.
+
+Every figure ``X.png`` gets ``X.json``, the metrics of the run behind it. Files are
+written under a temporary name and renamed, so a figure on disk is always whole.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+from ilctrack import plotting
+from ilctrack.compare import table_markdown, table_rows
+from ilctrack.config import ExperimentConfig
+from ilctrack.results import metrics, write_json
+from ilctrack.runner import RunResult, run_experiment
+
+# name -> (controller kind it needs, title)
+FIGURES: dict[str, tuple[str | None, str]] = {
+    "fig3": ("dc", "Fig. 3: reference and direct-collocation path against time"),
+    "fig4": ("mpc", "Fig. 4: MPC trajectory and reference"),
+    "fig5": ("ilc_qp", "Fig. 5: tracking error over iterations, ILC-QP"),
+    "fig6": ("ilc_lqr", "Fig. 6: tracking error over iterations, ILC-LQR"),
+    "fig7": ("ilc_mf", "Fig. 7: tracking error over iterations, ILC-MF"),
+    "table1": (None, "Table 1: performance comparison, measured"),
+}
+
+
+def _replace(path: Path, write: Callable[[Path], object]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def make_figure(
+    name: str,
+    cfgs: list[ExperimentConfig],
+    out: Path,
+    run: Callable[[ExperimentConfig], RunResult] = run_experiment,
+) -> list[Path]:
+    kind, title = FIGURES[name]
+    if kind is not None:
+        if len(cfgs) != 1 or cfgs[0].controller.kind != kind:
+            got = ", ".join(c.controller.kind for c in cfgs)
+            raise ValueError(f"needs one {kind} config, got: {got}")
+        result = run(cfgs[0])
+        draw = plotting.plot_error_history if name in ("fig5", "fig6", "fig7") else (
+            plotting.plot_path_vs_time if name == "fig3" else plotting.plot_path
+        )
+        figure = _replace(out, lambda p: draw(result, p, title))
+        sidecar = _replace(out.with_suffix(".json"), lambda p: write_json(p, metrics(result)))
+        return [figure, sidecar]
+    results = [run(cfg) for cfg in cfgs]
+    rows = table_rows(results)
+    table = _replace(out, lambda p: p.write_text(f"**{title}**\n\n" + table_markdown(rows)))
+    data = _replace(out.with_suffix(".json"), lambda p: write_json(p, {"rows": rows}))
+    plot = _replace(
+        out.with_name(out.stem + "_error_vs_iteration.png"),
+        lambda p: plotting.plot_compare(results, p, "Tracking error over iterations, all controllers"),
+    )
+    return [table, data, plot]

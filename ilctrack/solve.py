@@ -1,0 +1,60 @@
+"""Solver outcomes as data: one status set for every cvxpy backend.
+
+cvxpy models a problem once; the solver is an interchangeable backend. Whatever the
+backend reports is mapped onto :class:`SolveStatus`; anything but ``optimal`` raises
+:class:`SolverFailure`, so no caller can use the numbers of a failed solve.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+import cvxpy as cp
+
+
+class SolveStatus(StrEnum):
+    OPTIMAL = "optimal"
+    INACCURATE = "inaccurate"
+    INFEASIBLE = "infeasible"
+    UNBOUNDED = "unbounded"
+    ERROR = "solver_error"
+
+
+_STATUS = {
+    cp.OPTIMAL: SolveStatus.OPTIMAL,
+    cp.OPTIMAL_INACCURATE: SolveStatus.INACCURATE,
+    cp.INFEASIBLE: SolveStatus.INFEASIBLE,
+    cp.INFEASIBLE_INACCURATE: SolveStatus.INFEASIBLE,
+    cp.UNBOUNDED: SolveStatus.UNBOUNDED,
+    cp.UNBOUNDED_INACCURATE: SolveStatus.UNBOUNDED,
+}
+
+# Tight tolerances: ilctrack's numbers are checked against closed forms.
+_OPTIONS = {
+    "clarabel": {"solver": cp.CLARABEL, "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10,
+                 "tol_feas": 1e-10, "tol_ktratio": 1e-8},
+    "osqp": {"solver": cp.OSQP, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200_000,
+             "polish": True},
+    "scs": {"solver": cp.SCS, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
+}
+
+
+class SolverFailure(RuntimeError):
+    """A solve that did not end ``optimal``; ``status`` says how it ended."""
+
+    def __init__(self, what: str, status: SolveStatus, detail: str = "") -> None:
+        self.what = what
+        self.status = status
+        message = f"{what}: the solver reported {status.value}"
+        super().__init__(f"{message} ({detail})" if detail else message)
+
+
+def solve(problem: cp.Problem, solver: str, what: str) -> None:
+    """Solve ``problem`` with the named backend (warm-started where it can be)."""
+    try:
+        problem.solve(warm_start=True, **_OPTIONS[solver])
+    except cp.error.SolverError as exc:
+        raise SolverFailure(what, SolveStatus.ERROR, str(exc).splitlines()[0]) from exc
+    status = _STATUS.get(problem.status, SolveStatus.ERROR)
+    if status is not SolveStatus.OPTIMAL:
+        raise SolverFailure(what, status)
