@@ -67,8 +67,12 @@ def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
 
     if quiet:
         return run_experiment(cfg)
-    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("error {task.fields[error]}")]
+    columns = [
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("error {task.fields[error]}"),
+    ]
     with Progress(*columns, console=err, transient=True) as progress:
         task = progress.add_task(cfg.name, total=_planned_trials(cfg), error="-")
         result = run_experiment(
@@ -79,8 +83,15 @@ def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
 
 def _summary(results) -> Table:
     table = Table(title="ilctrack results")
-    for column in ("name", "controller", "status", "iterations", "final error", "plant trials",
-                   "time [s]"):
+    for column in (
+        "name",
+        "controller",
+        "status",
+        "iterations",
+        "final error",
+        "plant trials",
+        "time [s]",
+    ):
         table.add_column(column)
     for result in results:
         final = f"{result.error_history[-1]:.4g}" if result.error_history else "n/a"
@@ -151,13 +162,25 @@ def compare(
         plot_compare(results, tmp / "error_vs_iteration.png")
         write_json(tmp / "compare.json", {"rows": rows, "runs": [p.name for p in runs]})
     table = Table(title="Table 1, measured")
-    for column in ("controller", "model required", "paper", "measured", "final error",
-                   "plant trials"):
+    for column in (
+        "controller",
+        "model required",
+        "paper",
+        "measured",
+        "final error",
+        "plant trials",
+    ):
         table.add_column(column)
     for row in rows:
         final = "n/a" if row["final_error"] is None else f"{row['final_error']:.3g}"
-        table.add_row(row["controller"], row["model_required"], row["paper_convergence"],
-                      row["convergence"], final, str(row["plant_trials"]))
+        table.add_row(
+            row["controller"],
+            row["model_required"],
+            row["paper_convergence"],
+            row["convergence"],
+            final,
+            str(row["plant_trials"]),
+        )
     out.print(table)
     out.print(f"written: {folder}")
 
@@ -180,14 +203,19 @@ def check_contraction_cmd(
         table.add_column("measure")
         table.add_column("value", justify="right")
         table.add_column("what it guarantees")
-        for key, value in (("norm_2", report.paper.norm_2), ("norm_inf", report.paper.norm_inf),
-                           ("spectral_radius", report.paper.spectral_radius)):
+        for key, value in (
+            ("norm_2", report.paper.norm_2),
+            ("norm_inf", report.paper.norm_inf),
+            ("spectral_radius", report.paper.spectral_radius),
+        ):
             table.add_row(key, f"{value:.6g}", GUARANTEES[key])
         out.print(table)
         if report.law_operator is not None:
             law = report.law_operator
-            out.print(f"the {report.law} law itself, ||I - G_actual L||: 2-norm {law.norm_2:.6g}, "
-                      f"inf-norm {law.norm_inf:.6g}, spectral radius {law.spectral_radius:.6g}")
+            out.print(
+                f"the {report.law} law itself, ||I - G_actual L||: 2-norm {law.norm_2:.6g}, "
+                f"inf-norm {law.norm_inf:.6g}, spectral radius {law.spectral_radius:.6g}"
+            )
         verdict = "guaranteed" if report.guaranteed else "NOT guaranteed"
         out.print(f"monotonic convergence of ILC-QP in the 2-norm: {verdict}")
     raise typer.Exit(0 if report.guaranteed else 1)
@@ -200,9 +228,12 @@ def validate_cmd(
 ) -> None:
     """Check a config without running it."""
     cfg = _load(config, set_)
-    out.print(f"{config}: valid ({cfg.controller.kind}, N = {cfg.steps}, "
-              f"{cfg.plant.nstates} states, {cfg.plant.ninputs} inputs, "
-              f"{cfg.plant.noutputs} outputs)", markup=False)
+    out.print(
+        f"{config}: valid ({cfg.controller.kind}, N = {cfg.steps}, "
+        f"{cfg.plant.nstates} states, {cfg.plant.ninputs} inputs, "
+        f"{cfg.plant.noutputs} outputs)",
+        markup=False,
+    )
 
 
 @app.command()
@@ -234,4 +265,3 @@ def figure(
 
 def main() -> None:
     app()
-

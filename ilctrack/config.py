@@ -130,7 +130,9 @@ Reference = Annotated[PaperCircle | SampledReference, Field(discriminator="kind"
 
 
 class Waypoint(_Schema):
-    fraction: Number = Field(gt=0, lt=1, description="When: this fraction of the trial (N/4 = 0.25).")
+    fraction: Number = Field(
+        gt=0, lt=1, description="When: this fraction of the trial (N/4 = 0.25)."
+    )
     position: list[Number] = Field(description="Output value y = C x to reach then (noutputs).")
 
 
@@ -164,7 +166,9 @@ class _Scored(_Schema):
 
 class _Learning(_Scored):
     init: Literal["dc", "zeros"] = Field("dc", description="Input of trial 0.")
-    max_iterations: int = Field(50, ge=0, description="Most learning updates (trials after the first).")
+    max_iterations: int = Field(
+        50, ge=0, description="Most learning updates (trials after the first)."
+    )
     divergence_factor: Number = Field(
         1e6, gt=1, description="Diverged when norm(e) > this times the first trial's norm(e)."
     )
@@ -198,7 +202,9 @@ class ILCLQRController(_Learning):
     """ILC with du = -K e_k, K the LQR gain of A = I, B = -G_nominal (paper eq. 32-36)."""
 
     kind: Literal["ilc_lqr"] = "ilc_lqr"
-    Q: Weight = Field(10.0, description="Error weight: scalar, per sample (p x p) or lifted (Np x Np).")
+    Q: Weight = Field(
+        10.0, description="Error weight: scalar, per sample (p x p) or lifted (Np x Np)."
+    )
     R: Weight = Field(0.1, description="Input-change weight: scalar, m x m or lifted (Nm x Nm).")
 
 
@@ -207,15 +213,19 @@ class ILCMFController(_Learning):
 
     kind: Literal["ilc_mf"] = "ilc_mf"
     max_iterations: int = Field(200, ge=0, description="Most learning updates.")
-    initial_step: Number = Field(0.01, gt=0, description="alpha on the first update and when BB fails (eq. 43).")
+    initial_step: Number = Field(
+        0.01, gt=0, description="alpha on the first update and when BB fails (eq. 43)."
+    )
     step_difference: Literal["input", "error"] = Field(
         "input",
-        description="BB difference of eq. 42: input (u_k - u_{k-1}, correct) or error (as printed).",
+        description="BB difference of eq. 42: input (u_k - u_{k-1}, correct) "
+        "or error (e_k - e_{k-1}, as printed; diverges on the paper's setup).",
     )
     adjoint: Literal["reversed_trial", "per_channel"] = Field(
         "reversed_trial",
-        description="reversed_trial: tau G tau e, one trial (eq. 39, exact when the Markov "
-        "parameters are symmetric); per_channel: exact G^T e for any plant, ninputs*noutputs trials.",
+        description="reversed_trial: tau G tau e from one trial (eq. 39; equals G^T e when "
+        "every Markov parameter is symmetric); per_channel: G^T e for any plant, from "
+        "ninputs * noutputs trials.",
     )
 
 
@@ -249,7 +259,9 @@ class ExperimentConfig(_Schema):
         if dt is not None:
             steps = duration / dt
             if abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 1:
-                raise ValueError(f"must be a whole multiple of dt = {dt}, got {duration} ({steps:g} steps)")
+                raise ValueError(
+                    f"must be a whole multiple of dt = {dt}, got {duration} ({steps:g} steps)"
+                )
         return duration
 
     @field_validator("nominal")
@@ -282,11 +294,15 @@ class ExperimentConfig(_Schema):
         if isinstance(ref, SampledReference):
             rows, cols = _shape(ref.values)
             if (rows, cols) != (N, p):
-                raise ValueError(f"reference.values: must be N x noutputs = {N}x{p}, got {rows}x{cols}")
+                raise ValueError(
+                    f"reference.values: must be N x noutputs = {N}x{p}, got {rows}x{cols}"
+                )
         ctrl = self.controller
         if isinstance(ctrl, MPCController):
             if ctrl.horizon > N:
-                raise ValueError(f"controller.horizon: {ctrl.horizon} steps exceeds the trial, N = {N}")
+                raise ValueError(
+                    f"controller.horizon: {ctrl.horizon} steps exceeds the trial, N = {N}"
+                )
             _check_weight(ctrl.Q, (p,), "controller.Q")
             _check_weight(ctrl.R, (m,), "controller.R")
         if isinstance(ctrl, ILCLQRController):

@@ -50,8 +50,10 @@ def make_figure(
             got = ", ".join(c.controller.kind for c in cfgs)
             raise ValueError(f"needs one {kind} config, got: {got}")
         result = run(cfgs[0])
-        draw = plotting.plot_error_history if name in ("fig5", "fig6", "fig7") else (
-            plotting.plot_path_vs_time if name == "fig3" else plotting.plot_path
+        draw = (
+            plotting.plot_error_history
+            if name in ("fig5", "fig6", "fig7")
+            else (plotting.plot_path_vs_time if name == "fig3" else plotting.plot_path)
         )
         figure = _replace(out, lambda p: draw(result, p, title))
         sidecar = _replace(out.with_suffix(".json"), lambda p: write_json(p, metrics(result)))
@@ -62,6 +64,8 @@ def make_figure(
     data = _replace(out.with_suffix(".json"), lambda p: write_json(p, {"rows": rows}))
     plot = _replace(
         out.with_name(out.stem + "_error_vs_iteration.png"),
-        lambda p: plotting.plot_compare(results, p, "Tracking error over iterations, all controllers"),
+        lambda p: plotting.plot_compare(
+            results, p, "Tracking error over iterations, all controllers"
+        ),
     )
     return [table, data, plot]

@@ -38,8 +38,9 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise ConfigError(f"{path}: invalid YAML: {where}{problem}") from None
     if not isinstance(data, dict):
-        raise ConfigError(f"{path}: must be a mapping of keys (name, dt, plant, ...), "
-                          f"got {type(data).__name__}")
+        raise ConfigError(
+            f"{path}: must be a mapping of keys (name, dt, plant, ...), got {type(data).__name__}"
+        )
     return data
 
 
@@ -132,7 +133,9 @@ def _describe(error: dict) -> str:
         # Cross-field checks name their own field: "x0: must have ..."
         return f"{where}: {msg}" if where else msg
     got = error.get("input")
-    shown = repr(got) if not isinstance(got, dict | list) or len(repr(got)) < 60 else type(got).__name__
+    shown = (
+        repr(got) if not isinstance(got, dict | list) or len(repr(got)) < 60 else type(got).__name__
+    )
     return f"{where}: {msg[0].lower() + msg[1:]}, got {shown}"
 
 

@@ -31,10 +31,20 @@ _STATUS = {
 
 # Tight tolerances: ilctrack's numbers are checked against closed forms.
 _OPTIONS = {
-    "clarabel": {"solver": cp.CLARABEL, "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10,
-                 "tol_feas": 1e-10, "tol_ktratio": 1e-8},
-    "osqp": {"solver": cp.OSQP, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200_000,
-             "polish": True},
+    "clarabel": {
+        "solver": cp.CLARABEL,
+        "tol_gap_abs": 1e-10,
+        "tol_gap_rel": 1e-10,
+        "tol_feas": 1e-10,
+        "tol_ktratio": 1e-8,
+    },
+    "osqp": {
+        "solver": cp.OSQP,
+        "eps_abs": 1e-10,
+        "eps_rel": 1e-10,
+        "max_iter": 200_000,
+        "polish": True,
+    },
     "scs": {"solver": cp.SCS, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
 }
 
