@@ -95,6 +95,7 @@ def metrics(result: RunResult) -> dict:
         "input_limits": list(limits) if limits is not None else None,
         "inputs_within_limits": within,
         "step_sizes": [finite_or_none(a) for a in result.step_sizes] or None,
+        "constraint_residuals": [finite_or_none(r) for r in result.constraint_residuals] or None,
         "message": result.message,
         "seed": cfg.seed,
         "config_hash": config_hash(cfg),

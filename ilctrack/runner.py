@@ -74,6 +74,7 @@ class RunResult:
     message: str = ""
     planned_outputs: np.ndarray | None = None  # collocation: the path on the nominal model
     step_sizes: list[float] = field(default_factory=list)  # model-free ILC: alpha_k
+    constraint_residuals: list[float] = field(default_factory=list)  # ILC-QP: eq. 45 residual
 
     @property
     def converged(self) -> bool:
@@ -190,4 +191,6 @@ def _run_ilc(cfg, problem: TrackingProblem, plant: Plant, trials: _Trials, extra
         u = law.update(u, problem.reference - trials.outputs[-1])
     if isinstance(law, ModelFreeLaw):
         extras["step_sizes"] = law.steps
+    if isinstance(law, QPLaw):
+        extras["constraint_residuals"] = law.residuals
     return status

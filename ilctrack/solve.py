@@ -43,7 +43,7 @@ _OPTIONS = {
         "eps_abs": 1e-10,
         "eps_rel": 1e-10,
         "max_iter": 200_000,
-        "polish": True,
+        "polishing": True,
     },
     "scs": {"solver": cp.SCS, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
 }
@@ -59,10 +59,26 @@ class SolverFailure(RuntimeError):
         super().__init__(f"{message} ({detail})" if detail else message)
 
 
-def solve(problem: cp.Problem, solver: str, what: str) -> None:
-    """Solve ``problem`` with the named backend (warm-started where it can be)."""
+# For ill-conditioned problems: Clarabel's iterative refinement run to convergence (stop
+# ratio 1). On the paper's ILC-QP, whose G_nominal has condition number 1.5e6, it takes
+# du from 5e-7 to 1.4e-10 relative error against G^{-1} e (measured); it triples the
+# time of a small well-conditioned MPC step (2.4 -> 7.5 ms), which does not need it.
+_PRECISE = {
+    "clarabel": {
+        "iterative_refinement_max_iter": 100,
+        "iterative_refinement_reltol": 1e-18,
+        "iterative_refinement_abstol": 1e-18,
+        "iterative_refinement_stop_ratio": 1.0,
+    },
+}
+
+
+def solve(problem: cp.Problem, solver: str, what: str, precise: bool = False) -> None:
+    """Solve ``problem`` with the named backend (warm-started where it can be);
+    ``precise`` refines the solution as far as the backend can."""
+    options = {**_OPTIONS[solver], **(_PRECISE.get(solver, {}) if precise else {})}
     try:
-        problem.solve(warm_start=True, **_OPTIONS[solver])
+        problem.solve(warm_start=True, **options)
     except cp.error.SolverError as exc:
         raise SolverFailure(what, SolveStatus.ERROR, str(exc).splitlines()[0]) from exc
     status = _STATUS.get(problem.status, SolveStatus.ERROR)

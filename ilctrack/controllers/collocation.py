@@ -47,5 +47,5 @@ def direct_collocation(
         low, high = problem.input_limits
         constraints += [u >= low, u <= high]
     qp = cp.Problem(cp.Minimize(cp.sum_squares(u)), constraints)
-    solve(qp, collocation.solver, "direct collocation")
+    solve(qp, collocation.solver, "direct collocation", precise=True)
     return np.asarray(u.value), np.asarray(x.value)

@@ -32,11 +32,14 @@ class QPLaw:
 
     The paper prints b_eq = zeros (eq. 31), which gives du = 0; eq. 45 says the right-hand
     side is e_k. With G_nominal square and invertible, du = G_nominal^{-1} e_k. The QP is
-    built once with e_k as a cvxpy Parameter and re-solved every trial.
+    built once with e_k as a cvxpy Parameter and re-solved every trial. ``residuals``
+    keeps max |G du - e_k| / max |e_k| of every update: how exactly each solve met eq. 45.
     """
 
     def __init__(self, problem: TrackingProblem, params: ILCQPController) -> None:
         G = problem.nominal_lifted
+        self._G = G
+        self.residuals: list[float] = []
         self._solver = params.solver
         self._ninputs = problem.nominal.ninputs
         self._error = cp.Parameter(G.shape[0])
@@ -49,8 +52,11 @@ class QPLaw:
     def update(self, u: np.ndarray, e: np.ndarray) -> np.ndarray:
         self._error.value = lift(e)
         self._trial += 1
-        solve(self._problem, self._solver, f"ILC-QP update {self._trial}")
-        return u + unlift(self._du.value, self._ninputs)
+        solve(self._problem, self._solver, f"ILC-QP update {self._trial}", precise=True)
+        du = self._du.value
+        scale = max(float(np.abs(self._error.value).max()), np.finfo(float).tiny)
+        self.residuals.append(float(np.abs(self._G @ du - self._error.value).max()) / scale)
+        return u + unlift(du, self._ninputs)
 
 
 def lqr_gain(G: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
