@@ -33,11 +33,14 @@ class OperatorNorms:
     spectral_radius: float  # the largest |eigenvalue|
 
     @classmethod
-    def of(cls, M: np.ndarray) -> OperatorNorms:
+    def of(cls, M: np.ndarray, spectral_radius: float | None = None) -> OperatorNorms:
+        """Norms of M; pass ``spectral_radius`` when it is known from M's structure."""
+        if spectral_radius is None:
+            spectral_radius = float(np.max(np.abs(np.linalg.eigvals(M))))
         return cls(
             norm_2=float(np.linalg.norm(M, 2)),
             norm_inf=float(np.linalg.norm(M, np.inf)),
-            spectral_radius=float(np.max(np.abs(np.linalg.eigvals(M)))),
+            spectral_radius=spectral_radius,
         )
 
 
@@ -74,12 +77,31 @@ def paper_operator(G_actual: np.ndarray, G_nominal: np.ndarray) -> np.ndarray:
     return np.eye(G_actual.shape[0]) - np.linalg.solve(G_nominal.T, G_actual.T).T
 
 
+def paper_spectral_radius(D_actual: np.ndarray, D_nominal: np.ndarray) -> float:
+    """Spectral radius of I - G_actual G_nominal^{-1} from its structure.
+
+    Both G are block lower triangular Toeplitz, so the operator is block lower triangular
+    with every diagonal block I - D_a D_n^{-1} (D = C B_d, the first Markov parameter),
+    and its eigenvalues are that block's, each N times over. np.linalg.eigvals on the
+    lifted matrix cannot be used: an eigenvalue of multiplicity N in a non-normal matrix
+    is perturbed by ~eps^(1/N), which is of order one (measured: 25.3 for a true 15.5).
+    """
+    block = np.eye(D_actual.shape[0]) - np.linalg.solve(D_nominal.T, D_actual.T).T
+    return float(np.max(np.abs(np.linalg.eigvals(block))))
+
+
 def check_contraction(cfg: ExperimentConfig) -> ContractionReport:
     N = cfg.steps
-    G_actual = discretize(cfg.plant, cfg.dt).lifted(N)
+    actual = discretize(cfg.plant, cfg.dt)
     nominal = discretize(cfg.nominal, cfg.dt)
-    G_nominal = nominal.lifted(N)
-    paper = OperatorNorms.of(paper_operator(G_actual, G_nominal))
+    G_actual, G_nominal = actual.lifted(N), nominal.lifted(N)
+    paper = OperatorNorms.of(
+        paper_operator(G_actual, G_nominal),
+        spectral_radius=paper_spectral_radius(
+            G_actual[: nominal.noutputs, : nominal.ninputs],
+            G_nominal[: nominal.noutputs, : nominal.ninputs],
+        ),
+    )
     params = cfg.controller
     law_operator = None
     if isinstance(params, ILCLQRController):
