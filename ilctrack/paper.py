@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 # paper eq. 7-9: the nominal double integrator
@@ -28,16 +29,18 @@ COMPARED = ("mpc", "ilc_qp", "ilc_lqr", "ilc_mf")
 
 
 def paper_config(kind: str) -> dict[str, Any]:
-    """The paper's experiment for one controller, as a config mapping."""
+    """The paper's experiment for one controller, as a new config mapping (safe to change)."""
     controller = {**CONTROLLERS[kind], "tolerance": 0.01, "norm": "inf"}
-    return {
-        "name": kind,
-        "dt": 0.1,
-        "duration": 10.0,
-        "plant": ACTUAL,
-        "nominal": NOMINAL,
-        "x0": [0, 0, 0, 0],
-        "reference": {"kind": "paper_circle"},
-        "input_limits": [-5.0, 5.0],
-        "controller": controller,
-    }
+    return copy.deepcopy(
+        {
+            "name": kind,
+            "dt": 0.1,
+            "duration": 10.0,
+            "plant": ACTUAL,
+            "nominal": NOMINAL,
+            "x0": [0, 0, 0, 0],
+            "reference": {"kind": "paper_circle"},
+            "input_limits": [-5.0, 5.0],
+            "controller": controller,
+        }
+    )

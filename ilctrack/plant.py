@@ -32,7 +32,9 @@ class Plant:
     def run_trial(self, u: np.ndarray) -> np.ndarray:
         """Apply ``u`` ``(N, ninputs)`` open loop from ``x0``; return ``y`` ``(N, noutputs)``."""
         self.trials += 1
-        _, y = self._model.simulate(u, self._x0)
+        # A diverging iteration may overflow; the runner reports non-finite errors.
+        with np.errstate(over="ignore", invalid="ignore"):
+            _, y = self._model.simulate(u, self._x0)
         return y
 
     def run_closed_loop(
