@@ -1,0 +1,77 @@
+# ilctrack. `make help` lists the targets; `make reproduce-paper` and `make test` set
+# everything up on a fresh machine (a .venv with the project and its test tools).
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+.DELETE_ON_ERROR:
+
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+ILC := $(BIN)/ilctrack
+PAPER := results/paper
+SRC := $(shell find ilctrack -name '*.py') pyproject.toml
+
+.PHONY: help venv test lint bench reproduce-paper docs-figures clean
+
+help: ## list the targets
+	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z0-9_.\/$$()-]+:.*## / {printf "  %-36s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $@
+
+venv: $(STAMP) ## create .venv and install ilctrack with its test tools
+
+test: $(STAMP) ## run the whole test suite
+	$(BIN)/python -m pytest
+
+lint: $(STAMP) ## ruff: lint and format check
+	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+
+bench: $(STAMP) ## benchmarks; results in results/bench.json
+	$(BIN)/python benchmarks/bench.py --out results/bench.json
+
+# Fig. 3: the reference and the direct-collocation path against time (paper section 3.2).
+$(PAPER)/fig3_collocation.png: configs/dc.yaml $(SRC) | $(STAMP)
+	$(ILC) figure fig3 $< --out $@
+
+# Fig. 4: the MPC trajectory against the reference (paper section 3.1).
+$(PAPER)/fig4_mpc.png: configs/mpc.yaml $(SRC) | $(STAMP)
+	$(ILC) figure fig4 $< --out $@
+
+# Fig. 5: tracking error over iterations, ILC-QP (paper section 3.3).
+$(PAPER)/fig5_ilc_qp.png: configs/ilc_qp.yaml $(SRC) | $(STAMP)
+	$(ILC) figure fig5 $< --out $@
+
+# Fig. 6: tracking error over iterations, ILC-LQR (paper section 3.3).
+$(PAPER)/fig6_ilc_lqr.png: configs/ilc_lqr.yaml $(SRC) | $(STAMP)
+	$(ILC) figure fig6 $< --out $@
+
+# Fig. 7: tracking error over iterations, ILC-MF (paper section 3.4).
+$(PAPER)/fig7_ilc_mf.png: configs/ilc_mf.yaml $(SRC) | $(STAMP)
+	$(ILC) figure fig7 $< --out $@
+
+# Table 1: the performance comparison, measured, with an ILC-MF row (paper section 4.1).
+$(PAPER)/table1.md: configs/mpc.yaml configs/ilc_qp.yaml configs/ilc_lqr.yaml configs/ilc_mf.yaml $(SRC) | $(STAMP)
+	$(ILC) figure table1 $(filter %.yaml,$^) --out $@
+
+# Eq. 47: the contraction criterion for the paper's plant and model (paper section 4.2).
+$(PAPER)/contraction.json: configs/ilc_lqr.yaml $(SRC) | $(STAMP)
+	$(ILC) check-contraction $< --json > $@
+
+PAPER_FILES := $(PAPER)/fig3_collocation.png $(PAPER)/fig4_mpc.png $(PAPER)/fig5_ilc_qp.png \
+	$(PAPER)/fig6_ilc_lqr.png $(PAPER)/fig7_ilc_mf.png $(PAPER)/table1.md $(PAPER)/contraction.json
+
+reproduce-paper: $(PAPER_FILES) ## regenerate every paper figure and table into results/paper/
+	@echo "paper figures and tables in $(PAPER)/:"; ls -1 $(PAPER)
+
+docs-figures: reproduce-paper ## copy the paper figures into docs/figures/ for the README
+	mkdir -p docs/figures
+	cp $(PAPER)/*.png docs/figures/
+	cp $(PAPER)/table1.md $(PAPER)/contraction.json docs/figures/
+
+clean: ## remove results (keeps .venv)
+	find results -mindepth 1 ! -name .gitkeep -exec rm -rf {} +

@@ -1,0 +1,79 @@
+"""Discretisation, simulation and the lifted operator (paper eq. 11-18)."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from ilctrack.models import StateSpace
+from ilctrack.paper import ACTUAL, NOMINAL
+from ilctrack.signals import error_norm, lift, time_reverse, unlift
+from tests.conftest import random_plant
+
+
+def as_ss(model: dict) -> StateSpace:
+    return StateSpace(*(np.asarray(model[k], dtype=float) for k in "ABC"))
+
+
+def test_zoh_matches_the_closed_form_of_a_double_integrator():
+    # A^2 = 0, so expm(A dt) = I + A dt and int_0^dt expm(A s) ds B = (dt I + A dt^2 / 2) B.
+    dt = 0.1
+    for model in (NOMINAL, ACTUAL):
+        ss = as_ss(model)
+        d = ss.discretize(dt)
+        np.testing.assert_allclose(d.A, np.eye(4) + ss.A * dt, atol=1e-15)
+        np.testing.assert_allclose(d.B, (dt * np.eye(4) + ss.A * dt**2 / 2) @ ss.B, atol=1e-15)
+
+
+def test_zoh_matches_van_loan_block_exponential_for_a_random_plant():
+    rng = np.random.default_rng(1)
+    ss = as_ss(random_plant(rng, 5, 2, 3))
+    dt = 0.05
+    block = np.zeros((7, 7))
+    block[:5, :5], block[:5, 5:] = ss.A, ss.B
+    E = scipy.linalg.expm(block * dt)
+    d = ss.discretize(dt)
+    np.testing.assert_allclose(d.A, E[:5, :5], rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(d.B, E[:5, 5:], rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("n,m,p", [(4, 2, 2), (3, 1, 1), (6, 3, 2), (5, 2, 4)])
+def test_lifted_operator_equals_simulation(n, m, p):
+    rng = np.random.default_rng(n * 100 + m * 10 + p)
+    d = as_ss(random_plant(rng, n, m, p)).discretize(0.1)
+    N = 60
+    u = rng.normal(size=(N, m))
+    x0 = rng.normal(size=n)
+    _, y = d.simulate(u, x0)
+    Y = d.lifted(N) @ lift(u) + lift(d.free_response(x0, N))  # paper eq. 14
+    np.testing.assert_allclose(Y, lift(y), rtol=1e-12, atol=1e-12)
+
+
+def test_paper_markov_parameters_have_the_closed_form():
+    # C A_d^k B_d = gain (k + 1/2) dt^2 I for the double integrator with velocity gain.
+    dt, N = 0.1, 100
+    for gain, model in ((1.0, NOMINAL), (0.8, ACTUAL)):
+        markov = as_ss(model).discretize(dt).markov_parameters(N)
+        k = np.arange(N)[:, None, None]
+        np.testing.assert_allclose(markov, gain * (k + 0.5) * dt**2 * np.eye(2), atol=1e-15)
+    G_n = as_ss(NOMINAL).discretize(dt).lifted(N)
+    G_a = as_ss(ACTUAL).discretize(dt).lifted(N)
+    np.testing.assert_allclose(G_a, 0.8 * G_n, atol=1e-15)
+
+
+def test_lifted_operator_is_block_lower_triangular():
+    d = as_ss(NOMINAL).discretize(0.1)
+    G = d.lifted(10)
+    assert G.shape == (20, 20)
+    assert np.all(np.triu(G, 1)[np.triu_indices(20, 2)] == 0)
+    np.testing.assert_allclose(G[:2, :2], d.C @ d.B)
+
+
+def test_signal_helpers():
+    u = np.arange(12.0).reshape(6, 2)
+    assert lift(u).tolist() == [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11]  # time-major
+    np.testing.assert_array_equal(unlift(lift(u), 2), u)
+    np.testing.assert_array_equal(time_reverse(u)[0], u[-1])
+    e = np.array([[3.0, -4.0], [0.0, 0.0]])
+    assert error_norm(e, "inf") == 4.0
+    assert error_norm(e, "2") == 5.0
+    assert error_norm(e, "rms") == pytest.approx(np.sqrt(25 / 4))
