@@ -1,0 +1,373 @@
+"""Speed benchmarks for ilctrack: ``make bench`` (``benchmarks/bench.py --out FILE``).
+
+What is measured, all on the paper's setup (``ilctrack.paper``, N = 100 samples, dt = 0.1):
+
+1. ``lifted``     -- ``DiscreteStateSpace.lifted(N)`` of the nominal model, N = 100, 400, 1000;
+   ``simulate``   -- ``DiscreteStateSpace.simulate`` on seeded random inputs, N = 100 ... 100 000.
+2. ``mpc_step``   -- one MPC step (``MPC.policy``), as the mean over a full 100-step closed loop
+   on the plant, with the clarabel and the osqp backends; their time ratio and the largest
+   difference between the two input sequences.
+3. ``ilc_qp_update`` -- one ILC-QP update (``QPLaw.update``, a cvxpy solve) against the closed
+   form ``numpy.linalg.solve(G_nominal, e)``, on the error after the direct-collocation trial;
+   their time ratio and the largest difference between the two ``du``.
+4. ``lqr_gain``   -- building the ILC-LQR gain ``lqr_gain(G_nominal, Q, R)`` for N = 100.
+5. ``run_experiment`` -- the wall time of ``run_experiment`` for each paper config.
+
+How it is timed, and how to read it. The machine is shared and noisy, so every number is a
+repeated measurement with ``time.perf_counter`` (see ``measure_many``). A function is first
+called once outside the samples (``first_call_s`` records it: one-off costs such as cvxpy
+compiling a problem land there) and once more to choose ``number``, the calls per batch, so
+that a batch lasts at least ``min_batch_s``; then ``repeats`` batches are timed, and a sample
+is a batch's time divided by ``number``. MPC loops, ``lqr_gain`` and whole experiments are
+one call per sample, and experiments have no warm-up call (``first_call_s`` is null) and stop
+repeating after a time budget. ``best`` (the minimum sample) is the least disturbed estimate
+of the cost, ``median`` the typical one; a large ``med/best`` in the table means the machine
+was busy during that row. Functions that are compared are measured interleaved (A, B, A, B,
+...) so that load changes hit both, and every ratio is computed from timings of the same run
+(``median / median`` and ``best / best``). Nothing here asserts on speed. Compare runs only
+on the same machine and code: ``machine`` holds the versions, the BLAS thread settings
+(multithreaded OpenBLAS can stall badly on a busy 2-CPU machine; ``OPENBLAS_NUM_THREADS=1
+make bench`` shows by how much) and a digest of ilctrack's sources.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import hashlib
+import importlib.metadata
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import ilctrack
+from ilctrack.config import ExperimentConfig, weight_matrix
+from ilctrack.controllers.collocation import direct_collocation
+from ilctrack.controllers.ilc import QPLaw, lqr_gain
+from ilctrack.controllers.mpc import MPC
+from ilctrack.load import validate
+from ilctrack.paper import paper_config
+from ilctrack.runner import RunResult, build, discretize, run_experiment
+from ilctrack.signals import lift, unlift
+
+SEED = 0
+EXPERIMENTS = ("mpc", "dc", "ilc_qp", "ilc_lqr", "ilc_mf")
+THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+# --------------------------------------------------------------------------- timing
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Seconds per call: ``repeats`` samples, each a batch of ``number`` calls / ``number``."""
+
+    best_s: float
+    median_s: float
+    repeats: int
+    number: int
+    first_call_s: float | None
+    samples_s: list[float]
+
+
+def _batch(fn: Callable[[], Any], number: int) -> float:
+    gc.collect()
+    start = time.perf_counter()
+    for _ in range(number):
+        fn()
+    return time.perf_counter() - start
+
+
+def measure_many(
+    fns: dict[str, Callable[[], Any]],
+    repeats: int,
+    min_batch_s: float = 0.05,
+    warmup: bool = True,
+    budget_s: float = math.inf,
+) -> dict[str, Timing]:
+    """Time each function, the repeats interleaved across the functions.
+
+    With ``warmup`` each is first called once untimed, then once more to choose ``number``;
+    without it (for slow functions) every sample is a single call. Once ``budget_s`` of
+    timed calls have been spent, no further repeat is started (at least one is made).
+    """
+    first: dict[str, float | None] = dict.fromkeys(fns)
+    number = dict.fromkeys(fns, 1)
+    if warmup:
+        for name, fn in fns.items():
+            first[name] = _batch(fn, 1)
+            per_call = max(_batch(fn, 1), 1e-9)
+            number[name] = max(1, math.ceil(min_batch_s / per_call))
+    samples: dict[str, list[float]] = {name: [] for name in fns}
+    spent = 0.0
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            elapsed = _batch(fn, number[name])
+            spent += elapsed
+            samples[name].append(elapsed / number[name])
+        if spent >= budget_s:
+            break
+    return {
+        name: Timing(
+            best_s=min(s),
+            median_s=statistics.median(s),
+            repeats=len(s),
+            number=number[name],
+            first_call_s=first[name],
+            samples_s=s,
+        )
+        for name, s in samples.items()
+    }
+
+
+def measure(fn: Callable[[], Any], repeats: int, **options: Any) -> Timing:
+    return measure_many({"fn": fn}, repeats, **options)["fn"]
+
+
+def ratio(a: Timing, b: Timing) -> dict[str, float]:
+    """``a / b`` from the medians and from the bests."""
+    return {"median": a.median_s / b.median_s, "best": a.best_s / b.best_s}
+
+
+# --------------------------------------------------------------------------- benchmarks
+
+
+def paper(kind: str) -> ExperimentConfig:
+    return validate(paper_config(kind), f"bench:{kind}")
+
+
+def bench_models(repeats: int) -> dict[str, Any]:
+    cfg = paper("ilc_qp")
+    model = discretize(cfg.nominal, cfg.dt)
+    lifted = {}
+    for N in (100, 400, 1000):
+        timing = measure(lambda N=N: model.lifted(N), repeats)
+        lifted[str(N)] = {"shape": list(model.lifted(N).shape), **asdict(timing)}
+    rng = np.random.default_rng(SEED)
+    x0 = np.zeros(model.nstates)
+    simulate = {}
+    for N in (100, 10_000, 100_000):
+        u = rng.standard_normal((N, model.ninputs))
+        timing = measure(lambda u=u: model.simulate(u, x0), repeats)
+        simulate[str(N)] = {"per_sample_s": timing.median_s / N, **asdict(timing)}
+    return {"lifted": lifted, "simulate": simulate}
+
+
+def bench_mpc(repeats: int) -> dict[str, Any]:
+    cfg = paper("mpc")
+    problem, plant = build(cfg)
+    N = problem.N
+    inputs: dict[str, np.ndarray] = {}
+
+    def closed_loop(solver: str) -> Callable[[], None]:
+        mpc = MPC(problem, cfg.controller.model_copy(update={"solver": solver}))
+
+        def run() -> None:
+            u, _ = plant.run_closed_loop(mpc.policy, N)
+            inputs.setdefault(solver, u)  # the first (cold-started) loop
+
+        return run
+
+    # A sample is one closed loop of N steps; min_batch_s=0 keeps it to one loop per sample.
+    timings = measure_many(
+        {s: closed_loop(s) for s in ("clarabel", "osqp")}, repeats, min_batch_s=0.0
+    )
+    out: dict[str, Any] = {"steps_per_loop": N, "horizon": cfg.controller.horizon}
+    for solver, timing in timings.items():
+        out[solver] = {
+            "step_best_ms": 1e3 * timing.best_s / N,
+            "step_median_ms": 1e3 * timing.median_s / N,
+            "closed_loop": asdict(timing),
+        }
+    out["ratio_osqp_over_clarabel"] = ratio(timings["osqp"], timings["clarabel"])
+    out["max_abs_diff_u"] = float(np.max(np.abs(inputs["osqp"] - inputs["clarabel"])))
+    return out
+
+
+def bench_ilc_qp(repeats: int) -> dict[str, Any]:
+    cfg = paper("ilc_qp")
+    problem, plant = build(cfg)
+    u, _ = direct_collocation(problem, cfg.collocation)  # trial 0 of the paper's ILC-QP run
+    e = problem.reference - plant.run_trial(u)
+    G = problem.nominal_lifted
+    law = QPLaw(problem, cfg.controller)
+    m = problem.nominal.ninputs
+    timings = measure_many(
+        {
+            "qp_law": lambda: law.update(u, e),
+            "closed_form": lambda: np.linalg.solve(G, lift(e)),
+        },
+        repeats,
+    )
+    du_qp = law.update(u, e) - u
+    du_closed = unlift(np.linalg.solve(G, lift(e)), m)
+    return {
+        "G_shape": list(G.shape),
+        "G_condition_number": float(np.linalg.cond(G)),
+        "qp_law": asdict(timings["qp_law"]),
+        "closed_form": asdict(timings["closed_form"]),
+        "ratio_qp_over_closed_form": ratio(timings["qp_law"], timings["closed_form"]),
+        "max_abs_du": float(np.max(np.abs(du_closed))),
+        "max_abs_diff_du": float(np.max(np.abs(du_qp - du_closed))),
+    }
+
+
+def bench_lqr_gain(repeats: int) -> dict[str, Any]:
+    cfg = paper("ilc_lqr")
+    problem, _ = build(cfg)
+    model, N = problem.nominal, problem.N
+    G = problem.nominal_lifted
+    Q = weight_matrix(cfg.controller.Q, model.noutputs, N)
+    R = weight_matrix(cfg.controller.R, model.ninputs, N)
+    timing = measure(lambda: lqr_gain(G, Q, R), repeats, min_batch_s=0.0)
+    return {"N": N, "G_shape": list(G.shape), **asdict(timing)}
+
+
+def bench_experiments(repeats: int, budget_s: float = 10.0) -> dict[str, Any]:
+    """Whole runs, no warm-up; a slow one (mpc) stops repeating after ``budget_s``."""
+    out = {}
+    for kind in EXPERIMENTS:
+        cfg = paper(kind)
+        runs: list[RunResult] = []
+        timing = measure(
+            lambda cfg=cfg, runs=runs: runs.append(run_experiment(cfg)),
+            repeats,
+            warmup=False,
+            budget_s=budget_s,
+        )
+        result = runs[-1]
+        out[kind] = {
+            "status": result.status,
+            "iterations": result.iterations,
+            "plant_trials": result.plant_trials,
+            **asdict(timing),
+        }
+    return out
+
+
+# --------------------------------------------------------------------------- report
+
+
+def source_digest() -> str:
+    """sha256 of ilctrack's Python sources: tells whether two runs measured the same code."""
+    digest = hashlib.sha256()
+    root = Path(ilctrack.__file__).parent
+    for path in sorted(root.rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0")
+        digest.update(path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+def machine() -> dict[str, Any]:
+    def version(package: str) -> str | None:
+        try:
+            return importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            return None
+
+    blas = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
+    return {
+        "timestamp_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "python": sys.version.split()[0],
+        "implementation": platform.python_implementation(),
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+        # Multithreaded BLAS stalls when the machine is oversubscribed: record the settings.
+        "numpy_blas": f"{blas.get('name')} {blas.get('version')}",
+        "thread_env": {v: os.environ.get(v) for v in THREAD_VARIABLES},
+        "versions": {
+            p: version(p) for p in ("ilctrack", "numpy", "scipy", "cvxpy", "clarabel", "osqp")
+        },
+        "ilctrack_source_sha256": source_digest(),
+    }
+
+
+def _fmt(seconds: float) -> str:
+    for unit, scale in (("s", 1.0), ("ms", 1e-3), ("us", 1e-6)):
+        if seconds >= scale:
+            return f"{seconds / scale:8.2f} {unit:<2}"
+    return f"{seconds / 1e-9:8.2f} ns"
+
+
+def table(report: dict[str, Any]) -> str:
+    rows: list[tuple[str, float, float, str, str]] = []
+
+    def add(name: str, t: dict[str, Any], note: str = "") -> None:
+        rows.append((name, t["best_s"], t["median_s"], f"{t['repeats']}x{t['number']}", note))
+
+    for N, t in report["models"]["lifted"].items():
+        add(f"lifted N={N}", t, "G {}x{}".format(*t["shape"]))
+    for N, t in report["models"]["simulate"].items():
+        add(f"simulate N={N}", t, f"{_fmt(t['per_sample_s']).strip()}/sample")
+    mpc = report["mpc_step"]
+    for solver in ("clarabel", "osqp"):
+        loop, steps = mpc[solver]["closed_loop"], mpc["steps_per_loop"]
+        per_step = {**loop, "best_s": loop["best_s"] / steps, "median_s": loop["median_s"] / steps}
+        add(f"MPC step ({solver})", per_step, f"mean over {mpc['steps_per_loop']}-step loop")
+    qp = report["ilc_qp_update"]
+    first = _fmt(qp["qp_law"]["first_call_s"]).strip()
+    add("ILC-QP update (QPLaw)", qp["qp_law"], f"first call {first} (cvxpy compile)")
+    add("ILC-QP closed form (solve)", qp["closed_form"])
+    add("lqr_gain N=100", report["lqr_gain"])
+    for kind, t in report["run_experiment"].items():
+        add(f"run_experiment {kind}", t, f"{t['status']}, {t['plant_trials']} trials")
+
+    width = max(len(r[0]) for r in rows)
+    head = f"{'benchmark':<{width}}  {'best':>11}  {'median':>11}  {'med/best':>8}  {'samples':<7}"
+    lines = [head + "  note"]
+    lines += [
+        f"{n:<{width}}  {_fmt(b)}  {_fmt(m)}  {m / b:8.2f}  {size:<7}  {note}".rstrip()
+        for n, b, m, size, note in rows
+    ]
+    r_mpc, r_qp = mpc["ratio_osqp_over_clarabel"], qp["ratio_qp_over_closed_form"]
+    lines += [
+        "",
+        f"MPC osqp / clarabel:         {r_mpc['median']:.3g} (median)  {r_mpc['best']:.3g} (best)"
+        f"   max |u_osqp - u_clarabel| = {mpc['max_abs_diff_u']:.2e}",
+        f"ILC-QP QPLaw / solve:        {r_qp['median']:.3g} (median)  {r_qp['best']:.3g} (best)"
+        f"   max |du_qp - du_solve| = {qp['max_abs_diff_du']:.2e}"
+        f" (max |du| = {qp['max_abs_du']:.2e}, cond(G) = {qp['G_condition_number']:.2e})",
+        f"total bench time: {report['bench_wall_s']:.1f} s",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("results/bench.json"))
+    parser.add_argument("--repeats", type=int, default=5, help="samples per measurement")
+    parser.add_argument(
+        "--experiment-repeats", type=int, default=3, help="samples per run_experiment"
+    )
+    args = parser.parse_args(argv)
+
+    start = time.perf_counter()
+    report: dict[str, Any] = {"machine": machine(), "seed": SEED}
+    report["models"] = bench_models(args.repeats)
+    report["mpc_step"] = bench_mpc(args.repeats)
+    report["ilc_qp_update"] = bench_ilc_qp(args.repeats)
+    report["lqr_gain"] = bench_lqr_gain(args.repeats)
+    report["run_experiment"] = bench_experiments(args.experiment_repeats)
+    report["bench_wall_s"] = time.perf_counter() - start
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=2) + "\n")
+    print(table(report))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
