@@ -49,8 +49,9 @@ class Plant:
         u = np.empty((N, model.ninputs))
         x = self._x0.copy()
         states = np.empty((N, model.nstates))
-        for k in range(N):
-            u[k] = policy(k, x)
-            x = model.step(x, u[k])
-            states[k] = x
-        return u, states @ model.C.T
+        with np.errstate(over="ignore", invalid="ignore"):
+            for k in range(N):
+                u[k] = policy(k, x)
+                x = model.step(x, u[k])
+                states[k] = x
+            return u, states @ model.C.T

@@ -72,6 +72,7 @@ class RunResult:
     plant_trials: int
     wall_time_s: float
     message: str = ""
+    solver_status: str | None = None  # how the failed solve ended, when status is solver_failed
     planned_outputs: np.ndarray | None = None  # collocation: the path on the nominal model
     step_sizes: list[float] = field(default_factory=list)  # model-free ILC: alpha_k
     constraint_residuals: list[float] = field(default_factory=list)  # ILC-QP: eq. 45 residual
@@ -134,7 +135,9 @@ def run_experiment(cfg: ExperimentConfig, on_trial: OnTrial | None = None) -> Ru
         else:
             status = _run_ilc(cfg, problem, plant, trials, extras)
     except SolverFailure as failure:
+        # Nothing from the failed solve is used: the trials so far are kept, and stop here.
         status, message = "solver_failed", str(failure)
+        extras["solver_status"] = failure.status.value
     if status == "diverged":
         message = f"error norm {trials.errors[-1]:.3g} exceeded the bound {trials.bound:.3g}"
     m, p = problem.nominal.ninputs, problem.nominal.noutputs

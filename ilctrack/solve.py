@@ -27,6 +27,7 @@ _STATUS = {
     cp.INFEASIBLE_INACCURATE: SolveStatus.INFEASIBLE,
     cp.UNBOUNDED: SolveStatus.UNBOUNDED,
     cp.UNBOUNDED_INACCURATE: SolveStatus.UNBOUNDED,
+    cp.USER_LIMIT: SolveStatus.INACCURATE,  # stopped at an iteration or time limit
 }
 
 # Tight tolerances: ilctrack's numbers are checked against closed forms.

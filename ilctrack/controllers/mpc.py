@@ -47,7 +47,13 @@ class MPC:
         assert self._problem.is_dcp(dpp=True)
 
     def policy(self, k: int, x: np.ndarray) -> np.ndarray:
-        """The input u_k for the measured state x_k at step k."""
+        """The input u_k for the measured state x_k at step k.
+
+        A non-finite state (a plant that blew up) gets a non-finite input, so that the
+        trial's error is non-finite and the run is reported as diverged.
+        """
+        if not np.all(np.isfinite(x)):
+            return np.full(self._u.shape[1], np.nan)
         self._x.value = x
         self._ref.value = self._window[k : k + self.params.horizon]
         solve(self._problem, self.params.solver, f"MPC step {k}")

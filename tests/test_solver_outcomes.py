@@ -1,0 +1,103 @@
+"""Solver outcomes are data: a failed or inaccurate solve is a status, never a number."""
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from ilctrack import solve as solve_module
+from ilctrack.runner import run_experiment
+from ilctrack.solve import SolverFailure, SolveStatus, solve
+from tests.conftest import make_config
+
+
+class FakeProblem:
+    """Stands in for a cvxpy problem that ends with a given status."""
+
+    def __init__(self, status):
+        self.status = status
+
+    def solve(self, **options):
+        if self.status == "raise":
+            raise cp.error.SolverError("Solver 'CLARABEL' failed.\nTry another solver")
+
+
+@pytest.mark.parametrize(
+    "status,expected",
+    [
+        (cp.OPTIMAL_INACCURATE, SolveStatus.INACCURATE),
+        (cp.INFEASIBLE, SolveStatus.INFEASIBLE),
+        (cp.INFEASIBLE_INACCURATE, SolveStatus.INFEASIBLE),
+        (cp.UNBOUNDED, SolveStatus.UNBOUNDED),
+        (cp.USER_LIMIT, SolveStatus.INACCURATE),
+        (cp.SOLVER_ERROR, SolveStatus.ERROR),
+        ("raise", SolveStatus.ERROR),
+    ],
+)
+def test_every_non_optimal_status_raises_with_its_status(status, expected):
+    with pytest.raises(SolverFailure) as failure:
+        solve(FakeProblem(status), "clarabel", "test problem")
+    assert failure.value.status is expected
+    assert str(failure.value).startswith(f"test problem: the solver reported {expected.value}")
+    assert "\n" not in str(failure.value)
+
+
+def test_optimal_passes():
+    solve(FakeProblem(cp.OPTIMAL), "clarabel", "test problem")
+
+
+def test_a_failed_qp_update_stops_the_run_and_keeps_the_trials_before_it(monkeypatch):
+    cfg = make_config("ilc_qp")
+    calls = {"n": 0}
+    real = solve_module.solve
+
+    def failing_second_update(problem, solver, what, precise=False):
+        if what.startswith("ILC-QP update"):
+            calls["n"] += 1
+            if calls["n"] == 2:
+                raise SolverFailure(what, SolveStatus.INACCURATE)
+        return real(problem, solver, what, precise)
+
+    monkeypatch.setattr("ilctrack.controllers.ilc.solve", failing_second_update)
+    result = run_experiment(cfg)
+    assert result.status == "solver_failed" and result.solver_status == "inaccurate"
+    assert result.message == "ILC-QP update 2: the solver reported inaccurate"
+    # trial 0 and the trial after update 1 ran; the failed update's input never did
+    assert len(result.error_history) == 2 and result.plant_trials == 2
+    np.testing.assert_allclose(result.error_history[1] / result.error_history[0], 0.2, rtol=1e-6)
+
+
+def test_mpc_on_a_plant_that_blows_up_is_a_status_not_a_crash():
+    # An unstable scalar plant the limited input cannot hold: x grows 22026x per step,
+    # until the MPC problem's data are too large to solve.
+    unstable = {"A": [[100.0]], "B": [[1.0]], "C": [[1.0]]}
+    cfg = make_config(
+        "mpc",
+        "controller.iterations=2",
+        plant=unstable,
+        nominal=unstable,
+        x0=[1.0],
+        reference={"kind": "samples", "values": [[0.0]] * 100},
+    )
+    result = run_experiment(cfg)
+    assert result.status == "solver_failed" and result.message.startswith("MPC step ")
+    # the unfinished trial is not recorded as if it were one
+    assert result.error_history == [] and result.plant_trials == 1
+
+
+def test_mpc_given_a_non_finite_state_returns_a_non_finite_input():
+    from ilctrack.controllers.mpc import MPC
+    from ilctrack.runner import build
+
+    cfg = make_config("mpc")
+    mpc = MPC(build(cfg)[0], cfg.controller)
+    assert np.isnan(mpc.policy(0, np.array([np.inf, 0, 0, 0]))).all()
+
+
+def test_osqp_on_the_papers_ill_conditioned_qp_is_reported_not_used():
+    # OSQP (first order) cannot solve the ILC-QP with cond(G_nominal) = 1.5e6 and reports
+    # it infeasible, although G_nominal is invertible: the run says so and stops.
+    result = run_experiment(make_config("ilc_qp", "controller.solver=osqp"))
+    assert result.status == "solver_failed" and result.solver_status == "infeasible"
+    assert result.error_history == [pytest.approx(0.4)] and result.plant_trials == 1
+    scs = run_experiment(make_config("ilc_qp", "controller.solver=scs"))
+    assert scs.status == "converged" and scs.iterations == 3
