@@ -14,8 +14,10 @@ SRC := $(shell find ilctrack -name '*.py') pyproject.toml
 
 .PHONY: help venv test lint bench reproduce-paper docs-figures clean
 
-help: ## list the targets
-	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z0-9_.\/$$()-]+:.*## / {printf "  %-36s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
+help: ## list the targets, and the paper's figures each file target makes
+	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z0-9_-]+:.*## / {printf "  %-36s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
+	@echo "paper files (make reproduce-paper makes them all):"
+	@awk '/^# (Fig|Table|Eq)/ {c = substr($$0, 3)} /^\$$\(PAPER\)\/[^:]+:/ {t = $$1; sub(":$$", "", t); sub("\\$$\\(PAPER\\)", "$(PAPER)", t); printf "  %-36s %s\n", t, c}' $(MAKEFILE_LIST)
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
