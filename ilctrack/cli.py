@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -11,6 +13,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 from rich.table import Table
 
+from ilctrack.__main__ import INTERRUPTED, INTERRUPTED_MESSAGE
 from ilctrack.config import ExperimentConfig, MPCController
 from ilctrack.load import ConfigError, apply_override, load_config, validate
 from ilctrack.paper import COMPARED, paper_config
@@ -38,6 +41,37 @@ def fail(message: str, code: int = 2) -> typer.Exit:
     return typer.Exit(code)
 
 
+def _interrupted() -> typer.Exit:
+    err.print(INTERRUPTED_MESSAGE, markup=False)
+    return typer.Exit(INTERRUPTED)
+
+
+def _after_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` was raised while a Ctrl-C was being handled: clean-up code that
+    fails then hides the KeyboardInterrupt (numpy's savez closing its zip file mid-member
+    raises ValueError, for one)."""
+    seen = 0
+    while exc is not None and seen < 20:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        exc, seen = exc.__context__, seen + 1
+    return False
+
+
+@contextmanager
+def _exit_on_interrupt():
+    """Ctrl-C inside: one line, exit 130, no traceback. Result folders clean up after
+    themselves (AtomicFolder), so nothing was written."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        raise _interrupted() from None
+    except Exception as exc:
+        if not _after_interrupt(exc):
+            raise
+        raise _interrupted() from None
+
+
 def _load(path: str, overrides: list[str] | None) -> ExperimentConfig:
     try:
         return load_config(path, overrides or [])
@@ -46,11 +80,12 @@ def _load(path: str, overrides: list[str] | None) -> ExperimentConfig:
 
 
 def _check_writable(results_dir: Path) -> None:
+    # A nameless temporary file (O_TMPFILE on Linux): two runs probing at once cannot
+    # delete each other's probe, and a kill leaves nothing behind.
     try:
         results_dir.mkdir(parents=True, exist_ok=True)
-        probe = results_dir / ".ilctrack-write-test"
-        probe.write_text("")
-        probe.unlink()
+        with tempfile.TemporaryFile(dir=results_dir):
+            pass
     except OSError as exc:
         raise fail(f"--results-dir {results_dir}: cannot write there ({exc.strerror})") from None
 
@@ -109,22 +144,112 @@ def _summary(results) -> Table:
 
 @app.command()
 def run(
-    config: Annotated[str, typer.Argument(help="Experiment config (YAML).")],
+    config: Annotated[
+        str | None,
+        typer.Argument(help="Experiment config (YAML). Not with --check.", show_default=False),
+    ] = None,
     results_dir: ResultsDir = Path("results"),
     set_: Overrides = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    check: Annotated[
+        Path | None,
+        typer.Option(
+            "--check",
+            metavar="DIR",
+            help="Re-run the result folder DIR (its config.yaml) and compare with its "
+            "metrics.json and trials.npz; writes nothing. Exit 0 when equal within "
+            "tolerance, 1 when not, 2 when DIR is not a complete result folder.",
+            show_default=False,
+        ),
+    ] = None,
+    rtol: Annotated[
+        float, typer.Option("--rtol", min=0.0, help="--check: relative tolerance for numbers.")
+    ] = 1e-9,
+    atol: Annotated[
+        float, typer.Option("--atol", min=0.0, help="--check: absolute tolerance for numbers.")
+    ] = 1e-12,
 ) -> None:
-    """Run one experiment and write its result folder."""
-    from ilctrack.results import write_run
+    """Run one experiment and write its result folder (or, with --check, verify one)."""
+    if check is not None:
+        if config is not None or set_:
+            raise fail("run --check DIR re-runs DIR/config.yaml as it is: no CONFIG, no --set")
+        _check_folder(check, rtol=rtol, atol=atol, quiet=quiet)
+        return
+    if config is None:
+        raise fail("run: missing argument CONFIG (or --check DIR)")
+    with _exit_on_interrupt():
+        from ilctrack.results import write_run
 
-    cfg = _load(config, set_)
-    _check_writable(results_dir)
-    result = _run_with_progress(cfg, quiet)
-    folder = write_run(result, results_dir)
-    out.print(_summary([result]))
-    out.print(f"written: {folder}", markup=False)
-    if result.message:
-        err.print(f"{result.status}: {result.message}", markup=False)
+        cfg = _load(config, set_)
+        _check_writable(results_dir)
+        result = _run_with_progress(cfg, quiet)
+        # Ctrl-C while writing: write_run removes its partial folder before this sees it.
+        folder = write_run(result, results_dir)
+    try:
+        out.print(_summary([result]))
+        out.print(f"written: {folder}", markup=False)
+        if result.message:
+            err.print(f"{result.status}: {result.message}", markup=False)
+    except KeyboardInterrupt:
+        err.print(f"interrupted: the result was written: {folder}", markup=False)
+        raise typer.Exit(INTERRUPTED) from None
+
+
+# More differing values than this are counted, not listed.
+MAX_LISTED = 30
+
+
+def _check_folder(folder: Path, *, rtol: float, atol: float, quiet: bool) -> None:
+    """``run --check DIR``. It writes no folder: it verifies a result, and a second copy of
+    the same run would only be clutter (``run DIR/config.yaml`` makes one on purpose)."""
+    from ilctrack.check import MISSING, NotAResultFolder, check_run, read_run_folder
+    from ilctrack.results import VOLATILE_KEYS
+
+    def shown(value) -> str:
+        text = MISSING if value == MISSING else json.dumps(value)
+        return text if len(text) <= 70 else text[:67] + "..."
+
+    with _exit_on_interrupt():
+        try:
+            recorded = read_run_folder(folder)
+        except NotAResultFolder as exc:
+            raise fail(str(exc)) from None
+        cfg = _load(str(recorded.config_path), [])
+        result = _run_with_progress(cfg, quiet)
+        report = check_run(recorded, result, rtol=rtol, atol=atol)
+    out.print(
+        f"check {folder}: re-ran its config.yaml; compared metrics.json (all keys but "
+        f"{', '.join(VOLATILE_KEYS)}) and trials.npz",
+        markup=False,
+        soft_wrap=True,
+    )
+    out.print(
+        f"tolerance: |re-run - recorded| <= atol + rtol |recorded|, "
+        f"rtol = {report.rtol:g}, atol = {report.atol:g}",
+        markup=False,
+        soft_wrap=True,
+    )
+    for d in report.provenance:
+        out.print(
+            f"info: {d.key}: recorded {shown(d.recorded)}, now {shown(d.rerun)} "
+            "(other code; not a failure)",
+            markup=False,
+            soft_wrap=True,
+        )
+    for d in report.differences[:MAX_LISTED]:
+        detail = f" ({d.detail})" if d.detail else ""
+        out.print(
+            f"DIFFERENT {d.key}: recorded {shown(d.recorded)}, re-run {shown(d.rerun)}{detail}",
+            markup=False,
+            soft_wrap=True,
+        )
+    if len(report.differences) > MAX_LISTED:
+        out.print(f"... and {len(report.differences) - MAX_LISTED} more", markup=False)
+    if report.identical:
+        out.print("identical within tolerance", markup=False)
+        raise typer.Exit(0)
+    out.print(f"different: {len(report.differences)} value(s)", markup=False)
+    raise typer.Exit(1)
 
 
 @app.command()
@@ -138,7 +263,7 @@ def compare(
     """Run several experiments and print the paper's Table 1 with measured columns."""
     from ilctrack.compare import table_markdown, table_rows
     from ilctrack.plotting import plot_compare
-    from ilctrack.results import AtomicFolder, new_run_folder, write_json, write_run
+    from ilctrack.results import AtomicFolder, write_json, write_run
 
     if configs:
         cfgs = [_load(path, set_) for path in configs]
@@ -153,14 +278,16 @@ def compare(
             except ConfigError as exc:
                 raise fail(str(exc)) from None
     _check_writable(results_dir)
-    results = [_run_with_progress(cfg) for cfg in cfgs]
-    folder = new_run_folder(results_dir, "compare")
-    with AtomicFolder(folder) as tmp:
-        runs = [write_run(result, tmp / "runs") for result in results]
-        rows = table_rows(results)
-        (tmp / "table.md").write_text(table_markdown(rows))
-        plot_compare(results, tmp / "error_vs_iteration.png")
-        write_json(tmp / "compare.json", {"rows": rows, "runs": [p.name for p in runs]})
+    with _exit_on_interrupt():
+        results = [_run_with_progress(cfg) for cfg in cfgs]
+        folder = AtomicFolder(results_dir, "compare")
+        # The runs go inside the compare folder, so one rename publishes all of them.
+        with folder as tmp:
+            runs = [write_run(result, tmp / "runs") for result in results]
+            rows = table_rows(results)
+            (tmp / "table.md").write_text(table_markdown(rows))
+            plot_compare(results, tmp / "error_vs_iteration.png")
+            write_json(tmp / "compare.json", {"rows": rows, "runs": [p.name for p in runs]})
     table = Table(title="Table 1, measured")
     for column in (
         "controller",
@@ -182,7 +309,7 @@ def compare(
             str(row["plant_trials"]),
         )
     out.print(table)
-    out.print(f"written: {folder}")
+    out.print(f"written: {folder.final}")
 
 
 @app.command("check-contraction")

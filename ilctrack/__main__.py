@@ -1,0 +1,27 @@
+"""The ``ilctrack`` program (also ``python -m ilctrack``).
+
+Loading the CLI imports numpy, scipy and cvxpy, about half a second. A Ctrl-C in that
+time would print a KeyboardInterrupt traceback from deep inside them; nothing has been
+written yet, so it gets the same one line and exit code as a Ctrl-C during a run.
+"""
+
+from __future__ import annotations
+
+import sys
+
+# 128 + SIGINT: what a shell reports for a command stopped with Ctrl-C.
+INTERRUPTED = 130
+INTERRUPTED_MESSAGE = "interrupted: no result written"
+
+
+def main() -> None:
+    try:
+        from ilctrack.cli import main as cli_main
+    except KeyboardInterrupt:
+        sys.stderr.write(INTERRUPTED_MESSAGE + "\n")
+        raise SystemExit(INTERRUPTED) from None
+    cli_main()
+
+
+if __name__ == "__main__":
+    main()
