@@ -28,7 +28,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP) ## create .venv and install ilctrack with its test tools
 
 test: $(STAMP) ## run the whole test suite
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest --hypothesis-show-statistics
 
 lint: $(STAMP) ## ruff: lint and format check
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

@@ -14,6 +14,11 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 from rich.table import Table
 
 from ilctrack.__main__ import INTERRUPTED, INTERRUPTED_MESSAGE
+
+try:  # Typer >= 0.25 carries its own copy of click
+    from typer._click.exceptions import UsageError
+except ImportError:  # older Typer depends on click
+    from click.exceptions import UsageError
 from ilctrack.config import ExperimentConfig, MPCController
 from ilctrack.load import ConfigError, apply_override, load_config, validate
 from ilctrack.paper import COMPARED, paper_config
@@ -319,9 +324,14 @@ def check_contraction_cmd(
     set_: Overrides = None,
 ) -> None:
     """Paper eq. 47: is ||I - G_actual G_nominal^-1|| < 1? Exit 0 if so (2-norm), else 1."""
+    from ilctrack.config import require_invertible_nominal
     from ilctrack.contraction import GUARANTEES, check_contraction
 
     cfg = _load(config, set_)
+    try:
+        require_invertible_nominal(cfg)  # eq. 47 needs G_nominal^{-1}
+    except ValueError as exc:
+        raise fail(f"{config}: {exc}") from None
     report = check_contraction(cfg)
     if as_json:
         typer.echo(json.dumps(report.to_dict(), indent=2))
@@ -360,6 +370,7 @@ def validate_cmd(
         f"{cfg.plant.nstates} states, {cfg.plant.ninputs} inputs, "
         f"{cfg.plant.noutputs} outputs)",
         markup=False,
+        soft_wrap=True,
     )
 
 
@@ -391,4 +402,17 @@ def figure(
 
 
 def main() -> None:
-    app()
+    """The program: Typer's own usage errors (an unknown option, a missing argument) get
+    the same one line and exit code 2 as a bad config, not a boxed panel."""
+    try:
+        code = app(prog_name="ilctrack", standalone_mode=False)
+    except UsageError as exc:
+        # no message: no arguments at all, and the help has been shown already
+        if exc.format_message():
+            command = exc.ctx.command_path if exc.ctx is not None else "ilctrack"
+            err.print(f"error: {exc.format_message()} (see: {command} --help)", markup=False)
+        raise SystemExit(2) from None
+    except typer.Abort:
+        err.print(INTERRUPTED_MESSAGE, markup=False)
+        raise SystemExit(INTERRUPTED) from None
+    raise SystemExit(code if isinstance(code, int) else 0)

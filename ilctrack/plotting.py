@@ -106,9 +106,12 @@ def plot_inputs(result: RunResult, path: Path) -> Path:
     if len(result.inputs):
         for i in range(result.inputs.shape[2]):
             ax.step(t, result.inputs[-1][:, i], where="post", label=f"u[{i}]")
-    if result.config.input_limits is not None:
+    if result.config.input_limits is not None and len(result.inputs):
+        # Limits far outside what the inputs reached would flatten the plot (or overflow it).
+        reach = 10 * max(float(np.nanmax(np.abs(result.inputs[-1]), initial=0.0)), 1.0)
         for limit in result.config.input_limits:
-            ax.axhline(limit, color="k", ls=":", lw=1)
+            if abs(limit) <= reach:
+                ax.axhline(limit, color="k", ls=":", lw=1)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("input [m/s^2]")
     ax.set_title(f"inputs of the last trial ({len(result.inputs)} trials)")

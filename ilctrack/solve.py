@@ -82,6 +82,8 @@ def solve(problem: cp.Problem, solver: str, what: str, precise: bool = False) ->
         problem.solve(warm_start=True, **options)
     except cp.error.SolverError as exc:
         raise SolverFailure(what, SolveStatus.ERROR, str(exc).splitlines()[0]) from exc
+    except ValueError as exc:  # cvxpy refuses data with NaN or inf before any solver runs
+        raise SolverFailure(what, SolveStatus.ERROR, str(exc).splitlines()[0]) from exc
     status = _STATUS.get(problem.status, SolveStatus.ERROR)
     if status is not SolveStatus.OPTIMAL:
         raise SolverFailure(what, status)

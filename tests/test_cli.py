@@ -247,3 +247,24 @@ def test_unwritable_results_dir(tmp_path, write_config):
     blocker.write_text("")
     result = invoke("run", write_config(paper_config("dc")), "--results-dir", blocker / "sub")
     assert result.exit_code == 2 and "--results-dir" in result.output
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["run", "--bogus"], "error: No such option: --bogus (see: ilctrack run --help)"),
+        (["nosuch"], "error: No such command 'nosuch'. (see: ilctrack --help)"),
+        (["check-contraction"], "error: Missing argument 'config'."),
+    ],
+)
+def test_usage_errors_of_the_program_are_one_line(args, message):
+    # The real program (CliRunner bypasses ilctrack.cli.main, which formats these).
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-m", "ilctrack", *args], capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == [done.stderr.strip()]
+    assert done.stderr.startswith(message)

@@ -101,3 +101,23 @@ def test_osqp_on_the_papers_ill_conditioned_qp_is_reported_not_used():
     assert result.error_history == [pytest.approx(0.4)] and result.plant_trials == 1
     scs = run_experiment(make_config("ilc_qp", "controller.solver=scs"))
     assert scs.status == "converged" and scs.iterations == 3
+
+
+def test_lqr_gain_the_riccati_solver_cannot_find_is_a_status():
+    result = run_experiment(make_config("ilc_lqr", "controller.R=1e23"))
+    assert result.status == "solver_failed" and result.solver_status == "solver_error"
+    assert result.message.startswith("ILC-LQR gain: ")
+    assert result.plant_trials == 0  # the gain is computed before the first trial
+
+
+def test_mpc_data_cvxpy_refuses_is_a_status():
+    result = run_experiment(make_config("mpc", "controller.Q=1e160", "controller.iterations=1"))
+    assert result.status == "solver_failed" and result.message.startswith("MPC step 0: ")
+
+
+def test_a_run_with_huge_limits_still_writes_its_plots(tmp_path):
+    from ilctrack.results import write_run
+
+    result = run_experiment(make_config("dc", "input_limits=[-1e308, 1e308]"))
+    folder = write_run(result, tmp_path)
+    assert (folder / "inputs.png").stat().st_size > 0

@@ -16,7 +16,7 @@ import scipy.linalg
 from ilctrack.config import ILCLQRController, ILCQPController, weight_matrix
 from ilctrack.problem import TrackingProblem
 from ilctrack.signals import lift, unlift
-from ilctrack.solve import solve
+from ilctrack.solve import SolverFailure, SolveStatus, solve
 
 
 class LearningLaw(Protocol):
@@ -66,8 +66,14 @@ def lqr_gain(G: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
     K = (R + B^T P B)^{-1} B^T P A = -(R + G^T P G)^{-1} G^T P, as MATLAB's dlqr returns.
     """
     I = np.eye(G.shape[0])
-    P = scipy.linalg.solve_discrete_are(I, -G, Q, R)
-    return np.linalg.solve(R + G.T @ P @ G, -G.T @ P)
+    try:
+        P = scipy.linalg.solve_discrete_are(I, -G, Q, R)
+        K = np.linalg.solve(R + G.T @ P @ G, -G.T @ P)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise SolverFailure("ILC-LQR gain", SolveStatus.ERROR, str(exc).splitlines()[0]) from exc
+    if not np.all(np.isfinite(K)):
+        raise SolverFailure("ILC-LQR gain", SolveStatus.ERROR, "the gain is not finite")
+    return K
 
 
 class LQRLaw:
