@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../docs/config.schema.json
 # Direct collocation alone (paper section 3.2, eq. 25, Fig. 3), run once on the plant.
 name: dc
 dt: 0.1                 # s

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../docs/config.schema.json
 # ILC as an LQR in the iteration domain (paper section 3.3, eq. 32-36, Fig. 6).
 name: ilc_lqr
 dt: 0.1                 # s

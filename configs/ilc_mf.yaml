@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../docs/config.schema.json
 # Model-free ILC (paper section 3.4, eq. 37-43, Fig. 7): adjoint by a time-reversed
 # trial on the plant, Barzilai-Borwein step.
 name: ilc_mf

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../docs/config.schema.json
 # ILC solved as a QP (paper section 3.3, eq. 26-31, Fig. 5), starting from collocation.
 name: ilc_qp
 dt: 0.1                 # s

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../docs/config.schema.json
 # MPC (paper sections 2.3, 3.1; eq. 19-24, Fig. 4): receding horizon on the nominal
 # model, state update on the actual plant, repeated `iterations` times.
 name: mpc

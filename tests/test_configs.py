@@ -50,3 +50,12 @@ def test_any_lti_plant_size_is_accepted():
     data["controller"]["init"] = "zeros"
     cfg = ExperimentConfig.model_validate(data)
     assert cfg.plant.dims() == (3, 1, 1)
+
+
+def test_committed_schema_is_current():
+    # docs/config.schema.json serves editors (configs/*.yaml point at it); `ilctrack schema`
+    # regenerates it.
+    import json
+
+    committed = json.loads((CONFIGS.parent / "docs" / "config.schema.json").read_text())
+    assert committed == ExperimentConfig.model_json_schema()
