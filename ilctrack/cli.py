@@ -14,14 +14,14 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 from rich.table import Table
 
 from ilctrack.__main__ import INTERRUPTED, INTERRUPTED_MESSAGE
+from ilctrack.config import ExperimentConfig, MPCController
+from ilctrack.load import ConfigError, apply_override, load_config, validate
+from ilctrack.paper import COMPARED, paper_config
 
 try:  # Typer >= 0.25 carries its own copy of click
     from typer._click.exceptions import UsageError
 except ImportError:  # older Typer depends on click
     from click.exceptions import UsageError
-from ilctrack.config import ExperimentConfig, MPCController
-from ilctrack.load import ConfigError, apply_override, load_config, validate
-from ilctrack.paper import COMPARED, paper_config
 
 app = typer.Typer(
     add_completion=False,
@@ -121,29 +121,23 @@ def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
     return result
 
 
-def _summary(results) -> Table:
-    table = Table(title="ilctrack results")
-    for column in (
-        "name",
-        "controller",
-        "status",
-        "iterations",
-        "final error",
-        "plant trials",
-        "time [s]",
-    ):
-        table.add_column(column)
-    for result in results:
-        final = f"{result.error_history[-1]:.4g}" if result.error_history else "n/a"
-        table.add_row(
-            result.config.name,
-            result.config.controller.kind,
-            result.status,
-            "-" if result.iterations is None else str(result.iterations),
-            f"{final} ({result.config.controller.norm})",
-            str(result.plant_trials),
-            f"{result.wall_time_s:.2f}",
-        )
+def _summary(result) -> Table:
+    """One run, a field a row (a row a run would cut the status short at 80 columns)."""
+    params = result.config.controller
+    final = f"{result.error_history[-1]:.4g}" if result.error_history else "n/a"
+    table = Table(title=f"ilctrack: {result.config.name}", show_header=False)
+    table.add_column("field", style="bold")
+    table.add_column("value")
+    rows = [
+        ("controller", params.kind),
+        ("status", result.status),
+        ("iterations", "-" if result.iterations is None else str(result.iterations)),
+        (f"final error ({params.norm}-norm)", f"{final} (tolerance {params.tolerance:g})"),
+        ("plant trials", str(result.plant_trials)),
+        ("wall time", f"{result.wall_time_s:.2f} s"),
+    ]
+    for field, value in rows:
+        table.add_row(field, value)
     return table
 
 
@@ -191,7 +185,7 @@ def run(
         # Ctrl-C while writing: write_run removes its partial folder before this sees it.
         folder = write_run(result, results_dir)
     try:
-        out.print(_summary([result]))
+        out.print(_summary(result))
         out.print(f"written: {folder}", markup=False)
         if result.message:
             err.print(f"{result.status}: {result.message}", markup=False)
@@ -302,7 +296,7 @@ def compare(
         "final error",
         "plant trials",
     ):
-        table.add_column(column)
+        table.add_column(column, overflow="fold")
     for row in rows:
         final = "n/a" if row["final_error"] is None else f"{row['final_error']:.3g}"
         table.add_row(

@@ -159,6 +159,7 @@ def metrics(result: RunResult, created: dt.datetime | None = None) -> dict:
         "step_sizes": [finite_or_none(a) for a in result.step_sizes] or None,
         "constraint_residuals": [finite_or_none(r) for r in result.constraint_residuals] or None,
         "message": result.message,
+        "solver_status": result.solver_status,
         "seed": cfg.seed,
         "config_hash": config_hash(cfg),
         "git_commit": git_commit(),

@@ -166,7 +166,7 @@ def _run_mpc(problem: TrackingProblem, plant: Plant, params: MPCController, tria
     return "max_iterations"
 
 
-def _learning_law(cfg: ExperimentConfig, problem: TrackingProblem, plant: Plant):
+def _learning_law(cfg: ExperimentConfig, problem: TrackingProblem, plant: Plant) -> LearningLaw:
     params = cfg.controller
     if isinstance(params, ILCQPController):
         return QPLaw(problem, params)
@@ -177,13 +177,15 @@ def _learning_law(cfg: ExperimentConfig, problem: TrackingProblem, plant: Plant)
     return ModelFreeLaw(params, plant.run_trial, x0_is_zero=not np.any(problem.x0))
 
 
-def _run_ilc(cfg, problem: TrackingProblem, plant: Plant, trials: _Trials, extras: dict) -> str:
+def _run_ilc(
+    cfg: ExperimentConfig, problem: TrackingProblem, plant: Plant, trials: _Trials, extras: dict
+) -> str:
     params = cfg.controller
     if params.init == "dc":
         u, _ = direct_collocation(problem, cfg.collocation)
     else:
         u = np.zeros((problem.N, problem.nominal.ninputs))
-    law: LearningLaw = _learning_law(cfg, problem, plant)
+    law = _learning_law(cfg, problem, plant)
     for k in range(params.max_iterations + 1):
         status = trials.add(u, plant.run_trial(u))
         if status is not None:

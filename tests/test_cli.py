@@ -242,6 +242,17 @@ def test_missing_file_and_bad_override(tmp_path, write_config):
     )
 
 
+def test_a_solver_failure_is_recorded_in_metrics(tmp_path, write_config):
+    data = paper_config("dc")
+    data["input_limits"] = [-0.1, 0.1]  # too tight to reach the waypoints
+    result = invoke("run", write_config(data), "--results-dir", tmp_path / "res")
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((only_folder(tmp_path / "res") / "metrics.json").read_text())
+    assert metrics["status"] == "solver_failed" and metrics["solver_status"] == "infeasible"
+    assert metrics["error_history"] == [] and metrics["final_error"] is None
+    assert metrics["message"] == "direct collocation: the solver reported infeasible"
+
+
 def test_unwritable_results_dir(tmp_path, write_config):
     blocker = tmp_path / "file"
     blocker.write_text("")
