@@ -78,6 +78,21 @@ def plot_path_vs_time(result: RunResult, path: Path, title: str) -> Path:
     return _save(fig, path)
 
 
+def _no_trials(ax, result: RunResult) -> bool:
+    """Say so on the axes when the run ended before its first trial (a failed solve)."""
+    if len(result.error_history):
+        return False
+    ax.text(
+        0.5,
+        0.5,
+        f"no trial ran ({result.status})",
+        ha="center",
+        va="center",
+        transform=ax.transAxes,
+    )
+    return True
+
+
 def _error_axes(ax, result: RunResult, label: str | None = None):
     errors = np.asarray(result.error_history, dtype=float)
     ax.semilogy(np.arange(len(errors)), errors, "o-", ms=3, label=label)
@@ -88,11 +103,14 @@ def plot_error_history(result: RunResult, path: Path, title: str | None = None) 
     """norm(e) per trial on a log axis, with the tolerance."""
     params = result.config.controller
     fig, ax = plt.subplots(figsize=(6, 4))
-    _error_axes(ax, result)
-    ax.axhline(params.tolerance, color="k", ls=":", lw=1, label=f"tolerance {params.tolerance:g}")
+    if not _no_trials(ax, result):
+        _error_axes(ax, result)
+        ax.axhline(
+            params.tolerance, color="k", ls=":", lw=1, label=f"tolerance {params.tolerance:g}"
+        )
+        ax.legend(fontsize=8)
     ax.set_xlabel("iteration (trial)")
     ax.set_ylabel(f"{params.norm}-norm of tracking error [m]")
-    ax.legend(fontsize=8)
     kind = LABELS.get(params.kind, params.kind)
     ax.set_title(title or f"{kind}: tracking error over iterations ({result.status})")
     ax.grid(True, which="both", alpha=0.3)
@@ -115,7 +133,8 @@ def plot_inputs(result: RunResult, path: Path) -> Path:
     ax.set_xlabel("t [s]")
     ax.set_ylabel("input [m/s^2]")
     ax.set_title(f"inputs of the last trial ({len(result.inputs)} trials)")
-    ax.legend(fontsize=8)
+    if not _no_trials(ax, result):
+        ax.legend(fontsize=8)
     return _save(fig, path)
 
 
