@@ -62,8 +62,9 @@ class SolverFailure(RuntimeError):
 
 # For ill-conditioned problems: Clarabel's iterative refinement run to convergence (stop
 # ratio 1). On the paper's ILC-QP, whose G_nominal has condition number 1.5e6, it takes
-# du from 5e-7 to 1.4e-10 relative error against G^{-1} e (measured); it triples the
-# time of a small well-conditioned MPC step (2.4 -> 7.5 ms), which does not need it.
+# du from 5e-7 to 5.5e-9 relative error against G^{-1} e on trial 0's error, and to
+# 8e-12 on a random one (measured); it triples the time of a small well-conditioned
+# MPC step (2.4 -> 7.5 ms), which does not need it.
 _PRECISE = {
     "clarabel": {
         "iterative_refinement_max_iter": 100,

@@ -45,14 +45,14 @@ def test_qp_update_equals_the_closed_form_inverse():
     problem, plant = build(cfg)
     law = QPLaw(problem, cfg.controller)
     G = problem.nominal_lifted
-    # The error ILC meets: trial 0's, smooth. Clarabel matches G^{-1} e to ~1e-10.
+    # The error ILC meets: trial 0's, smooth. Clarabel matches G^{-1} e to 5.5e-9 (measured).
     u0 = direct_collocation(problem, cfg.collocation)[0]
     e0 = problem.reference - plant.run_trial(u0)
     du = law.update(u0, e0) - u0
     exact = np.linalg.solve(G, lift(e0))
     assert np.abs(lift(du) - exact).max() < 1e-8 * np.abs(exact).max()
     assert law.residuals[-1] < 1e-12
-    # A rough random error: du grows to ~100 and cond(G) = 1.5e6; measured 1.2e-10.
+    # A rough random error: du grows to ~100 and cond(G) = 1.5e6; measured 8e-12.
     e = 0.1 * np.random.default_rng(0).normal(size=(100, 2))
     du = law.update(u0, e) - u0
     exact = np.linalg.solve(G, lift(e))
