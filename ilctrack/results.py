@@ -93,10 +93,10 @@ def git_commit() -> str | None:
     return head.stdout.strip() or None
 
 
-def git_dirty() -> bool | None:
-    """Whether the checkout of :func:`git_commit` has uncommitted changes (then the commit
-    alone does not say which code ran); None without a commit."""
-    if git_commit() is None:
+def git_dirty(commit: str | None) -> bool | None:
+    """Whether the checkout at ``commit`` (from :func:`git_commit`) has uncommitted changes
+    (then the commit alone does not say which code ran); None without a commit."""
+    if commit is None:
         return None
     status = _git("status", "--porcelain")
     if status is None or status.returncode != 0:
@@ -128,6 +128,7 @@ def metrics(result: RunResult, created: dt.datetime | None = None) -> dict:
     on the same code."""
     cfg = result.config
     params = cfg.controller
+    commit = git_commit()
     final = result.error_history[-1] if result.error_history else math.nan
     max_input = float(np.max(np.abs(result.inputs))) if result.inputs.size else math.nan
     limits = cfg.input_limits
@@ -162,8 +163,8 @@ def metrics(result: RunResult, created: dt.datetime | None = None) -> dict:
         "solver_status": result.solver_status,
         "seed": cfg.seed,
         "config_hash": config_hash(cfg),
-        "git_commit": git_commit(),
-        "git_dirty": git_dirty(),
+        "git_commit": commit,
+        "git_dirty": git_dirty(commit),
         "versions": versions(),
         "wall_time_s": round(result.wall_time_s, 6),
         "created": (created or _now()).isoformat(timespec="seconds"),

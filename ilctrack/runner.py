@@ -111,8 +111,9 @@ class _Trials:
             return "diverged"
         if size < self.params.tolerance:
             return "converged"
-        if len(self.errors) == 1 and hasattr(self.params, "divergence_factor"):
-            self.bound = self.params.divergence_factor * size
+        factor = getattr(self.params, "divergence_factor", None)  # learning laws only
+        if len(self.errors) == 1 and factor is not None:
+            self.bound = factor * size
         return None
 
 

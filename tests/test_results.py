@@ -333,7 +333,7 @@ def test_git_commit_is_a_hash_or_none_and_prints_nothing(capfd, monkeypatch, tmp
     elsewhere = tmp_path / "ilctrack"
     elsewhere.mkdir()
     monkeypatch.setattr(results, "__file__", str(elsewhere / "results.py"))
-    assert git_commit() is None and results.git_dirty() is None
+    assert git_commit() is None and results.git_dirty(git_commit()) is None
     assert capfd.readouterr() == ("", "")
 
 
