@@ -113,7 +113,13 @@ def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
         MofNCompleteColumn(),
         TextColumn("error {task.fields[error]}"),
     ]
-    with Progress(*columns, console=err, transient=True) as progress:
+    # No redirection of sys.stdout/stderr around the bar: the library prints nothing, and
+    # a Ctrl-C inside Progress.__enter__ left sys.stderr swapped for a buffer that was never
+    # flushed, losing the "interrupted" line (seen in the kill tests).
+    progress = Progress(
+        *columns, console=err, transient=True, redirect_stdout=False, redirect_stderr=False
+    )
+    with progress:
         task = progress.add_task(cfg.name, total=_planned_trials(cfg), error="-")
         result = run_experiment(
             cfg, on_trial=lambda k, e: progress.update(task, completed=k + 1, error=f"{e:.3g}")

@@ -243,19 +243,22 @@ class AtomicFolder:
                 tmp.mkdir()
             except FileExistsError:
                 continue  # another run is writing this name, or was killed writing it
+            self.tmp = tmp  # ours now: __enter__ removes it if anything below fails
             if final.exists():  # finished and renamed before our mkdir
+                self.tmp = None
                 tmp.rmdir()
                 continue
-            self.final, self.tmp = final, tmp
+            self.final = final
             return
 
     def __enter__(self) -> Path:
-        self._claim()
-        assert self.tmp is not None
         try:
+            self._claim()
+            assert self.tmp is not None
             (self.tmp / INCOMPLETE).write_text(_marker_text())
-        except BaseException:
-            shutil.rmtree(self.tmp, ignore_errors=True)
+        except BaseException:  # Ctrl-C included: leave no empty .partial behind
+            if self.tmp is not None:
+                shutil.rmtree(self.tmp, ignore_errors=True)
             raise
         return self.tmp
 

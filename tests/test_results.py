@@ -249,9 +249,11 @@ def test_sigint_and_sigkill_never_leave_a_folder_that_looks_complete(tmp_path, s
         complete, leftovers = inspect(got["dir"])
         if "Traceback" in got["stderr"] and not re.search(r'File "[^"]*/ilctrack/', got["stderr"]):
             # On a loaded machine the signal can fall in Python's own start-up (site.py,
-            # finding the package), before ilctrack.__main__ runs: no frame of the package,
-            # so no ilctrack code ran that could have caught it, and nothing was written.
-            assert not complete and not leftovers, where
+            # finding the package) before ilctrack.__main__ runs, or in importlib's lock
+            # callback, which prints "Exception ignored" and drops the interrupt (seen):
+            # no frame of the package. Then nothing was written, or, when Python dropped
+            # the interrupt, the run went on to one complete folder.
+            assert not leftovers and len(complete) <= 1, where
             continue
         assert "Traceback" not in got["stderr"], where
         finished = "written:" in got["stdout"] or "the result was written" in got["stderr"]
@@ -262,7 +264,9 @@ def test_sigint_and_sigkill_never_leave_a_folder_that_looks_complete(tmp_path, s
             assert got["rc"] in (0, 130, -signal.SIGINT), where
             assert isinstance(when, str) and len(complete) == 1 and not leftovers, where
         elif signame == "SIGINT":
-            assert got["rc"] == 130, where
+            # 130, or death by SIGINT itself, which a shell reports as 130 too (seen once
+            # in six runs with the MPC solver busy: the line was printed, nothing written)
+            assert got["rc"] in (130, -signal.SIGINT), where
             assert "interrupted: no result written" in got["stderr"], where
             assert not complete and not leftovers, where  # the partial folder is removed
         else:
