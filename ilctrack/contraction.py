@@ -12,9 +12,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ilctrack.config import ExperimentConfig, ILCLQRController, weight_matrix
-from ilctrack.controllers.ilc import lqr_gain
-from ilctrack.runner import discretize
+from ilctrack.config import ExperimentConfig, ILCLQRController
+from ilctrack.controllers.ilc import LQRLaw
+from ilctrack.runner import build, discretize
 
 GUARANTEES = {
     "norm_2": "below 1: ||e||_2 falls at every trial, by at least this factor (monotonic)",
@@ -92,9 +92,9 @@ def paper_spectral_radius(D_actual: np.ndarray, D_nominal: np.ndarray) -> float:
 
 def check_contraction(cfg: ExperimentConfig) -> ContractionReport:
     N = cfg.steps
-    actual = discretize(cfg.plant, cfg.dt)
-    nominal = discretize(cfg.nominal, cfg.dt)
-    G_actual, G_nominal = actual.lifted(N), nominal.lifted(N)
+    problem, _ = build(cfg)
+    nominal = problem.nominal
+    G_actual, G_nominal = discretize(cfg.plant, cfg.dt).lifted(N), problem.nominal_lifted
     paper = OperatorNorms.of(
         paper_operator(G_actual, G_nominal),
         spectral_radius=paper_spectral_radius(
@@ -105,7 +105,6 @@ def check_contraction(cfg: ExperimentConfig) -> ContractionReport:
     params = cfg.controller
     law_operator = None
     if isinstance(params, ILCLQRController):
-        Q = weight_matrix(params.Q, nominal.noutputs, N)
-        R = weight_matrix(params.R, nominal.ninputs, N)
-        law_operator = OperatorNorms.of(iteration_operator(G_actual, -lqr_gain(G_nominal, Q, R)))
+        # the law the run uses, du = -K e (eq. 32)
+        law_operator = OperatorNorms.of(iteration_operator(G_actual, -LQRLaw(problem, params).K))
     return ContractionReport(paper=paper, law=params.kind, law_operator=law_operator)

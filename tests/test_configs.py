@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ilctrack.config import ExperimentConfig, weight_matrix
@@ -26,7 +27,7 @@ def test_defaults_are_the_papers():
 
 
 def test_weights_as_scalar_block_or_lifted():
-    assert (weight_matrix(2.0, 2, 3) == 2 * __import__("numpy").eye(6)).all()
+    assert (weight_matrix(2.0, 2, 3) == 2 * np.eye(6)).all()
     block = weight_matrix([[1.0, 0.5], [0.5, 2.0]], 2, 3)
     assert block.shape == (6, 6) and block[2, 3] == 0.5 and block[0, 2] == 0
 
