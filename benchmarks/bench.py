@@ -4,12 +4,13 @@ What is measured, all on the paper's setup (``ilctrack.paper``, N = 100 samples,
 
 1. ``lifted``     -- ``DiscreteStateSpace.lifted(N)`` of the nominal model, N = 100, 400, 1000;
    ``simulate``   -- ``DiscreteStateSpace.simulate`` on seeded random inputs, N = 100 ... 100 000.
-2. ``mpc_step``   -- one MPC step (``MPC.policy``), as the mean over a full 100-step closed loop
+2. ``mpc_step``   -- one MPC step (the ``mpc`` controller's policy), as the mean over a full 100-step closed loop
    on the plant, with the clarabel and the osqp backends; their time ratio and the largest
    difference between the two input sequences.
-3. ``ilc_qp_update`` -- one ILC-QP update (``QPLaw.update``, a cvxpy solve) against the closed
-   form ``numpy.linalg.solve(G_nominal, e)``, on the error after the direct-collocation trial;
-   their time ratio and the largest difference between the two ``du``.
+3. ``ilc_qp_update`` -- one ILC-QP update through cvxpy (``solver: clarabel``) and through the
+   factorisation made once (``solver: direct``, the default), against the closed form
+   ``numpy.linalg.solve(G_nominal, e)``, on the error after the direct-collocation trial;
+   their time ratios and the largest differences between the ``du``.
 4. ``lqr_gain``   -- building the ILC-LQR gain ``lqr_gain(G_nominal, Q, R)`` for N = 100.
 5. ``run_experiment`` -- the wall time of ``run_experiment`` for each paper config.
 
@@ -52,14 +53,29 @@ from typing import Any
 import numpy as np
 
 import ilctrack
-from ilctrack.config import ExperimentConfig, weight_matrix
+from ilctrack.build import build_experiment
+from ilctrack.config import ExperimentConfig
+from ilctrack.controllers import REGISTRY
+from ilctrack.controllers.base import Trial
 from ilctrack.controllers.collocation import direct_collocation
-from ilctrack.controllers.ilc import QPLaw, lqr_gain
-from ilctrack.controllers.mpc import MPC
+from ilctrack.controllers.ilc_lqr import lqr_gain
 from ilctrack.load import validate
+from ilctrack.numerics import weight_matrix
 from ilctrack.paper import paper_config
-from ilctrack.runner import RunResult, build, discretize, run_experiment
+from ilctrack.plant import SimulatedPlant
+from ilctrack.runner import RunResult, run_experiment
 from ilctrack.signals import lift, unlift
+
+
+def build(cfg: ExperimentConfig):
+    experiment = build_experiment(cfg)
+    return experiment.problem, SimulatedPlant(experiment.plant_model, experiment.problem.x0)
+
+
+def make_law(cfg: ExperimentConfig):
+    problem, _ = build(cfg)
+    return REGISTRY[cfg.controller.kind].build(cfg.controller, problem)
+
 
 SEED = 0
 EXPERIMENTS = ("mpc", "dc", "ilc_qp", "ilc_lqr", "ilc_mf")
@@ -149,7 +165,7 @@ def paper(kind: str) -> ExperimentConfig:
 
 def bench_models(repeats: int) -> dict[str, Any]:
     cfg = paper("ilc_qp")
-    model = discretize(cfg.nominal, cfg.dt)
+    model = build(cfg)[0].nominal
     lifted = {}
     for N in (100, 400, 1000):
         timing = measure(lambda N=N: model.lifted(N), repeats)
@@ -171,10 +187,13 @@ def bench_mpc(repeats: int) -> dict[str, Any]:
     inputs: dict[str, np.ndarray] = {}
 
     def closed_loop(solver: str) -> Callable[[], None]:
-        mpc = MPC(problem, cfg.controller.model_copy(update={"solver": solver}))
+        variant = cfg.model_copy(
+            update={"controller": cfg.controller.model_copy(update={"solver": solver})}
+        )
+        mpc = make_law(variant).start()[0]
 
         def run() -> None:
-            u, _ = plant.run_closed_loop(mpc.policy, N)
+            u, _ = plant.run_closed_loop(mpc, N)
             inputs.setdefault(solver, u)  # the first (cold-started) loop
 
         return run
@@ -198,28 +217,39 @@ def bench_mpc(repeats: int) -> dict[str, Any]:
 def bench_ilc_qp(repeats: int) -> dict[str, Any]:
     cfg = paper("ilc_qp")
     problem, plant = build(cfg)
-    u, _ = direct_collocation(problem, cfg.collocation)  # trial 0 of the paper's ILC-QP run
-    e = problem.reference - plant.run_trial(u)
+    u, _ = direct_collocation(problem, problem.collocation)  # trial 0 of the paper's run
+    y = plant.run(u)
+    trial = Trial(u=u, y=y, e=problem.reference - y)
     G = problem.nominal_lifted
-    law = QPLaw(problem, cfg.controller)
     m = problem.nominal.ninputs
+    laws = {}
+    for solver in ("clarabel", "direct"):
+        variant = cfg.model_copy(
+            update={"controller": cfg.controller.model_copy(update={"solver": solver})}
+        )
+        law = make_law(variant)
+        laws[solver] = (law, law.start()[1])
     timings = measure_many(
         {
-            "qp_law": lambda: law.update(u, e),
-            "closed_form": lambda: np.linalg.solve(G, lift(e)),
+            "qp_law": lambda: laws["clarabel"][0].update(laws["clarabel"][1], trial, ()),
+            "direct": lambda: laws["direct"][0].update(laws["direct"][1], trial, ()),
+            "closed_form": lambda: np.linalg.solve(G, lift(trial.e)),
         },
         repeats,
     )
-    du_qp = law.update(u, e) - u
-    du_closed = unlift(np.linalg.solve(G, lift(e)), m)
+    du = {s: law.update(state, trial, ()).plan - u for s, (law, state) in laws.items()}
+    du_closed = unlift(np.linalg.solve(G, lift(trial.e)), m)
     return {
         "G_shape": list(G.shape),
         "G_condition_number": float(np.linalg.cond(G)),
         "qp_law": asdict(timings["qp_law"]),
+        "direct": asdict(timings["direct"]),
         "closed_form": asdict(timings["closed_form"]),
         "ratio_qp_over_closed_form": ratio(timings["qp_law"], timings["closed_form"]),
+        "ratio_cvxpy_over_direct": ratio(timings["qp_law"], timings["direct"]),
         "max_abs_du": float(np.max(np.abs(du_closed))),
-        "max_abs_diff_du": float(np.max(np.abs(du_qp - du_closed))),
+        "max_abs_diff_du": float(np.max(np.abs(du["clarabel"] - du_closed))),
+        "max_abs_diff_du_direct": float(np.max(np.abs(du["direct"] - du_closed))),
     }
 
 
@@ -318,7 +348,8 @@ def table(report: dict[str, Any]) -> str:
         add(f"MPC step ({solver})", per_step, f"mean over {mpc['steps_per_loop']}-step loop")
     qp = report["ilc_qp_update"]
     first = _fmt(qp["qp_law"]["first_call_s"]).strip()
-    add("ILC-QP update (QPLaw)", qp["qp_law"], f"first call {first} (cvxpy compile)")
+    add("ILC-QP update (cvxpy)", qp["qp_law"], f"first call {first} (cvxpy compile)")
+    add("ILC-QP update (direct)", qp["direct"], "LU made once, then lu_solve")
     add("ILC-QP closed form (solve)", qp["closed_form"])
     add("lqr_gain N=100", report["lqr_gain"])
     for kind, t in report["run_experiment"].items():
@@ -336,7 +367,9 @@ def table(report: dict[str, Any]) -> str:
         "",
         f"MPC osqp / clarabel:         {r_mpc['median']:.3g} (median)  {r_mpc['best']:.3g} (best)"
         f"   max |u_osqp - u_clarabel| = {mpc['max_abs_diff_u']:.2e}",
-        f"ILC-QP QPLaw / solve:        {r_qp['median']:.3g} (median)  {r_qp['best']:.3g} (best)"
+        f"ILC-QP cvxpy / direct:       {qp['ratio_cvxpy_over_direct']['median']:.3g} (median)"
+        f"   max |du_direct - du_solve| = {qp['max_abs_diff_du_direct']:.2e}",
+        f"ILC-QP cvxpy / solve:        {r_qp['median']:.3g} (median)  {r_qp['best']:.3g} (best)"
         f"   max |du_qp - du_solve| = {qp['max_abs_diff_du']:.2e}"
         f" (max |du| = {qp['max_abs_du']:.2e}, cond(G) = {qp['G_condition_number']:.2e})",
         f"total bench time: {report['bench_wall_s']:.1f} s",

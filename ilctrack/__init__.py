@@ -1,0 +1,105 @@
+"""ilctrack: trajectory tracking with MPC and iterative learning control under model
+mismatch. The public Python API (keyword-only arguments; nothing here chooses a
+matplotlib backend)::
+
+    import ilctrack
+    cfg = ilctrack.load_config("configs/ilc_qp.yaml", overrides=["controller.tolerance=1e-4"])
+    result = ilctrack.run(cfg)              # RunResult: every trial, t_u, t_y, .plot()
+    table = ilctrack.compare([cfg, ...])    # Comparison: .rows, .markdown(), .plot()
+    report = ilctrack.check_contraction(cfg)  # paper eq. 47
+    ilctrack.laws()                         # every registered controller kind
+
+Imports are lazy, so that ``import ilctrack`` (and the command line's start) stays cheap.
+"""
+
+from __future__ import annotations
+
+# Nothing is imported at the top: the program's start (ilctrack.__main__) runs this
+# file before it can catch a Ctrl-C, so it must be next to instant.
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing
+
+if TYPE_CHECKING:
+    from typing import Any
+
+    from ilctrack.compare import Comparison
+    from ilctrack.config import ExperimentConfig
+    from ilctrack.contraction import ContractionReport
+    from ilctrack.controllers.base import LawSpec
+    from ilctrack.runner import RunResult
+
+__all__ = [
+    "__version__",
+    "check_contraction",
+    "compare",
+    "laws",
+    "load_config",
+    "run",
+]
+
+
+def __getattr__(name: str) -> Any:
+    # __version__ on first use: importlib.metadata is not free, and the program's start
+    # (ilctrack.__main__) imports this package before it can catch a Ctrl-C.
+    if name == "__version__":
+        from importlib import metadata
+
+        try:
+            return metadata.version("ilctrack")
+        except metadata.PackageNotFoundError:  # a source tree that is not installed
+            return "0+unknown"
+    raise AttributeError(f"module 'ilctrack' has no attribute {name!r}")
+
+
+def load_config(source: Any, *, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
+    """A validated config from a YAML file (path) or a mapping, with ``--set``-style
+    ``overrides`` (``"controller.tolerance=1e-4"``). Raises ``ilctrack.load.ConfigError``
+    (a ValueError) with a one-line message naming the field."""
+    from pathlib import Path
+
+    from ilctrack.load import ConfigError, apply_override, validate
+    from ilctrack.load import load_config as _load_file
+
+    if isinstance(source, str | Path):
+        return _load_file(source, list(overrides))
+    if not isinstance(source, dict):
+        raise TypeError(f"load_config takes a path or a mapping, got {type(source).__name__}")
+    import copy
+
+    data = copy.deepcopy(source)
+    for override in overrides:
+        try:
+            apply_override(data, override)
+        except ConfigError as exc:
+            raise ConfigError(f"config: {exc}") from None
+    return validate(data, "config", overrides)
+
+
+def run(config: ExperimentConfig, *, on_trial=None) -> RunResult:
+    """Run one experiment; ``on_trial(k, error_norm)`` is called after every trial."""
+    from ilctrack.runner import run_experiment
+
+    return run_experiment(config, on_trial)
+
+
+def compare(configs: list[ExperimentConfig], *, on_trial=None) -> Comparison:
+    """Run several experiments and tabulate them (the paper's Table 1, measured)."""
+    from ilctrack.compare import compare as _compare
+    from ilctrack.runner import run_experiment
+
+    return _compare(configs, run=lambda cfg: run_experiment(cfg, on_trial))
+
+
+def check_contraction(config: ExperimentConfig) -> ContractionReport:
+    """Paper eq. 47 for the config's plant and nominal model (and the law's own operator)."""
+    from ilctrack.contraction import check_contraction as _check
+    from ilctrack.contraction import require_invertible_nominal
+
+    require_invertible_nominal(config)
+    return _check(config)
+
+
+def laws() -> dict[str, LawSpec]:
+    """Every registered controller kind and its specification."""
+    from ilctrack.controllers import REGISTRY
+
+    return dict(REGISTRY)

@@ -3,18 +3,29 @@
 from __future__ import annotations
 
 import json
+import re
 import tempfile
+import threading
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 
+import ilctrack
 from ilctrack.__main__ import INTERRUPTED, INTERRUPTED_MESSAGE
-from ilctrack.config import ExperimentConfig, MPCController
+from ilctrack.config import ExperimentConfig
 from ilctrack.load import ConfigError, apply_override, load_config, validate
 from ilctrack.paper import COMPARED, paper_config
 
@@ -24,7 +35,7 @@ except ImportError:  # older Typer depends on click
     from click.exceptions import UsageError
 
 app = typer.Typer(
-    add_completion=False,
+    add_completion=True,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     help="Trajectory tracking with MPC and iterative learning control under model mismatch.",
@@ -39,11 +50,44 @@ Overrides = Annotated[
 ResultsDir = Annotated[
     Path, typer.Option("--results-dir", help="Where result folders are written.")
 ]
+Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress, no summary.")]
+AsJson = Annotated[
+    bool, typer.Option("--json", help="One JSON document on stdout; human text on stderr.")
+]
+
+# Control characters (C0, DEL, C1) and bidirectional overrides: a name, key or path that
+# holds one must not reach the terminal raw (ESC [2J clears the screen).
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u202a-\u202e\u2066-\u2069]")
+
+
+def printable(text: str) -> str:
+    """``text`` with every control character shown as an escape (\\x1b, \\n, \\u202e)."""
+    return _CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), text)
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:
-    err.print(f"error: {message}", markup=False)
+    err.print(f"error: {printable(message)}", markup=False)
     return typer.Exit(code)
+
+
+def _emit_json(data) -> None:
+    typer.echo(json.dumps(data, indent=2, allow_nan=False))
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"ilctrack {ilctrack.__version__}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _main(
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True, help="Print the version."),
+    ] = False,
+) -> None:
+    """Trajectory tracking with MPC and iterative learning control under model mismatch."""
 
 
 def _interrupted() -> typer.Exit:
@@ -95,23 +139,74 @@ def _check_writable(results_dir: Path) -> None:
         raise fail(f"--results-dir {results_dir}: cannot write there ({exc.strerror})") from None
 
 
-def _planned_trials(cfg: ExperimentConfig) -> int:
-    params = cfg.controller
-    if isinstance(params, MPCController):
-        return params.iterations
-    return getattr(params, "max_iterations", 0) + 1
+# Off a terminal (a log file, CI), a plain progress line at least this often.
+HEARTBEAT_S = 2.0
+
+
+class _PlainProgress:
+    """Progress for a log: a line when the run starts, then at least every HEARTBEAT_S
+    seconds (from a background thread, so a long trial shows the run is alive), with
+    elapsed time and an estimate of the rest."""
+
+    def __init__(self, name: str, total: int) -> None:
+        self.name, self.total = name, total
+        self.done, self.error = 0, "-"
+        self.start = time.perf_counter()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+
+    def line(self) -> str:
+        elapsed = time.perf_counter() - self.start
+        rest = ""
+        if 0 < self.done < self.total:
+            rest = f", at most {elapsed / self.done * (self.total - self.done):.0f} s left"
+        return (
+            f"{self.name}: trial {self.done}/{self.total}, error {self.error}, "
+            f"{elapsed:.1f} s elapsed{rest}"
+        )
+
+    def _beat(self) -> None:
+        while not self._stop.wait(HEARTBEAT_S):
+            err.print(self.line(), markup=False)
+
+    def update(self, k: int, error: float) -> None:
+        self.done, self.error = k + 1, f"{error:.3g}"
+
+    def __enter__(self):
+        err.print(f"{self.name}: started, at most {self.total} trials", markup=False)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1)
+        if exc[0] is None:
+            elapsed = time.perf_counter() - self.start
+            err.print(
+                f"{self.name}: finished after {self.done} trials, error {self.error}, "
+                f"{elapsed:.1f} s",
+                markup=False,
+            )
 
 
 def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
+    from ilctrack.build import build_experiment
     from ilctrack.runner import run_experiment
 
     if quiet:
         return run_experiment(cfg)
+    total = build_experiment(cfg).max_trials
+    if not err.is_terminal:
+        with _PlainProgress(cfg.name, total) as plain:
+            return run_experiment(cfg, on_trial=plain.update)
     columns = [
         TextColumn("{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
         TextColumn("error {task.fields[error]}"),
+        TimeElapsedColumn(),
+        TextColumn("left"),
+        TimeRemainingColumn(),
     ]
     # No redirection of sys.stdout/stderr around the bar: the library prints nothing, and
     # a Ctrl-C inside Progress.__enter__ left sys.stderr swapped for a buffer that was never
@@ -120,11 +215,30 @@ def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
         *columns, console=err, transient=True, redirect_stdout=False, redirect_stderr=False
     )
     with progress:
-        task = progress.add_task(cfg.name, total=_planned_trials(cfg), error="-")
+        task = progress.add_task(printable(cfg.name), total=total, error="-")
         result = run_experiment(
             cfg, on_trial=lambda k, e: progress.update(task, completed=k + 1, error=f"{e:.3g}")
         )
     return result
+
+
+def _limit_warning(result) -> str | None:
+    """A learning law that left input_limits: say so (it does not enforce them)."""
+    from ilctrack.controllers import REGISTRY
+
+    limits = result.config.input_limits
+    if limits is None or not REGISTRY[result.config.controller.kind].learning:
+        return None
+    if not result.inputs.size:
+        return None
+    low, high = limits
+    worst = float(max(low - result.inputs.min(), result.inputs.max() - high, 0.0))
+    if worst <= 0:
+        return None
+    return (
+        f"warning: the inputs left input_limits [{low:g}, {high:g}] by up to {worst:.3g}; "
+        f"{result.config.controller.kind} does not enforce them"
+    )
 
 
 def _summary(result) -> Table:
@@ -155,7 +269,8 @@ def run(
     ] = None,
     results_dir: ResultsDir = Path("results"),
     set_: Overrides = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    quiet: Quiet = False,
+    as_json: AsJson = False,
     check: Annotated[
         Path | None,
         typer.Option(
@@ -183,6 +298,7 @@ def run(
     if config is None:
         raise fail("run: missing argument CONFIG (or --check DIR)")
     with _exit_on_interrupt():
+        from ilctrack.metrics import metrics
         from ilctrack.results import write_run
 
         cfg = _load(config, set_)
@@ -191,10 +307,17 @@ def run(
         # Ctrl-C while writing: write_run removes its partial folder before this sees it.
         folder = write_run(result, results_dir)
     try:
-        out.print(_summary(result))
-        out.print(f"written: {folder}", markup=False)
+        human = err if as_json else out
+        if not quiet:
+            human.print(_summary(result))
+            human.print(f"written: {printable(str(folder))}", markup=False)
         if result.message:
-            err.print(f"{result.status}: {result.message}", markup=False)
+            err.print(f"{result.status}: {printable(result.message)}", markup=False)
+        warning = _limit_warning(result)
+        if warning:
+            err.print(warning, markup=False)
+        if as_json:
+            _emit_json({"folder": str(folder), "metrics": metrics(result)})
     except KeyboardInterrupt:
         err.print(f"interrupted: the result was written: {folder}", markup=False)
         raise typer.Exit(INTERRUPTED) from None
@@ -264,10 +387,12 @@ def compare(
     ] = None,
     results_dir: ResultsDir = Path("results"),
     set_: Overrides = None,
+    quiet: Quiet = False,
+    as_json: AsJson = False,
 ) -> None:
     """Run several experiments and print the paper's Table 1 with measured columns."""
-    from ilctrack.compare import table_markdown, table_rows
-    from ilctrack.plotting import plot_compare
+    from ilctrack.compare import compare as compare_runs
+    from ilctrack.plotting import save_figure
     from ilctrack.results import AtomicFolder, write_json, write_run
 
     if configs:
@@ -284,15 +409,19 @@ def compare(
                 raise fail(str(exc)) from None
     _check_writable(results_dir)
     with _exit_on_interrupt():
-        results = [_run_with_progress(cfg) for cfg in cfgs]
+        comparison = compare_runs(cfgs, run=lambda cfg: _run_with_progress(cfg, quiet))
         folder = AtomicFolder(results_dir, "compare")
         # The runs go inside the compare folder, so one rename publishes all of them.
         with folder as tmp:
-            runs = [write_run(result, tmp / "runs") for result in results]
-            rows = table_rows(results)
-            (tmp / "table.md").write_text(table_markdown(rows))
-            plot_compare(results, tmp / "error_vs_iteration.png")
-            write_json(tmp / "compare.json", {"rows": rows, "runs": [p.name for p in runs]})
+            runs = [write_run(result, tmp / "runs") for result in comparison.results]
+            (tmp / "table.md").write_text(comparison.markdown())
+            save_figure(comparison.plot(), tmp / "error_vs_iteration.png")
+            summary = {"rows": comparison.rows, "runs": [p.name for p in runs]}
+            write_json(tmp / "compare.json", summary)
+    if as_json:
+        _emit_json({"folder": str(folder.final), **summary})
+    if quiet and not as_json:
+        return
     table = Table(title="Table 1, measured")
     for column in (
         "controller",
@@ -303,7 +432,7 @@ def compare(
         "plant trials",
     ):
         table.add_column(column, overflow="fold")
-    for row in rows:
+    for row in comparison.rows:
         final = "n/a" if row["final_error"] is None else f"{row['final_error']:.3g}"
         table.add_row(
             row["controller"],
@@ -313,8 +442,10 @@ def compare(
             final,
             str(row["plant_trials"]),
         )
-    out.print(table)
-    out.print(f"written: {folder.final}")
+    human = err if as_json else out
+    if not quiet:
+        human.print(table)
+        human.print(f"written: {printable(str(folder.final))}", markup=False)
 
 
 @app.command("check-contraction")
@@ -322,10 +453,10 @@ def check_contraction_cmd(
     config: Annotated[str, typer.Argument(help="Experiment config (YAML).")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
     set_: Overrides = None,
+    quiet: Quiet = False,
 ) -> None:
     """Paper eq. 47: is ||I - G_actual G_nominal^-1|| < 1? Exit 0 if so (2-norm), else 1."""
-    from ilctrack.config import require_invertible_nominal
-    from ilctrack.contraction import GUARANTEES, check_contraction
+    from ilctrack.contraction import GUARANTEES, check_contraction, require_invertible_nominal
 
     cfg = _load(config, set_)
     try:
@@ -335,7 +466,7 @@ def check_contraction_cmd(
     report = check_contraction(cfg)
     if as_json:
         typer.echo(json.dumps(report.to_dict(), indent=2))
-    else:
+    elif not quiet:
         table = Table(title="||I - G_actual G_nominal^-1||  (paper eq. 47)")
         table.add_column("measure")
         table.add_column("value", justify="right")
@@ -362,21 +493,101 @@ def check_contraction_cmd(
 def validate_cmd(
     config: Annotated[str, typer.Argument(help="Experiment config (YAML).")],
     set_: Overrides = None,
+    quiet: Quiet = False,
+    as_json: AsJson = False,
 ) -> None:
-    """Check a config without running it."""
-    cfg = _load(config, set_)
+    """Check a config without running it, and say what a run will cost."""
+    from ilctrack.build import build_experiment
+
+    try:
+        cfg = load_config(config, set_ or [])
+    except ConfigError as exc:
+        if as_json:
+            _emit_json({"valid": False, "error": str(exc)})
+        raise fail(str(exc)) from None
+    experiment = build_experiment(cfg)
+    report = {
+        "valid": True,
+        "controller": cfg.controller.kind,
+        "N": cfg.steps,
+        "nstates": cfg.plant.nstates,
+        "ninputs": cfg.plant.ninputs,
+        "noutputs": cfg.plant.noutputs,
+        "max_trials": experiment.max_trials,
+        "history_bytes": experiment.history_bytes(),
+    }
+    if as_json:
+        _emit_json(report)
+        return
+    if quiet:
+        return
     out.print(
-        f"{config}: valid ({cfg.controller.kind}, N = {cfg.steps}, "
+        f"{printable(config)}: valid ({cfg.controller.kind}, N = {cfg.steps}, "
         f"{cfg.plant.nstates} states, {cfg.plant.ninputs} inputs, "
-        f"{cfg.plant.noutputs} outputs)",
+        f"{cfg.plant.noutputs} outputs; at most {experiment.max_trials} trials, "
+        f"{report['history_bytes'] / 1e6:.2g} MB of trial history)",
         markup=False,
         soft_wrap=True,
     )
 
 
+def _law_parameters(spec) -> list[dict]:
+    """The fields of a law's config model: name, default, description."""
+    out_fields = []
+    for name, info in spec.config.model_fields.items():
+        if name == "kind":
+            continue
+        default = None if info.is_required() else info.get_default(call_default_factory=True)
+        out_fields.append(
+            {
+                "name": name,
+                "required": info.is_required(),
+                "default": default,
+                "description": info.description or "",
+            }
+        )
+    return out_fields
+
+
 @app.command()
-def schema() -> None:
-    """Print the JSON Schema of experiment configs."""
+def laws(as_json: AsJson = False, quiet: Quiet = False) -> None:
+    """List every controller kind: its update law, what it needs of the plant, its parameters."""
+    from ilctrack.controllers import REGISTRY
+
+    data = [
+        {
+            "kind": spec.kind,
+            "label": spec.label,
+            "summary": spec.summary,
+            "equation": spec.equation,
+            "learning": spec.learning,
+            "model_required": spec.model_required,
+            "plant_access": spec.plant_access,
+            "parameters": _law_parameters(spec),
+        }
+        for spec in REGISTRY.values()
+    ]
+    if as_json:
+        _emit_json(data)
+        return
+    if quiet:
+        return
+    for law in data:
+        out.print(f"[bold]{law['kind']}[/bold] ({law['label']}): {law['summary']}")
+        out.print(f"  law:    {law['equation']}", markup=False, soft_wrap=True)
+        out.print(f"  model:  {law['model_required']}", markup=False, soft_wrap=True)
+        out.print(f"  plant:  {law['plant_access']}", markup=False, soft_wrap=True)
+        params = ", ".join(
+            p["name"] + ("" if p["required"] else f"={json.dumps(p['default'])}")
+            for p in law["parameters"]
+        )
+        out.print(f"  params: {params}", markup=False, soft_wrap=True)
+
+
+@app.command()
+def schema(quiet: Quiet = False) -> None:
+    """Print the JSON Schema of experiment configs (-q is accepted and changes nothing:
+    the schema is the output)."""
     typer.echo(json.dumps(ExperimentConfig.model_json_schema(), indent=2))
 
 
@@ -386,6 +597,7 @@ def figure(
     configs: Annotated[list[str], typer.Argument(help="The config(s) behind it.")],
     out_path: Annotated[Path, typer.Option("--out", help="File to write.")],
     set_: Overrides = None,
+    quiet: Quiet = False,
 ) -> None:
     """Regenerate one figure or table of the paper (used by `make reproduce-paper`)."""
     from ilctrack.figures import FIGURES, make_figure
@@ -394,10 +606,10 @@ def figure(
         raise fail(f"figure: unknown name {name!r}; one of {', '.join(FIGURES)}")
     cfgs = [_load(path, set_) for path in configs]
     try:
-        written = make_figure(name, cfgs, out_path, run=_run_with_progress)
+        written = make_figure(name, cfgs, out_path, run=lambda c: _run_with_progress(c, quiet))
     except ValueError as exc:
         raise fail(f"figure {name}: {exc}") from None
-    for path in written:
+    for path in written if not quiet else ():
         out.print(f"written: {path}", markup=False)
 
 

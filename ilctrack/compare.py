@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
-from ilctrack.plotting import LABELS
-from ilctrack.results import finite_or_none
-from ilctrack.runner import MODEL_REQUIRED, RunResult
+from dataclasses import dataclass
+
+from ilctrack.controllers import REGISTRY
+from ilctrack.metrics import finite_or_none
+from ilctrack.runner import RunResult, RunStatus, run_experiment
 
 # What the paper's Table 1 says (it has no ILC-MF row; section 4.1 calls it slower).
 PAPER_TABLE = {
@@ -18,32 +20,31 @@ PAPER_TABLE = {
 def convergence_text(result: RunResult) -> str:
     if result.converged:
         return f"{result.iterations} iterations"
-    if result.status == "diverged":
-        return "diverged"
-    if result.status == "solver_failed":
-        return "solver failed"
-    return "no convergence"
+    return {
+        RunStatus.DIVERGED: "diverged",
+        RunStatus.SOLVER_FAILED: "solver failed",
+    }.get(result.status, "no convergence")
 
 
 def table_rows(results: list[RunResult]) -> list[dict]:
     rows = []
     for result in results:
         kind = result.config.controller.kind
+        spec = REGISTRY[kind]
         paper_model, paper_speed = PAPER_TABLE.get(kind, ("", ""))
+        final = result.error_history[-1] if result.error_history else None
         rows.append(
             {
                 "name": result.config.name,
-                "controller": LABELS.get(kind, kind),
+                "controller": spec.label,
                 "kind": kind,
-                "model_required": MODEL_REQUIRED.get(kind, ""),
+                "model_required": spec.model_required,
                 "paper_model_required": paper_model,
                 "paper_convergence": paper_speed,
                 "convergence": convergence_text(result),
-                "status": result.status,
+                "status": result.status.value,
                 "iterations": result.iterations,
-                "final_error": finite_or_none(result.error_history[-1])
-                if result.error_history
-                else None,
+                "final_error": None if final is None else finite_or_none(final),
                 "norm": result.config.controller.norm,
                 "tolerance": result.config.controller.tolerance,
                 "plant_trials": result.plant_trials,
@@ -67,3 +68,27 @@ def table_markdown(rows: list[dict]) -> str:
             f"| {final} ({row['norm']}-norm) | {row['plant_trials']} |"
         )
     return header + "\n".join(lines) + "\n"
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Runs side by side: ``rows`` (one dict per run, the measured Table 1) and the
+    results behind them."""
+
+    results: list[RunResult]
+    rows: list[dict]
+
+    def markdown(self) -> str:
+        return table_markdown(self.rows)
+
+    def plot(self):
+        from ilctrack.plotting import plot_compare
+
+        return plot_compare(self.results)
+
+
+def compare(configs, *, run=run_experiment) -> Comparison:
+    """Run every config (validated :class:`~ilctrack.config.ExperimentConfig`) and
+    tabulate them."""
+    results = [run(cfg) for cfg in configs]
+    return Comparison(results=results, rows=table_rows(results))

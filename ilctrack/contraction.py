@@ -2,8 +2,9 @@
 
 With du_k = L e_k the error of the next trial is e_{k+1} = (I - G_actual L) e_k (eq. 44).
 ILC-QP has L = G_nominal^{-1} (eq. 45-46), so the paper's criterion is
-||I - G_actual G_nominal^{-1}|| < 1 (eq. 47). ILC-LQR has L = -K, a different operator,
-reported too when the config's controller is ilc_lqr.
+||I - G_actual G_nominal^{-1}|| < 1 (eq. 47). Any other law with a linear update
+(its ``LawSpec.learning_matrix``: ILC-LQR's L = -K, ILC-PD's bidiagonal L) has its own
+operator, reported too when it is the config's controller.
 """
 
 from __future__ import annotations
@@ -12,9 +13,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ilctrack.config import ExperimentConfig, ILCLQRController
-from ilctrack.controllers.ilc import LQRLaw
-from ilctrack.runner import build, discretize
+from ilctrack.build import build_experiment
+from ilctrack.config import ExperimentConfig
+from ilctrack.numerics import check_invertible_lifted, finite_markov
 
 GUARANTEES = {
     "norm_2": "below 1: ||e||_2 falls at every trial, by at least this factor (monotonic)",
@@ -90,11 +91,27 @@ def paper_spectral_radius(D_actual: np.ndarray, D_nominal: np.ndarray) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(block))))
 
 
+def require_invertible_nominal(cfg: ExperimentConfig) -> None:
+    """Refuse a config whose G_nominal cannot be inverted, for the criterion of eq. 47.
+
+    Raises ValueError("dotted.field: problem"), like validation, when ninputs != noutputs,
+    when C B_d of the nominal model is singular, when a lifted G would not fit in memory
+    or when G_actual or G_nominal overflows.
+    """
+    experiment = build_experiment(cfg)
+    problem = experiment.problem
+    check_invertible_lifted(
+        problem.nominal, problem.N, "check-contraction", square=True, field="nominal.B"
+    )
+    finite_markov(experiment.plant_model, problem.N, "plant")
+
+
 def check_contraction(cfg: ExperimentConfig) -> ContractionReport:
-    N = cfg.steps
-    problem, _ = build(cfg)
+    experiment = build_experiment(cfg)
+    problem = experiment.problem
     nominal = problem.nominal
-    G_actual, G_nominal = discretize(cfg.plant, cfg.dt).lifted(N), problem.nominal_lifted
+    G_actual = experiment.plant_model.lifted(problem.N)
+    G_nominal = problem.G.matrix
     paper = OperatorNorms.of(
         paper_operator(G_actual, G_nominal),
         spectral_radius=paper_spectral_radius(
@@ -104,7 +121,8 @@ def check_contraction(cfg: ExperimentConfig) -> ContractionReport:
     )
     params = cfg.controller
     law_operator = None
-    if isinstance(params, ILCLQRController):
-        # the law the run uses, du = -K e (eq. 32)
-        law_operator = OperatorNorms.of(iteration_operator(G_actual, -LQRLaw(problem, params).K))
+    if experiment.spec.learning_matrix is not None:
+        # the law the run uses, du = L e (for ILC-LQR, L = -K of eq. 32)
+        L = experiment.spec.learning_matrix(params, problem)
+        law_operator = OperatorNorms.of(iteration_operator(G_actual, L))
     return ContractionReport(paper=paper, law=params.kind, law_operator=law_operator)

@@ -13,7 +13,8 @@ from pathlib import Path
 from ilctrack import plotting
 from ilctrack.compare import table_markdown, table_rows
 from ilctrack.config import ExperimentConfig
-from ilctrack.results import metrics, write_json
+from ilctrack.metrics import metrics
+from ilctrack.results import write_json
 from ilctrack.runner import RunResult, run_experiment
 
 # name -> (controller kind it needs, title)
@@ -53,9 +54,11 @@ def make_figure(
         draw = (
             plotting.plot_error_history
             if name in ("fig5", "fig6", "fig7")
-            else (plotting.plot_path_vs_time if name == "fig3" else plotting.plot_path)
+            else plotting.plot_path
+            if name == "fig4" and result.config.signals.planar
+            else plotting.plot_outputs
         )
-        figure = _replace(out, lambda p: draw(result, p, title))
+        figure = _replace(out, lambda p: plotting.save_figure(draw(result, title=title), p))
         sidecar = _replace(out.with_suffix(".json"), lambda p: write_json(p, metrics(result)))
         return [figure, sidecar]
     results = [run(cfg) for cfg in cfgs]
@@ -64,8 +67,8 @@ def make_figure(
     data = _replace(out.with_suffix(".json"), lambda p: write_json(p, {"rows": rows}))
     plot = _replace(
         out.with_name(out.stem + "_error_vs_iteration.png"),
-        lambda p: plotting.plot_compare(
-            results, p, "Tracking error over iterations, all controllers"
+        lambda p: plotting.save_figure(
+            plotting.plot_compare(results, title="Tracking error over trials, all controllers"), p
         ),
     )
     return [table, data, plot]

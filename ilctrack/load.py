@@ -16,6 +16,7 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ValidationError
 
+from ilctrack.build import build_experiment
 from ilctrack.config import ExperimentConfig
 
 
@@ -365,7 +366,7 @@ def validate(
     data: dict[str, Any], source: str, overrides: typing.Iterable[str] = ()
 ) -> ExperimentConfig:
     try:
-        return ExperimentConfig.model_validate(data)
+        cfg = ExperimentConfig.model_validate(data)
     except ValidationError as exc:
         # An unknown key first: a misspelt key also makes the one it meant "missing".
         errors = sorted(exc.errors(), key=lambda e: e["type"] != "extra_forbidden")
@@ -376,6 +377,14 @@ def validate(
         raise ConfigError(f"{source}: {first}{more}") from None
     except RecursionError:
         raise ConfigError(f"{source}: nested too deeply") from None
+    # The numerical checks on the built problem (each law's own, and what a run costs);
+    # the run reuses what they built.
+    try:
+        build_experiment(cfg)
+    except ValueError as exc:
+        message = str(exc)
+        raise ConfigError(f"{source}: {message}{_from_override(message, overrides)}") from None
+    return cfg
 
 
 def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:

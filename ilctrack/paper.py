@@ -24,6 +24,21 @@ CONTROLLERS: dict[str, dict[str, Any]] = {
     "ilc_lqr": {"kind": "ilc_lqr", "init": "dc", "max_iterations": 50, "Q": 10.0, "R": 0.1},
     "ilc_mf": {"kind": "ilc_mf", "init": "dc", "max_iterations": 200},
 }
+# paper eq. 25: the waypoints of direct collocation (outputs, at N/4, N/2, 3N/4). The text
+# prints the third as (1, -1) once; eq. 25 and the circle say (-1, -1).
+COLLOCATION = {
+    "waypoints": [
+        {"fraction": 0.25, "position": [-1.0, 1.0]},
+        {"fraction": 0.5, "position": [-2.0, 0.0]},
+        {"fraction": 0.75, "position": [-1.0, -1.0]},
+    ]
+}
+# The outputs are the position in the plane (eq. 6, 9); the inputs accelerations (eq. 8).
+SIGNALS = {
+    "outputs": [{"name": "x", "unit": "m"}, {"name": "y", "unit": "m"}],
+    "inputs": [{"name": "a_x", "unit": "m/s^2"}, {"name": "a_y", "unit": "m/s^2"}],
+    "planar": True,
+}
 # The four controllers of the paper's comparison (Table 1 and Fig. 4-7).
 COMPARED = ("mpc", "ilc_qp", "ilc_lqr", "ilc_mf")
 
@@ -41,6 +56,8 @@ def paper_config(kind: str) -> dict[str, Any]:
             "x0": [0, 0, 0, 0],
             "reference": {"kind": "paper_circle"},
             "input_limits": [-5.0, 5.0],
+            "collocation": COLLOCATION,
+            "signals": SIGNALS,
             "controller": controller,
         }
     )

@@ -1,51 +1,39 @@
 """The actual plant: the one place in ilctrack where "reality" happens.
 
-Controllers see the nominal model. The model-free ILC sees the plant only through
-:meth:`Plant.run_trial`, as a black box that runs a trial. Every trial is counted.
+:class:`SimulatedPlant` is a trial source (:class:`ilctrack.sources.TrialSource`): it runs
+inputs open loop and policies closed loop on the actual model, and counts every trial.
+Controllers see the nominal model; nothing but the trial loop holds a source.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 
+from ilctrack.controllers.base import Policy
 from ilctrack.models import DiscreteStateSpace
 
 
-class Plant:
-    """Runs trials on the actual system (paper eq. 23-24 and 26)."""
+class SimulatedPlant:
+    """Runs trials on the actual system (paper eq. 23-24 and 26). A closed-loop policy
+    measures the full state (the paper's MPC assumes it)."""
 
     def __init__(self, model: DiscreteStateSpace, x0: np.ndarray) -> None:
         self._model = model
         self._x0 = np.asarray(x0, dtype=float)
+        self.ninputs, self.noutputs = model.ninputs, model.noutputs
         self.trials = 0
 
-    @property
-    def ninputs(self) -> int:
-        return self._model.ninputs
-
-    @property
-    def noutputs(self) -> int:
-        return self._model.noutputs
-
-    def run_trial(self, u: np.ndarray) -> np.ndarray:
-        """Apply ``u`` ``(N, ninputs)`` open loop from ``x0``; return ``y`` ``(N, noutputs)``."""
+    def run(self, u: np.ndarray) -> np.ndarray:
         self.trials += 1
         # A diverging iteration may overflow; the runner reports non-finite errors.
         with np.errstate(over="ignore", invalid="ignore"):
             _, y = self._model.simulate(u, self._x0)
         return y
 
-    def run_closed_loop(
-        self, policy: Callable[[int, np.ndarray], np.ndarray], N: int
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """One trial under state feedback ``u_k = policy(k, x_k)`` (paper eq. 23-24).
-
-        Returns the inputs ``(N, ninputs)`` and outputs ``(N, noutputs)``.
-        """
+    def run_closed_loop(self, policy: Policy, N: int) -> tuple[np.ndarray, np.ndarray]:
         self.trials += 1
         model = self._model
+        policy.reset()
         u = np.empty((N, model.ninputs))
         x = self._x0.copy()
         states = np.empty((N, model.nstates))

@@ -8,10 +8,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ilctrack.models import DiscreteStateSpace
+from ilctrack.operators import DenseLifted
+
+if TYPE_CHECKING:
+    from ilctrack.controllers.collocation import CollocationPlan
 
 
 @dataclass(frozen=True)
@@ -20,17 +25,22 @@ class TrackingProblem:
     reference: np.ndarray  # (N, noutputs), see ilctrack.signals
     x0: np.ndarray  # (nstates,)
     input_limits: tuple[float, float] | None
+    collocation: CollocationPlan | None = None  # for init: dc and the dc controller
 
     @property
     def N(self) -> int:
         return self.reference.shape[0]
 
-    @cached_property
-    def nominal_lifted(self) -> np.ndarray:
-        """G_nominal of paper eq. 17, ``(N noutputs, N ninputs)``."""
-        return self.nominal.lifted(self.N)
+    @property
+    def dt(self) -> float:
+        return self.nominal.dt
 
     @cached_property
-    def nominal_free_response(self) -> np.ndarray:
-        """d_nominal of eq. 14 as ``(N, noutputs)``."""
-        return self.nominal.free_response(self.x0, self.N)
+    def G(self) -> DenseLifted:
+        """G_nominal of paper eq. 17 as an operator (built on first use)."""
+        return DenseLifted(self.nominal, self.N)
+
+    @property
+    def nominal_lifted(self) -> np.ndarray:
+        """G_nominal of paper eq. 17 as a dense ``(N noutputs, N ninputs)`` matrix."""
+        return self.G.matrix

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ilctrack.config import PaperCircle, Reference, SampledReference
-
 
 def circle_angle(t: np.ndarray, duration: float, laps: float = 1.0) -> np.ndarray:
     """theta(t) = 2 pi laps (3 s^2 - 2 s^3), s = t / duration.
@@ -17,14 +15,17 @@ def circle_angle(t: np.ndarray, duration: float, laps: float = 1.0) -> np.ndarra
     return 2.0 * np.pi * laps * (3.0 * s**2 - 2.0 * s**3)
 
 
-def sample_reference(reference: Reference, N: int, dt: float) -> np.ndarray:
-    """The reference ``(N, noutputs)``."""
-    if isinstance(reference, SampledReference):
-        return np.asarray(reference.values, dtype=float)
-    assert isinstance(reference, PaperCircle)
+def paper_circle(
+    N: int,
+    dt: float,
+    *,
+    radius: float = 1.0,
+    center: tuple[float, float] = (-1.0, 0.0),
+    laps: float = 1.0,
+) -> np.ndarray:
+    """The circle of paper eq. 1-3, ``(N, 2)``, at t = dt ... N dt."""
     t = dt * np.arange(1, N + 1)
-    theta = circle_angle(t, N * dt, reference.laps)
-    cx, cy = reference.center
-    r = reference.radius
+    theta = circle_angle(t, N * dt, laps)
+    cx, cy = center
     # paper eq. 2-3 (radius 1, centre (-1, 0)): p_x = cos(theta) - 1, p_y = sin(theta)
-    return np.column_stack([cx + r * np.cos(theta), cy + r * np.sin(theta)])
+    return np.column_stack([cx + radius * np.cos(theta), cy + radius * np.sin(theta)])

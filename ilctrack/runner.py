@@ -1,5 +1,10 @@
-"""Run an experiment: build the problem and the plant from a config, run the controller,
-return a frozen :class:`RunResult` holding every trial."""
+"""Run an experiment: one generic trial loop for every controller, into a frozen
+:class:`RunResult` holding every trial.
+
+The loop (:func:`run_loop`) is the only code that talks to a trial source: it runs the
+controller's plan, records the trial, runs the experiments the controller requests and
+hands their measurements back to its pure update.
+"""
 
 from __future__ import annotations
 
@@ -7,64 +12,42 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ilctrack.config import (
-    DCController,
-    ExperimentConfig,
-    ILCLQRController,
-    ILCMFController,
-    ILCQPController,
-    MPCController,
-)
-from ilctrack.controllers.collocation import direct_collocation
-from ilctrack.controllers.ilc import LearningLaw, LQRLaw, QPLaw
-from ilctrack.controllers.model_free import ModelFreeLaw
-from ilctrack.controllers.mpc import MPC
-from ilctrack.models import DiscreteStateSpace, StateSpace
-from ilctrack.plant import Plant
-from ilctrack.problem import TrackingProblem
-from ilctrack.reference import sample_reference
-from ilctrack.signals import error_norm
+from ilctrack.build import Experiment, build_experiment
+from ilctrack.controllers.base import Controller, Policy, Trial
+from ilctrack.plant import SimulatedPlant
+from ilctrack.signals import NormKind, error_norm
 from ilctrack.solve import SolverFailure
+from ilctrack.sources import TrialSource
 
-# What each controller needs to know of the plant, for Table 1.
-MODEL_REQUIRED = {
-    "mpc": "nominal model, every step",
-    "dc": "nominal model, once",
-    "ilc_qp": "nominal model (G_nominal)",
-    "ilc_lqr": "nominal model (G_nominal)",
-    "ilc_mf": "none (plant as a black box)",
-}
+if TYPE_CHECKING:
+    from ilctrack.config import ExperimentConfig
+
+
+class RunStatus(StrEnum):
+    CONVERGED = "converged"  # norm(e) < tolerance
+    MAX_ITERATIONS = "max_iterations"  # ran every planned trial without converging
+    DIVERGED = "diverged"  # non-finite error, or past divergence_factor x the first error
+    SOLVER_FAILED = "solver_failed"  # a solve did not end optimal; see solver_status
+
 
 OnTrial = Callable[[int, float], None]
 
 
-def discretize(model_cfg, dt: float) -> DiscreteStateSpace:
-    A, B, C = (np.asarray(M, dtype=float) for M in (model_cfg.A, model_cfg.B, model_cfg.C))
-    return StateSpace(A=A, B=B, C=C).discretize(dt)
-
-
-def build(cfg: ExperimentConfig) -> tuple[TrackingProblem, Plant]:
-    """The problem a controller sees (nominal model) and the plant it is run on."""
-    x0 = cfg.initial_state()
-    problem = TrackingProblem(
-        nominal=discretize(cfg.nominal, cfg.dt),
-        reference=sample_reference(cfg.reference, cfg.steps, cfg.dt),
-        x0=x0,
-        input_limits=cfg.input_limits,
-    )
-    return problem, Plant(discretize(cfg.plant, cfg.dt), x0)
-
-
 @dataclass(frozen=True)
 class RunResult:
-    """Every trial of one run. ``inputs`` ``(K, N, ninputs)``, ``outputs`` ``(K, N, noutputs)``,
-    ``error_history[k]`` the configured norm of trial k's error (see ilctrack.signals)."""
+    """Every trial of one run. ``inputs`` ``(K, N, ninputs)``, ``outputs`` ``(K, N, noutputs)``
+    (see :mod:`ilctrack.signals`), ``error_history[k]`` the configured norm of trial k's
+    error. ``diagnostics[name]`` holds one value per update (a law's step sizes,
+    residuals, ...); ``artifacts`` holds named arrays a controller made (collocation's
+    planned path, ``planned_y``)."""
 
     config: ExperimentConfig
-    status: str  # converged | max_iterations | diverged | solver_failed
+    status: RunStatus
     reference: np.ndarray
     inputs: np.ndarray
     outputs: np.ndarray
@@ -73,76 +56,164 @@ class RunResult:
     wall_time_s: float
     message: str = ""
     solver_status: str | None = None  # how the failed solve ended, when status is solver_failed
-    planned_outputs: np.ndarray | None = None  # collocation: the path on the nominal model
-    step_sizes: list[float] = field(default_factory=list)  # model-free ILC: alpha_k
-    constraint_residuals: list[float] = field(default_factory=list)  # ILC-QP: eq. 45 residual
+    diagnostics: dict[str, list[float]] = field(default_factory=dict)
+    artifacts: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def converged(self) -> bool:
-        return self.status == "converged"
+        return self.status == RunStatus.CONVERGED
 
     @property
     def iterations(self) -> int | None:
         """Learning updates until norm(e) < tolerance (trial index); None if never."""
         return len(self.error_history) - 1 if self.converged else None
 
+    @property
+    def dt(self) -> float:
+        return self.config.dt
+
+    @property
+    def t_u(self) -> np.ndarray:
+        """Times ``(N,)`` at which each input sample starts: 0, dt, ..., (N-1) dt."""
+        return self.dt * np.arange(self.reference.shape[0])
+
+    @property
+    def t_y(self) -> np.ndarray:
+        """Times ``(N,)`` of the output and reference samples: dt, 2 dt, ..., N dt."""
+        return self.dt * np.arange(1, self.reference.shape[0] + 1)
+
+    @property
+    def planned_outputs(self) -> np.ndarray | None:
+        return self.artifacts.get("planned_y")
+
+    @property
+    def step_sizes(self) -> list[float]:
+        return self.diagnostics.get("step_size", [])
+
+    def plot(self) -> dict:
+        """The run's figures (matplotlib), by name: ``path``, ``error``, ``inputs``."""
+        from ilctrack.plotting import plot_run
+
+        return plot_run(self)
+
+    def to_dataframe(self):
+        """One row per trial and sample: trial, t, u..., y..., r... (needs pandas:
+        ``pip install ilctrack[pandas]``)."""
+        from ilctrack.tables import run_dataframe
+
+        return run_dataframe(self)
+
 
 class _Trials:
     """Collects trials and decides when to stop."""
 
-    def __init__(self, cfg: ExperimentConfig, reference: np.ndarray, on_trial: OnTrial | None):
-        self.params = cfg.controller
+    def __init__(
+        self,
+        reference: np.ndarray,
+        norm: NormKind,
+        tolerance: float,
+        divergence_factor: float | None,
+        on_trial: OnTrial | None,
+    ):
         self.reference = reference
+        self.norm, self.tolerance, self.divergence_factor = norm, tolerance, divergence_factor
         self.inputs: list[np.ndarray] = []
         self.outputs: list[np.ndarray] = []
         self.errors: list[float] = []
         self.on_trial = on_trial
         self.bound = math.inf
 
-    def add(self, u: np.ndarray, y: np.ndarray) -> str | None:
+    def add(self, u: np.ndarray, y: np.ndarray) -> RunStatus | None:
         """Record a trial; return the final status if the run must stop here."""
         self.inputs.append(u)
         self.outputs.append(y)
-        size = error_norm(self.reference - y, self.params.norm)
+        size = error_norm(self.reference - y, self.norm)
         self.errors.append(size)
         if self.on_trial is not None:
             self.on_trial(len(self.errors) - 1, size)
         if not math.isfinite(size) or size > self.bound:
-            return "diverged"
-        if size < self.params.tolerance:
-            return "converged"
-        factor = getattr(self.params, "divergence_factor", None)  # learning laws only
-        if len(self.errors) == 1 and factor is not None:
-            self.bound = factor * size
+            return RunStatus.DIVERGED
+        if size < self.tolerance:
+            return RunStatus.CONVERGED
+        if len(self.errors) == 1 and self.divergence_factor is not None:
+            self.bound = self.divergence_factor * size
         return None
 
 
-def run_experiment(cfg: ExperimentConfig, on_trial: OnTrial | None = None) -> RunResult:
+def _run(source: TrialSource, plan, N: int) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(plan, Policy):
+        return source.run_closed_loop(plan, N)
+    return plan, source.run(plan)
+
+
+def run_loop(
+    controller: Controller,
+    source: TrialSource,
+    trials: _Trials,
+    diagnostics: dict[str, list[float]],
+) -> RunStatus:
+    """Trial 0 from ``controller.start()``, then update after update until a trial
+    converges, diverges, or ``controller.max_trials`` have run."""
+    N = trials.reference.shape[0]
+    plan, state = controller.start()
+    for k in range(controller.max_trials):
+        u, y = _run(source, plan, N)
+        status = trials.add(u, y)
+        if status is not None:
+            return status
+        if k == controller.max_trials - 1:
+            break
+        trial = Trial(u=u, y=y, e=trials.reference - y)
+        measured = tuple(source.run(r.u) for r in controller.requests(state, trial))
+        update = controller.update(state, trial, measured)
+        plan, state = update.plan, update.state
+        for name, value in update.diagnostics.items():
+            diagnostics.setdefault(name, []).append(float(value))
+    return RunStatus.MAX_ITERATIONS
+
+
+def run_experiment(
+    cfg: ExperimentConfig,
+    on_trial: OnTrial | None = None,
+    *,
+    source: TrialSource | None = None,
+) -> RunResult:
     """Run ``cfg`` to the end and return every trial. Never raises for a solver failure
-    or a diverging iteration: those are statuses of the result."""
+    or a diverging iteration: those are statuses of the result. ``source`` defaults to
+    the simulated actual plant of the config."""
     start = time.perf_counter()
-    problem, plant = build(cfg)
-    trials = _Trials(cfg, problem.reference, on_trial)
-    params = cfg.controller
-    status, message = "max_iterations", ""
-    extras: dict = {}
+    experiment: Experiment = build_experiment(cfg)
+    problem, params = experiment.problem, cfg.controller
+    if source is None:
+        source = SimulatedPlant(experiment.plant_model, problem.x0)
+    trials = _Trials(
+        problem.reference,
+        params.norm,
+        params.tolerance,
+        getattr(params, "divergence_factor", None),
+        on_trial,
+    )
+    diagnostics: dict[str, list[float]] = {}
+    artifacts: dict[str, np.ndarray] = {}
+    message, solver_status = "", None
     try:
-        if isinstance(params, MPCController):
-            status = _run_mpc(problem, plant, params, trials)
-        elif isinstance(params, DCController):
-            u, x = direct_collocation(problem, cfg.collocation)
-            extras["planned_outputs"] = x[1:] @ problem.nominal.C.T
-            status = trials.add(u, plant.run_trial(u)) or "max_iterations"
-        else:
-            status = _run_ilc(cfg, problem, plant, trials, extras)
+        controller = experiment.spec.build(params, problem)
+        artifacts = experiment.spec.artifacts(controller)
+        status = run_loop(controller, source, trials, diagnostics)
     except SolverFailure as failure:
         # Nothing from the failed solve is used: the trials so far are kept, and stop here.
-        status, message = "solver_failed", str(failure)
-        extras["solver_status"] = failure.status.value
-    if status == "diverged":
-        message = f"error norm {trials.errors[-1]:.3g} exceeded the bound {trials.bound:.3g}"
-    m, p = problem.nominal.ninputs, problem.nominal.noutputs
-    N = problem.N
+        status, message = RunStatus.SOLVER_FAILED, str(failure)
+        solver_status = failure.status.value
+    if status == RunStatus.DIVERGED:
+        last = trials.errors[-1]
+        if math.isfinite(last):
+            message = (
+                f"error norm {last:.3g} exceeded the bound {trials.bound:.3g} "
+                f"(divergence_factor x the first trial's error)"
+            )
+        else:
+            message = f"trial {len(trials.errors) - 1}'s error is not a finite number: it blew up"
+    m, p, N = problem.nominal.ninputs, problem.nominal.noutputs, problem.N
     return RunResult(
         config=cfg,
         status=status,
@@ -150,53 +221,10 @@ def run_experiment(cfg: ExperimentConfig, on_trial: OnTrial | None = None) -> Ru
         inputs=np.array(trials.inputs).reshape(-1, N, m),
         outputs=np.array(trials.outputs).reshape(-1, N, p),
         error_history=trials.errors,
-        plant_trials=plant.trials,
+        plant_trials=source.trials,
         wall_time_s=time.perf_counter() - start,
         message=message,
-        **extras,
+        solver_status=solver_status,
+        diagnostics=diagnostics,
+        artifacts=artifacts,
     )
-
-
-def _run_mpc(problem: TrackingProblem, plant: Plant, params: MPCController, trials: _Trials) -> str:
-    mpc = MPC(problem, params)
-    for _ in range(params.iterations):
-        u, y = plant.run_closed_loop(mpc.policy, problem.N)
-        status = trials.add(u, y)
-        if status is not None:
-            return status
-    return "max_iterations"
-
-
-def _learning_law(cfg: ExperimentConfig, problem: TrackingProblem, plant: Plant) -> LearningLaw:
-    params = cfg.controller
-    if isinstance(params, ILCQPController):
-        return QPLaw(problem, params)
-    if isinstance(params, ILCLQRController):
-        return LQRLaw(problem, params)
-    assert isinstance(params, ILCMFController)
-    # The model-free law gets the plant only as a black box that runs a trial.
-    return ModelFreeLaw(params, plant.run_trial, x0_is_zero=not np.any(problem.x0))
-
-
-def _run_ilc(
-    cfg: ExperimentConfig, problem: TrackingProblem, plant: Plant, trials: _Trials, extras: dict
-) -> str:
-    params = cfg.controller
-    if params.init == "dc":
-        u, _ = direct_collocation(problem, cfg.collocation)
-    else:
-        u = np.zeros((problem.N, problem.nominal.ninputs))
-    law = _learning_law(cfg, problem, plant)
-    for k in range(params.max_iterations + 1):
-        status = trials.add(u, plant.run_trial(u))
-        if status is not None:
-            break
-        if k == params.max_iterations:
-            status = "max_iterations"
-            break
-        u = law.update(u, problem.reference - trials.outputs[-1])
-    if isinstance(law, ModelFreeLaw):
-        extras["step_sizes"] = law.steps
-    if isinstance(law, QPLaw):
-        extras["constraint_residuals"] = law.residuals
-    return status

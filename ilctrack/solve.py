@@ -8,8 +8,10 @@ backend reports is mapped onto :class:`SolveStatus`; anything but ``optimal`` ra
 from __future__ import annotations
 
 from enum import StrEnum
+from typing import TYPE_CHECKING
 
-import cvxpy as cp
+if TYPE_CHECKING:
+    import cvxpy as cp
 
 
 class SolveStatus(StrEnum):
@@ -20,33 +22,35 @@ class SolveStatus(StrEnum):
     ERROR = "solver_error"
 
 
+# cvxpy's status strings (cp.OPTIMAL, ...), spelt out so that importing this module does
+# not import cvxpy (about a second); a test checks them against cvxpy's constants.
 _STATUS = {
-    cp.OPTIMAL: SolveStatus.OPTIMAL,
-    cp.OPTIMAL_INACCURATE: SolveStatus.INACCURATE,
-    cp.INFEASIBLE: SolveStatus.INFEASIBLE,
-    cp.INFEASIBLE_INACCURATE: SolveStatus.INFEASIBLE,
-    cp.UNBOUNDED: SolveStatus.UNBOUNDED,
-    cp.UNBOUNDED_INACCURATE: SolveStatus.UNBOUNDED,
-    cp.USER_LIMIT: SolveStatus.INACCURATE,  # stopped at an iteration or time limit
+    "optimal": SolveStatus.OPTIMAL,
+    "optimal_inaccurate": SolveStatus.INACCURATE,
+    "infeasible": SolveStatus.INFEASIBLE,
+    "infeasible_inaccurate": SolveStatus.INFEASIBLE,
+    "unbounded": SolveStatus.UNBOUNDED,
+    "unbounded_inaccurate": SolveStatus.UNBOUNDED,
+    "user_limit": SolveStatus.INACCURATE,  # stopped at an iteration or time limit
 }
 
 # Tight tolerances: ilctrack's numbers are checked against closed forms.
 _OPTIONS = {
     "clarabel": {
-        "solver": cp.CLARABEL,
+        "solver": "CLARABEL",
         "tol_gap_abs": 1e-10,
         "tol_gap_rel": 1e-10,
         "tol_feas": 1e-10,
         "tol_ktratio": 1e-8,
     },
     "osqp": {
-        "solver": cp.OSQP,
+        "solver": "OSQP",
         "eps_abs": 1e-10,
         "eps_rel": 1e-10,
         "max_iter": 200_000,
         "polishing": True,
     },
-    "scs": {"solver": cp.SCS, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
+    "scs": {"solver": "SCS", "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
 }
 
 
@@ -54,7 +58,6 @@ class SolverFailure(RuntimeError):
     """A solve that did not end ``optimal``; ``status`` says how it ended."""
 
     def __init__(self, what: str, status: SolveStatus, detail: str = "") -> None:
-        self.what = what
         self.status = status
         message = f"{what}: the solver reported {status.value}"
         super().__init__(f"{message} ({detail})" if detail else message)
@@ -78,6 +81,8 @@ _PRECISE = {
 def solve(problem: cp.Problem, solver: str, what: str, precise: bool = False) -> None:
     """Solve ``problem`` with the named backend (warm-started where it can be);
     ``precise`` refines the solution as far as the backend can."""
+    import cvxpy as cp
+
     options = {**_OPTIONS[solver], **(_PRECISE.get(solver, {}) if precise else {})}
     try:
         problem.solve(warm_start=True, **options)

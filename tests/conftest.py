@@ -18,6 +18,10 @@ def make_config(kind: str, *overrides: str, **top) -> ExperimentConfig:
     """The paper's experiment for ``kind`` with ``--set``-style overrides."""
     data = copy.deepcopy(paper_config(kind))
     data.update(top)
+    if any(o.startswith(("plant.", "nominal.")) for o in overrides) or {"plant", "nominal"} & set(
+        top
+    ):
+        data.pop("signals")  # names and units of the paper's 2-D position and acceleration
     for override in overrides:
         apply_override(data, override)
     return validate(data, "test")
@@ -50,3 +54,40 @@ def write_config(tmp_path: Path):
         return path
 
     return write
+
+
+def build(cfg: ExperimentConfig):
+    """The problem a controller sees and the simulated plant of ``cfg``."""
+    from ilctrack.build import build_experiment
+    from ilctrack.plant import SimulatedPlant
+
+    experiment = build_experiment(cfg)
+    return experiment.problem, SimulatedPlant(experiment.plant_model, experiment.problem.x0)
+
+
+def discretize(model_cfg, dt: float):
+    """The ZOH discretisation of a config's model, computed apart from ilctrack.build."""
+    from ilctrack.models import StateSpace
+
+    A, B, C = (np.asarray(M, dtype=float) for M in (model_cfg.A, model_cfg.B, model_cfg.C))
+    return StateSpace(A=A, B=B, C=C).discretize(dt)
+
+
+def make_law(cfg: ExperimentConfig):
+    """The controller of ``cfg`` built on its problem, as the runner builds it."""
+    from ilctrack.controllers import REGISTRY
+
+    problem, _ = build(cfg)
+    return REGISTRY[cfg.controller.kind].build(cfg.controller, problem)
+
+
+def one_update(law, u, e, plant=None, state=None):
+    """One update of ``law`` from input ``u`` and error ``e``: the experiments it requests
+    run on ``plant``. Returns the :class:`~ilctrack.controllers.base.Update`."""
+    from ilctrack.controllers.base import Trial
+
+    if state is None:
+        state = law.start()[1]
+    trial = Trial(u=u, y=np.full_like(e, np.nan), e=e)
+    measured = tuple(plant.run(r.u) for r in law.requests(state, trial))
+    return law.update(state, trial, measured)

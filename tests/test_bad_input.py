@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from ilctrack.cli import app
-from ilctrack.config import require_invertible_nominal
+from ilctrack.contraction import require_invertible_nominal
 from ilctrack.load import load_config, parse_yaml, validate
 from ilctrack.paper import CONTROLLERS, paper_config
 
@@ -36,6 +36,8 @@ def invoke(*args):
 def paper(kind: str = "ilc_qp", **changes) -> dict:
     """The paper's config for ``kind`` with ``a__b__0=value`` changes (DROP deletes)."""
     data = paper_config(kind)
+    if {"plant", "nominal"} & set(changes):
+        del data["signals"]  # the paper's names and units fit 2 inputs and 2 outputs
     for key, value in changes.items():
         node = data
         *path, last = key.split("__")
@@ -143,7 +145,14 @@ CASES: dict[str, tuple[str | bytes | dict, str]] = {
         paper(reference={"kind": "square"}),
         "reference.kind: 'square' is not one of 'paper_circle', 'samples'",
     ),
-    "collocation null": (paper(collocation=None), "collocation: must be a mapping of keys"),
+    "collocation null": (
+        paper(collocation=None),
+        "collocation: ilc_qp with init: dc needs a `collocation:` section",
+    ),
+    "collocation missing, dc": (
+        paper("dc", collocation=DROP),
+        "collocation: the dc controller needs a `collocation:` section",
+    ),
     # matrices
     "A a string": (paper(plant__A="abc"), "plant.A: input should be a valid list, got 'abc'"),
     "A a flat list": (
@@ -326,7 +335,7 @@ CASES: dict[str, tuple[str | bytes | dict, str]] = {
         "collocation.waypoints.1.fraction: 0.501 of N = 100 rounds to step 50, as waypoint 0",
     ),
     "terminal_state too short": (
-        paper(collocation={"terminal_state": [0]}),
+        paper(collocation__terminal_state=[0]),
         "collocation.terminal_state: must have nstates = 4 entries, got 1",
     ),
     # models a law cannot use

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from ilctrack.controllers.collocation import direct_collocation, waypoint_steps
-from ilctrack.runner import build, run_experiment
+from ilctrack.runner import run_experiment
 from ilctrack.solve import SolverFailure, SolveStatus
-from tests.conftest import make_config
+from tests.conftest import build, make_config
 
 
 def state_map(A, B, N, k):
@@ -25,7 +25,7 @@ def minimum_norm_collocation(cfg):
     N, x0 = problem.N, problem.x0
     goal = cfg.collocation.terminal_state or np.zeros(len(x0))
     rows, rhs = [], []
-    steps = waypoint_steps(cfg.collocation, N)
+    steps = waypoint_steps([wp.fraction for wp in cfg.collocation.waypoints], N)
     for step, wp in zip(steps, cfg.collocation.waypoints, strict=True):
         rows.append(C @ state_map(A, B, N, step))
         rhs.append(np.asarray(wp.position) - C @ np.linalg.matrix_power(A, step) @ x0)
@@ -38,7 +38,7 @@ def minimum_norm_collocation(cfg):
 def test_collocation_equals_the_minimum_norm_solution():
     cfg = make_config("dc")
     problem, _ = build(cfg)
-    u, x = direct_collocation(problem, cfg.collocation)
+    u, x = direct_collocation(problem, problem.collocation)
     np.testing.assert_allclose(u, minimum_norm_collocation(cfg), atol=1e-7)
     assert np.abs(u).max() < 5  # the paper's limits are inactive
 
@@ -46,9 +46,9 @@ def test_collocation_equals_the_minimum_norm_solution():
 def test_collocation_meets_the_waypoints_on_the_nominal_model():
     cfg = make_config("dc")
     problem, _ = build(cfg)
-    u, x = direct_collocation(problem, cfg.collocation)
+    u, x = direct_collocation(problem, problem.collocation)
     _, y = problem.nominal.simulate(u, problem.x0)
-    assert waypoint_steps(cfg.collocation, 100) == [25, 50, 75]
+    assert waypoint_steps([wp.fraction for wp in cfg.collocation.waypoints], 100) == [25, 50, 75]
     # y[k] is the output at step k + 1 (ilctrack.signals)
     np.testing.assert_allclose(y[[24, 49, 74]], [[-1, 1], [-2, 0], [-1, -1]], atol=1e-8)
     np.testing.assert_allclose(x[-1], 0, atol=1e-8)
@@ -58,7 +58,7 @@ def test_collocation_meets_the_waypoints_on_the_nominal_model():
 def test_collocation_from_another_start_and_to_another_goal():
     cfg = make_config("dc", "x0=[0.2, 0.1, -0.1, 0.0]", "collocation.terminal_state=[0.1, 0, 0, 0]")
     problem, _ = build(cfg)
-    u, x = direct_collocation(problem, cfg.collocation)
+    u, x = direct_collocation(problem, problem.collocation)
     np.testing.assert_allclose(u, minimum_norm_collocation(cfg), atol=1e-7)
     np.testing.assert_allclose(x[-1], [0.1, 0, 0, 0], atol=1e-8)
 
@@ -66,8 +66,8 @@ def test_collocation_from_another_start_and_to_another_goal():
 def test_active_limits_are_respected_and_cost_more_energy():
     free = make_config("dc")
     tight = make_config("dc", "input_limits=[-0.5, 0.5]")
-    u_free, _ = direct_collocation(build(free)[0], free.collocation)
-    u_tight, x = direct_collocation(build(tight)[0], tight.collocation)
+    u_free, _ = direct_collocation(build(free)[0], build(free)[0].collocation)
+    u_tight, x = direct_collocation(build(tight)[0], build(tight)[0].collocation)
     assert np.abs(u_free).max() > 0.5  # so the limit is active
     assert np.abs(u_tight).max() <= 0.5 + 1e-8
     assert np.sum(u_tight**2) > np.sum(u_free**2)
@@ -77,7 +77,7 @@ def test_active_limits_are_respected_and_cost_more_energy():
 def test_limits_too_tight_to_reach_the_waypoints_are_infeasible():
     cfg = make_config("dc", "input_limits=[-0.1, 0.1]")
     with pytest.raises(SolverFailure) as failure:
-        direct_collocation(build(cfg)[0], cfg.collocation)
+        direct_collocation(build(cfg)[0], build(cfg)[0].collocation)
     assert failure.value.status is SolveStatus.INFEASIBLE
     result = run_experiment(cfg)
     assert result.status == "solver_failed"

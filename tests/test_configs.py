@@ -5,8 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ilctrack.config import ExperimentConfig, weight_matrix
+from ilctrack.config import ExperimentConfig
 from ilctrack.load import load_config, validate
+from ilctrack.numerics import weight_matrix
 from ilctrack.paper import CONTROLLERS, paper_config
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -49,6 +50,7 @@ def test_any_lti_plant_size_is_accepted():
         reference={"kind": "samples", "values": [[0.1]] * 100},
     )
     data["controller"]["init"] = "zeros"
+    del data["signals"]  # the paper's names are for 2 outputs and 2 inputs
     cfg = ExperimentConfig.model_validate(data)
     assert cfg.plant.dims() == (3, 1, 1)
 

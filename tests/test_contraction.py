@@ -4,9 +4,15 @@ import numpy as np
 import pytest
 
 from ilctrack.contraction import check_contraction, iteration_operator, paper_operator
-from ilctrack.controllers.ilc import LQRLaw
-from ilctrack.runner import build, discretize, run_experiment
-from tests.conftest import make_config, random_plant, velocity_gain_plant
+from ilctrack.runner import run_experiment
+from tests.conftest import (
+    build,
+    discretize,
+    make_config,
+    make_law,
+    random_plant,
+    velocity_gain_plant,
+)
 
 
 def test_paper_plant_gives_exactly_the_mismatch_factor():
@@ -152,7 +158,7 @@ def test_spectral_radius_below_one_but_norm_above_one_gives_transient_growth():
 def test_lqr_law_operator_is_reported_and_predicts_its_iteration():
     cfg = make_config("ilc_lqr")
     report = check_contraction(cfg)
-    K = LQRLaw(build(cfg)[0], cfg.controller).K
+    K = make_law(cfg).K
     G_a = discretize(cfg.plant, cfg.dt).lifted(cfg.steps)
     M = iteration_operator(G_a, -K)
     assert report.law_operator.norm_2 == pytest.approx(np.linalg.norm(M, 2), rel=1e-9)

@@ -4,13 +4,20 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from ilctrack.config import weight_matrix
 from ilctrack.controllers.collocation import direct_collocation
-from ilctrack.controllers.ilc import LQRLaw, QPLaw, lqr_gain
-from ilctrack.controllers.model_free import ModelFreeLaw
-from ilctrack.runner import build, discretize, run_experiment
+from ilctrack.controllers.ilc_lqr import lqr_gain
+from ilctrack.numerics import weight_matrix
+from ilctrack.runner import run_experiment
 from ilctrack.signals import error_norm, lift, unlift
-from tests.conftest import make_config, random_plant, velocity_gain_plant
+from tests.conftest import (
+    build,
+    discretize,
+    make_config,
+    make_law,
+    one_update,
+    random_plant,
+    velocity_gain_plant,
+)
 
 
 def lifted_setup(cfg):
@@ -19,7 +26,7 @@ def lifted_setup(cfg):
     actual = discretize(cfg.plant, cfg.dt)
     problem, _ = build(cfg)
     u0 = (
-        direct_collocation(problem, cfg.collocation)[0]
+        direct_collocation(problem, problem.collocation)[0]
         if cfg.controller.init == "dc"
         else (np.zeros((N, actual.ninputs)))
     )
@@ -40,26 +47,41 @@ def predicted_history(cfg, L):
     return history
 
 
-def test_qp_update_equals_the_closed_form_inverse():
-    cfg = make_config("ilc_qp")
+@pytest.mark.parametrize("solver", ["direct", "clarabel"])
+def test_qp_update_equals_the_closed_form_inverse(solver):
+    cfg = make_config("ilc_qp", f"controller.solver={solver}")
     problem, plant = build(cfg)
-    law = QPLaw(problem, cfg.controller)
+    law = make_law(cfg)
     G = problem.nominal_lifted
     # The error ILC meets: trial 0's, smooth. Clarabel matches G^{-1} e to 5.5e-9 (measured).
-    u0 = direct_collocation(problem, cfg.collocation)[0]
-    e0 = problem.reference - plant.run_trial(u0)
-    du = law.update(u0, e0) - u0
+    u0 = direct_collocation(problem, problem.collocation)[0]
+    e0 = problem.reference - plant.run(u0)
+    update = one_update(law, u0, e0)
+    du = update.plan - u0
     exact = np.linalg.solve(G, lift(e0))
     assert np.abs(lift(du) - exact).max() < 1e-8 * np.abs(exact).max()
-    assert law.residuals[-1] < 1e-12
+    assert update.diagnostics["constraint_residual"] < 1e-12
     # A rough random error: du grows to ~100 and cond(G) = 1.5e6; measured 8e-12.
     e = 0.1 * np.random.default_rng(0).normal(size=(100, 2))
-    du = law.update(u0, e) - u0
+    update = one_update(law, u0, e)
+    du = update.plan - u0
     exact = np.linalg.solve(G, lift(e))
     assert np.abs(lift(du) - exact).max() < 1e-8 * np.abs(exact).max()
     np.testing.assert_allclose(
-        law.residuals[-1], np.abs(G @ lift(du) - lift(e)).max() / np.abs(e).max(), rtol=1e-6
+        update.diagnostics["constraint_residual"],
+        np.abs(G @ lift(du) - lift(e)).max() / np.abs(e).max(),
+        rtol=1e-6,
     )
+
+
+def test_direct_and_cvxpy_ilc_qp_agree():
+    # The same run through the factorisation and through the QP (Clarabel, refined).
+    direct = run_experiment(make_config("ilc_qp"))
+    qp = run_experiment(make_config("ilc_qp", "controller.solver=clarabel"))
+    np.testing.assert_allclose(direct.error_history, qp.error_history, rtol=1e-9)
+    scale = np.abs(qp.inputs).max()
+    assert np.abs(direct.inputs - qp.inputs).max() < 1e-8 * scale
+    assert direct.status == qp.status == "converged" and direct.iterations == 3
 
 
 def test_qp_update_is_minimum_norm_when_the_model_has_more_inputs_than_outputs():
@@ -72,10 +94,16 @@ def test_qp_update_is_minimum_norm_when_the_model_has_more_inputs_than_outputs()
     )
     problem, _ = build(cfg)
     e = np.random.default_rng(1).normal(size=(100, 2))
-    du = QPLaw(problem, cfg.controller).update(np.zeros((100, 3)), e)
-    np.testing.assert_allclose(
-        lift(du), np.linalg.pinv(problem.nominal_lifted) @ lift(e), atol=1e-7
-    )
+    for solver in ("direct", "clarabel"):
+        law = make_law(
+            cfg.model_copy(
+                update={"controller": cfg.controller.model_copy(update={"solver": solver})}
+            )
+        )
+        du = one_update(law, np.zeros((100, 3)), e).plan
+        np.testing.assert_allclose(
+            lift(du), np.linalg.pinv(problem.nominal_lifted) @ lift(e), atol=1e-7
+        )
 
 
 def test_ilc_qp_error_contracts_by_exactly_the_mismatch_factor_on_the_paper_plant():
@@ -111,7 +139,7 @@ def lqr_closed_form(G, q, r):
 def test_lqr_gain_equals_the_closed_form():
     cfg = make_config("ilc_lqr")
     problem, _ = build(cfg)
-    law = LQRLaw(problem, cfg.controller)
+    law = make_law(cfg)
     K = lqr_closed_form(problem.nominal_lifted, 10.0, 0.1)
     np.testing.assert_allclose(law.K, K, rtol=1e-6, atol=1e-6 * np.abs(K).max())
 
@@ -142,7 +170,7 @@ def test_lqr_gain_with_full_weights_satisfies_riccati_and_finite_horizon_limit()
 
 def test_ilc_lqr_history_equals_the_iteration_operator():
     cfg = make_config("ilc_lqr")
-    K = LQRLaw(build(cfg)[0], cfg.controller).K
+    K = make_law(cfg).K
     np.testing.assert_allclose(
         run_experiment(cfg).error_history, predicted_history(cfg, -K), rtol=1e-9
     )
@@ -216,14 +244,32 @@ def test_model_free_ilc_with_the_printed_error_difference_diverges():
     assert result.error_history[-1] > 1e6 * result.error_history[0]
 
 
+def measured_adjoint(law, plant, e):
+    """h = G*(e) as the law measures it: its first update with alpha = initial_step = 1
+    from u = 0 is u_1 = h (eq. 40)."""
+    update = one_update(law, np.zeros_like(e), e, plant)
+    assert update.diagnostics["step_size"] == 1.0
+    return update.plan
+
+
 def test_reversed_trial_adjoint_is_exact_for_symmetric_markov_parameters():
-    cfg = make_config("ilc_mf")
+    cfg = make_config("ilc_mf", "controller.initial_step=1")
     problem, plant = build(cfg)
     G_a = discretize(cfg.plant, cfg.dt).lifted(cfg.steps)
-    law = ModelFreeLaw(cfg.controller, plant.run_trial, x0_is_zero=True)
+    law = make_law(cfg)
     e = np.random.default_rng(3).normal(size=(100, 2))
-    np.testing.assert_allclose(lift(law.adjoint(e)), G_a.T @ lift(e), atol=1e-12)
+    np.testing.assert_allclose(lift(measured_adjoint(law, plant, e)), G_a.T @ lift(e), atol=1e-12)
     assert plant.trials == 1
+    # the request says what to run: the time-reversed error
+    (request,) = law.requests(law.start()[1], one_trial(e))
+    assert request.kind == "time_reversed_error"
+    np.testing.assert_array_equal(request.u, e[::-1])
+
+
+def one_trial(e):
+    from ilctrack.controllers.base import Trial
+
+    return Trial(u=np.zeros_like(e), y=np.zeros_like(e), e=e)
 
 
 def test_per_channel_adjoint_is_exact_for_any_square_plant_and_nonzero_start():
@@ -232,6 +278,7 @@ def test_per_channel_adjoint_is_exact_for_any_square_plant_and_nonzero_start():
     cfg = make_config(
         "ilc_mf",
         "controller.adjoint=per_channel",
+        "controller.initial_step=1",
         "duration=4.0",
         "x0=[0.3, -0.2, 0.1, 0.5, 0.0]",
         plant=plant_model,
@@ -239,17 +286,22 @@ def test_per_channel_adjoint_is_exact_for_any_square_plant_and_nonzero_start():
     )
     problem, plant = build(cfg)
     G_a = discretize(cfg.plant, cfg.dt).lifted(cfg.steps)
-    law = ModelFreeLaw(cfg.controller, plant.run_trial, x0_is_zero=False)
+    law = make_law(cfg)
     e = rng.normal(size=(cfg.steps, 2))
-    np.testing.assert_allclose(lift(law.adjoint(e)), G_a.T @ lift(e), rtol=1e-9, atol=1e-12)
+    h = measured_adjoint(law, plant, e)
+    np.testing.assert_allclose(lift(h), G_a.T @ lift(e), rtol=1e-9, atol=1e-12)
     assert plant.trials == 1 + 4  # the free response once, then one trial per channel pair
     # whereas one reversed trial gives tau G tau e, which is not G^T e for this plant
-    reversed_law = ModelFreeLaw(
-        cfg.controller.model_copy(update={"adjoint": "reversed_trial"}),
-        plant.run_trial,
-        x0_is_zero=False,
+    reversed_cfg = make_config(
+        "ilc_mf",
+        "controller.initial_step=1",
+        "duration=4.0",
+        "x0=[0.3, -0.2, 0.1, 0.5, 0.0]",
+        plant=plant_model,
+        nominal=plant_model,
     )
-    assert np.abs(lift(reversed_law.adjoint(e)) - G_a.T @ lift(e)).max() > 1e-3
+    h_reversed = measured_adjoint(make_law(reversed_cfg), plant, e)
+    assert np.abs(lift(h_reversed) - G_a.T @ lift(e)).max() > 1e-3
 
 
 def test_model_free_ilc_with_a_nonzero_initial_state_subtracts_the_free_response():

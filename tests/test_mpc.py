@@ -2,9 +2,8 @@
 
 import numpy as np
 
-from ilctrack.controllers.mpc import MPC
-from ilctrack.runner import build, discretize, run_experiment
-from tests.conftest import make_config
+from ilctrack.runner import run_experiment
+from tests.conftest import build, discretize, make_config, make_law
 
 
 def batch_lq_policy(cfg):
@@ -40,11 +39,11 @@ def closed_loop(cfg, policy):
 def test_mpc_step_equals_the_closed_form_without_limits():
     cfg = make_config("mpc", "input_limits=null")
     problem, _ = build(cfg)
-    mpc, reference = MPC(problem, cfg.controller), batch_lq_policy(cfg)
+    mpc, reference = make_law(cfg).start()[0], batch_lq_policy(cfg)
     rng = np.random.default_rng(0)
     for k in (0, 17, 85, 99):  # 85 and 99 reach past the end: the held reference
         x = rng.normal(scale=0.3, size=4)
-        np.testing.assert_allclose(mpc.policy(k, x), reference(k, x), atol=1e-8)
+        np.testing.assert_allclose(mpc(k, x), reference(k, x), atol=1e-8)
 
 
 def test_mpc_run_equals_the_closed_form_closed_loop_and_repeats_its_error():

@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from ilctrack.config import PaperCircle
-from ilctrack.reference import circle_angle, sample_reference
+from ilctrack.reference import circle_angle, paper_circle
 
 
 def theta_dot_eq1(t: float) -> float:
@@ -19,7 +18,7 @@ def test_angle_is_eq1_integrated(t):
 
 
 def test_circle_starts_and_ends_at_the_origin_and_passes_the_quarter_points():
-    ref = sample_reference(PaperCircle(), 100, 0.1)
+    ref = paper_circle(100, 0.1)  # the defaults are the paper's
     assert ref.shape == (100, 2)
     np.testing.assert_allclose(ref[-1], [0, 0], atol=1e-12)  # t = 10 s
     np.testing.assert_allclose(ref[49], [-2, 0], atol=1e-12)  # t = 5 s: theta = pi

@@ -26,7 +26,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from ilctrack import results
+from ilctrack import provenance, results
 from ilctrack.cli import app
 from ilctrack.load import validate
 from ilctrack.paper import paper_config
@@ -295,7 +295,9 @@ def test_ctrl_c_hidden_by_a_failing_clean_up_still_exits_130(tmp_path, monkeypat
     config = config_file(tmp_path, "dc")
     result = CliRunner().invoke(app, ["run", str(config), "--results-dir", str(tmp_path / "r")])
     assert result.exit_code == 130, result.output
-    assert result.output.strip() == "interrupted: no result written"
+    # off a terminal, progress lines come first; the last line says what happened
+    assert result.output.strip().splitlines()[-1] == "interrupted: no result written"
+    assert "Traceback" not in result.output
     assert list((tmp_path / "r").iterdir()) == []
 
 
@@ -336,8 +338,8 @@ def test_git_commit_is_a_hash_or_none_and_prints_nothing(capfd, monkeypatch, tmp
     # imported from a folder that is no git checkout (git fails there): None, silently
     elsewhere = tmp_path / "ilctrack"
     elsewhere.mkdir()
-    monkeypatch.setattr(results, "__file__", str(elsewhere / "results.py"))
-    assert git_commit() is None and results.git_dirty(git_commit()) is None
+    monkeypatch.setattr(provenance, "__file__", str(elsewhere / "provenance.py"))
+    assert git_commit() is None and provenance.git_dirty(git_commit()) is None
     assert capfd.readouterr() == ("", "")
 
 

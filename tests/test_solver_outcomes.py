@@ -46,7 +46,7 @@ def test_optimal_passes():
 
 
 def test_a_failed_qp_update_stops_the_run_and_keeps_the_trials_before_it(monkeypatch):
-    cfg = make_config("ilc_qp")
+    cfg = make_config("ilc_qp", "controller.solver=clarabel")
     calls = {"n": 0}
     real = solve_module.solve
 
@@ -57,7 +57,7 @@ def test_a_failed_qp_update_stops_the_run_and_keeps_the_trials_before_it(monkeyp
                 raise SolverFailure(what, SolveStatus.INACCURATE)
         return real(problem, solver, what, precise)
 
-    monkeypatch.setattr("ilctrack.controllers.ilc.solve", failing_second_update)
+    monkeypatch.setattr("ilctrack.controllers.ilc_qp.solve", failing_second_update)
     result = run_experiment(cfg)
     assert result.status == "solver_failed" and result.solver_status == "inaccurate"
     assert result.message == "ILC-QP update 2: the solver reported inaccurate"
@@ -85,12 +85,24 @@ def test_mpc_on_a_plant_that_blows_up_is_a_status_not_a_crash():
 
 
 def test_mpc_given_a_non_finite_state_returns_a_non_finite_input():
-    from ilctrack.controllers.mpc import MPC
-    from ilctrack.runner import build
+    from tests.conftest import make_law
 
-    cfg = make_config("mpc")
-    mpc = MPC(build(cfg)[0], cfg.controller)
-    assert np.isnan(mpc.policy(0, np.array([np.inf, 0, 0, 0]))).all()
+    mpc = make_law(make_config("mpc")).start()[0]
+    assert np.isnan(mpc(0, np.array([np.inf, 0, 0, 0]))).all()
+
+
+def test_status_strings_are_cvxpys():
+    from ilctrack.solve import _STATUS
+
+    assert {
+        cp.OPTIMAL,
+        cp.OPTIMAL_INACCURATE,
+        cp.INFEASIBLE,
+        cp.INFEASIBLE_INACCURATE,
+        cp.UNBOUNDED,
+        cp.UNBOUNDED_INACCURATE,
+        cp.USER_LIMIT,
+    } == set(_STATUS)
 
 
 def test_osqp_on_the_papers_ill_conditioned_qp_is_reported_not_used():

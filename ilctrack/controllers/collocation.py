@@ -1,22 +1,34 @@
-"""Direct collocation on the nominal model (paper section 3.2, eq. 25)."""
+"""Direct collocation on the nominal model (paper section 3.2, eq. 25): the input of ILC's
+trial 0 (``init: dc``) and of the ``dc`` controller."""
 
 from __future__ import annotations
 
-import cvxpy as cp
+from dataclasses import dataclass
+
 import numpy as np
 
-from ilctrack.config import Collocation
 from ilctrack.problem import TrackingProblem
 from ilctrack.solve import solve
 
 
-def waypoint_steps(collocation: Collocation, N: int) -> list[int]:
+@dataclass(frozen=True)
+class CollocationPlan:
+    """Plain data of a ``collocation:`` section: output ``positions[i]`` (noutputs) to reach
+    at sample ``steps[i]``, the terminal state x_N and the cvxpy backend."""
+
+    steps: tuple[int, ...]
+    positions: tuple[tuple[float, ...], ...]
+    terminal_state: np.ndarray
+    solver: str
+
+
+def waypoint_steps(fractions, N: int) -> list[int]:
     """The sample index of each waypoint: round(fraction * N) (N/4, N/2, 3N/4 in the paper)."""
-    return [int(round(wp.fraction * N)) for wp in collocation.waypoints]
+    return [int(round(fraction * N)) for fraction in fractions]
 
 
 def direct_collocation(
-    problem: TrackingProblem, collocation: Collocation
+    problem: TrackingProblem, plan: CollocationPlan
 ) -> tuple[np.ndarray, np.ndarray]:
     """Minimum-energy input through the waypoints, eq. 25::
 
@@ -28,24 +40,29 @@ def direct_collocation(
     is (-1, -1), not the (1, -1) printed once in the text. Returns ``u`` ``(N, ninputs)``
     and the planned states ``(N + 1, nstates)``; raises SolverFailure when infeasible.
     """
+    import cvxpy as cp
+
     model, N = problem.nominal, problem.N
     x = cp.Variable((N + 1, model.nstates))
     u = cp.Variable((N, model.ninputs))
-    goal = (
-        np.zeros(model.nstates)
-        if collocation.terminal_state is None
-        else np.asarray(collocation.terminal_state, dtype=float)
-    )
     constraints = [
         x[0] == problem.x0,
         x[1:] == x[:-1] @ model.A.T + u @ model.B.T,
-        x[N] == goal,
+        x[N] == plan.terminal_state,
     ]
-    for step, wp in zip(waypoint_steps(collocation, N), collocation.waypoints, strict=True):
-        constraints.append(model.C @ x[step] == np.asarray(wp.position, dtype=float))
+    for step, position in zip(plan.steps, plan.positions, strict=True):
+        constraints.append(model.C @ x[step] == np.asarray(position, dtype=float))
     if problem.input_limits is not None:
         low, high = problem.input_limits
         constraints += [u >= low, u <= high]
     qp = cp.Problem(cp.Minimize(cp.sum_squares(u)), constraints)
-    solve(qp, collocation.solver, "direct collocation", precise=True)
+    solve(qp, plan.solver, "direct collocation", precise=True)
     return np.asarray(u.value), np.asarray(x.value)
+
+
+def initial_input(problem: TrackingProblem, init: str) -> np.ndarray:
+    """The input of a learning law's trial 0: ``dc`` (collocation) or ``zeros``."""
+    if init == "dc":
+        assert problem.collocation is not None  # build.py refuses init: dc without it
+        return direct_collocation(problem, problem.collocation)[0]
+    return np.zeros((problem.N, problem.nominal.ninputs))

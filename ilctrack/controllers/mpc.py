@@ -1,13 +1,38 @@
-"""Receding-horizon model predictive control (paper sections 2.3 and 3.1, eq. 19-24)."""
+"""``mpc``: receding-horizon model predictive control on the nominal model (paper
+sections 2.3 and 3.1, eq. 19-24). Not a learning law: every trial is run the same way.
+
+At each step k, with the measured state x_k, solve on the NOMINAL model::
+
+    min  sum_{j=1..H} (r_{k+j} - C x_{k+j})^T Q (r_{k+j} - C x_{k+j})
+       + sum_{j=0..H-1} u_{k+j}^T R u_{k+j}
+    s.t. x_{k+j+1} = A x_{k+j} + B u_{k+j},  u_min <= u <= u_max     (eq. 19-22)
+
+and apply the first input to the plant (eq. 23-24).
+"""
 
 from __future__ import annotations
 
-import cvxpy as cp
-import numpy as np
+from typing import Literal
 
-from ilctrack.config import MPCController, weight_matrix
+import numpy as np
+from pydantic import Field
+
+from ilctrack.controllers.base import LawSpec, StaticController
+from ilctrack.numerics import check_weight, weight_matrix
 from ilctrack.problem import TrackingProblem
+from ilctrack.schema import Integer, ScoredConfig, SolverName, Weight
 from ilctrack.solve import solve
+
+
+class Config(ScoredConfig):
+    """Receding-horizon MPC on the nominal model (paper eq. 19-24)."""
+
+    kind: Literal["mpc"] = "mpc"
+    horizon: Integer = Field(20, ge=1, description="Prediction horizon in steps.")
+    iterations: Integer = Field(10, ge=1, description="How often the task is repeated.")
+    Q: Weight = Field(10.0, description="Output-error weight (noutputs x noutputs), eq. 21.")
+    R: Weight = Field(0.1, description="Input weight (ninputs x ninputs), eq. 22.")
+    solver: SolverName = Field("clarabel", description="cvxpy solver backend.")
 
 
 def psd_sqrt(W: np.ndarray) -> np.ndarray:
@@ -17,28 +42,30 @@ def psd_sqrt(W: np.ndarray) -> np.ndarray:
 
 
 class MPC:
-    """At each step k, with the measured state x_k, solve on the NOMINAL model::
+    """The policy of eq. 19-24 (see the module docstring). Past the end of the trial the
+    reference is held at its last sample. The cvxpy problem is built once with Parameters
+    (DPP) for the state and the reference window, and re-solved warm."""
 
-        min  sum_{j=1..H} (r_{k+j} - C x_{k+j})^T Q (r_{k+j} - C x_{k+j})
-           + sum_{j=0..H-1} u_{k+j}^T R u_{k+j}
-        s.t. x_{k+j+1} = A x_{k+j} + B u_{k+j},  u_min <= u <= u_max     (eq. 19-22)
+    def __init__(
+        self,
+        problem: TrackingProblem,
+        *,
+        horizon: int,
+        Q: np.ndarray,
+        R: np.ndarray,
+        solver: str = "clarabel",
+    ) -> None:
+        import cvxpy as cp
 
-    and apply the first input to the plant (eq. 23-24). Past the end of the trial the
-    reference is held at its last sample. The cvxpy problem is built once with
-    Parameters (DPP) for the state and the reference window, and re-solved warm.
-    """
-
-    def __init__(self, problem: TrackingProblem, params: MPCController) -> None:
-        model, H = problem.nominal, params.horizon
-        self.params = params
+        model, H = problem.nominal, horizon
+        self.horizon, self.solver = horizon, solver
         self._window = np.vstack([problem.reference, np.repeat(problem.reference[-1:], H, 0)])
         self._x = cp.Parameter(model.nstates)
         self._ref = cp.Parameter((H, model.noutputs))
         x = cp.Variable((H + 1, model.nstates))
         self._u = cp.Variable((H, model.ninputs))
-        Q = psd_sqrt(weight_matrix(params.Q, model.noutputs))
-        R = psd_sqrt(weight_matrix(params.R, model.ninputs))
-        cost = cp.sum_squares((x[1:] @ model.C.T - self._ref) @ Q) + cp.sum_squares(self._u @ R)
+        Qs, Rs = psd_sqrt(Q), psd_sqrt(R)
+        cost = cp.sum_squares((x[1:] @ model.C.T - self._ref) @ Qs) + cp.sum_squares(self._u @ Rs)
         constraints = [x[0] == self._x, x[1:] == x[:-1] @ model.A.T + self._u @ model.B.T]
         if problem.input_limits is not None:
             low, high = problem.input_limits
@@ -46,15 +73,53 @@ class MPC:
         self._problem = cp.Problem(cp.Minimize(cost), constraints)
         assert self._problem.is_dcp(dpp=True)
 
-    def policy(self, k: int, x: np.ndarray) -> np.ndarray:
+    def reset(self) -> None:
+        """Nothing carries over between trials (the warm start is only a starting point)."""
+
+    def __call__(self, k: int, measurement: np.ndarray) -> np.ndarray:
         """The input u_k for the measured state x_k at step k.
 
         A non-finite state (a plant that blew up) gets a non-finite input, so that the
         trial's error is non-finite and the run is reported as diverged.
         """
-        if not np.all(np.isfinite(x)):
+        if not np.all(np.isfinite(measurement)):
             return np.full(self._u.shape[1], np.nan)
-        self._x.value = x
-        self._ref.value = self._window[k : k + self.params.horizon]
-        solve(self._problem, self.params.solver, f"MPC step {k}")
+        self._x.value = measurement
+        self._ref.value = self._window[k : k + self.horizon]
+        solve(self._problem, self.solver, f"MPC step {k}")
         return np.asarray(self._u.value[0])
+
+
+def check(params: Config, problem: TrackingProblem) -> None:
+    if params.horizon > problem.N:
+        raise ValueError(
+            f"controller.horizon: {params.horizon} steps exceeds the trial, N = {problem.N}"
+        )
+    check_weight(params.Q, (problem.nominal.noutputs,), "controller.Q")
+    check_weight(params.R, (problem.nominal.ninputs,), "controller.R")
+
+
+def build(params: Config, problem: TrackingProblem) -> StaticController:
+    model = problem.nominal
+    policy = MPC(
+        problem,
+        horizon=params.horizon,
+        Q=weight_matrix(params.Q, model.noutputs),
+        R=weight_matrix(params.R, model.ninputs),
+        solver=params.solver,
+    )
+    return StaticController(policy, max_trials=params.iterations)
+
+
+SPEC = LawSpec(
+    kind="mpc",
+    label="MPC",
+    summary="receding-horizon MPC on the nominal model, full-state feedback (eq. 19-24)",
+    equation="u_k = first input of argmin sum_j |r - C x|_Q^2 + |u|_R^2 over the horizon",
+    model_required="nominal model, every step",
+    plant_access="closed loop: the measured state at every step",
+    config=Config,
+    build=build,
+    check=check,
+    learning=False,
+)

@@ -1,0 +1,97 @@
+"""From a validated config to what a run needs: the problem a controller sees, the plant
+it runs on, and the law's specification. Math below, configuration above: everything
+under this module takes arrays and operators, never a config.
+
+:func:`build_experiment` discretises both models once, builds the
+:class:`~ilctrack.problem.TrackingProblem`, and runs the law's own check on it (and the
+generic cost check), raising ``ValueError("dotted.field: ...")``. Validation calls it,
+and the run reuses what it built.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ilctrack.config import ExperimentConfig, SampledReference
+from ilctrack.controllers import REGISTRY
+from ilctrack.controllers.base import LawSpec
+from ilctrack.controllers.collocation import CollocationPlan, waypoint_steps
+from ilctrack.models import DiscreteStateSpace
+from ilctrack.numerics import discretize
+from ilctrack.problem import TrackingProblem
+from ilctrack.reference import paper_circle
+
+# What the trial history of one run may take in memory (inputs and outputs of every trial,
+# kept twice while the result is assembled). Runs past it are refused before they start.
+MAX_HISTORY_BYTES = 2 * 1024**3
+
+
+@dataclass(frozen=True)
+class Experiment:
+    config: ExperimentConfig
+    problem: TrackingProblem  # what the controller sees: the nominal model
+    plant_model: DiscreteStateSpace  # the actual plant, for the trial source only
+    spec: LawSpec
+
+    @property
+    def max_trials(self) -> int:
+        return self.spec.max_trials(self.config.controller)
+
+    def history_bytes(self) -> int:
+        """Memory of the kept trials (u and y of every main trial, twice)."""
+        model = self.problem.nominal
+        per_trial = self.problem.N * (model.ninputs + model.noutputs) * 8
+        return 2 * per_trial * self.max_trials
+
+
+def sample_reference(cfg: ExperimentConfig) -> np.ndarray:
+    """The reference ``(N, noutputs)`` at t = dt ... N dt (see ilctrack.signals)."""
+    ref = cfg.reference
+    if isinstance(ref, SampledReference):
+        return np.asarray(ref.values, dtype=float)
+    return paper_circle(cfg.steps, cfg.dt, radius=ref.radius, center=ref.center, laps=ref.laps)
+
+
+def collocation_plan(cfg: ExperimentConfig, nstates: int) -> CollocationPlan | None:
+    col = cfg.collocation
+    if col is None:
+        return None
+    terminal = np.zeros(nstates) if col.terminal_state is None else np.asarray(col.terminal_state)
+    return CollocationPlan(
+        steps=tuple(waypoint_steps([wp.fraction for wp in col.waypoints], cfg.steps)),
+        positions=tuple(tuple(wp.position) for wp in col.waypoints),
+        terminal_state=terminal.astype(float),
+        solver=col.solver,
+    )
+
+
+def build_experiment(cfg: ExperimentConfig) -> Experiment:
+    """The built experiment of ``cfg`` (made once per config object and kept on it)."""
+    built = cfg._built
+    if isinstance(built, Experiment) and built.config is cfg:
+        return built
+    # Every controller and the plant run on the ZOH discretisation (paper eq. 11-12).
+    plant = discretize(cfg.plant.A, cfg.plant.B, cfg.plant.C, cfg.dt, "plant")
+    nominal = discretize(cfg.nominal.A, cfg.nominal.B, cfg.nominal.C, cfg.dt, "nominal")
+    problem = TrackingProblem(
+        nominal=nominal,
+        reference=sample_reference(cfg),
+        x0=cfg.initial_state(),
+        input_limits=cfg.input_limits,
+        collocation=collocation_plan(cfg, nominal.nstates),
+    )
+    spec = REGISTRY[cfg.controller.kind]
+    spec.check(cfg.controller, problem)
+    experiment = Experiment(config=cfg, problem=problem, plant_model=plant, spec=spec)
+    cost = experiment.history_bytes()
+    if cost > MAX_HISTORY_BYTES:
+        raise ValueError(
+            f"duration: {experiment.max_trials} trials of N = {problem.N} samples would keep "
+            f"{cost / 1024**3:.1f} GB of trial history; at most "
+            f"{MAX_HISTORY_BYTES / 1024**3:.0f} GB: shorten duration, lengthen dt or run "
+            "fewer iterations"
+        )
+    cfg._built = experiment
+    return experiment

@@ -1,0 +1,154 @@
+"""The seam every controller plugs into: a specification for the registry, and the
+protocol the generic trial loop (:func:`ilctrack.runner.run_experiment`) drives.
+
+A controller is built once from a :class:`~ilctrack.problem.TrackingProblem` (it sees the
+nominal model, never the plant) and then answers three questions, trial after trial:
+
+* :meth:`Controller.start` - what to run in trial 0, and the initial *state*;
+* :meth:`Controller.requests` - which extra experiments it needs before its next update
+  (model-free ILC's time-reversed trial); the loop runs them through the trial source;
+* :meth:`Controller.update` - the pure step from (state, last trial, measured requests) to
+  the next plan, the next state and this update's diagnostics.
+
+A plan is an input ``u`` ``(N, ninputs)`` run open loop, or a :class:`Policy` run closed
+loop. The state is plain data (a dict of numbers, arrays and None) so it can be saved and
+restored between trials (:func:`save_state`, :func:`load_state`); whatever the controller
+precomputed (factorisations, gains, cvxpy problems) lives on the object, not in the state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from ilctrack.problem import TrackingProblem
+    from ilctrack.schema import ScoredConfig
+
+State = dict[str, Any]
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """A closed-loop policy: the input at step k from what was measured at step k.
+
+    For the paper's MPC the measurement is the full state x_k (the paper assumes it);
+    the trial source decides what is measured, the policy never sees the plant."""
+
+    def reset(self) -> None: ...
+
+    def __call__(self, k: int, measurement: np.ndarray) -> np.ndarray: ...
+
+
+Plan = np.ndarray | Policy
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One trial as measured: input ``u`` ``(N, ninputs)``, output ``y`` ``(N, noutputs)``,
+    tracking error ``e = r - y``."""
+
+    u: np.ndarray
+    y: np.ndarray
+    e: np.ndarray
+
+
+@dataclass(frozen=True)
+class Request:
+    """An extra experiment a law asks for: run ``u`` open loop and hand back ``y``.
+
+    ``kind`` names what the input is, for a person running it on a machine
+    (``time_reversed_error``, ``zero_input``)."""
+
+    kind: str
+    u: np.ndarray
+
+
+@dataclass(frozen=True)
+class Update:
+    plan: Plan
+    state: State
+    diagnostics: Mapping[str, float] = field(default_factory=dict)
+
+
+class Controller(Protocol):
+    max_trials: int  # trials the loop runs at most (trial 0 included)
+
+    def start(self) -> tuple[Plan, State]: ...
+
+    def requests(self, state: State, trial: Trial) -> tuple[Request, ...]: ...
+
+    def update(self, state: State, trial: Trial, measured: tuple[np.ndarray, ...]) -> Update: ...
+
+
+class StaticController:
+    """A controller that runs the same plan every trial (MPC, collocation): no requests,
+    no state, no diagnostics."""
+
+    def __init__(self, plan: Plan, max_trials: int) -> None:
+        self._plan = plan
+        self.max_trials = max_trials
+
+    def start(self) -> tuple[Plan, State]:
+        return self._plan, {}
+
+    def requests(self, state: State, trial: Trial) -> tuple[Request, ...]:
+        return ()
+
+    def update(self, state: State, trial: Trial, measured: tuple[np.ndarray, ...]) -> Update:
+        return Update(self._plan, state)
+
+
+@dataclass(frozen=True)
+class LawSpec:
+    """What the registry knows of a controller kind; one per module.
+
+    ``check`` raises ``ValueError("dotted.field: what is wrong")`` when the built problem
+    cannot be run by this law (a singular model, a size it cannot afford); ``build``
+    makes the controller. ``learning_matrix``, for laws with a linear update
+    ``du = L e``, returns L (lifted) so that check-contraction can state the law's own
+    iteration operator ``I - G_actual L``.
+    """
+
+    kind: str
+    label: str
+    summary: str
+    equation: str
+    model_required: str  # Table 1's "model required"
+    plant_access: str  # what it needs of the plant
+    config: type[ScoredConfig]
+    build: Callable[[Any, TrackingProblem], Controller]
+    check: Callable[[Any, TrackingProblem], None] = lambda params, problem: None
+    learning: bool = True
+    learning_matrix: Callable[[Any, TrackingProblem], np.ndarray] | None = None
+    artifacts: Callable[[Controller], dict[str, np.ndarray]] = lambda controller: {}
+
+    def max_trials(self, params: Any) -> int:
+        if hasattr(params, "max_iterations"):
+            return params.max_iterations + 1
+        return getattr(params, "iterations", 1)
+
+
+def save_state(path: Path, state: State) -> None:
+    """Write a law's state to ``path`` (npz; None is stored as an empty object-free flag)."""
+    arrays = {}
+    for key, value in state.items():
+        if value is None:
+            arrays[f"none:{key}"] = np.zeros(0)
+        else:
+            arrays[f"value:{key}"] = np.asarray(value, dtype=float)
+    np.savez(path, **arrays)
+
+
+def load_state(path: Path) -> State:
+    """The state :func:`save_state` wrote."""
+    out: State = {}
+    with np.load(path, allow_pickle=False) as data:
+        for name in data.files:
+            tag, key = name.split(":", 1)
+            out[key] = None if tag == "none" else np.array(data[name])
+    return out

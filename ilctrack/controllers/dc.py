@@ -1,0 +1,48 @@
+"""``dc``: direct collocation alone, run once open loop on the plant (paper eq. 25, Fig. 3).
+
+    u = argmin sum_k u_k^T u_k  through the waypoints, on the nominal model
+
+See :func:`ilctrack.controllers.collocation.direct_collocation`. Its planned path on the
+nominal model is kept as the artifact ``planned_y``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from ilctrack.controllers.base import LawSpec, StaticController
+from ilctrack.controllers.collocation import direct_collocation
+from ilctrack.problem import TrackingProblem
+from ilctrack.schema import ScoredConfig
+
+
+class Config(ScoredConfig):
+    """Direct collocation alone, run once open loop on the plant (paper eq. 25)."""
+
+    kind: Literal["dc"] = "dc"
+
+
+class Collocation(StaticController):
+    def __init__(self, problem: TrackingProblem) -> None:
+        assert problem.collocation is not None
+        u, x = direct_collocation(problem, problem.collocation)
+        self.planned_outputs = x[1:] @ problem.nominal.C.T
+        super().__init__(u, max_trials=1)
+
+
+def build(params: Config, problem: TrackingProblem) -> Collocation:
+    return Collocation(problem)
+
+
+SPEC = LawSpec(
+    kind="dc",
+    label="DC",
+    summary="direct collocation through waypoints, run once (paper eq. 25)",
+    equation="u = argmin sum_k |u_k|^2  s.t. nominal dynamics, input limits, waypoints",
+    model_required="nominal model, once",
+    plant_access="one open-loop trial",
+    config=Config,
+    build=build,
+    learning=False,
+    artifacts=lambda controller: {"planned_y": controller.planned_outputs},
+)

@@ -1,0 +1,106 @@
+"""``ilc_qp``: ILC solved as a QP (paper section 3.3, eq. 26-31 with eq. 45)::
+
+    u_{k+1} = u_k + du,   du = argmin du^T du  s.t.  G_nominal du = e_k
+
+The paper prints b_eq = zeros (eq. 31), which gives du = 0; eq. 45 says the right-hand
+side is e_k. The solution is the minimum-norm du = G_nominal^+ e_k (G_nominal^{-1} e_k when
+square). ``solver: direct`` (the default) applies it from a factorisation of G_nominal made
+once per run; ``clarabel``, ``osqp`` and ``scs`` solve the QP through cvxpy, built once with
+e_k as a Parameter and re-solved every trial. Diagnostic per update: ``constraint_residual``,
+max |G du - e_k| / max |e_k|, how exactly the update met eq. 45.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from ilctrack.controllers.base import LawSpec, State, Trial, Update
+from ilctrack.controllers.collocation import initial_input
+from ilctrack.numerics import check_invertible_lifted
+from ilctrack.problem import TrackingProblem
+from ilctrack.schema import LearningConfig
+from ilctrack.signals import lift, unlift
+from ilctrack.solve import solve
+
+
+class Config(LearningConfig):
+    """ILC with du = argmin du^T du s.t. G_nominal du = e_k (paper eq. 26-31)."""
+
+    kind: Literal["ilc_qp"] = "ilc_qp"
+    solver: Literal["direct", "clarabel", "osqp", "scs"] = Field(
+        "direct",
+        description="direct: G_nominal^+ e_k from a factorisation made once; "
+        "clarabel | osqp | scs: the QP through cvxpy.",
+    )
+
+
+class QPLaw:
+    def __init__(self, problem: TrackingProblem, *, init: str, max_iterations: int, solver: str):
+        self.problem = problem
+        self.G = problem.G
+        self.init = init
+        self.solver = solver
+        self.max_trials = max_iterations + 1
+        self._ninputs = problem.nominal.ninputs
+        if solver != "direct":
+            import cvxpy as cp
+
+            G = self.G.matrix
+            self._error = cp.Parameter(G.shape[0])
+            self._du = cp.Variable(G.shape[1])
+            self._qp = cp.Problem(
+                cp.Minimize(cp.sum_squares(self._du)), [G @ self._du == self._error]
+            )
+
+    def start(self):
+        return initial_input(self.problem, self.init), {"updates": 0}
+
+    def requests(self, state: State, trial: Trial):
+        return ()
+
+    def delta(self, e: np.ndarray, update: int) -> np.ndarray:
+        """du of eq. 45 for the lifted error ``e``."""
+        if self.solver == "direct":
+            return self.G.solve(e)
+        self._error.value = e
+        solve(self._qp, self.solver, f"ILC-QP update {update}", precise=True)
+        return np.asarray(self._du.value)
+
+    def update(self, state: State, trial: Trial, measured) -> Update:
+        e = lift(trial.e)
+        count = int(state["updates"]) + 1
+        du = self.delta(e, count)
+        scale = max(float(np.abs(e).max()), np.finfo(float).tiny)
+        residual = float(np.abs(self.G.matvec(du) - e).max()) / scale
+        return Update(
+            trial.u + unlift(du, self._ninputs),
+            {"updates": count},
+            {"constraint_residual": residual},
+        )
+
+
+def check(params: Config, problem: TrackingProblem) -> None:
+    model = problem.nominal
+    check_invertible_lifted(model, problem.N, "ilc_qp", square=False)
+
+
+def build(params: Config, problem: TrackingProblem) -> QPLaw:
+    return QPLaw(
+        problem, init=params.init, max_iterations=params.max_iterations, solver=params.solver
+    )
+
+
+SPEC = LawSpec(
+    kind="ilc_qp",
+    label="ILC-QP",
+    summary="minimum-norm input change that the nominal model says cancels the error",
+    equation="u_{k+1} = u_k + argmin{|du|^2 : G_nominal du = e_k} = u_k + G_nominal^+ e_k",
+    model_required="nominal model (G_nominal)",
+    plant_access="one open-loop trial per update",
+    config=Config,
+    build=build,
+    check=check,
+)

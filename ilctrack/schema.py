@@ -1,0 +1,81 @@
+"""Building blocks of the config schema, shared by ``config.py`` and the laws' own config
+models (each law module owns the model of its ``controller:`` section).
+
+Schema only: types, bounds and descriptions. Numerical checks on the built problem live
+with the laws (``check``) and in :mod:`ilctrack.build`.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag
+
+from ilctrack.signals import NormKind
+
+# Strict: YAML's `true` is not the number 1, and `2.5` or "10" is not an integer.
+Number = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+Integer = Annotated[int, Field(strict=True)]
+Matrix = list[list[Number]]
+
+
+def _weight_form(value: object) -> str:
+    return "matrix" if isinstance(value, list) else "number"
+
+
+# A scalar s meaning s * I, or a full matrix. The form is chosen by the value's type, so a
+# bad value gets the one error of the form it tried. A weight (``Weight``) is also checked
+# symmetric and PSD where it is used (ilctrack.numerics.check_weight); a gain is not.
+ScalarOrMatrix = Annotated[
+    Annotated[Number, Tag("number")] | Annotated[Matrix, Tag("matrix")],
+    Discriminator(_weight_form),
+]
+Weight = ScalarOrMatrix
+
+SolverName = Literal["clarabel", "osqp", "scs"]
+
+
+def _norm_as_text(value: object) -> object:
+    # YAML reads `norm: 2` as an integer; the norm is a name.
+    return str(value) if isinstance(value, int) and not isinstance(value, bool) else value
+
+
+NormName = Annotated[NormKind, BeforeValidator(_norm_as_text)]
+
+
+class Schema(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def shape(matrix: list[list[float]]) -> tuple[int, int]:
+    """(rows, columns) of a list of rows; ValueError for a ragged or empty one."""
+    rows = len(matrix)
+    cols = {len(row) for row in matrix}
+    if rows == 0 or cols == {0}:
+        raise ValueError("must be a non-empty matrix (a list of rows)")
+    if len(cols) > 1:
+        raise ValueError(f"rows have different lengths {sorted(cols)}: a matrix needs equal rows")
+    return rows, cols.pop()
+
+
+class ScoredConfig(Schema):
+    """What every controller shares: when a trial counts as on target."""
+
+    tolerance: Number = Field(0.01, gt=0, description="Converged when norm(e) < tolerance.")
+    norm: NormName = Field(
+        "inf", description="Error norm: inf (max |e| over samples and axes), 2 or rms."
+    )
+
+
+class LearningConfig(ScoredConfig):
+    """What every learning law shares: its first input and when to stop."""
+
+    init: Literal["dc", "zeros"] = Field(
+        "dc", description="Input of trial 0: dc (direct collocation, needs `collocation`) or zeros."
+    )
+    max_iterations: Integer = Field(
+        50, ge=0, description="Most learning updates (trials after the first)."
+    )
+    divergence_factor: Number = Field(
+        1e6, gt=1, description="Diverged when norm(e) > this times the first trial's norm(e)."
+    )
