@@ -3,23 +3,27 @@
 Each module defines its config model (``Config``, one member of the ``controller.kind``
 union), its check on the built problem, its controller and its ``SPEC``
 (:class:`~ilctrack.controllers.base.LawSpec`). None of them sees the actual plant. A new
-law is a new module and one line below.
+law is a new module and one line in ``MODULES``.
 """
 
 from __future__ import annotations
 
-from ilctrack.controllers import dc, ilc_lqr, ilc_mf, ilc_qp, mpc
+from importlib import import_module
+
 from ilctrack.controllers.base import LawSpec
+
+# The registered controllers, in the order `ilctrack laws` and the schema list them.
+MODULES = (
+    "mpc",
+    "dc",
+    "ilc_qp",
+    "ilc_lqr",
+    "ilc_mf",
+)
 
 REGISTRY: dict[str, LawSpec] = {
     spec.kind: spec
-    for spec in (
-        mpc.SPEC,
-        dc.SPEC,
-        ilc_qp.SPEC,
-        ilc_lqr.SPEC,
-        ilc_mf.SPEC,
-    )
+    for spec in (import_module(f"ilctrack.controllers.{name}").SPEC for name in MODULES)
 }
 
 
