@@ -19,6 +19,7 @@ MODULES = (
     "ilc_qp",
     "ilc_lqr",
     "ilc_mf",
+    "ilc_pd",
 )
 
 REGISTRY: dict[str, LawSpec] = {
