@@ -18,23 +18,33 @@ on explicit inverses:
    radius from the diagonal block ``m_0 = I - D_actual D_nominal^{-1}``: ``M`` is block
    lower triangular with every diagonal block ``m_0``.
 
-Every figure comes with a first-order bound on its error that covers both the rounding
-of the data (each Markov parameter is taken to carry a relative error of ``N p eps``, the
-size of the rounding of ``C A^k B`` itself) and the rounding of steps 1-3. Both scale
-with ``cond(G_nominal)``, and no algorithm can do better on these data: a perturbation of
-``G_actual`` by ``eps ||G||`` moves ``M`` by up to ``eps cond(G_nominal)``. (A stacked QR
-of ``[G_n - G_a; G_n]`` avoids forming the inverse, but the sensitivity of the figure to
-its data is the same, so it does not make more figures computable; the forward
-substitution is backward stable componentwise, which the bound uses.) A figure whose
-bound exceeds the tolerance is returned as a status with the condition estimate, never
-as a number. Example: the sampled 2-D triple integrator at ``dt = 0.1``, ``N = 100`` has
-a sampling zero at -3.73, ``cond(G_nominal) ~ 5e21``, and the exact ``||M||_inf`` of its
-float Markov parameters (computed in rational arithmetic) is ``3.8e41``, although the
-models are exactly proportional: the figure ``0.2`` is not in the data.
+How accurate the norms can be is a property of the data, not of the algorithm: a
+perturbation of the Markov parameters by ``eps ||G||`` (their own rounding) moves ``M`` by
+up to ``eps cond(G_nominal) (1 + ||M||)``, since ``dM = (-dG_a + (I - M) dG_n) G_n^{-1}``.
+(A stacked QR of ``[G_n - G_a; G_n]`` avoids forming the inverse, but the figure's
+sensitivity to its data is the same, so it makes no more figures computable. The
+forward substitution is backward stable componentwise, so it adds no more than the
+data's own rounding.) Hence the accuracy stated with the norms is measured a posteriori:
+the computation is repeated on the data moved by their rounding (each entry
+independently by up to ``sqrt(N p) eps max|h|``), twice, and four times the largest
+change of ``M`` is stated, plus ``N p eps`` for the last step. That is an estimate, not
+a worst-case bound: the first-order worst case (``N p eps cond(G_nominal)``) overstates
+the errors measured on the paper's plant by 10^4 and more, and serves only as a cut-off
+(``eps cond >= 0.1``: nothing is computable). A figure whose stated accuracy exceeds the
+tolerance is returned as ``ill_conditioned`` with the condition estimate, never as a
+number. Example: the sampled 2-D triple integrator at ``dt = 0.1``, ``N = 100`` has a
+sampling zero at -3.73, so ``G_nominal^{-1}`` grows like ``3.73^k`` and
+``cond(G_nominal) = 5.5e62`` (a dense SVD reports ~5e21: its ``sigma_min`` is rounding
+noise). The exact ``||M||_inf`` of its float Markov parameters, in rational arithmetic,
+is ``3.8e41`` although the models are exactly proportional: ``0.2`` is not in the data.
 
-Accuracy convention: ``Figure.accuracy`` bounds ``|value - exact| / max(value, 1)``,
-i.e. it is relative for figures of 1 or more and absolute below 1, the scale on which
-a contraction criterion is read.
+The spectral radius needs only ``D = C B_d`` and is bounded a priori (first-order
+perturbation of ``m_0`` under relative errors ``N p eps`` of both ``D``, then the
+eigenvalue bounds of :func:`_eigen_error`).
+
+Accuracy convention: ``Figure.accuracy`` estimates ``|value - exact| / max(value, 1)``,
+i.e. relative for figures of 1 or more and absolute below 1, the scale on which a
+contraction criterion is read.
 """
 
 from __future__ import annotations
@@ -45,7 +55,7 @@ import numpy as np
 import scipy.linalg
 
 EPS = float(np.finfo(float).eps)
-DEFAULT_TOLERANCE = 1e-5  # accuracy a figure must reach to be returned as a number
+DEFAULT_TOLERANCE = 1e-4  # stated accuracy a figure must reach to be returned as a number
 
 
 @dataclass(frozen=True)
@@ -53,16 +63,17 @@ class Figure:
     """One figure of an iteration operator, or why it cannot be given.
 
     ``status`` is ``"ok"`` (``value`` finite, ``|value - exact| <= accuracy *
-    max(value, 1)`` to first order), ``"ill_conditioned"`` (the attainable accuracy is
-    worse than the tolerance), ``"not_invertible"`` (``G_nominal`` is singular to working
-    precision), ``"overflow"`` (non-finite data or a result beyond the float range),
+    max(value, 1)`` as estimated, see the module docstring), ``"ill_conditioned"`` (the
+    attainable accuracy is worse than the tolerance), ``"not_invertible"``
+    (``G_nominal`` is singular to working precision), ``"overflow"`` (non-finite data or
+    a result beyond the float range),
     ``"not_square"`` (``ninputs != noutputs``, so ``G_nominal`` has no inverse) or
     ``"not_converged"`` (LAPACK's SVD or eigensolver failed on finite data).
     """
 
     value: float | None  # None unless status == "ok"; always finite when present
     status: str
-    accuracy: float | None  # error bound of value relative to max(value, 1), when ok
+    accuracy: float | None  # error of value relative to max(value, 1), when ok
     reason: str = ""  # one line when status != "ok"
 
     @classmethod
@@ -135,21 +146,39 @@ def _norm_2(X: np.ndarray) -> float:
     return float(np.ldexp(np.sqrt(max(top, 0.0)), exponent))
 
 
-def _norm_2_estimate(X: np.ndarray, steps: int = 100) -> float:
-    """A lower estimate of ``||X||_2`` by power iteration on ``X^T X`` (O(steps n^2)).
+def _toeplitz_matvec(markov: np.ndarray, v: np.ndarray, transpose: bool = False) -> np.ndarray:
+    """``T(markov) v`` (or ``T(markov)^T v``) by FFT, ``markov`` ``(N, p, m)``.
+
+    ``v`` is ``(N, m)`` (``(N, p)`` transposed) and so is the result's layout in time:
+    ``y_k = sum_{j<=k} markov[k-j] v_j``. The transpose runs the adjoint filter backwards
+    in time. Normwise accurate to ``eps log N``: used only for estimates.
+    """
+    N = markov.shape[0]
+    if transpose:
+        return _toeplitz_matvec(markov.transpose(0, 2, 1), v[::-1])[::-1]
+    L = 1 << (2 * N - 1).bit_length()
+    H = np.fft.rfft(markov, n=L, axis=0)
+    V = np.fft.rfft(v, n=L, axis=0)
+    return np.fft.irfft(np.einsum("fpm,fm->fp", H, V), n=L, axis=0)[:N]
+
+
+def _toeplitz_norm_2_estimate(markov: np.ndarray, steps: int = 100) -> float:
+    """A lower estimate of ``||T(markov)||_2`` by power iteration on ``T^T T`` (FFT).
 
     Used only for the reported ``cond(G_nominal)`` (measured within 2% of the dense
-    SVD's on random plants); error bounds use upper bounds instead.
+    SVD's on random plants, and to 1e-13 on the triple integrator); error bounds use
+    upper bounds or reruns instead. ``markov`` is ``(N, p, m)``.
     """
-    v = np.cos(np.arange(X.shape[1]) + 1.0)  # deterministic, not orthogonal to much
+    N, _, m = markov.shape
+    v = np.cos(np.arange(N * m) + 1.0).reshape(N, m)  # deterministic, generic
     estimate = 0.0
     for _ in range(steps):
         v = v / np.linalg.norm(v)
-        w = X @ v
+        w = _toeplitz_matvec(markov, v)
         estimate = float(np.linalg.norm(w))
-        if estimate == 0.0:
-            return 0.0
-        v = X.T @ w
+        if not np.isfinite(estimate) or estimate == 0.0:
+            return estimate
+        v = _toeplitz_matvec(markov, w, transpose=True)
     return estimate
 
 
@@ -226,11 +255,13 @@ def paper_criterion(
 
     ``markov_actual`` and ``markov_nominal`` are the Markov parameters ``C A^k B``,
     ``k = 0 ... N-1``, of the actual plant and the nominal model, each ``(N, p, m)``
-    (``p`` outputs, ``m`` inputs); ``M`` is ``(N p, N p)``. A figure whose error bound
+    (``p`` outputs, ``m`` inputs); ``M`` is ``(N p, N p)``. A figure whose stated error
     (see the module docstring) exceeds ``tolerance`` relative to ``max(value, 1)`` is
     returned as ``ill_conditioned``. Never raises for bad numbers; never returns a
     non-finite value. Raises ValueError only if the two arrays do not have one shape
-    ``(N, p, m)``. Cost: O(N^2 p^3) for the sequences and three dense SVDs of size N p.
+    ``(N, p, m)``. Cost: O(N^2 p^3) for the sequences (three times, for the accuracy)
+    and one dense symmetric eigenproblem of size ``N p`` for ``||M||_2`` (measured: 0.1 s
+    at N = 100, p = 2; 1.7 s at N = 1000, p = 1; 4 s at N = 1000, p = 2 on 2 busy cores).
     """
     h_a = np.asarray(markov_actual, dtype=float)
     h_n = np.asarray(markov_nominal, dtype=float)
@@ -243,7 +274,7 @@ def paper_criterion(
     method = (
         "inverse Markov sequence of the nominal by block forward substitution, "
         "M's Markov parameters by convolution (eq. 46), norms of the lifted M (eq. 47); "
-        "error bounds from cond(G_nominal)"
+        "accuracy from a rerun on data moved by their rounding"
     )
     if p != m:
         return _all_failed(
@@ -299,51 +330,86 @@ def _paper_spectral_radius(
     return Figure.bounded(rho, error, tolerance, f"cond(D_nominal) {cond_D:.1e}", "rho(M)")
 
 
+def _operator_markov(h_a: np.ndarray, h_n: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(g, m)``: Markov parameters of ``G_n^{-1}`` and of ``M``, each ``(N, p, p)``.
+
+    paper eq. 46: the first block column of ``M = T(h_n - h_a) T(g)`` holds ``M``'s Markov
+    parameters ``m_k = sum_j (h_n - h_a)_j g_{k-j}``. None if either overflows.
+    """
+    g = _inverse_markov(h_n)
+    if g is None:
+        return None
+    delta = h_n - h_a
+    N, p, _ = g.shape
+    m = np.zeros((N, p, p))
+    with np.errstate(over="ignore", invalid="ignore"):
+        for a in range(p):  # direct sums (np.convolve), not FFT: each lag keeps its digits
+            for b in range(p):
+                for c in range(p):
+                    m[:, a, c] += np.convolve(delta[:, a, b], g[:, b, c])[:N]
+    return (g, m) if np.all(np.isfinite(m)) else None
+
+
+def _perturbed(h: np.ndarray, size: float, rng: np.random.Generator) -> np.ndarray:
+    """``h`` with every entry moved independently, uniformly by up to ``size max |h|``."""
+    return h + size * np.max(np.abs(h)) * rng.uniform(-1.0, 1.0, size=h.shape)
+
+
 def _paper_norms(
     h_a: np.ndarray, h_n: np.ndarray, u: float, tolerance: float
 ) -> tuple[Figure, Figure, float | None]:
-    """``||M||_2`` and ``||M||_inf`` from scaled Markov parameters ``(N, p, p)``."""
-    g = _inverse_markov(h_n)
-    if g is None:
-        reason = "the Markov parameters of G_nominal^{-1} overflow: cond(G_nominal) > 1e300"
+    """``||M||_2`` and ``||M||_inf`` from scaled Markov parameters ``(N, p, p)``.
+
+    ``u`` is the worst-case relative rounding of an ``N p``-term sum (``N p eps``).
+    """
+    N, p, _ = h_n.shape
+    result = _operator_markov(h_a, h_n)
+    if result is None:
+        reason = "the Markov parameters of G_nominal^{-1} or M overflow: cond(G_nominal) > 1e300"
         fig = Figure.failed("ill_conditioned", reason)
         return fig, fig, None
+    g, markov_M = result
     with np.errstate(over="ignore", invalid="ignore"):
-        condition = _norm_2_estimate(_lifted(h_n)) * _norm_2_estimate(_lifted(g))
+        condition = _toeplitz_norm_2_estimate(h_n) * _toeplitz_norm_2_estimate(g)
         cond_bound = _toeplitz_norm_2_bound(h_n) * _toeplitz_norm_2_bound(g)
     cond_text = f"cond(G_nominal) {condition:.1e}"
     if not (np.isfinite(condition) and np.isfinite(cond_bound)):
         fig = Figure.failed("ill_conditioned", "cond(G_nominal) overflows the float range")
         return fig, fig, None
-    if u * cond_bound >= 0.5:  # the first-order bounds below no longer hold
+    if EPS * cond_bound >= 0.1:
+        # delta M = (-dG_a + (I - M) dG_n) G_n^{-1}: rounding of the data at eps ||G||
+        # alone moves M by O(1), so nothing below is meaningful
         fig = Figure.failed(
-            "ill_conditioned",
-            f"{cond_text}: the data's rounding ({u:.0e}) alone can change M by O(1)",
+            "ill_conditioned", f"{cond_text}: rounding of the data alone can change M by O(1)"
         )
         return fig, fig, condition
-    delta = h_n - h_a
-    # paper eq. 46: the first block column of M = T(h_n - h_a) T(g) holds M's Markov
-    # parameters m_k = sum_j delta_j g_{k-j}
-    with np.errstate(over="ignore", invalid="ignore"):
-        markov_M = (_lifted(delta) @ g.reshape(-1, g.shape[2])).reshape(g.shape)
-    if not np.all(np.isfinite(markov_M)):
-        fig = Figure.failed("overflow", f"the Markov parameters of M overflow ({cond_text})")
-        return fig, fig, condition
+
+    # Attainable accuracy, a posteriori: the same computation on data moved by their own
+    # rounding (every entry independently by up to sqrt(N p) eps max|h|, the typical
+    # rounding of an N p-term computation), twice, times a safety factor of 4. The change
+    # of M bounds the change of its norms: exactly in the inf-norm, and in the 2-norm by
+    # sqrt(||dM||_1 ||dM||_inf). The worst-case first-order bound (eps cond(G_nominal)
+    # times N p) is orders of magnitude larger than the errors measured on the paper's
+    # plant, so it serves only as the cut-off above.
+    rng = np.random.default_rng(0)  # reproducible figures
+    size = np.sqrt(N * p) * EPS
+    change_inf = change_2 = 0.0
+    for _ in range(2):
+        moved = _operator_markov(_perturbed(h_a, size, rng), _perturbed(h_n, size, rng))
+        if moved is None:
+            fig = Figure.failed(
+                "ill_conditioned", f"{cond_text}: M overflows when the data move by rounding"
+            )
+            return fig, fig, condition
+        dM = moved[1] - markov_M
+        change_inf = max(change_inf, _toeplitz_norm_inf(dM))
+        change_2 = max(change_2, _toeplitz_norm_2_bound(dM))
 
     norm_inf = _toeplitz_norm_inf(markov_M)
-    cond_inf = _toeplitz_norm_inf(h_n) * _toeplitz_norm_inf(g)
-    # data: delta M = (-dG_a + (I - M) dG_n) G_n^{-1} with ||G_a|| <= ||I - M|| ||G_n||,
-    # both of relative size u (the forward substitution's backward error is within it);
-    # the convolution errs by u |T(delta)| |T(g)|; forming the norm by u ||M||.
-    conv_inf = _toeplitz_norm_inf(np.abs(delta)) * _toeplitz_norm_inf(np.abs(g))
-    error_inf = 4 * u * (1 + norm_inf) * cond_inf + u * conv_inf + u * norm_inf
-    fig_inf = Figure.bounded(
-        norm_inf, error_inf, tolerance, f"cond_inf(G_nominal) {cond_inf:.1e}", "||M||_inf"
-    )
-
+    error_inf = 4 * change_inf + u * norm_inf
+    fig_inf = Figure.bounded(norm_inf, error_inf, tolerance, cond_text, "||M||_inf")
     norm_2 = _norm_2(_lifted(markov_M))
-    conv_2 = _toeplitz_norm_2_bound(delta) * _toeplitz_norm_2_bound(g)
-    error_2 = 4 * u * (1 + norm_2) * cond_bound + u * conv_2 + u * norm_2
+    error_2 = 4 * change_2 + u * norm_2
     fig_2 = Figure.bounded(norm_2, error_2, tolerance, cond_text, "||M||_2")
     return fig_2, fig_inf, condition
 

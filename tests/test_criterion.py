@@ -93,6 +93,14 @@ def exact_inverse_markov(h: np.ndarray) -> list[Fraction]:
     return g
 
 
+def exact_operator_markov(h_a: np.ndarray, h_n: np.ndarray) -> list[Fraction]:
+    """Markov parameters of I - T(h_a) T(h_n)^{-1} for SISO float data, exactly."""
+    g = exact_inverse_markov(h_n[:, 0, 0])
+    pairs = zip(h_n[:, 0, 0], h_a[:, 0, 0], strict=True)
+    delta = [Fraction(float(n)) - Fraction(float(a)) for n, a in pairs]
+    return [sum(delta[j] * g[k - j] for j in range(k + 1)) for k in range(len(delta))]
+
+
 def test_triple_integrator_is_ill_conditioned_because_the_data_do_not_hold_0_2():
     h_a, h_n = markov(triple_integrator(0.8), 100), markov(triple_integrator(1), 100)
     figures = paper_criterion(h_a, h_n)
@@ -101,12 +109,7 @@ def test_triple_integrator_is_ill_conditioned_because_the_data_do_not_hold_0_2()
     # exact operator of these float Markov parameters (rational arithmetic, one axis; the
     # axes are decoupled and identical) is nowhere near 0.2 I: rounding at 1e-16 in h_a,
     # amplified by 3.73^100, dominates. So no method may report 0.2 as the data's figure.
-    g = exact_inverse_markov(h_n[:, 0, 0])
-    delta = [
-        Fraction(float(n)) - Fraction(float(a))
-        for n, a in zip(h_n[:, 0, 0], h_a[:, 0, 0], strict=True)
-    ]
-    m = [sum(delta[j] * g[k - j] for j in range(k + 1)) for k in range(100)]
+    m = exact_operator_markov(h_a, h_n)
     assert float(sum(abs(x) for x in m)) > 1e30  # the exact ||M||_inf of the data
     for name in ("norm_2", "norm_inf"):
         fig = getattr(figures, name)
@@ -114,6 +117,7 @@ def test_triple_integrator_is_ill_conditioned_because_the_data_do_not_hold_0_2()
         assert "cond(G_nominal)" in fig.reason
     # cond(G_nominal) = ||G|| ||T(g)|| with T(g) from the exact inverse: 5.5e62. (A dense
     # SVD reports ~5e21 or 5e22 because its sigma_min is rounding noise, eps ||G||.)
+    g = exact_inverse_markov(h_n[:, 0, 0])
     lifted_g = np.tril(np.array([[float(g[i - j]) for j in range(100)] for i in range(100)]))
     G = triple_integrator(1).discretize(0.1).lifted(100)
     exact_condition = np.linalg.norm(G, 2) * np.linalg.norm(lifted_g, 2)
@@ -143,8 +147,15 @@ def test_random_well_conditioned_plants_match_the_dense_computation(width):
         rng = np.random.default_rng(seed)
         plant = random_plant(rng, 3, width)
         nominal = StateSpace(plant.A * (1 + 0.1 * rng.normal(size=plant.A.shape)), plant.B, plant.C)
-        figures = paper_criterion(markov(plant, N), markov(nominal, N))
+        h_a, h_n = markov(plant, N), markov(nominal, N)
+        figures = paper_criterion(h_a, h_n)
         assert_serialisable(figures)
+        if width == 1 and figures.norm_inf.status == "ok":
+            # whatever the conditioning, an ok figure is within its stated accuracy of
+            # the exact operator of these float data (rational arithmetic)
+            exact = float(sum(abs(x) for x in exact_operator_markov(h_a, h_n)))
+            fig = figures.norm_inf
+            assert abs(fig.value - exact) <= fig.accuracy * max(fig.value, 1)
         dense_condition = np.linalg.cond(nominal.discretize(0.1).lifted(N))
         if dense_condition > 1e8:
             # seeds 3 and 6 (SISO), 7 and 9 (2x2) have zeros far outside the unit circle:
