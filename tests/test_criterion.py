@@ -134,7 +134,7 @@ def test_triple_integrator_long_horizon_reports_overflow_of_the_inverse():
     figures = paper_criterion(
         markov(triple_integrator(0.8), 1000), markov(triple_integrator(1), 1000)
     )
-    assert time.perf_counter() - start < 5
+    assert time.perf_counter() - start < 15  # measured 0.1 s: it stops at the overflow
     assert_serialisable(figures)
     assert figures.condition_nominal is None
     assert figures.norm_2.status == figures.norm_inf.status == "ill_conditioned"
@@ -271,7 +271,9 @@ def test_non_minimum_phase_nominal_long_horizon_is_fast_and_accurate():
     plant, nominal = non_minimum_phase(1.2, 1.1), non_minimum_phase(1.0, 1.0)
     start = time.perf_counter()
     figures = paper_criterion(markov(plant, N, dt), markov(nominal, N, dt))
-    assert time.perf_counter() - start < 5
+    # measured 1.7 s (one 1000 x 1000 symmetric eigenproblem); the limit leaves room for
+    # the 2 shared cores being busy, and still catches a dense inverse or SVD per step
+    assert time.perf_counter() - start < 15
     assert_serialisable(figures)
     G_a, G_n = plant.discretize(dt).lifted(N), nominal.discretize(dt).lifted(N)
     M = np.eye(N) - np.linalg.solve(G_n.T, G_a.T).T
