@@ -322,7 +322,10 @@ def _paper_spectral_radius(
     perturbation of ``(D_n - D_a) D_n^{-1}`` under relative errors ``u`` of both D, which
     the solve's backward error is also within.
     """
-    m_0 = scipy.linalg.solve(D_n.T, (D_n - D_a).T, check_finite=False).T
+    with np.errstate(over="ignore", invalid="ignore"):
+        m_0 = scipy.linalg.solve(D_n.T, (D_n - D_a).T, check_finite=False).T
+    if not np.all(np.isfinite(m_0)):
+        return Figure.failed("overflow", "I - D_a D_n^{-1} is beyond the float range")
     norm_m0 = _norm_2(m_0)
     # delta m_0 = (-dD_a + (I - m_0) dD_n) D_n^{-1}, and ||D_a|| <= ||I - m_0|| ||D_n||
     perturbation = 2 * u * (1 + norm_m0) * cond_D * 2 + EPS * norm_m0

@@ -337,3 +337,21 @@ def test_operator_figures_refuse_the_defective_eigenvalue_of_the_lifted_operator
     L = np.tril(rng.normal(size=(50, 50)), -1) + 0.3 * np.eye(50)
     tri = operator_figures(L).spectral_radius
     assert tri.status == "ok" and tri.value == pytest.approx(0.3, rel=1e-15)
+
+
+def test_never_raises_and_never_returns_a_non_finite_number_on_wild_data():
+    # seeded fuzz: magnitudes from 1e-300 to 1e300, zeros, infinities, NaN, N = 1
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        N, p = int(rng.integers(1, 8)), int(rng.integers(1, 3))
+        pair = []
+        for _ in range(2):
+            h = rng.normal(size=(N, p, p)) * 10.0 ** rng.integers(-300, 300, size=(N, p, p))
+            h[rng.random(size=h.shape) < 0.1] = 0.0
+            if rng.random() < 0.05:
+                h.flat[int(rng.integers(h.size))] = rng.choice([np.inf, -np.inf, np.nan])
+            pair.append(h)
+        assert_serialisable(paper_criterion(*pair))
+        assert_serialisable(operator_figures(pair[0].reshape(N * p, p)[:p]))
+        M = rng.normal(size=(N * p, N * p)) * 10.0 ** rng.integers(-300, 300, size=(N * p, N * p))
+        assert_serialisable(operator_figures(M))
