@@ -448,14 +448,22 @@ def compare(
         human.print(f"written: {printable(str(folder.final))}", markup=False)
 
 
+def _figure_text(figure) -> str:
+    if figure.value is None:
+        return f"{figure.status}"
+    return f"{figure.value:.6g}"
+
+
 @app.command("check-contraction")
 def check_contraction_cmd(
     config: Annotated[str, typer.Argument(help="Experiment config (YAML).")],
-    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    as_json: AsJson = False,
     set_: Overrides = None,
     quiet: Quiet = False,
 ) -> None:
-    """Paper eq. 47: is ||I - G_actual G_nominal^-1|| < 1? Exit 0 if so (2-norm), else 1."""
+    """Paper eq. 47: is ||I - G_actual G_nominal^-1|| < 1? Exit 0 if so (2-norm), 1 if
+    not, 3 if it cannot be computed to a stated accuracy (ill-conditioned), 2 for a bad
+    config."""
     from ilctrack.contraction import GUARANTEES, check_contraction, require_invertible_nominal
 
     cfg = _load(config, set_)
@@ -465,28 +473,32 @@ def check_contraction_cmd(
         raise fail(f"{config}: {exc}") from None
     report = check_contraction(cfg)
     if as_json:
-        typer.echo(json.dumps(report.to_dict(), indent=2))
+        _emit_json(report.to_dict())
     elif not quiet:
         table = Table(title="||I - G_actual G_nominal^-1||  (paper eq. 47)")
         table.add_column("measure")
         table.add_column("value", justify="right")
         table.add_column("what it guarantees")
-        for key, value in (
-            ("norm_2", report.paper.norm_2),
-            ("norm_inf", report.paper.norm_inf),
-            ("spectral_radius", report.paper.spectral_radius),
-        ):
-            table.add_row(key, f"{value:.6g}", GUARANTEES[key])
+        for key, figure in report.paper.items():
+            table.add_row(key, _figure_text(figure), GUARANTEES[key])
         out.print(table)
+        for key, figure in report.paper.items():
+            if figure.value is None:
+                err.print(f"{key}: {figure.status}: {printable(figure.reason)}", markup=False)
         if report.law_operator is not None:
-            law = report.law_operator
+            law = dict(report.law_operator.items())
             out.print(
-                f"the {report.law} law itself, ||I - G_actual L||: 2-norm {law.norm_2:.6g}, "
-                f"inf-norm {law.norm_inf:.6g}, spectral radius {law.spectral_radius:.6g}"
+                f"the {report.law} law itself, ||I - G_actual L||: "
+                f"2-norm {_figure_text(law['norm_2'])}, "
+                f"inf-norm {_figure_text(law['norm_inf'])}, "
+                f"spectral radius {_figure_text(law['spectral_radius'])}"
             )
-        verdict = "guaranteed" if report.guaranteed else "NOT guaranteed"
+        if report.paper.norm_2 is None:
+            verdict = "cannot be stated (the 2-norm is not computable to its accuracy)"
+        else:
+            verdict = "guaranteed" if report.guaranteed else "NOT guaranteed"
         out.print(f"monotonic convergence of ILC-QP in the 2-norm: {verdict}")
-    raise typer.Exit(0 if report.guaranteed else 1)
+    raise typer.Exit(report.exit_code)
 
 
 @app.command("validate")

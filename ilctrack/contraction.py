@@ -9,13 +9,15 @@ operator, reported too when it is the config's controller.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
 from ilctrack.build import build_experiment
 from ilctrack.config import ExperimentConfig
+from ilctrack.criterion import CriterionFigures, Figure, operator_figures, paper_criterion
 from ilctrack.numerics import check_invertible_lifted, finite_markov
+from ilctrack.solve import SolverFailure
 
 GUARANTEES = {
     "norm_2": "below 1: ||e||_2 falls at every trial, by at least this factor (monotonic)",
@@ -23,26 +25,46 @@ GUARANTEES = {
     "spectral_radius": "below 1: e -> 0 as trials go on (asymptotic only; it may grow first); "
     "at or above 1: some error grows without bound",
 }
+# Exit codes of check-contraction: the criterion holds, fails, or cannot be stated.
+GUARANTEED, NOT_GUARANTEED, NOT_COMPUTABLE = 0, 1, 3
 
 
 @dataclass(frozen=True)
 class OperatorNorms:
-    """Norms of an iteration operator M, e_{k+1} = M e_k."""
+    """Figures of an iteration operator M, e_{k+1} = M e_k: each a number only when it is
+    known to its stated accuracy (``figures`` holds the statuses and reasons)."""
 
-    norm_2: float  # induced 2-norm, the largest singular value
-    norm_inf: float  # induced inf-norm, the largest absolute row sum
-    spectral_radius: float  # the largest |eigenvalue|
+    figures: CriterionFigures
 
-    @classmethod
-    def of(cls, M: np.ndarray, spectral_radius: float | None = None) -> OperatorNorms:
-        """Norms of M; pass ``spectral_radius`` when it is known from M's structure."""
-        if spectral_radius is None:
-            spectral_radius = float(np.max(np.abs(np.linalg.eigvals(M))))
-        return cls(
-            norm_2=float(np.linalg.norm(M, 2)),
-            norm_inf=float(np.linalg.norm(M, np.inf)),
-            spectral_radius=spectral_radius,
-        )
+    @property
+    def norm_2(self) -> float | None:  # induced 2-norm, the largest singular value
+        return self.figures.norm_2.value
+
+    @property
+    def norm_inf(self) -> float | None:  # induced inf-norm, the largest absolute row sum
+        return self.figures.norm_inf.value
+
+    @property
+    def spectral_radius(self) -> float | None:  # the largest |eigenvalue|
+        return self.figures.spectral_radius.value
+
+    def items(self) -> list[tuple[str, Figure]]:
+        f = self.figures
+        return [
+            ("norm_2", f.norm_2),
+            ("norm_inf", f.norm_inf),
+            ("spectral_radius", f.spectral_radius),
+        ]
+
+    def to_dict(self) -> dict:
+        out: dict = {}
+        for key, figure in self.items():
+            out[key] = figure.value
+            out[f"{key}_status"] = figure.status
+            out[f"{key}_accuracy"] = figure.accuracy
+            if figure.reason:
+                out[f"{key}_reason"] = figure.reason
+        return out
 
 
 @dataclass(frozen=True)
@@ -54,14 +76,29 @@ class ContractionReport:
     @property
     def guaranteed(self) -> bool:
         """Eq. 47 in the induced 2-norm: monotonic convergence of ||e||_2 for ILC-QP."""
-        return self.paper.norm_2 < 1
+        return self.paper.norm_2 is not None and self.paper.norm_2 < 1
+
+    @property
+    def exit_code(self) -> int:
+        if self.paper.norm_2 is None:
+            return NOT_COMPUTABLE
+        return GUARANTEED if self.guaranteed else NOT_GUARANTEED
 
     def to_dict(self) -> dict:
-        out = {**asdict(self.paper), "guaranteed": self.guaranteed, "law": self.law}
+        """Strict-JSON data: a figure that cannot be stated is null, with its status."""
+        out = {
+            **self.paper.to_dict(),
+            "guaranteed": self.guaranteed,
+            "computable": self.paper.norm_2 is not None,
+            "condition_nominal": self.paper.figures.condition_nominal,
+            "method": self.paper.figures.method,
+            "law": self.law,
+        }
         if self.law_operator is not None:
+            law = self.law_operator
             out["law_operator"] = {
-                **asdict(self.law_operator),
-                "guaranteed": self.law_operator.norm_2 < 1,
+                **law.to_dict(),
+                "guaranteed": law.norm_2 is not None and law.norm_2 < 1,
             }
         out["meaning"] = GUARANTEES
         return out
@@ -73,22 +110,10 @@ def iteration_operator(G_actual: np.ndarray, L: np.ndarray) -> np.ndarray:
 
 
 def paper_operator(G_actual: np.ndarray, G_nominal: np.ndarray) -> np.ndarray:
-    """I - G_actual G_nominal^{-1} (eq. 46), without forming the inverse."""
+    """I - G_actual G_nominal^{-1} (eq. 46) as a dense matrix, without forming the inverse
+    (for tests and small cases; the figures come from ``criterion.paper_criterion``)."""
     # G_a G_n^{-1} = (G_n^{-T} G_a^T)^T
     return np.eye(G_actual.shape[0]) - np.linalg.solve(G_nominal.T, G_actual.T).T
-
-
-def paper_spectral_radius(D_actual: np.ndarray, D_nominal: np.ndarray) -> float:
-    """Spectral radius of I - G_actual G_nominal^{-1} from its structure.
-
-    Both G are block lower triangular Toeplitz, so the operator is block lower triangular
-    with every diagonal block I - D_a D_n^{-1} (D = C B_d, the first Markov parameter),
-    and its eigenvalues are that block's, each N times over. np.linalg.eigvals on the
-    lifted matrix cannot be used: an eigenvalue of multiplicity N in a non-normal matrix
-    is perturbed by ~eps^(1/N), which is of order one (measured: 25.3 for a true 15.5).
-    """
-    block = np.eye(D_actual.shape[0]) - np.linalg.solve(D_nominal.T, D_actual.T).T
-    return float(np.max(np.abs(np.linalg.eigvals(block))))
 
 
 def require_invertible_nominal(cfg: ExperimentConfig) -> None:
@@ -96,7 +121,8 @@ def require_invertible_nominal(cfg: ExperimentConfig) -> None:
 
     Raises ValueError("dotted.field: problem"), like validation, when ninputs != noutputs,
     when C B_d of the nominal model is singular, when a lifted G would not fit in memory
-    or when G_actual or G_nominal overflows.
+    or when G_actual or G_nominal overflows. An inverse that exists but cannot be applied
+    accurately is not refused here: its figures come back ill_conditioned.
     """
     experiment = build_experiment(cfg)
     problem = experiment.problem
@@ -107,22 +133,27 @@ def require_invertible_nominal(cfg: ExperimentConfig) -> None:
 
 
 def check_contraction(cfg: ExperimentConfig) -> ContractionReport:
+    """The figures of eq. 47 for ``cfg`` (see :func:`require_invertible_nominal` for what
+    must hold first), and of its law's own operator when the law is linear."""
     experiment = build_experiment(cfg)
     problem = experiment.problem
-    nominal = problem.nominal
-    G_actual = experiment.plant_model.lifted(problem.N)
-    G_nominal = problem.G.matrix
-    paper = OperatorNorms.of(
-        paper_operator(G_actual, G_nominal),
-        spectral_radius=paper_spectral_radius(
-            G_actual[: nominal.noutputs, : nominal.ninputs],
-            G_nominal[: nominal.noutputs, : nominal.ninputs],
-        ),
-    )
+    N = problem.N
+    with np.errstate(all="ignore"):
+        markov_actual = experiment.plant_model.markov_parameters(N)
+        markov_nominal = problem.nominal.markov_parameters(N)
+    paper = OperatorNorms(paper_criterion(markov_actual, markov_nominal))
     params = cfg.controller
     law_operator = None
     if experiment.spec.learning_matrix is not None:
         # the law the run uses, du = L e (for ILC-LQR, L = -K of eq. 32)
-        L = experiment.spec.learning_matrix(params, problem)
-        law_operator = OperatorNorms.of(iteration_operator(G_actual, L))
+        try:
+            L = experiment.spec.learning_matrix(params, problem)
+        except SolverFailure as failure:  # the law's own gain cannot be computed
+            failed = Figure.failed("solver_failed", str(failure))
+            figures = CriterionFigures(failed, failed, failed, None, "the law's L")
+        else:
+            with np.errstate(all="ignore"):
+                M = iteration_operator(experiment.plant_model.lifted(N), L)
+            figures = operator_figures(M)
+        law_operator = OperatorNorms(figures)
     return ContractionReport(paper=paper, law=params.kind, law_operator=law_operator)

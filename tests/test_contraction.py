@@ -168,3 +168,60 @@ def test_lqr_law_operator_is_reported_and_predicts_its_iteration():
     # 3 trials because that error barely excites those modes.
     assert 0.999 < report.law_operator.spectral_radius < 1
     assert run_experiment(cfg).iterations == 3
+
+
+def triple_integrator(gain: float) -> dict:
+    """2-D triple integrator, position output: relative degree 3, a sampled zero at -3.73."""
+    A = np.zeros((6, 6))
+    for axis in (0, 3):
+        A[axis, axis + 1], A[axis + 1, axis + 2] = gain, 1.0
+    B = np.zeros((6, 2))
+    B[2, 0] = B[5, 1] = 1.0
+    C = np.zeros((2, 6))
+    C[0, 0] = C[1, 3] = 1.0
+    return {"A": A.tolist(), "B": B.tolist(), "C": C.tolist()}
+
+
+@pytest.mark.parametrize("kind", ["ilc_qp", "ilc_lqr"])
+def test_an_ill_conditioned_criterion_is_a_status_with_its_own_exit_code(write_config, kind):
+    # cond(G_nominal) ~ 5e62: no figure of I - G_a G_n^{-1} is computable from the data, so
+    # none is printed as a number; exit 3, strict JSON, no traceback.
+    import json
+
+    from typer.testing import CliRunner
+
+    from ilctrack.cli import app
+    from ilctrack.paper import paper_config
+
+    data = paper_config(kind)
+    data.update(plant=triple_integrator(0.8), nominal=triple_integrator(1.0), x0=None)
+    data["controller"]["init"] = "zeros"
+    del data["signals"]
+    path = write_config(data)
+    result = CliRunner().invoke(app, ["check-contraction", str(path), "--json"])
+    assert result.exit_code == 3, result.output
+    report = json.loads(result.stdout)
+    assert report["norm_2"] is None and report["norm_2_status"] == "ill_conditioned"
+    assert report["computable"] is False and report["guaranteed"] is False
+    assert report["condition_nominal"] > 1e40
+    # the spectral radius needs only C B_d: it is known, 1 - 0.8
+    assert report["spectral_radius"] == pytest.approx(0.2, abs=1e-9)
+    text = CliRunner().invoke(app, ["check-contraction", str(path)])
+    assert text.exit_code == 3 and "Traceback" not in text.output
+    assert "ill_conditioned" in text.output and "cannot be stated" in text.output
+
+
+@pytest.mark.parametrize("scale", [1e-300, 1e100])
+def test_extreme_input_gains_give_figures_or_statuses_never_a_crash(scale):
+    import json
+
+    plant = velocity_gain_plant(0.8)
+    nominal = velocity_gain_plant(1.0)
+    for model in (plant, nominal):
+        model["B"] = (np.asarray(model["B"]) * scale).tolist()
+    cfg = make_config("mpc", plant=plant, nominal=nominal)
+    report = check_contraction(cfg)
+    json.dumps(report.to_dict(), allow_nan=False)
+    # the ratio G_a G_n^{-1} does not depend on the input scale
+    if report.paper.norm_2 is not None:
+        assert report.paper.norm_2 == pytest.approx(0.2, abs=1e-6)
