@@ -4,9 +4,9 @@ What is measured, all on the paper's setup (``ilctrack.paper``, N = 100 samples,
 
 1. ``lifted``     -- ``DiscreteStateSpace.lifted(N)`` of the nominal model, N = 100, 400, 1000;
    ``simulate``   -- ``DiscreteStateSpace.simulate`` on seeded random inputs, N = 100 ... 100 000.
-2. ``mpc_step``   -- one MPC step (the ``mpc`` controller's policy), as the mean over a full 100-step closed loop
-   on the plant, with the clarabel and the osqp backends; their time ratio and the largest
-   difference between the two input sequences.
+2. ``mpc_step``   -- one MPC step (the ``mpc`` controller's policy), as the mean over a full
+   100-step closed loop on the plant, with the clarabel and the osqp backends; their time
+   ratio and the largest difference between the two input sequences.
 3. ``ilc_qp_update`` -- one ILC-QP update through cvxpy (``solver: clarabel``) and through the
    factorisation made once (``solver: direct``, the default), against the closed form
    ``numpy.linalg.solve(G_nominal, e)``, on the error after the direct-collocation trial;
