@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import re
+import sys
 import tempfile
 import threading
 import time
@@ -47,8 +49,19 @@ Overrides = Annotated[
     list[str] | None,
     typer.Option("--set", help="Override a dotted config key: --set controller.tolerance=0.001"),
 ]
+
+
+def _results_dir(value: str | Path) -> Path:
+    if isinstance(value, Path):  # the default
+        return value
+    if not value.strip():
+        raise typer.BadParameter("must name a folder (an empty path would be the working folder)")
+    return Path(value)
+
+
 ResultsDir = Annotated[
-    Path, typer.Option("--results-dir", help="Where result folders are written.")
+    Path,
+    typer.Option("--results-dir", help="Where result folders are written.", parser=_results_dir),
 ]
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress, no summary.")]
 AsJson = Annotated[
@@ -88,10 +101,27 @@ def _main(
     ] = False,
 ) -> None:
     """Trajectory tracking with MPC and iterative learning control under model mismatch."""
+    from ilctrack import folders
+
+    folders.forget_last()  # a new command: nothing written yet
 
 
 def _interrupted() -> typer.Exit:
-    err.print(INTERRUPTED_MESSAGE, markup=False)
+    """Say what a Ctrl-C left on disk: the folder this command was writing, if any."""
+    from ilctrack.folders import last_folder
+
+    folder = last_folder()
+    state = folder.state if folder is not None else "new"
+    if state == "published":
+        message = f"interrupted: the result was written: {printable(str(folder.final))}"
+    elif state in ("left", "claimed"):
+        message = (
+            f"interrupted: an incomplete folder was left: {printable(str(folder.tmp))} "
+            "(marked INCOMPLETE; it can be deleted)"
+        )
+    else:
+        message = INTERRUPTED_MESSAGE
+    err.print(message, markup=False)
     return typer.Exit(INTERRUPTED)
 
 
@@ -222,6 +252,28 @@ def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
     return result
 
 
+def _write_failed(exc: OSError, results_dir: Path, results: list) -> typer.Exit:
+    """A result that could not be written: say why, and where the finished computation
+    was kept instead (or how to retry). No folder that looks complete is left."""
+    from ilctrack.results import rescue_runs
+
+    where = f": {exc.filename}" if exc.filename else ""
+    done = ", ".join(
+        f"{r.config.name} {r.status} after {len(r.error_history)} trials" for r in results
+    )
+    kept = rescue_runs(results)
+    keep = (
+        f"its config, metrics and trials were saved to {kept}"
+        if kept is not None
+        else "nothing could be kept; retry with --results-dir DIR on a writable disk"
+    )
+    message = (
+        f"cannot write the result under {results_dir}: {exc.strerror or exc}{where}; "
+        f"the computation finished ({done}): {keep}"
+    )
+    return fail(message, code=1)
+
+
 def _limit_warning(result) -> str | None:
     """A learning law that left input_limits: say so (it does not enforce them)."""
     from ilctrack.controllers import REGISTRY
@@ -305,7 +357,10 @@ def run(
         _check_writable(results_dir)
         result = _run_with_progress(cfg, quiet)
         # Ctrl-C while writing: write_run removes its partial folder before this sees it.
-        folder = write_run(result, results_dir)
+        try:
+            folder = write_run(result, results_dir)
+        except OSError as exc:
+            raise _write_failed(exc, results_dir, [result]) from None
     try:
         human = err if as_json else out
         if not quiet:
@@ -412,12 +467,15 @@ def compare(
         comparison = compare_runs(cfgs, run=lambda cfg: _run_with_progress(cfg, quiet))
         folder = AtomicFolder(results_dir, "compare")
         # The runs go inside the compare folder, so one rename publishes all of them.
-        with folder as tmp:
-            runs = [write_run(result, tmp / "runs") for result in comparison.results]
-            (tmp / "table.md").write_text(comparison.markdown())
-            save_figure(comparison.plot(), tmp / "error_vs_iteration.png")
-            summary = {"rows": comparison.rows, "runs": [p.name for p in runs]}
-            write_json(tmp / "compare.json", summary)
+        try:
+            with folder as tmp:
+                runs = [write_run(result, tmp / "runs") for result in comparison.results]
+                (tmp / "table.md").write_text(comparison.markdown())
+                save_figure(comparison.plot(), tmp / "error_vs_iteration.png")
+                summary = {"rows": comparison.rows, "runs": [p.name for p in runs]}
+                write_json(tmp / "compare.json", summary)
+        except OSError as exc:
+            raise _write_failed(exc, results_dir, comparison.results) from None
     if as_json:
         _emit_json({"folder": str(folder.final), **summary})
     if quiet and not as_json:
@@ -621,6 +679,12 @@ def figure(
         written = make_figure(name, cfgs, out_path, run=lambda c: _run_with_progress(c, quiet))
     except ValueError as exc:
         raise fail(f"figure {name}: {exc}") from None
+    except OSError as exc:
+        why = exc.strerror or str(exc)
+        if isinstance(exc, FileExistsError | NotADirectoryError):
+            why = "a part of the path is a file, not a folder"
+        where = f" ({exc.filename})" if exc.filename else ""
+        raise fail(f"figure --out {out_path}: cannot write: {why}{where}", 1) from None
     for path in written if not quiet else ():
         out.print(f"written: {path}", markup=False)
 
@@ -639,4 +703,31 @@ def main() -> None:
     except typer.Abort:
         err.print(INTERRUPTED_MESSAGE, markup=False)
         raise SystemExit(INTERRUPTED) from None
+    except OSError as exc:  # standard output on a full disk or a closed pipe
+        _output_failed(exc)
+    try:
+        sys.stdout.flush()
+    except OSError as exc:
+        _output_failed(exc)
     raise SystemExit(code if isinstance(code, int) else 0)
+
+
+def _output_failed(exc: OSError) -> None:
+    """One line on stderr; what was buffered for stdout is dropped so that Python's own
+    flush at exit does not fail a second time."""
+    from ilctrack.folders import last_folder
+
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    folder = last_folder()
+    written = (
+        f"; the result was written: {folder.final}"
+        if folder is not None and folder.state == "published"
+        else ""
+    )
+    err.print(
+        f"error: cannot write to standard output: {exc.strerror or exc}{written}", markup=False
+    )
+    raise SystemExit(1) from None

@@ -163,8 +163,13 @@ Controller = Annotated[
 class ExperimentConfig(_Schema):
     """One experiment: plant, nominal model, reference, controller."""
 
+    # The folder is ".<stamp>-<name>-<n>.partial": 200 characters keep it within the
+    # 255 bytes a file name may have on common file systems.
     name: str = Field(
-        strict=True, pattern=r"^[A-Za-z0-9_.-]+$", description="Used in the result folder name."
+        strict=True,
+        pattern=r"^[A-Za-z0-9_.-]+$",
+        max_length=200,
+        description="Used in the result folder name (at most 200 characters).",
     )
     dt: Number = Field(gt=0, description="Sample time in s.")
     duration: Number = Field(gt=0, description="Trial length in s; N = duration / dt.")

@@ -39,6 +39,25 @@ def _replace(path: Path, write: Callable[[Path], object]) -> Path:
     return path
 
 
+# Image formats a figure may be written in (matplotlib's, by the suffix of --out).
+IMAGE_SUFFIXES = (".png", ".svg", ".pdf")
+
+
+def outputs(name: str, out: Path) -> list[Path]:
+    """The files ``figure NAME --out OUT`` writes; ValueError for an unusable ``out``."""
+    kind, _ = FIGURES[name]
+    allowed = IMAGE_SUFFIXES if kind is not None else (".md",)
+    if out.suffix.lower() not in allowed:
+        got = f"{out.suffix!r}" if out.suffix else "no suffix"
+        raise ValueError(f"--out {out}: {name} is written as {' or '.join(allowed)}, got {got}")
+    files = [out, out.with_suffix(".json")]
+    if kind is None:
+        files.append(out.with_name(out.stem + "_error_vs_iteration.png"))
+    if len({f.resolve() for f in files}) != len(files):
+        raise ValueError(f"--out {out}: its outputs would overwrite each other")
+    return files
+
+
 def make_figure(
     name: str,
     cfgs: list[ExperimentConfig],
@@ -46,6 +65,7 @@ def make_figure(
     run: Callable[[ExperimentConfig], RunResult] = run_experiment,
 ) -> list[Path]:
     kind, title = FIGURES[name]
+    outputs(name, out)  # refuse an unusable --out before any run
     if kind is not None:
         if len(cfgs) != 1 or cfgs[0].controller.kind != kind:
             got = ", ".join(c.controller.kind for c in cfgs)

@@ -11,6 +11,9 @@ from __future__ import annotations
 import datetime as dt
 import os
 import shutil
+import signal
+import threading
+from contextlib import contextmanager
 from pathlib import Path
 
 INCOMPLETE = "INCOMPLETE"
@@ -30,6 +33,42 @@ def is_incomplete(folder: Path) -> bool:
     name = folder.name
     partial = name.startswith(".") and name.endswith(PARTIAL_SUFFIX)
     return partial or (folder / INCOMPLETE).exists()
+
+
+@contextmanager
+def _sigint_held():
+    """Hold back SIGINT (Ctrl-C) for a few file operations that must not be cut in two:
+    publishing a folder (marker out, rename) and removing a partial one. A Ctrl-C that
+    arrives meanwhile is delivered right after, when what is on disk is settled.
+
+    Python runs signal handlers in the main thread only, so swapping the handler there is
+    enough (blocking the signal with pthread_sigmask is not: BLAS threads may take it)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if caught and callable(previous):
+            previous(signal.SIGINT, None)  # Python's default raises KeyboardInterrupt
+
+
+# The folder this process touched last, so that an interrupted command can say what is on
+# disk ("written", "left incomplete", "nothing"), whichever moment the Ctrl-C came.
+_last: AtomicFolder | None = None
+_open = 0  # folders being written now (a compare folder holds run folders)
+
+
+def last_folder() -> AtomicFolder | None:
+    return _last
+
+
+def forget_last() -> None:
+    global _last
+    _last = None
 
 
 def _candidates(results_dir: Path, name: str, now: dt.datetime):
@@ -69,6 +108,13 @@ class AtomicFolder:
         self.now = now or _now()
         self.final: Path | None = None
         self.tmp: Path | None = None
+        self.state = "new"  # -> claimed -> published | removed | left (partial on disk)
+
+    def _remove_partial(self) -> None:
+        with _sigint_held():
+            if self.tmp is not None:
+                shutil.rmtree(self.tmp, ignore_errors=True)
+                self.state = "left" if os.path.lexists(self.tmp) else "removed"
 
     def _claim(self) -> None:
         self.results_dir.mkdir(parents=True, exist_ok=True)
@@ -79,7 +125,7 @@ class AtomicFolder:
             except FileExistsError:
                 continue  # another run is writing this name, or was killed writing it
             self.tmp = tmp  # ours now: __enter__ removes it if anything below fails
-            if final.exists():  # finished and renamed before our mkdir
+            if os.path.lexists(final):  # finished before our mkdir, or any entry there
                 self.tmp = None
                 tmp.rmdir()
                 continue
@@ -87,26 +133,36 @@ class AtomicFolder:
             return
 
     def __enter__(self) -> Path:
+        global _last, _open
+        if _open == 0:  # the outermost folder is the one on disk that matters
+            _last = self
+        _open += 1
         try:
             self._claim()
+            self.state = "claimed"
             assert self.tmp is not None
             (self.tmp / INCOMPLETE).write_text(_marker_text())
         except BaseException:  # Ctrl-C included: leave no empty .partial behind
-            if self.tmp is not None:
-                shutil.rmtree(self.tmp, ignore_errors=True)
+            _open -= 1
+            self._remove_partial()
             raise
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        global _open
+        _open -= 1
         assert self.tmp is not None and self.final is not None
         if exc_type is not None:
-            shutil.rmtree(self.tmp, ignore_errors=True)
+            self._remove_partial()
             return
         try:
             # The marker goes just before the rename; a kill between the two leaves a
-            # folder still named .partial.
-            (self.tmp / INCOMPLETE).unlink()
-            os.rename(self.tmp, self.final)
+            # folder still named .partial. A Ctrl-C waits until both are done.
+            with _sigint_held():
+                (self.tmp / INCOMPLETE).unlink()
+                os.rename(self.tmp, self.final)
+                self.state = "published"
         except BaseException:
-            shutil.rmtree(self.tmp, ignore_errors=True)
+            if self.state != "published":  # a Ctrl-C held back may land just after
+                self._remove_partial()
             raise

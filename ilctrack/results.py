@@ -41,6 +41,7 @@ __all__ = [
     "is_incomplete",
     "metrics",
     "partial_path",
+    "rescue_runs",
     "run_arrays",
     "versions",
     "write_json",
@@ -77,6 +78,26 @@ def write_json(path: Path, data: dict) -> None:
     """Keys in insertion order and floats as ``repr`` (the shortest text that reads back as
     the same double), so equal data always gives equal bytes. Strict JSON: no NaN."""
     path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+
+
+def rescue_runs(results: list[RunResult]) -> Path | None:
+    """When a result folder cannot be written: keep each run's config, metrics and trials
+    (no plots) in a new folder under the system's temporary folder; None if that fails too."""
+    import tempfile
+
+    try:
+        rescue = Path(tempfile.mkdtemp(prefix="ilctrack-rescue-"))
+        for i, result in enumerate(results):
+            target = rescue / f"{i}-{result.config.name}"
+            target.mkdir()
+            (target / "config.yaml").write_text(
+                yaml.safe_dump(config_dump(result.config), sort_keys=False)
+            )
+            np.savez_compressed(target / "trials.npz", **run_arrays(result))
+            write_json(target / "metrics.json", metrics(result))
+    except OSError:
+        return None
+    return rescue
 
 
 def write_run(result: RunResult, results_dir: Path) -> Path:
