@@ -248,7 +248,7 @@ class ExperimentConfig(_Schema):
         n, m, p = self.plant.dims()
         N = self.steps
         if self.x0 is not None and len(self.x0) != n:
-            raise ValueError(f"x0: must have nstates = {n} entries, got {len(self.x0)}")
+            raise ValueError(f"x0: must have nstates = {_entries(n)}, got {len(self.x0)}")
         ref = self.reference
         if isinstance(ref, PaperCircle) and p != 2:
             raise ValueError(f"reference: paper_circle needs noutputs = 2, the plant has {p}")
@@ -276,7 +276,7 @@ class ExperimentConfig(_Schema):
             given = getattr(self.signals, field)
             if given is not None and len(given) != want:
                 raise ValueError(
-                    f"signals.{field}: must have {want} entries (one per {field[:-1]}), "
+                    f"signals.{field}: must have {_entries(want)} (one per {field[:-1]}), "
                     f"got {len(given)}"
                 )
         if self.signals.planar and p != 2:
@@ -291,7 +291,7 @@ class ExperimentConfig(_Schema):
         for i, wp in enumerate(col.waypoints):
             if len(wp.position) != p:
                 raise ValueError(
-                    f"collocation.waypoints.{i}.position: must have noutputs = {p} entries, "
+                    f"collocation.waypoints.{i}.position: must have noutputs = {_entries(p)}, "
                     f"got {len(wp.position)}"
                 )
             step = waypoint_steps([wp.fraction], N)[0]
@@ -309,7 +309,7 @@ class ExperimentConfig(_Schema):
             taken[step] = i
         if col.terminal_state is not None and len(col.terminal_state) != n:
             raise ValueError(
-                f"collocation.terminal_state: must have nstates = {n} entries, "
+                f"collocation.terminal_state: must have nstates = {_entries(n)}, "
                 f"got {len(col.terminal_state)}"
             )
 
@@ -321,6 +321,10 @@ class ExperimentConfig(_Schema):
     def initial_state(self) -> np.ndarray:
         n = self.plant.nstates
         return np.zeros(n) if self.x0 is None else np.asarray(self.x0, dtype=float)
+
+
+def _entries(n: int) -> str:
+    return f"{n} entry" if n == 1 else f"{n} entries"
 
 
 def _size(matrix: list[list[float]]) -> str:

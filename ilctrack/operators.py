@@ -9,6 +9,7 @@ is its own business (:meth:`DenseLifted.check_size`), not validation's.
 
 from __future__ import annotations
 
+import math
 from functools import cached_property
 
 import numpy as np
@@ -55,6 +56,20 @@ class DenseLifted:
         # solution of G du = e
         Q, R = np.linalg.qr(G.T)
         return "qr", (Q, R)
+
+    def condition_estimate(self) -> float:
+        """An estimate of the 1-norm condition number of G (square: LAPACK's gecon on the
+        LU factors; wide: trcon on R of G^T = Q R), O(n^2) once the factors exist; inf
+        when G is singular to working precision."""
+        how, factor = self._factor
+        with np.errstate(all="ignore"):
+            if how == "lu":
+                lu, _ = factor
+                anorm = float(np.abs(self.matrix).sum(axis=0).max())
+                rcond, _ = scipy.linalg.lapack.dgecon(lu, anorm, norm="1")
+            else:
+                rcond, _ = scipy.linalg.lapack.dtrcon(factor[1], norm="1")
+        return math.inf if not rcond > 0 else 1.0 / float(rcond)
 
     def solve(self, e: np.ndarray) -> np.ndarray:
         """The minimum-norm du with G du = e (G^{-1} e for a square G), from a

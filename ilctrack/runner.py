@@ -30,7 +30,8 @@ if TYPE_CHECKING:
 
 class RunStatus(StrEnum):
     CONVERGED = "converged"  # norm(e) < tolerance
-    MAX_ITERATIONS = "max_iterations"  # ran every planned trial without converging
+    MAX_ITERATIONS = "max_iterations"  # a learning law ran every update without converging
+    COMPLETED = "completed"  # a controller that does not learn (dc, mpc) ran its trials
     DIVERGED = "diverged"  # non-finite error, or past divergence_factor x the first error
     SOLVER_FAILED = "solver_failed"  # a solve did not end optimal; see solver_status
 
@@ -114,9 +115,12 @@ class _Trials:
         tolerance: float,
         divergence_factor: float | None,
         on_trial: OnTrial | None,
+        growth_window: int = 0,
     ):
         self.reference = reference
         self.norm, self.tolerance, self.divergence_factor = norm, tolerance, divergence_factor
+        self.growth_window = growth_window
+        self.rising = 0  # consecutive trials whose error rose
         self.inputs: list[np.ndarray] = []
         self.outputs: list[np.ndarray] = []
         self.errors: list[float] = []
@@ -135,6 +139,9 @@ class _Trials:
             return RunStatus.DIVERGED
         if size < self.tolerance:
             return RunStatus.CONVERGED
+        self.rising = self.rising + 1 if len(self.errors) > 1 and size > self.errors[-2] else 0
+        if self.growth_window and self.rising >= self.growth_window and size > self.errors[0]:
+            return RunStatus.DIVERGED
         if len(self.errors) == 1 and self.divergence_factor is not None:
             self.bound = self.divergence_factor * size
         return None
@@ -192,6 +199,7 @@ def run_experiment(
         params.tolerance,
         getattr(params, "divergence_factor", None),
         on_trial,
+        growth_window=getattr(params, "growth_window", 0),
     )
     diagnostics: dict[str, list[float]] = {}
     artifacts: dict[str, np.ndarray] = {}
@@ -200,13 +208,21 @@ def run_experiment(
         controller = experiment.spec.build(params, problem)
         artifacts = experiment.spec.artifacts(controller)
         status = run_loop(controller, source, trials, diagnostics)
+        if status == RunStatus.MAX_ITERATIONS and not experiment.spec.learning:
+            status = RunStatus.COMPLETED  # nothing iterated: every planned trial ran
     except SolverFailure as failure:
         # Nothing from the failed solve is used: the trials so far are kept, and stop here.
         status, message = RunStatus.SOLVER_FAILED, str(failure)
         solver_status = failure.status.value
     if status == RunStatus.DIVERGED:
         last = trials.errors[-1]
-        if math.isfinite(last):
+        if math.isfinite(last) and last <= trials.bound:
+            message = (
+                f"sustained growth: the error rose at each of the last {trials.rising} trials, "
+                f"to {last / trials.errors[0]:.3g} times the first trial's "
+                f"(controller.growth_window = {trials.growth_window})"
+            )
+        elif math.isfinite(last):
             message = (
                 f"error norm {last:.3g} exceeded the bound {trials.bound:.3g} "
                 f"(divergence_factor x the first trial's error)"

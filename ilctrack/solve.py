@@ -7,6 +7,7 @@ backend reports is mapped onto :class:`SolveStatus`; anything but ``optimal`` ra
 
 from __future__ import annotations
 
+import warnings
 from enum import StrEnum
 from typing import TYPE_CHECKING
 
@@ -19,6 +20,7 @@ class SolveStatus(StrEnum):
     INACCURATE = "inaccurate"
     INFEASIBLE = "infeasible"
     UNBOUNDED = "unbounded"
+    ILL_CONDITIONED = "ill_conditioned"  # the data make any solution untrustworthy
     ERROR = "solver_error"
 
 
@@ -59,7 +61,10 @@ class SolverFailure(RuntimeError):
 
     def __init__(self, what: str, status: SolveStatus, detail: str = "") -> None:
         self.status = status
-        message = f"{what}: the solver reported {status.value}"
+        if status is SolveStatus.ILL_CONDITIONED:  # found by ilctrack, not by a solver
+            message = f"{what}: ill-conditioned"
+        else:
+            message = f"{what}: the solver reported {status.value}"
         super().__init__(f"{message} ({detail})" if detail else message)
 
 
@@ -85,7 +90,10 @@ def solve(problem: cp.Problem, solver: str, what: str, precise: bool = False) ->
 
     options = {**_OPTIONS[solver], **(_PRECISE.get(solver, {}) if precise else {})}
     try:
-        problem.solve(warm_start=True, **options)
+        # cvxpy warns "Solution may be inaccurate" on stderr; the status says it (inaccurate)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            problem.solve(warm_start=True, **options)
     except cp.error.SolverError as exc:
         raise SolverFailure(what, SolveStatus.ERROR, str(exc).splitlines()[0]) from exc
     except ValueError as exc:  # cvxpy refuses data with NaN or inf before any solver runs

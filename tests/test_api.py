@@ -80,9 +80,7 @@ def test_api_compare_and_check_contraction():
     qp = make_config("ilc_qp")
     comparison = ilctrack.compare([qp, make_config("mpc", "controller.iterations=2")])
     assert [row["kind"] for row in comparison.rows] == ["ilc_qp", "mpc"]
-    assert (
-        comparison.rows[0]["iterations"] == 3 and comparison.rows[1]["status"] == "max_iterations"
-    )
+    assert comparison.rows[0]["iterations"] == 3 and comparison.rows[1]["status"] == "completed"
     assert "| ILC-QP |" in comparison.markdown()
     report = ilctrack.check_contraction(qp)
     assert report.paper.norm_2 == pytest.approx(0.2, abs=1e-9) and report.guaranteed

@@ -77,6 +77,7 @@ def test_set_overrides_reach_the_run(tmp_path, write_config):
 def test_diverging_run_is_a_result_not_a_crash(tmp_path, write_config):
     data = paper_config("ilc_qp")
     data["plant"] = velocity_gain_plant(3.0)  # I - G_a G_n^{-1} = -2 I
+    data["controller"]["growth_window"] = 0  # the bound alone (sustained growth: elsewhere)
     result = invoke("run", write_config(data), "--results-dir", tmp_path / "res")
     assert result.exit_code == 0, result.output
     metrics = json.loads((only_folder(tmp_path / "res") / "metrics.json").read_text())

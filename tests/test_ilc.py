@@ -236,7 +236,8 @@ def test_every_model_free_update_is_the_bb_step_along_the_true_adjoint():
 
 
 def test_model_free_ilc_with_the_printed_error_difference_diverges():
-    cfg = make_config("ilc_mf", "controller.step_difference=error")
+    # the literal eq. 42 against the 1e6 bound (growth_window=0: the reference has no such test)
+    cfg = make_config("ilc_mf", "controller.step_difference=error", "controller.growth_window=0")
     result = run_experiment(cfg)
     expected = model_free_reference(cfg, lift(result.inputs[0]), "error")
     np.testing.assert_allclose(result.error_history, expected, rtol=1e-8)

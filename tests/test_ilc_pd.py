@@ -110,6 +110,7 @@ def test_ilc_pd_on_random_siso_plants_with_mismatch(seed):
         f"controller.kd={rng.random():.3f}",
         "controller.max_iterations=8",
         "controller.divergence_factor=1e12",
+        "controller.growth_window=0",  # the reference runs every update
         "duration=4.0",
         plant=plant,
         nominal=nominal,
@@ -134,6 +135,7 @@ def test_ilc_pd_with_matrix_gains_on_a_non_square_plant():
         f"controller.kd={kd}",
         "controller.max_iterations=6",
         "controller.divergence_factor=1e12",
+        "controller.growth_window=0",  # the reference runs every update
         "duration=3.0",
         plant=plant,
         nominal=plant,

@@ -56,7 +56,7 @@ def test_mpc_run_equals_the_closed_form_closed_loop_and_repeats_its_error():
         np.testing.assert_allclose(result.outputs[trial], y, atol=1e-7)
     # MPC does not learn: every repetition has the same error (paper section 4.1).
     np.testing.assert_allclose(result.error_history, result.error_history[0], rtol=1e-9)
-    assert result.status == "max_iterations" and result.plant_trials == 3
+    assert result.status == "completed" and result.plant_trials == 3
     assert result.error_history[0] > 0.1
 
 

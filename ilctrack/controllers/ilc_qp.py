@@ -23,7 +23,10 @@ from ilctrack.numerics import check_invertible_lifted
 from ilctrack.problem import TrackingProblem
 from ilctrack.schema import LearningConfig
 from ilctrack.signals import lift, unlift
-from ilctrack.solve import solve
+from ilctrack.solve import SolverFailure, SolveStatus, solve
+
+# eps * cond(G) above this: rounding alone changes du by more than 0.1 % of itself.
+MAX_RELATIVE_ROUNDING = 1e-3
 
 
 class Config(LearningConfig):
@@ -61,8 +64,24 @@ class QPLaw:
     def requests(self, state: State, trial: Trial):
         return ()
 
+    def _check_conditioning(self, update: int) -> None:
+        """G_nominal^+ e is only as good as G's conditioning: refuse to apply an update
+        whose rounding error alone would be large (whatever the solver says)."""
+        condition = self.G.condition_estimate()
+        if condition * np.finfo(float).eps > MAX_RELATIVE_ROUNDING:
+            raise SolverFailure(
+                f"ILC-QP update {update}",
+                SolveStatus.ILL_CONDITIONED,
+                f"G_nominal is ill-conditioned (1-norm condition number about "
+                f"{condition:.2g}): rounding alone makes du = G_nominal^+ e_k meaningless, "
+                "whichever solver is used; a sampled zero outside the unit circle (a "
+                "relative degree above 1 at this dt) does this",
+            )
+
     def delta(self, e: np.ndarray, update: int) -> np.ndarray:
         """du of eq. 45 for the lifted error ``e``."""
+        if update == 1:
+            self._check_conditioning(update)
         if self.solver == "direct":
             return self.G.solve(e)
         self._error.value = e
