@@ -1,44 +1,111 @@
 """Read a config file, apply ``--set`` overrides, validate; every failure is one line.
 
 :class:`ConfigError` carries a message of the form ``FILE: dotted.field: what is wrong``.
+
+YAML is parsed by libyaml (PyYAML's ``CSafeLoader``), some 7 times faster than PyYAML's
+pure-Python parser on large matrices; a file libyaml refuses is parsed again by the
+pure-Python one, whose messages are fuller. ruamel.yaml, YAML 1.2 natively, was measured
+and not taken: its pure-Python parser read a 500 x 500 matrix 1.7 times slower than
+PyYAML's (26 s against 15 s), its C extension is libyaml again, and the two YAML 1.2
+points configs need (``1e-9`` is a number, dates are text) are two resolver lines here.
 """
 
 from __future__ import annotations
 
 import difflib
+import os
 import re
 import reprlib
+import select
+import stat
 import sys
+import types
 import typing
 from pathlib import Path
 from typing import Any
 
 import yaml
 from pydantic import BaseModel, ValidationError
+from pydantic.fields import FieldInfo
+from pydantic_core import to_jsonable_python
 
 from ilctrack.config import ExperimentConfig
+from ilctrack.textsafe import printable
+
+# Bounds that keep a valid config working (a reference of 10^6 samples of 2 outputs is
+# 3 million values in some 30 MB) and stop a file from filling memory before it is used.
+MAX_CONFIG_BYTES = 64 * 2**20
+# Scalars, lists and mappings, counted as written and again with every YAML alias
+# expanded: libyaml keeps some 300 bytes per value, and a 300 KB file of aliased rows
+# expands to a 10000 x 10000 matrix.
+MAX_VALUES = 5_000_000
+# A FIFO or a device: wait this long for its next bytes, then give up.
+READ_IDLE_TIMEOUT_S = 10.0
+# A file libyaml refuses is parsed again by the pure-Python parser for its fuller
+# message only up to this size (that parser takes some 15 s for a megabyte).
+_REPARSE_LIMIT = 256 * 1024
 
 
 class ConfigError(ValueError):
     """A config that cannot be used; ``str()`` is one line for the user."""
 
     def __init__(self, message: str) -> None:
-        # A file name or a value may hold a line break; the message stays one line.
-        super().__init__(message.replace("\r", "\\r").replace("\n", "\\n"))
+        # A file name, a key or a value may hold a line break or a terminal escape:
+        # the message stays one line and prints as text.
+        super().__init__(printable(message))
 
 
-class _Loader(yaml.SafeLoader):
-    """PyYAML's safe loader, made to read configs as YAML 1.2 does and to refuse what
-    PyYAML lets through silently:
+class _TooLarge(ValueError):
+    """A YAML text over MAX_VALUES; ``str()`` says so without naming the file."""
+
+
+_INT_TAG = "tag:yaml.org,2002:int"
+_FLOAT_TAG = "tag:yaml.org,2002:float"
+# Numbers that every resolver of PyYAML's and ours reads alike: decimal integers without
+# a leading zero (YAML 1.1 reads 017 as octal) and decimals with a point or an exponent.
+_PLAIN_INT = re.compile(r"[-+]?(?:0|[1-9][0-9]*)\Z")
+_PLAIN_FLOAT = re.compile(r"[-+]?[0-9]+(?:\.[0-9]*(?:[eE][-+]?[0-9]+)?|[eE][-+]?[0-9]+)\Z")
+
+
+class _ConfigRules:
+    """What ilctrack's loaders add to PyYAML's safe loader: configs read as YAML 1.2
+    does, and PyYAML's silent leniencies refused.
 
     * ``1e-9`` is a number (YAML 1.1, PyYAML's default, wants ``1.0e-9`` and would hand
       ``1e-9`` over as a string);
     * ``2024-01-01`` is a string, not a date (configs have no dates; a name may look so);
-    * a key given twice in one mapping is an error (PyYAML keeps the last one).
+    * a key given twice in one mapping is an error (PyYAML keeps the last one);
+    * more than MAX_VALUES values as written is an error, raised while the parser builds
+      them (``resolve`` is called for every value without an explicit ``!tag``; those
+      with one are counted in advance, by their ``!``).
     """
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self.values_left = MAX_VALUES - stream.count("!")
+        if self.values_left < 0:
+            raise _TooLarge(f"holds more than {MAX_VALUES} tagged values; at most {MAX_VALUES}")
+
+    def resolve(self, kind: type, value: Any, implicit: Any) -> str:
+        self.values_left -= 1
+        if self.values_left < 0:
+            raise _TooLarge(f"holds more than {MAX_VALUES} values; at most {MAX_VALUES}")
+        # The plain numbers of a matrix, without PyYAML's loop over its resolvers: the
+        # tags it would give (tests/test_hardening2.py checks that they agree).
+        if kind is yaml.ScalarNode and implicit[0]:
+            if _PLAIN_INT.match(value):
+                return _INT_TAG
+            if _PLAIN_FLOAT.match(value):
+                return _FLOAT_TAG
+        return super().resolve(kind, value, implicit)
 
     def construct_object(self, node: yaml.Node, deep: bool = False) -> Any:
         try:
+            # what SafeConstructor makes of a plain number, without its bookkeeping
+            if node.tag == _FLOAT_TAG and _PLAIN_FLOAT.match(node.value):
+                return float(node.value)
+            if node.tag == _INT_TAG and _PLAIN_INT.match(node.value):
+                return int(node.value)
             return super().construct_object(node, deep=deep)
         except (ValueError, TypeError, OverflowError) as exc:
             # `!!int abc`, an integer of over 4300 digits, ...: say where
@@ -69,19 +136,105 @@ class _Loader(yaml.SafeLoader):
         return super().construct_mapping(node, deep=deep)
 
 
-_Loader.yaml_implicit_resolvers = {
+_IMPLICIT_RESOLVERS = {
     start: [(tag, regexp) for tag, regexp in resolvers if tag != "tag:yaml.org,2002:timestamp"]
     for start, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
 }
-_Loader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
-    list("-+0123456789"),
-)
+
+
+def _with_config_rules(base: type) -> type:
+    loader = type(f"Config{base.__name__}", (_ConfigRules, base), {})
+    loader.yaml_implicit_resolvers = {k: list(v) for k, v in _IMPLICIT_RESOLVERS.items()}
+    loader.add_implicit_resolver(
+        "tag:yaml.org,2002:float",
+        re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+        list("-+0123456789"),
+    )
+    return loader
+
+
+_PyLoader = _with_config_rules(yaml.SafeLoader)
+# libyaml when PyYAML was built with it (it nearly always is), else the same rules in Python
+_Loader = _with_config_rules(yaml.CSafeLoader) if yaml.__with_libyaml__ else _PyLoader
+
+
+def _expanded_size(root: yaml.Node) -> int:
+    """The values (scalars, lists, mappings) of ``root`` with every alias expanded, up to
+    MAX_VALUES + 1. An alias is the very node it names, so a memo over nodes counts each
+    shared list or mapping once: the count costs as much as the text, not as its
+    expansion. Raises ComposerError for a list or mapping that contains itself."""
+    size: dict[int, int] = {}  # of lists and mappings; -1 while their items are counted
+    stack: list[tuple[yaml.Node, list[yaml.Node] | None]] = [(root, None)]
+    while stack:
+        node, items = stack.pop()
+        if items is not None:  # every item is counted
+            total = 1 + sum(size.get(id(item), 1) for item in items)
+            size[id(node)] = min(MAX_VALUES + 1, total)
+            continue
+        if id(node) in size or isinstance(node, yaml.ScalarNode):
+            continue
+        if isinstance(node, yaml.MappingNode):
+            items = [item for pair in node.value for item in pair]
+        else:
+            items = node.value
+        size[id(node)] = -1
+        stack.append((node, items))
+        for item in items:
+            if size.get(id(item)) == -1:
+                raise yaml.composer.ComposerError(
+                    None, None, "an alias inside the list or mapping it names", item.start_mark
+                )
+            if not isinstance(item, yaml.ScalarNode):
+                stack.append((item, None))
+    return size.get(id(root), 1)
+
+
+def _compose(loader: Any, text: str) -> yaml.Node | None:
+    """The node graph of ``text``; a text libyaml refuses raises the pure-Python
+    parser's message when that parser is quick enough, else libyaml's."""
+    try:
+        return loader.get_single_node()
+    except (yaml.MarkedYAMLError, yaml.reader.ReaderError) as exc:
+        if not isinstance(loader, _PyLoader):
+            _explain_refusal(exc, text)
+        raise
+
+
+def _explain_refusal(refused: Exception, text: str) -> typing.NoReturn:
+    if len(text) <= _REPARSE_LIMIT:
+        loader = _PyLoader(text)
+        try:
+            loader.get_single_node()  # raises its own, fuller message
+        finally:
+            loader.dispose()
+    if isinstance(refused, yaml.reader.ReaderError):
+        # libyaml counts UTF-8 bytes; the message counts characters
+        head = text.encode("utf-8", "surrogatepass")[: refused.position]
+        index = len(head.decode("utf-8", "ignore"))
+        raise yaml.reader.ReaderError(
+            refused.name, index, refused.character, refused.encoding, refused.reason
+        ) from None
+    raise refused
 
 
 def parse_yaml(text: str):
-    return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+    """The data of one YAML document. Raises yaml.YAMLError, or ValueError when the text
+    holds more than MAX_VALUES values, as written or with its aliases expanded."""
+    try:
+        loader = _Loader(text)
+    except UnicodeEncodeError:  # a lone surrogate (a non-UTF-8 argument): Python's reader
+        loader = _PyLoader(text)  # names it
+    try:
+        node = _compose(loader, text)
+        if node is None:
+            return None
+        if _expanded_size(node) > MAX_VALUES:
+            raise _TooLarge(
+                f"expands to more than {MAX_VALUES} values (YAML aliases?); at most {MAX_VALUES}"
+            )
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
 
 
 def _line_column(text: str, index: int) -> str:
@@ -98,6 +251,8 @@ def _yaml_problem(exc: Exception, text: str) -> str:
         problem = exc.problem or exc.context or str(exc).splitlines()[0]
         if "'\\t'" in problem:
             problem += " (YAML indents with spaces, never tabs)"
+        if "maximum nesting depth" in problem:  # libyaml's limit, 1000 levels
+            problem = "nested too deeply"
         return f"{where}{problem}"
     if isinstance(exc, yaml.reader.ReaderError):
         char = exc.character if isinstance(exc.character, int) else ord(exc.character)
@@ -111,10 +266,62 @@ def _yaml_problem(exc: Exception, text: str) -> str:
 _PARSE_ERRORS = (yaml.YAMLError, ValueError, TypeError, OverflowError, RecursionError)
 
 
+def _megabytes(size: int) -> str:
+    return f"{size / 2**20:.1f} MB".replace(".0 MB", " MB")
+
+
+def _read_bounded(path: Path) -> bytes:
+    """At most MAX_CONFIG_BYTES of ``path``, whatever it is: a file over the bound is
+    refused by its size; a device or a FIFO (whose size says nothing: /dev/zero never
+    ends) by reading one byte more than the bound, each read waiting at most
+    READ_IDLE_TIMEOUT_S, so a FIFO that nothing writes to fails instead of hanging."""
+    info = path.stat()
+    if stat.S_ISDIR(info.st_mode):
+        raise IsADirectoryError
+    too_large = f"too large: {{}}, at most {_megabytes(MAX_CONFIG_BYTES)}"
+    if stat.S_ISREG(info.st_mode):
+        if info.st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{path}: {too_large.format(_megabytes(info.st_size))}")
+        with open(path, "rb") as file:
+            raw = file.read(MAX_CONFIG_BYTES + 1)  # it may have grown since
+    else:
+        raw = _read_stream(path)
+    if len(raw) > MAX_CONFIG_BYTES:
+        more = f"more than {_megabytes(MAX_CONFIG_BYTES)} (and still going?)"
+        raise ConfigError(f"{path}: {too_large.format(more)}")
+    return raw
+
+
+def _read_stream(path: Path) -> bytes:
+    # O_NONBLOCK: opening a FIFO would otherwise wait for a writer, for ever
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    chunks: list[bytes] = []
+    size = 0
+    try:
+        while size <= MAX_CONFIG_BYTES:
+            ready, _, _ = select.select([fd], [], [], READ_IDLE_TIMEOUT_S)
+            if not ready:
+                raise ConfigError(
+                    f"{path}: nothing to read for {READ_IDLE_TIMEOUT_S:g} s "
+                    "(a FIFO no program writes to?)"
+                )
+            try:
+                chunk = os.read(fd, min(2**20, MAX_CONFIG_BYTES + 1 - size))
+            except BlockingIOError:
+                continue
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+    finally:
+        os.close(fd)
+    return b"".join(chunks)
+
+
 def read_yaml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     try:
-        raw = path.read_bytes()
+        raw = _read_bounded(path)
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
     except IsADirectoryError:
@@ -130,8 +337,11 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
             f"{path}: not UTF-8 text: line {line}, column {column}: "
             f"byte 0x{raw[exc.start]:02x} ({exc.reason})"
         ) from None
+    del raw
     try:
         data = parse_yaml(text)
+    except _TooLarge as exc:
+        raise ConfigError(f"{path}: {exc}") from None
     except _PARSE_ERRORS as exc:
         raise ConfigError(f"{path}: invalid YAML: {_yaml_problem(exc, text)}") from None
     if data is None:
@@ -144,7 +354,10 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
 
 
 def apply_override(data: dict[str, Any], override: str) -> None:
-    """``a.b.c=VALUE``: set that dotted key to the YAML-parsed VALUE (list items by index)."""
+    """``a.b.c=VALUE``: set that dotted key to the YAML-parsed VALUE (list items by index).
+
+    A key on the way that the data lacks is filled with the schema's default, so
+    ``collocation.waypoints.2.position=[1, -1]`` changes the third default waypoint."""
     key, sep, raw = override.partition("=")
     key = key.strip()
     if not sep or not key:
@@ -154,11 +367,14 @@ def apply_override(data: dict[str, Any], override: str) -> None:
         raise ConfigError(f"--set {override}: {key!r} has an empty part between dots")
     try:
         value = parse_yaml(raw)
+    except _TooLarge as exc:
+        raise ConfigError(f"--set {override}: the value {exc}") from None
     except _PARSE_ERRORS as exc:
         raise ConfigError(
             f"--set {override}: the value is not valid YAML: {_yaml_problem(exc, raw)}"
         ) from None
     node: Any = data
+    schema: Any = ExperimentConfig  # the annotation of what `node` holds; None: unknown
     for i, part in enumerate(parts):
         last = i == len(parts) - 1
         if isinstance(node, list):
@@ -169,10 +385,14 @@ def apply_override(data: dict[str, Any], override: str) -> None:
                     f"{part!r} is not one of its indices ({valid})"
                 )
             index = int(part)
+            schema = _item_annotation(schema, index)
         else:
             index = part
+            field = _field_of(schema, node, part)
+            schema = field.annotation if field is not None else None
             if not last and node.get(part) is None:
-                node[part] = {}
+                default = _default_data(field)
+                node[part] = default if isinstance(default, dict | list) else {}
         if last:
             node[index] = value
             return
@@ -182,6 +402,55 @@ def apply_override(data: dict[str, Any], override: str) -> None:
                 f"--set {override}: {'.'.join(parts[: i + 1])} is a value ({_shown(node)}), "
                 f"not a mapping or a list, so it has no {parts[i + 1]!r}"
             )
+
+
+def _models_at(annotation: Any) -> list[type[BaseModel]]:
+    """The pydantic models a value of ``annotation`` can be (through Optional, unions and
+    Annotated, not into lists: see :func:`_models_in` for that)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    origin = typing.get_origin(annotation)
+    if origin is typing.Annotated:
+        return _models_at(typing.get_args(annotation)[0])
+    if origin is typing.Union or origin is types.UnionType:
+        return [m for arg in typing.get_args(annotation) for m in _models_at(arg)]
+    return []
+
+
+def _field_of(annotation: Any, data: dict, name: str) -> FieldInfo | None:
+    """The schema field ``name`` of the mapping ``data``, whose annotation is
+    ``annotation``; a union's member is chosen by the ``kind`` already in ``data``."""
+    models = _models_at(annotation)
+    if len(models) > 1:
+        tags = {m.model_fields["kind"].default: m for m in models if "kind" in m.model_fields}
+        try:
+            models = [tags[data.get("kind")]]
+        except (KeyError, TypeError):  # no kind, an unknown one or an unhashable one
+            return None
+    return models[0].model_fields.get(name) if models else None
+
+
+def _item_annotation(annotation: Any, index: int) -> Any:
+    """What item ``index`` of a list or tuple of ``annotation`` holds, if known."""
+    for container in _containers(annotation):
+        args = typing.get_args(container)
+        if typing.get_origin(container) is list and args:
+            return args[0]
+        if args and Ellipsis not in args:
+            return args[min(index, len(args) - 1)]
+        return args[0] if args else None
+    return None
+
+
+def _default_data(field: FieldInfo | None) -> Any:
+    """A field's default as config data (mappings, lists, numbers), or None."""
+    if field is None or field.is_required():
+        return None
+    try:
+        default = field.get_default(call_default_factory=True)
+        return to_jsonable_python(default)
+    except (TypeError, ValueError):  # a factory that needs the other fields, or no JSON form
+        return None
 
 
 _REPR = reprlib.Repr()
