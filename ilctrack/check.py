@@ -278,7 +278,7 @@ def validate_tolerances(rtol: float, atol: float) -> None:
     infinite one would pass any value, a NaN would fail every one)."""
     for name, value in (("--rtol", rtol), ("--atol", atol)):
         number = isinstance(value, int | float) and not isinstance(value, bool)
-        if not (number and math.isfinite(value) and value >= 0):
+        if not (number and math.isfinite(_as_float(value)) and value >= 0):
             shown = _number_text(value) if number else repr(value)
             raise ValueError(f"{name} must be finite and non-negative, got {shown}")
 

@@ -2,9 +2,10 @@
 
 :class:`ConfigError` carries a message of the form ``FILE: dotted.field: what is wrong``.
 
-YAML is parsed by libyaml (PyYAML's ``CSafeLoader``), some 7 times faster than PyYAML's
-pure-Python parser on large matrices; a file libyaml refuses is parsed again by the
-pure-Python one, whose messages are fuller. ruamel.yaml, YAML 1.2 natively, was measured
+YAML is parsed by libyaml (PyYAML's ``CSafeLoader``): a 500 x 500 matrix reads in some
+1.5 s instead of 15-19 s with PyYAML's pure-Python parser, an 11 MB reference in 13-30 s
+instead of 90-110 s (a shared 2-core machine). A file libyaml refuses is parsed again by
+the pure-Python parser, whose messages are fuller. ruamel.yaml, YAML 1.2 natively, was measured
 and not taken: its pure-Python parser read a 500 x 500 matrix 1.7 times slower than
 PyYAML's (26 s against 15 s), its C extension is libyaml again, and the two YAML 1.2
 points configs need (``1e-9`` is a number, dates are text) are two resolver lines here.
