@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import sys
 import tempfile
 import threading
@@ -30,6 +29,7 @@ from ilctrack.__main__ import INTERRUPTED, INTERRUPTED_MESSAGE
 from ilctrack.config import ExperimentConfig
 from ilctrack.load import ConfigError, apply_override, load_config, validate
 from ilctrack.paper import COMPARED, paper_config
+from ilctrack.textsafe import printable
 
 try:  # Typer >= 0.25 carries its own copy of click
     from typer._click.exceptions import UsageError
@@ -67,15 +67,6 @@ Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress, no summ
 AsJson = Annotated[
     bool, typer.Option("--json", help="One JSON document on stdout; human text on stderr.")
 ]
-
-# Control characters (C0, DEL, C1) and bidirectional overrides: a name, key or path that
-# holds one must not reach the terminal raw (ESC [2J clears the screen).
-_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u202a-\u202e\u2066-\u2069]")
-
-
-def printable(text: str) -> str:
-    """``text`` with every control character shown as an escape (\\x1b, \\n, \\u202e)."""
-    return _CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), text)
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:
@@ -385,8 +376,19 @@ MAX_LISTED = 30
 def _check_folder(folder: Path, *, rtol: float, atol: float, quiet: bool) -> None:
     """``run --check DIR``. It writes no folder: it verifies a result, and a second copy of
     the same run would only be clutter (``run DIR/config.yaml`` makes one on purpose)."""
-    from ilctrack.check import MISSING, NotAResultFolder, check_run, read_run_folder
+    from ilctrack.check import (
+        MISSING,
+        NotAResultFolder,
+        check_run,
+        read_run_folder,
+        validate_tolerances,
+    )
     from ilctrack.results import VOLATILE_KEYS
+
+    try:
+        validate_tolerances(rtol, atol)
+    except ValueError as exc:
+        raise fail(str(exc)) from None
 
     def shown(value) -> str:
         text = MISSING if value == MISSING else json.dumps(value)

@@ -144,7 +144,7 @@ TAMPERED = {
     "Infinity": (_set("final_error", math.inf), "final_error", "non-finite number (Infinity)"),
     "-Infinity": (_set("error_history/0", -math.inf), "error_history[0]", "(-Infinity)"),
     "NaN": (_set("final_error_norms/2", math.nan), "final_error_norms.2", "number (NaN)"),
-    "NaN where null": (_set("step_sizes", math.nan), "step_sizes", "recorded a number, re-run"),
+    "NaN where null": (_set("iterations", math.nan), "iterations", "recorded a number, re-run"),
     "bool for a bool-valued key": (_set("inputs_within_limits", 1), "inputs_within_limits", None),
     "bool for a number": (_set("N", True), "N", "recorded a boolean, re-run a number"),
     "string for a number": (_set("dt", "0.1"), "dt", "recorded a string, re-run a number"),
@@ -201,7 +201,7 @@ def test_nan_matches_only_nan_at_the_same_place(recorded, rerun):
     # (planned_y, the collocation plan, enters no metric.)
     planned = rerun.planned_outputs.copy()
     planned[7, 0] = np.nan
-    diverged = dataclasses.replace(rerun, planned_outputs=planned)
+    diverged = dataclasses.replace(rerun, artifacts={**rerun.artifacts, "planned_y": planned})
     recorded.arrays["planned_y"][7, 0] = np.nan
     assert check_run(recorded, diverged).identical
     recorded.arrays["planned_y"][7, 0] = rerun.planned_outputs[7, 0]
