@@ -26,6 +26,10 @@ from ilctrack.reference import paper_circle
 # What the trial history of one run may take in memory (inputs and outputs of every trial,
 # kept twice while the result is assembled). Runs past it are refused before they start.
 MAX_HISTORY_BYTES = 2 * 1024**3
+# Direct collocation is one cvxpy problem with N (nstates + ninputs) variables: measured
+# here, 100,000 variables took 290 MB peak and 25 s (about 1.5 kB a variable), so this
+# bound is about 750 MB and a few minutes.
+MAX_COLLOCATION_VARIABLES = 500_000
 
 
 @dataclass(frozen=True)
@@ -67,6 +71,10 @@ def collocation_plan(cfg: ExperimentConfig, nstates: int) -> CollocationPlan | N
     )
 
 
+def _uses_collocation(cfg: ExperimentConfig) -> bool:
+    return cfg.controller.kind == "dc" or getattr(cfg.controller, "init", None) == "dc"
+
+
 def build_experiment(cfg: ExperimentConfig) -> Experiment:
     """The built experiment of ``cfg`` (made once per config object and kept on it)."""
     built = cfg._built
@@ -84,6 +92,14 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
     )
     spec = REGISTRY[cfg.controller.kind]
     spec.check(cfg.controller, problem)
+    if problem.collocation is not None and _uses_collocation(cfg):
+        variables = problem.N * (nominal.nstates + nominal.ninputs)
+        if variables > MAX_COLLOCATION_VARIABLES:
+            raise ValueError(
+                f"duration: direct collocation over N = {problem.N} samples has {variables} "
+                f"variables; at most {MAX_COLLOCATION_VARIABLES} (about 750 MB): use "
+                "init: zeros, a shorter trial or a longer dt"
+            )
     experiment = Experiment(config=cfg, problem=problem, plant_model=plant, spec=spec)
     cost = experiment.history_bytes()
     if cost > MAX_HISTORY_BYTES:

@@ -587,6 +587,7 @@ def validate_cmd(
         "noutputs": cfg.plant.noutputs,
         "max_trials": experiment.max_trials,
         "history_bytes": experiment.history_bytes(),
+        "not_checked": experiment.spec.validation_note or None,
     }
     if as_json:
         _emit_json(report)
@@ -601,6 +602,8 @@ def validate_cmd(
         markup=False,
         soft_wrap=True,
     )
+    if experiment.spec.validation_note:
+        err.print(f"note: {experiment.spec.validation_note}", markup=False, soft_wrap=True)
 
 
 def _law_parameters(spec) -> list[dict]:

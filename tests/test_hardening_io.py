@@ -182,3 +182,24 @@ def test_a_name_too_long_for_a_folder_is_refused_before_the_run(write_config, tm
     assert result.exit_code == 0, result.output
     (folder,) = complete_folders(tmp_path / "r")
     assert folder.name.endswith("n" * 200)
+
+
+def test_work_a_valid_config_implies_is_bounded_and_stated(write_config):
+    # collocation over 10^5 samples (600,000 variables) is refused before it is built
+    data = paper_config("dc")
+    data["dt"] = 1e-4
+    result = runner.invoke(app, ["validate", str(write_config(data))])
+    assert "duration: direct collocation over N = 100000 samples has 600000 variables" in (
+        one_error(result, 2)
+    )
+    # a learning run whose trial history would not fit is refused, naming what to change
+    data = paper_config("ilc_mf")
+    data.update(dt=1e-5, duration=10.0)
+    data["controller"]["init"] = "zeros"
+    result = runner.invoke(app, ["validate", str(write_config(data))])
+    assert "duration: 201 trials of N = 1000000 samples would keep 12.0 GB" in one_error(result, 2)
+    # and validate says what an accepted one costs
+    result = runner.invoke(app, ["validate", str(write_config(paper_config("ilc_qp"))), "--json"])
+    import json
+
+    assert json.loads(result.stdout)["history_bytes"] == 2 * 51 * 100 * 4 * 8

@@ -126,6 +126,7 @@ class LawSpec:
     learning: bool = True
     learning_matrix: Callable[[Any, TrackingProblem], np.ndarray] | None = None
     artifacts: Callable[[Controller], dict[str, np.ndarray]] = lambda controller: {}
+    validation_note: str = ""  # what validation cannot promise for this law, shown by validate
 
     def max_trials(self, params: Any) -> int:
         if hasattr(params, "max_iterations"):

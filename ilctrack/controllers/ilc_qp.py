@@ -122,4 +122,7 @@ SPEC = LawSpec(
     config=Config,
     build=build,
     check=check,
+    validation_note="validate checks that C B_d, the first Markov parameter, is invertible, "
+    "not how well conditioned G_nominal is over the whole trial (a sampled zero outside the "
+    "unit circle makes it ill-conditioned): check-contraction and the run report that",
 )
