@@ -36,12 +36,21 @@ MAX_COLLOCATION_VARIABLES = 500_000
 class Experiment:
     config: ExperimentConfig
     problem: TrackingProblem  # what the controller sees: the nominal model
-    plant_model: DiscreteStateSpace  # the actual plant, for the trial source only
+    plant_model: DiscreteStateSpace | None  # the actual plant, for the trial source only
     spec: LawSpec
 
     @property
     def max_trials(self) -> int:
         return self.spec.max_trials(self.config.controller)
+
+    def actual_plant(self, what: str) -> DiscreteStateSpace:
+        """The plant's model, or ValueError("plant: ...") for a learning-only config."""
+        if self.plant_model is None:
+            raise ValueError(
+                f"plant: {what} needs the actual plant, and this config has none (a config "
+                "without `plant` is for `ilctrack learn` on a real machine)"
+            )
+        return self.plant_model
 
     def history_bytes(self) -> int:
         """Memory of the kept trials (u and y of every main trial, twice)."""
@@ -81,7 +90,9 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
     if isinstance(built, Experiment) and built.config is cfg:
         return built
     # Every controller and the plant run on the ZOH discretisation (paper eq. 11-12).
-    plant = discretize(cfg.plant.A, cfg.plant.B, cfg.plant.C, cfg.dt, "plant")
+    plant = None
+    if cfg.plant is not None:
+        plant = discretize(cfg.plant.A, cfg.plant.B, cfg.plant.C, cfg.dt, "plant")
     nominal = discretize(cfg.nominal.A, cfg.nominal.B, cfg.nominal.C, cfg.dt, "nominal")
     problem = TrackingProblem(
         nominal=nominal,

@@ -142,11 +142,21 @@ def _exit_on_interrupt():
         raise _interrupted() from None
 
 
-def _load(path: str, overrides: list[str] | None) -> ExperimentConfig:
+def _load(
+    path: str, overrides: list[str] | None, *, simulated: str | None = None
+) -> ExperimentConfig:
+    """The validated config at ``path``; ``simulated`` names a command that runs the actual
+    plant, which a learning-only config (no ``plant``) cannot."""
     try:
-        return load_config(path, overrides or [])
+        cfg = load_config(path, overrides or [])
     except ConfigError as exc:
         raise fail(str(exc)) from None
+    if simulated is not None and cfg.plant is None:
+        raise fail(
+            f"{path}: plant: {simulated} simulates the actual plant, and this config has none "
+            "(a config without `plant` is for `ilctrack learn`)"
+        )
+    return cfg
 
 
 def _check_writable(results_dir: Path) -> None:
@@ -344,7 +354,7 @@ def run(
         from ilctrack.metrics import metrics
         from ilctrack.results import write_run
 
-        cfg = _load(config, set_)
+        cfg = _load(config, set_, simulated="run")
         _check_writable(results_dir)
         result = _run_with_progress(cfg, quiet)
         # Ctrl-C while writing: write_run removes its partial folder before this sees it.
@@ -453,7 +463,7 @@ def compare(
     from ilctrack.results import AtomicFolder, write_json, write_run
 
     if configs:
-        cfgs = [_load(path, set_) for path in configs]
+        cfgs = [_load(path, set_, simulated="compare") for path in configs]
     else:
         cfgs = []
         for kind in COMPARED:
@@ -526,7 +536,7 @@ def check_contraction_cmd(
     config."""
     from ilctrack.contraction import GUARANTEES, check_contraction, require_invertible_nominal
 
-    cfg = _load(config, set_)
+    cfg = _load(config, set_, simulated="check-contraction")
     try:
         require_invertible_nominal(cfg)  # eq. 47 needs G_nominal^{-1}
     except ValueError as exc:
@@ -582,9 +592,9 @@ def validate_cmd(
         "valid": True,
         "controller": cfg.controller.kind,
         "N": cfg.steps,
-        "nstates": cfg.plant.nstates,
-        "ninputs": cfg.plant.ninputs,
-        "noutputs": cfg.plant.noutputs,
+        "nstates": cfg.nominal.nstates,
+        "ninputs": cfg.nominal.ninputs,
+        "noutputs": cfg.nominal.noutputs,
         "max_trials": experiment.max_trials,
         "history_bytes": experiment.history_bytes(),
         "not_checked": experiment.spec.validation_note or None,
@@ -596,8 +606,8 @@ def validate_cmd(
         return
     out.print(
         f"{printable(config)}: valid ({cfg.controller.kind}, N = {cfg.steps}, "
-        f"{cfg.plant.nstates} states, {cfg.plant.ninputs} inputs, "
-        f"{cfg.plant.noutputs} outputs; at most {experiment.max_trials} trials, "
+        f"{cfg.nominal.nstates} states, {cfg.nominal.ninputs} inputs, "
+        f"{cfg.nominal.noutputs} outputs; at most {experiment.max_trials} trials, "
         f"{report['history_bytes'] / 1e6:.2g} MB of trial history)",
         markup=False,
         soft_wrap=True,
@@ -679,7 +689,7 @@ def figure(
 
     if name not in FIGURES:
         raise fail(f"figure: unknown name {name!r}; one of {', '.join(FIGURES)}")
-    cfgs = [_load(path, set_) for path in configs]
+    cfgs = [_load(path, set_, simulated="figure") for path in configs]
     try:
         written = make_figure(name, cfgs, out_path, run=lambda c: _run_with_progress(c, quiet))
     except ValueError as exc:
@@ -692,6 +702,161 @@ def figure(
         raise fail(f"figure --out {out_path}: cannot write: {why}{where}", 1) from None
     for path in written if not quiet else ():
         out.print(f"written: {path}", markup=False)
+
+
+@app.command()
+def export(
+    run_dir: Annotated[Path, typer.Argument(help="A complete result folder.")],
+    csv: Annotated[bool, typer.Option("--csv", help="One CSV file per trial.")] = True,
+    out_dir: Annotated[
+        Path | None, typer.Option("--out", help="Where to write; default RUN_DIR/csv.")
+    ] = None,
+    quiet: Quiet = False,
+) -> None:
+    """Write a run's trials as CSV: trial-NNN.csv with t_u, the inputs, t_y, the outputs and
+    the reference (names from the config's signals)."""
+    from ilctrack.check import NotAResultFolder, read_run_folder
+    from ilctrack.tables import trial_csv
+
+    try:
+        recorded = read_run_folder(run_dir)
+    except NotAResultFolder as exc:
+        raise fail(str(exc)) from None
+    cfg = _load(str(recorded.config_path), [])
+    target = out_dir if out_dir is not None else run_dir / "csv"
+    arrays = recorded.arrays
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+        written = []
+        for k in range(arrays["u"].shape[0]):
+            path = target / f"trial-{k:03d}.csv"
+            tmp = path.with_name(f".{path.name}.tmp")
+            tmp.write_text(trial_csv(cfg, arrays, k))
+            os.replace(tmp, path)
+            written.append(path)
+    except OSError as exc:
+        raise fail(f"export --out {target}: cannot write: {exc.strerror or exc}", 1) from None
+    if not quiet:
+        out.print(f"written: {len(written)} trials to {printable(str(target))}", markup=False)
+
+
+learn_app = typer.Typer(
+    no_args_is_help=True,
+    help="Learn on a real machine: issue inputs as CSV files, read the measured trials back.",
+)
+app.add_typer(learn_app, name="learn")
+
+_REQUEST_TEXT = {
+    "trial": "the next learning trial",
+    "time_reversed_error": "an extra trial for the adjoint: apply this input (the last error, "
+    "time-reversed) as it is",
+    "zero_input": "an extra trial with zero input, to measure the free response",
+}
+
+
+def _say_next(issued, as_json: bool, quiet: bool, extra: dict | None = None) -> None:
+    what = _REQUEST_TEXT.get(issued.kind, issued.kind)
+    folder = issued.path.parent
+    data = {"next": str(issued.path), "kind": issued.kind, "trial": issued.trial, **(extra or {})}
+    if as_json:
+        _emit_json(data)
+    elif not quiet:
+        out.print(
+            f"next: apply {printable(str(issued.path))} ({what}; trial {issued.trial}); then "
+            f"ilctrack learn step {printable(str(folder))} --measured FILE",
+            markup=False,
+            soft_wrap=True,
+        )
+
+
+@learn_app.command("init")
+def learn_init(
+    config: Annotated[str, typer.Argument(help="Experiment config (YAML); plant optional.")],
+    session: Annotated[Path, typer.Option("--session", help="New folder for the session.")],
+    clip: Annotated[
+        bool, typer.Option("--clip", help="Clip issued inputs to input_limits (else refuse).")
+    ] = False,
+    set_: Overrides = None,
+    quiet: Quiet = False,
+    as_json: AsJson = False,
+) -> None:
+    """Start a learning session: write the first input to apply."""
+    from ilctrack import session as sessions
+
+    cfg = _load(config, set_)
+    try:
+        issued, warnings = sessions.init(cfg, session, clip=clip)
+    except (sessions.SessionError, OSError) as exc:
+        raise fail(str(exc)) from None
+    for warning in warnings:
+        err.print(warning, markup=False)
+    _say_next(issued, as_json, quiet)
+
+
+@learn_app.command("step")
+def learn_step(
+    session: Annotated[Path, typer.Argument(help="The session folder.")],
+    measured: Annotated[Path, typer.Option("--measured", help="The measured trial (CSV).")],
+    resample: Annotated[
+        bool, typer.Option("--resample", help="Interpolate a trial sampled at other times.")
+    ] = False,
+    quiet: Quiet = False,
+    as_json: AsJson = False,
+) -> None:
+    """Read the measured answer to the last issued file; write the next one."""
+    from ilctrack import session as sessions
+
+    with _exit_on_interrupt():
+        try:
+            issued, size, warnings = sessions.step(session, measured, resample=resample)
+        except (sessions.SessionError, OSError) as exc:
+            raise fail(str(exc)) from None
+    for warning in warnings:
+        err.print(warning, markup=False)
+    if size is not None and not quiet and not as_json:
+        out.print(
+            f"measured trial {issued.trial - 1 if issued.kind == 'trial' else issued.trial}: "
+            f"error {size:.4g}",
+            markup=False,
+        )
+    _say_next(issued, as_json, quiet, {"error": size})
+
+
+@learn_app.command("status")
+def learn_status(
+    session: Annotated[Path, typer.Argument(help="The session folder.")],
+    quiet: Quiet = False,
+    as_json: AsJson = False,
+) -> None:
+    """The error of every measured trial, the law, the next file; draws progress.png."""
+    from ilctrack import session as sessions
+    from ilctrack.plotting import save_figure
+
+    try:
+        cfg, meta = sessions.load(session)
+        save_figure(sessions.progress_figure(cfg, meta["errors"]), session / "progress.png")
+    except (sessions.SessionError, OSError) as exc:
+        raise fail(str(exc)) from None
+    data = {
+        "law": meta["law"],
+        "errors": meta["errors"],
+        "tolerance": cfg.controller.tolerance,
+        "norm": cfg.controller.norm,
+        "next": str(session / meta["pending"]["file"]),
+        "next_kind": meta["pending"]["kind"],
+        "progress": str(session / "progress.png"),
+    }
+    if as_json:
+        _emit_json(data)
+        return
+    if quiet:
+        return
+    out.print(f"session {printable(str(session))}: {meta['law']} ({cfg.name})", markup=False)
+    for k, size in enumerate(meta["errors"]):
+        flag = " (below tolerance)" if size < cfg.controller.tolerance else ""
+        out.print(f"  trial {k}: {cfg.controller.norm}-norm error {size:.4g}{flag}", markup=False)
+    out.print(f"next: {printable(data['next'])} ({data['next_kind']})", markup=False)
+    out.print(f"drawn: {printable(data['progress'])}", markup=False)
 
 
 def main() -> None:

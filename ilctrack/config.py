@@ -173,7 +173,11 @@ class ExperimentConfig(_Schema):
     )
     dt: Number = Field(gt=0, description="Sample time in s.")
     duration: Number = Field(gt=0, description="Trial length in s; N = duration / dt.")
-    plant: LTIModel = Field(description="The ACTUAL system, continuous time.")
+    plant: LTIModel | None = Field(
+        None,
+        description="The ACTUAL system, continuous time; null for a config used only to "
+        "learn on a real machine (`ilctrack learn`), which runs no simulation.",
+    )
     nominal: LTIModel = Field(description="The model the controller believes (paper eq. 7-9).")
     x0: list[Number] | None = Field(None, description="Initial state; default zeros.")
     reference: Reference = Field(default_factory=PaperCircle, description="What to track.")
@@ -245,7 +249,7 @@ class ExperimentConfig(_Schema):
 
     @model_validator(mode="after")
     def _fits_together(self) -> ExperimentConfig:
-        n, m, p = self.plant.dims()
+        n, m, p = self.model_dims()
         N = self.steps
         if self.x0 is not None and len(self.x0) != n:
             raise ValueError(f"x0: must have nstates = {_entries(n)}, got {len(self.x0)}")
@@ -283,7 +287,7 @@ class ExperimentConfig(_Schema):
             raise ValueError(f"signals.planar: a planar path needs noutputs = 2, got {p}")
 
     def _check_collocation(self) -> None:
-        n, _, p = self.plant.dims()
+        n, _, p = self.model_dims()
         N = self.steps
         col = self.collocation
         assert col is not None
@@ -313,13 +317,17 @@ class ExperimentConfig(_Schema):
                 f"got {len(col.terminal_state)}"
             )
 
+    def model_dims(self) -> tuple[int, int, int]:
+        """(nstates, ninputs, noutputs), shared by the plant and the nominal model."""
+        return self.nominal.dims()
+
     @property
     def steps(self) -> int:
         """N, the samples in one trial."""
         return int(round(self.duration / self.dt))
 
     def initial_state(self) -> np.ndarray:
-        n = self.plant.nstates
+        n = self.nominal.nstates
         return np.zeros(n) if self.x0 is None else np.asarray(self.x0, dtype=float)
 
 

@@ -129,7 +129,7 @@ def require_invertible_nominal(cfg: ExperimentConfig) -> None:
     check_invertible_lifted(
         problem.nominal, problem.N, "check-contraction", square=True, field="nominal.B"
     )
-    finite_markov(experiment.plant_model, problem.N, "plant")
+    finite_markov(experiment.actual_plant("check-contraction"), problem.N, "plant")
 
 
 def check_contraction(cfg: ExperimentConfig) -> ContractionReport:

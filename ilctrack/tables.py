@@ -32,3 +32,20 @@ def run_dataframe(result: RunResult):
         data[name] = result.outputs[:, :, i].reshape(-1)
         data[f"{name}_ref"] = np.tile(result.reference[:, i], K)
     return pd.DataFrame(data)
+
+
+def trial_csv(cfg, arrays: dict[str, np.ndarray], k: int) -> str:
+    """Trial ``k`` of a result's arrays (trials.npz) as CSV text: ``t_u``, the inputs,
+    ``t_y``, the outputs, then the reference as ``<output>_ref``; floats as repr."""
+    N = arrays["u"].shape[1]
+    t_u = arrays.get("t_u", cfg.dt * np.arange(N))
+    t_y = arrays.get("t_y", cfg.dt * np.arange(1, N + 1))
+    signals = cfg.signals
+    m, p = arrays["u"].shape[2], arrays["y"].shape[2]
+    inputs = [s.name for s in signals.inputs] if signals.inputs else [f"u{i}" for i in range(m)]
+    outputs = [s.name for s in signals.outputs] if signals.outputs else [f"y{i}" for i in range(p)]
+    header = ["t_u", *inputs, "t_y", *outputs, *(f"{o}_ref" for o in outputs)]
+    columns = np.column_stack([t_u, arrays["u"][k], t_y, arrays["y"][k], arrays["reference"]])
+    rows = [",".join(header)]
+    rows += [",".join(repr(float(v)) for v in row) for row in columns]
+    return "\n".join(rows) + "\n"

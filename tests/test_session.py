@@ -1,0 +1,285 @@
+"""Learning sessions on a machine (ilctrack learn), driven through the real CLI, with a
+simulated plant standing in for the machine as a separate step (examples/simulated_machine.py,
+numpy and scipy only) that reads each issued CSV and writes the measured one."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from ilctrack.cli import app
+from ilctrack.load import load_config
+from ilctrack.runner import run_experiment
+
+ROOT = Path(__file__).resolve().parent.parent
+runner = CliRunner()
+
+_spec = importlib.util.spec_from_file_location("machine", ROOT / "examples/simulated_machine.py")
+machine = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(machine)
+
+
+def cli(*args) -> dict:
+    result = runner.invoke(app, [*map(str, args), "--json"])
+    assert result.exit_code == 0, result.output
+    return json.loads(result.stdout)
+
+
+def error_line(*args, code: int = 2) -> str:
+    result = runner.invoke(app, list(map(str, args)))
+    assert result.exit_code == code, result.output
+    assert "Traceback" not in result.output
+    (line,) = result.output.strip().splitlines()
+    return line
+
+
+def drive(config: Path, session: Path, trials: int, overrides=()) -> list[float]:
+    """A whole session: init, then for each issued file the machine answers and we step."""
+    sets = [a for o in overrides for a in ("--set", o)]
+    issued = cli("learn", "init", config, "--session", session, *sets)
+    plant = session / "config.yaml"  # the resolved config: the machine's plant, x0 and names
+    errors = []
+    for k in range(10_000):
+        measured = session.parent / f"measured-by-machine-{k}.csv"
+        machine.answer(plant, Path(issued["next"]), measured)
+        issued = cli("learn", "step", session, "--measured", measured)
+        if issued["error"] is not None:
+            errors.append(issued["error"])
+        if len(errors) == trials:
+            return errors
+    raise AssertionError("the session never produced the trials")
+
+
+@pytest.mark.parametrize(
+    "kind,overrides",
+    [
+        ("ilc_qp", ()),
+        ("ilc_lqr", ()),
+        ("ilc_mf", ("controller.max_iterations=8",)),
+        ("ilc_mf", ("controller.max_iterations=4", "x0=[0.05, 0, -0.05, 0]")),
+        ("ilc_pd", ("controller.max_iterations=8",)),
+    ],
+)
+def test_a_session_matches_ilctrack_run_on_the_same_plant(tmp_path, kind, overrides):
+    config = ROOT / "configs" / f"{kind}.yaml"
+    expected = run_experiment(load_config(config, list(overrides)))
+    errors = drive(config, tmp_path / "s", len(expected.error_history), overrides)
+    np.testing.assert_allclose(errors, expected.error_history, rtol=1e-9)
+    session = tmp_path / "s"
+    last = len(expected.error_history) - 1
+    issued_last = np.loadtxt(session / f"input-{last:03d}.csv", delimiter=",", skiprows=2)
+    np.testing.assert_allclose(issued_last[:, 1:], expected.inputs[-1], rtol=1e-9, atol=1e-12)
+    # the model-free law asked for its time-reversed trials, named so in the files
+    requests = sorted(p.name for p in session.glob("request-*.csv"))
+    if kind == "ilc_mf":
+        kinds = {r.split("-", 3)[3] for r in requests}
+        assert kinds <= {"time_reversed_error.csv", "zero_input.csv"}
+        # one per update (the last one issued for the update after the last trial), plus the
+        # zero-input trial that measures the free response once when x0 != 0
+        zero = 1 if "x0" in "".join(overrides) else 0
+        assert len(requests) == len(errors) + zero
+    else:
+        assert requests == []
+
+
+def test_a_learning_only_config_needs_no_plant(tmp_path):
+    data = yaml.safe_load((ROOT / "configs/ilc_qp.yaml").read_text())
+    del data["plant"]
+    config = tmp_path / "machine.yaml"
+    config.write_text(yaml.safe_dump(data))
+    issued = cli("learn", "init", config, "--session", tmp_path / "s")
+    assert Path(issued["next"]).name == "input-000.csv"
+    assert "plant: run simulates the actual plant" in error_line("run", config)
+
+
+@pytest.fixture
+def started(tmp_path):
+    config = ROOT / "configs/ilc_qp.yaml"
+    session = tmp_path / "s"
+    issued = cli("learn", "init", config, "--session", session)
+    measured = tmp_path / "m.csv"
+    machine.answer(config, Path(issued["next"]), measured)
+    return session, measured
+
+
+def edit(path: Path, change) -> Path:
+    lines = path.read_text().splitlines()
+    out = path.with_name("edited-" + path.name)
+    out.write_text("\n".join(change(lines)) + "\n")
+    return out
+
+
+@pytest.mark.parametrize(
+    "change,expected",
+    [
+        (
+            lambda x: [
+                x[0],
+                x[1],
+                *(l.replace("0.1", "0.11", 1) if i == 0 else l for i, l in enumerate(x[2:])),
+            ],
+            "line 3: t = 0.11, expected 0.1 (sample time dt = 0.1",
+        ),
+        (
+            lambda x: [x[0], "t,x", *(",".join(l.split(",")[:2]) for l in x[2:])],
+            "line 2: columns t,x; expected t,x,y (missing y)",
+        ),
+        (lambda x: [x[0], "t,x,z", *x[2:]], "line 2: columns t,x,z; expected t,x,y"),
+        (lambda x: x[:50], "48 samples, expected N = 100"),
+        (
+            lambda x: [*x[:10], x[10].rsplit(",", 1)[0] + ",nan", *x[11:]],
+            "line 11: a value is not finite",
+        ),
+        (
+            lambda x: [*x[:10], x[10].rsplit(",", 1)[0]],
+            "line 11: 2 values, expected 3 (truncated?)",
+        ),
+        (lambda x: x[1:], "does not say which input it answers"),
+        (lambda x: [x[0].replace("sha256=", "sha256=0"), *x[1:]], "(an answer to another input?)"),
+    ],
+    ids=[
+        "sample time",
+        "missing column",
+        "renamed column",
+        "truncated",
+        "NaN",
+        "short row",
+        "no answer line",
+        "wrong hash",
+    ],
+)
+def test_a_bad_measured_file_is_one_line_and_changes_nothing(started, change, expected):
+    session, measured = started
+    before = {p.name: p.read_bytes() for p in session.iterdir()}
+    line = error_line("learn", "step", session, "--measured", edit(measured, change))
+    assert line.startswith("error: ") and expected in line, line
+    assert {p.name: p.read_bytes() for p in session.iterdir()} == before
+
+
+def test_an_answer_to_an_older_input_is_refused_and_nothing_is_overwritten(started):
+    session, measured = started
+    cli("learn", "step", session, "--measured", measured)
+    recorded = (session / "measured-000.csv").read_bytes()
+    line = error_line("learn", "step", session, "--measured", measured)
+    assert "answers input-000.csv" in line and "waits for input-001.csv" in line
+    assert (session / "measured-000.csv").read_bytes() == recorded
+
+
+def test_a_step_cut_short_can_be_repeated_and_a_session_resumes_elsewhere(started, tmp_path):
+    session, measured = started
+    # a kill after the answer was copied in but before session.json moved on
+    import shutil
+
+    from ilctrack import session as sessions
+
+    real = sessions._save_meta
+
+    def killed(folder, meta):
+        raise KeyboardInterrupt
+
+    sessions._save_meta = killed
+    try:
+        result = runner.invoke(app, ["learn", "step", str(session), "--measured", str(measured)])
+        assert result.exit_code == 130
+    finally:
+        sessions._save_meta = real
+    # the same step again goes through, and the session, moved to another folder, goes on
+    moved = tmp_path / "elsewhere"
+    shutil.copytree(session, moved)
+    issued = cli("learn", "step", moved, "--measured", measured)
+    assert Path(issued["next"]).name == "input-001.csv" and issued["error"] == pytest.approx(0.4)
+    status = cli("learn", "status", moved)
+    assert status["errors"] == [pytest.approx(0.4)] and (moved / "progress.png").stat().st_size
+
+
+def test_resampling_is_asked_for_and_interpolates(started):
+    session, measured = started
+    lines = measured.read_text().splitlines()
+    rows = np.array([[float(v) for v in l.split(",")] for l in lines[2:]])
+    t_fine = np.linspace(0.05, 10.0, 400)
+    fine = np.column_stack([t_fine, *(np.interp(t_fine, rows[:, 0], rows[:, j]) for j in (1, 2))])
+    resampled = measured.with_name("fine.csv")
+    resampled.write_text(
+        "\n".join([lines[0], lines[1], *(",".join(repr(float(v)) for v in r) for r in fine)]) + "\n"
+    )
+    assert "400 samples, expected N = 100" in error_line(
+        "learn", "step", session, "--measured", resampled
+    )
+    issued = cli("learn", "step", session, "--measured", resampled, "--resample")
+    assert issued["error"] == pytest.approx(0.4, rel=1e-3)
+
+
+def test_issued_inputs_respect_the_limits_clipped_or_refused(tmp_path):
+    config = ROOT / "configs/ilc_qp.yaml"
+    limits = ("--set", "input_limits=[-0.5, 0.5]", "--set", "controller.init=zeros")
+    session = tmp_path / "s"
+    issued = cli("learn", "init", config, "--session", session, *limits)
+    machine.answer(config, Path(issued["next"]), tmp_path / "m0.csv")
+    line = error_line("learn", "step", session, "--measured", tmp_path / "m0.csv")
+    assert "the next input leaves input_limits [-0.5, 0.5]" in line
+    clipped = tmp_path / "c"
+    issued = cli("learn", "init", config, "--session", clipped, "--clip", *limits)
+    machine.answer(config, Path(issued["next"]), tmp_path / "m1.csv")
+    result = runner.invoke(
+        app, ["learn", "step", str(clipped), "--measured", str(tmp_path / "m1.csv")]
+    )
+    assert result.exit_code == 0 and "it was clipped" in result.output
+    u = np.loadtxt(clipped / "input-001.csv", delimiter=",", skiprows=2)[:, 1:]
+    assert np.abs(u).max() == pytest.approx(0.5)
+
+
+def test_mpc_is_not_a_learning_session(tmp_path):
+    line = error_line("learn", "init", ROOT / "configs/mpc.yaml", "--session", tmp_path / "s")
+    assert "controller.kind: mpc does not learn" in line
+
+
+def test_export_writes_every_trial_with_its_times(tmp_path):
+    result = runner.invoke(
+        app,
+        ["run", str(ROOT / "configs/ilc_qp.yaml"), "-q", "--json", "--results-dir", str(tmp_path)],
+    )
+    folder = Path(json.loads(result.stdout)["folder"])
+    assert runner.invoke(app, ["export", str(folder), "--csv", "-q"]).exit_code == 0
+    trials = np.load(folder / "trials.npz")
+    for k in range(trials["u"].shape[0]):
+        table = np.loadtxt(folder / "csv" / f"trial-{k:03d}.csv", delimiter=",", skiprows=1)
+        np.testing.assert_array_equal(table[:, 0], trials["t_u"])
+        np.testing.assert_array_equal(table[:, 1:3], trials["u"][k])
+        np.testing.assert_array_equal(table[:, 3], trials["t_y"])
+        np.testing.assert_array_equal(table[:, 4:6], trials["y"][k])
+        np.testing.assert_array_equal(table[:, 6:8], trials["reference"])
+    header = (folder / "csv" / "trial-000.csv").read_text().splitlines()[0]
+    assert header == "t_u,a_x,a_y,t_y,x,y,x_ref,y_ref"
+
+
+def test_the_tutorial_runs_as_written(tmp_path):
+    # every command of docs/learn-on-your-machine.md, in order, in a fresh folder
+    import re
+    import shlex
+    import subprocess
+    import sys
+
+    text = (ROOT / "docs/learn-on-your-machine.md").read_text()
+    commands = [
+        line
+        for block in re.findall(r"```sh\n(.*?)```", text, re.S)
+        for line in block.splitlines()
+        if line.strip() and not line.startswith("#")
+    ]
+    assert len(commands) >= 5
+    env = {"PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin", "ILCTRACK_ROOT": str(ROOT)}
+    for command in commands:
+        done = subprocess.run(
+            ["bash", "-c", command.replace("$ILCTRACK_ROOT", shlex.quote(str(ROOT)))],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env=env,
+        )
+        assert done.returncode == 0, (command, done.stdout, done.stderr)
+    assert (tmp_path / "session" / "progress.png").is_file()
