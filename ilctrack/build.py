@@ -14,14 +14,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ilctrack.config import ExperimentConfig, SampledReference
+from ilctrack.config import (
+    CsvReference,
+    ExperimentConfig,
+    FigureEight,
+    SampledReference,
+    WaypointPath,
+)
 from ilctrack.controllers import REGISTRY
 from ilctrack.controllers.base import LawSpec
 from ilctrack.controllers.collocation import CollocationPlan, waypoint_steps
 from ilctrack.models import DiscreteStateSpace
 from ilctrack.numerics import discretize
 from ilctrack.problem import TrackingProblem
-from ilctrack.reference import paper_circle
+from ilctrack.reference import figure_eight, paper_circle, read_csv_reference, waypoint_path
 
 # What the trial history of one run may take in memory (inputs and outputs of every trial,
 # kept twice while the result is assembled). Runs past it are refused before they start.
@@ -61,9 +67,16 @@ class Experiment:
 
 def sample_reference(cfg: ExperimentConfig) -> np.ndarray:
     """The reference ``(N, noutputs)`` at t = dt ... N dt (see ilctrack.signals)."""
-    ref = cfg.reference
+    ref, N, dt = cfg.reference, cfg.steps, cfg.dt
     if isinstance(ref, SampledReference):
         return np.asarray(ref.values, dtype=float)
+    if isinstance(ref, CsvReference):
+        return read_csv_reference(ref.path, N, dt, cfg.nominal.noutputs, ref.resample)
+    if isinstance(ref, FigureEight):
+        return figure_eight(N, dt, amplitude=ref.amplitude, center=ref.center, laps=ref.laps)
+    if isinstance(ref, WaypointPath):
+        times = None if ref.times is None else np.asarray(ref.times)
+        return waypoint_path(N, dt, np.asarray(ref.points), times)
     return paper_circle(cfg.steps, cfg.dt, radius=ref.radius, center=ref.center, laps=ref.laps)
 
 

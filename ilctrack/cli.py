@@ -670,9 +670,19 @@ def laws(as_json: AsJson = False, quiet: Quiet = False) -> None:
 
 
 @app.command()
-def schema(quiet: Quiet = False) -> None:
+def schema(
+    markdown: Annotated[
+        bool, typer.Option("--markdown", help="The config reference as Markdown instead.")
+    ] = False,
+    quiet: Quiet = False,
+) -> None:
     """Print the JSON Schema of experiment configs (-q is accepted and changes nothing:
     the schema is the output)."""
+    if markdown:
+        from ilctrack.reference_doc import config_reference_markdown
+
+        typer.echo(config_reference_markdown(), nl=False)
+        return
     typer.echo(json.dumps(ExperimentConfig.model_json_schema(), indent=2))
 
 

@@ -111,7 +111,52 @@ class SampledReference(_Schema):
         return values
 
 
-Reference = Annotated[PaperCircle | SampledReference, Field(discriminator="kind")]
+class CsvReference(_Schema):
+    """A reference read from a CSV file: a header ``t,<one column per output>``, then rows.
+    The times must be dt, 2 dt, ..., N dt, unless ``resample`` interpolates (linearly) onto
+    them. A relative path is relative to the config file."""
+
+    kind: Literal["csv"] = "csv"
+    path: str = Field(strict=True, min_length=1, description="The CSV file.")
+    resample: bool = Field(False, description="Interpolate the file's samples onto dt ... N dt.")
+
+
+class FigureEight(_Schema):
+    """A figure eight (a Gerono lemniscate) x = cx + ax sin(theta), y = cy + ay sin(2 theta) / 2,
+    with the paper's smooth timing theta(t) = 2 pi laps (3 s^2 - 2 s^3), s = t / duration: it
+    starts and ends at rest at the centre. Two outputs."""
+
+    kind: Literal["figure_eight"] = "figure_eight"
+    amplitude: tuple[Number, Number] = Field((1.0, 1.0), description="(ax, ay).")
+    center: tuple[Number, Number] = Field((0.0, 0.0), description="(cx, cy).")
+    laps: Number = Field(1.0, gt=0, description="Times round the eight in one trial.")
+
+
+class WaypointPath(_Schema):
+    """Straight segments through ``points`` (each noutputs values; the first is where the
+    trial starts), each travelled with minimum-jerk timing s(tau) = 10 tau^3 - 15 tau^4 +
+    6 tau^5, so the path starts and stops at rest at every point. ``times``: when each point
+    is reached (from 0 to duration, increasing); default evenly spaced."""
+
+    kind: Literal["waypoints"] = "waypoints"
+    points: Matrix = Field(description="Points to pass, each noutputs values; at least two.")
+    times: list[Number] | None = Field(
+        None, description="Arrival time of each point in s (0 ... duration); default even."
+    )
+
+    @field_validator("points")
+    @classmethod
+    def _two_or_more(cls, points: Matrix) -> Matrix:
+        rows, _ = _shape(points)
+        if rows < 2:
+            raise ValueError(f"needs at least two points, got {rows}")
+        return points
+
+
+Reference = Annotated[
+    PaperCircle | SampledReference | CsvReference | FigureEight | WaypointPath,
+    Field(discriminator="kind"),
+]
 
 
 class Waypoint(_Schema):
@@ -256,6 +301,10 @@ class ExperimentConfig(_Schema):
         ref = self.reference
         if isinstance(ref, PaperCircle) and p != 2:
             raise ValueError(f"reference: paper_circle needs noutputs = 2, the plant has {p}")
+        if isinstance(ref, FigureEight) and p != 2:
+            raise ValueError(f"reference: figure_eight needs noutputs = 2, the model has {p}")
+        if isinstance(ref, WaypointPath):
+            self._check_waypoint_path(ref, p)
         if isinstance(ref, SampledReference):
             rows, cols = _shape(ref.values)
             if (rows, cols) != (N, p):
@@ -274,6 +323,26 @@ class ExperimentConfig(_Schema):
             self._check_collocation()
         self._check_signals(m, p)
         return self
+
+    def _check_waypoint_path(self, ref: WaypointPath, p: int) -> None:
+        rows, cols = _shape(ref.points)
+        if cols != p:
+            raise ValueError(
+                f"reference.points: each point needs noutputs = {_entries(p)}, got {cols}"
+            )
+        if ref.times is not None:
+            times = ref.times
+            if len(times) != rows:
+                raise ValueError(
+                    f"reference.times: must have {_entries(rows)} (one per point), got {len(times)}"
+                )
+            if times[0] != 0 or abs(times[-1] - self.duration) > 1e-9 * self.duration:
+                raise ValueError(
+                    f"reference.times: must run from 0 to duration = {self.duration:g}, "
+                    f"got {times[0]:g} ... {times[-1]:g}"
+                )
+            if any(b <= a for a, b in zip(times, times[1:], strict=False)):
+                raise ValueError("reference.times: must increase")
 
     def _check_signals(self, m: int, p: int) -> None:
         for field, want in (("inputs", m), ("outputs", p)):

@@ -665,4 +665,15 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
             apply_override(data, override)
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from None
+    _anchor_paths(data, Path(path).parent)
     return validate(data, str(path), overrides)
+
+
+def _anchor_paths(data: dict[str, Any], base: Path) -> None:
+    """Files a config names (``reference.path``) are relative to the config's folder; made
+    absolute here, so the resolved config (config.yaml of a result) still finds them."""
+    reference = data.get("reference")
+    if isinstance(reference, dict) and isinstance(reference.get("path"), str):
+        path = Path(reference["path"]).expanduser()
+        if reference["path"] and not path.is_absolute():
+            reference["path"] = str((base / path).resolve())

@@ -62,3 +62,20 @@ def test_committed_schema_is_current():
 
     committed = json.loads((CONFIGS.parent / "docs" / "config.schema.json").read_text())
     assert committed == ExperimentConfig.model_json_schema()
+
+
+def test_committed_config_reference_is_current():
+    # docs/config-reference.md is generated from the schema: `ilctrack schema --markdown`
+    from ilctrack.reference_doc import config_reference_markdown
+
+    committed = (CONFIGS.parent / "docs" / "config-reference.md").read_text()
+    assert committed == config_reference_markdown()
+
+
+def test_every_schema_part_has_a_readable_name():
+    # A law's config class gets its own name (ILCQPConfig), not a module path in the docs.
+    defs = ExperimentConfig.model_json_schema()["$defs"]
+    assert all("__" not in name for name in defs), sorted(defs)
+    reference = (CONFIGS.parent / "docs" / "config-reference.md").read_text()
+    for field in ("tolerance", "growth_window", "kp", "horizon", "waypoints"):
+        assert f"| `{field}` |" in reference

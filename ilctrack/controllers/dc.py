@@ -16,10 +16,13 @@ from ilctrack.problem import TrackingProblem
 from ilctrack.schema import ScoredConfig
 
 
-class Config(ScoredConfig):
+class DCConfig(ScoredConfig):
     """Direct collocation alone, run once open loop on the plant (paper eq. 25)."""
 
     kind: Literal["dc"] = "dc"
+
+
+Config = DCConfig  # the name every law module gives its config model
 
 
 class Collocation(StaticController):

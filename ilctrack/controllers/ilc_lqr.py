@@ -34,7 +34,7 @@ from ilctrack.solve import SolverFailure, SolveStatus
 MAX_LQR = 800
 
 
-class Config(LearningConfig):
+class ILCLQRConfig(LearningConfig):
     """ILC with du = -K e_k, K the LQR gain of A = I, B = -G_nominal (paper eq. 32-36)."""
 
     kind: Literal["ilc_lqr"] = "ilc_lqr"
@@ -42,6 +42,9 @@ class Config(LearningConfig):
         10.0, description="Error weight: scalar, per sample (p x p) or lifted (Np x Np)."
     )
     R: Weight = Field(0.1, description="Input-change weight: scalar, m x m or lifted (Nm x Nm).")
+
+
+Config = ILCLQRConfig  # the name every law module gives its config model
 
 
 def lqr_gain(G: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ from ilctrack.schema import Integer, LearningConfig, Number
 from ilctrack.signals import time_reverse
 
 
-class Config(LearningConfig):
+class ILCMFConfig(LearningConfig):
     """Model-free ILC: adjoint by a time-reversed trial, Barzilai-Borwein step (eq. 37-43)."""
 
     kind: Literal["ilc_mf"] = "ilc_mf"
@@ -52,6 +52,9 @@ class Config(LearningConfig):
         "every Markov parameter is symmetric); per_channel: G^T e for any plant, from "
         "ninputs * noutputs trials.",
     )
+
+
+Config = ILCMFConfig  # the name every law module gives its config model
 
 
 class ModelFreeLaw:

@@ -23,7 +23,7 @@ from ilctrack.problem import TrackingProblem
 from ilctrack.schema import LearningConfig, ScalarOrMatrix, shape
 
 
-class Config(LearningConfig):
+class ILCPDConfig(LearningConfig):
     """P/PD-type ILC: u_{k+1}[t] = u_k[t] + kp e_k[t] + kd (e_k[t] - e_k[t-1])."""
 
     kind: Literal["ilc_pd"] = "ilc_pd"
@@ -33,6 +33,9 @@ class Config(LearningConfig):
     kd: ScalarOrMatrix = Field(
         0.0, description="Derivative learning gain: a scalar (times I) or ninputs x noutputs."
     )
+
+
+Config = ILCPDConfig  # the name every law module gives its config model
 
 
 def gain_matrix(gain: float | list[list[float]], ninputs: int, noutputs: int) -> np.ndarray:

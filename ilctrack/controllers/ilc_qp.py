@@ -29,7 +29,7 @@ from ilctrack.solve import SolverFailure, SolveStatus, solve
 MAX_RELATIVE_ROUNDING = 1e-3
 
 
-class Config(LearningConfig):
+class ILCQPConfig(LearningConfig):
     """ILC with du = argmin du^T du s.t. G_nominal du = e_k (paper eq. 26-31)."""
 
     kind: Literal["ilc_qp"] = "ilc_qp"
@@ -38,6 +38,9 @@ class Config(LearningConfig):
         description="direct: G_nominal^+ e_k from a factorisation made once; "
         "clarabel | osqp | scs: the QP through cvxpy.",
     )
+
+
+Config = ILCQPConfig  # the name every law module gives its config model
 
 
 class QPLaw:

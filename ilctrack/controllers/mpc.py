@@ -24,7 +24,7 @@ from ilctrack.schema import Integer, ScoredConfig, SolverName, Weight
 from ilctrack.solve import solve
 
 
-class Config(ScoredConfig):
+class MPCConfig(ScoredConfig):
     """Receding-horizon MPC on the nominal model (paper eq. 19-24)."""
 
     kind: Literal["mpc"] = "mpc"
@@ -33,6 +33,9 @@ class Config(ScoredConfig):
     Q: Weight = Field(10.0, description="Output-error weight (noutputs x noutputs), eq. 21.")
     R: Weight = Field(0.1, description="Input weight (ninputs x ninputs), eq. 22.")
     solver: SolverName = Field("clarabel", description="cvxpy solver backend.")
+
+
+Config = MPCConfig  # the name every law module gives its config model
 
 
 def psd_sqrt(W: np.ndarray) -> np.ndarray:
