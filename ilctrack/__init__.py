@@ -33,6 +33,7 @@ __all__ = [
     "compare",
     "laws",
     "load_config",
+    "model_from_control",
     "run",
 ]
 
@@ -96,6 +97,51 @@ def check_contraction(config: ExperimentConfig) -> ContractionReport:
 
     require_invertible_nominal(config)
     return _check(config)
+
+
+def model_from_control(system: Any) -> dict:
+    """A config's model mapping (for ``plant`` or ``nominal``) from a python-control
+    ``StateSpace`` or ``TransferFunction``, continuous or discrete (its ``dt`` is kept and
+    must equal the config's). Needs the optional extra ``pip install 'ilctrack[control]'``.
+    A transfer function stays one (``kind: tf``, realised channel by channel), so MIMO
+    needs no slycot."""
+    try:
+        import control
+    except ImportError as exc:
+        raise ImportError(
+            "model_from_control needs python-control: pip install 'ilctrack[control]'"
+        ) from exc
+
+    def listed(value) -> list:
+        return [float(v) for v in value]
+
+    out: dict
+    if isinstance(system, control.TransferFunction):
+        p, m = system.noutputs, system.ninputs
+        out = {
+            "kind": "tf",
+            "num": [[listed(system.num[i][j]) for j in range(m)] for i in range(p)],
+            "den": [[listed(system.den[i][j]) for j in range(m)] for i in range(p)],
+        }
+    elif isinstance(system, control.StateSpace):
+        out = {
+            "kind": "ss",
+            "A": system.A.tolist(),
+            "B": system.B.tolist(),
+            "C": system.C.tolist(),
+            "D": system.D.tolist(),
+        }
+    else:
+        raise TypeError(
+            f"model_from_control takes a control.StateSpace or TransferFunction, got "
+            f"{type(system).__name__}"
+        )
+    dt = system.dt
+    if dt is True:
+        raise ValueError("a discrete-time python-control model needs a numeric dt (dt=True)")
+    if dt not in (None, 0):
+        out["dt"] = float(dt)
+    return out
 
 
 def laws() -> dict[str, LawSpec]:

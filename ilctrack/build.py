@@ -49,6 +49,11 @@ class Experiment:
     def max_trials(self) -> int:
         return self.spec.max_trials(self.config.controller)
 
+    @property
+    def plant_x0(self) -> np.ndarray:
+        """The plant's initial state (zeros of its own size when x0 is left out)."""
+        return self.config.plant_initial_state()
+
     def actual_plant(self, what: str) -> DiscreteStateSpace:
         """The plant's model, or ValueError("plant: ...") for a learning-only config."""
         if self.plant_model is None:
@@ -93,6 +98,21 @@ def collocation_plan(cfg: ExperimentConfig, nstates: int) -> CollocationPlan | N
     )
 
 
+def discrete_model(model, dt: float, field: str) -> DiscreteStateSpace:
+    """A config's model at the sample time dt: ZOH of a continuous one (paper eq. 11-12),
+    or a discrete one as given (its own dt must be the config's)."""
+    A, B, C = model.state_space()
+    if model.dt is None:
+        return discretize(A, B, C, dt, field)
+    if abs(model.dt - dt) > 1e-12 * dt:
+        raise ValueError(
+            f"{field}.dt: a discrete-time model sampled at {model.dt:g} s, but the config's "
+            f"dt is {dt:g} s; resample the model or use its dt"
+        )
+    A, B, C = (np.asarray(M, dtype=float) for M in (A, B, C))
+    return DiscreteStateSpace(A=A, B=B, C=C, dt=dt)
+
+
 def _uses_collocation(cfg: ExperimentConfig) -> bool:
     return cfg.controller.kind == "dc" or getattr(cfg.controller, "init", None) == "dc"
 
@@ -103,10 +123,8 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
     if isinstance(built, Experiment) and built.config is cfg:
         return built
     # Every controller and the plant run on the ZOH discretisation (paper eq. 11-12).
-    plant = None
-    if cfg.plant is not None:
-        plant = discretize(cfg.plant.A, cfg.plant.B, cfg.plant.C, cfg.dt, "plant")
-    nominal = discretize(cfg.nominal.A, cfg.nominal.B, cfg.nominal.C, cfg.dt, "nominal")
+    plant = None if cfg.plant is None else discrete_model(cfg.plant, cfg.dt, "plant")
+    nominal = discrete_model(cfg.nominal, cfg.dt, "nominal")
     problem = TrackingProblem(
         nominal=nominal,
         reference=sample_reference(cfg),

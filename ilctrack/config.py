@@ -13,7 +13,15 @@ import math
 from typing import Annotated, Literal, Union
 
 import numpy as np
-from pydantic import Field, PrivateAttr, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    Discriminator,
+    Field,
+    PrivateAttr,
+    Tag,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from ilctrack.controllers import REGISTRY
 from ilctrack.controllers.collocation import waypoint_steps
@@ -29,11 +37,41 @@ MAX_SIGNALS = 100  # inputs or outputs of a model
 
 
 class LTIModel(_Schema):
-    """A continuous-time LTI system dx/dt = A x + B u, y = C x (paper eq. 5-6)."""
+    """An LTI system in state space: continuous time dx/dt = A x + B u, y = C x (paper eq.
+    5-6), discretised with a zero-order hold; or, with ``dt``, already discrete:
+    x_{k+1} = A x_k + B u_k. ``D`` (direct feedthrough) may be given only as zeros: the
+    signal convention measures y[k] one sample after u[k] acted (ilctrack.signals)."""
 
+    kind: Literal["ss"] = "ss"
     A: Matrix = Field(description="State matrix, nstates x nstates.")
     B: Matrix = Field(description="Input matrix, nstates x ninputs.")
     C: Matrix = Field(description="Output matrix, noutputs x nstates.")
+    D: Matrix | None = Field(None, description="Feedthrough, noutputs x ninputs: zeros only.")
+    dt: Number | None = Field(
+        None, gt=0, description="Sample time of a discrete-time model (must equal the config's)."
+    )
+
+    @field_validator("D")
+    @classmethod
+    def _no_feedthrough(cls, D: Matrix | None, info: ValidationInfo) -> Matrix | None:
+        if D is None:
+            return D
+        rows, cols = _shape(D)
+        B, C = info.data.get("B"), info.data.get("C")
+        if B is not None and C is not None and (rows, cols) != (len(C), len(B[0])):
+            raise ValueError(
+                f"must be noutputs x ninputs = {len(C)}x{len(B[0])}, got {rows}x{cols}"
+            )
+        if any(v != 0 for row in D for v in row):
+            raise ValueError(
+                "direct feedthrough (D != 0) is not supported: ilctrack measures y[k] one "
+                "sample after u[k] acted, so every law assumes a strictly proper model; add a "
+                "one-sample delay to the model, or set D to zeros"
+            )
+        return D
+
+    def state_space(self) -> tuple[Matrix, Matrix, Matrix]:
+        return self.A, self.B, self.C
 
     @field_validator("A")
     @classmethod
@@ -83,6 +121,120 @@ class LTIModel(_Schema):
 
     def dims(self) -> tuple[int, int, int]:
         return self.nstates, self.ninputs, self.noutputs
+
+
+def _polynomial(value: list[float], field: str) -> list[float]:
+    if not value:
+        raise ValueError(f"{field}: must have at least one coefficient")
+    return value
+
+
+class TransferFunction(_Schema):
+    """An LTI system as transfer functions, coefficients highest power first: SISO
+    ``num: [1]``, ``den: [1, 2, 1]`` is 1 / (s^2 + 2 s + 1); MIMO ``num`` and ``den`` are
+    noutputs x ninputs tables of coefficient lists. Continuous time (s), or discrete (z)
+    with ``dt``. Realised in state space channel by channel (scipy.signal.tf2ss): not
+    minimal for MIMO, but exact. Each channel must be strictly proper (degree of num below
+    that of den): ilctrack measures y[k] one sample after u[k] acted."""
+
+    kind: Literal["tf"]
+    num: list[Number] | list[list[list[Number]]] = Field(description="Numerator(s).")
+    den: list[Number] | list[list[list[Number]]] = Field(description="Denominator(s).")
+    dt: Number | None = Field(
+        None, gt=0, description="Sample time of a discrete-time model (must equal the config's)."
+    )
+
+    def _channels(self) -> list[list[tuple[list[float], list[float]]]]:
+        siso = all(isinstance(v, float | int) for v in self.num)
+        if siso != all(isinstance(v, float | int) for v in self.den):
+            raise ValueError("num and den: both SISO lists or both noutputs x ninputs tables")
+        if siso:
+            return [[(list(self.num), list(self.den))]]
+        if [len(r) for r in self.num] != [len(r) for r in self.den] or len(self.num) != len(
+            self.den
+        ):
+            raise ValueError("num and den: must be tables of the same shape (noutputs x ninputs)")
+        return [list(zip(rn, rd, strict=True)) for rn, rd in zip(self.num, self.den, strict=True)]
+
+    @model_validator(mode="after")
+    def _proper(self) -> TransferFunction:
+        for i, row in enumerate(self._channels()):
+            if len({len(r) for r in self._channels()}) > 1:
+                raise ValueError("num: every row must have ninputs entries")
+            for j, (num, den) in enumerate(row):
+                num = _strip(num)
+                den = _strip(den)
+                if not den:
+                    raise ValueError(f"den: channel ({i}, {j}) is zero")
+                if num and len(num) >= len(den):
+                    raise ValueError(
+                        f"num: channel ({i}, {j}) is not strictly proper (degree {len(num) - 1} "
+                        f"over {len(den) - 1}): ilctrack measures y[k] one sample after u[k]"
+                    )
+        return self
+
+    def state_space(self) -> tuple[list, list, list]:
+        """(A, B, C) of a realisation, channel by channel (states stacked)."""
+        import scipy.signal
+
+        channels = self._channels()
+        p, m = len(channels), len(channels[0])
+        blocks = []
+        for i, row in enumerate(channels):
+            for j, (num, den) in enumerate(row):
+                num, den = _strip(num), _strip(den)
+                if not num:
+                    continue  # a zero channel adds no state
+                A, B, C, _ = scipy.signal.tf2ss(num, den)
+                blocks.append((i, j, A, B, C))
+        n = sum(len(b[2]) for b in blocks)
+        A_all, B_all, C_all = np.zeros((n, n)), np.zeros((n, m)), np.zeros((p, n))
+        at = 0
+        for i, j, A, B, C in blocks:
+            k = len(A)
+            A_all[at : at + k, at : at + k] = A
+            B_all[at : at + k, j] = B[:, 0]
+            C_all[i, at : at + k] = C[0]
+            at += k
+        if n == 0:  # every channel zero: one dummy state that nothing reaches
+            A_all, B_all, C_all = np.zeros((1, 1)), np.zeros((1, m)), np.zeros((p, 1))
+        return A_all.tolist(), B_all.tolist(), C_all.tolist()
+
+    @property
+    def nstates(self) -> int:
+        return len(self.state_space()[0])
+
+    @property
+    def ninputs(self) -> int:
+        return len(self._channels()[0])
+
+    @property
+    def noutputs(self) -> int:
+        return len(self._channels())
+
+    def dims(self) -> tuple[int, int, int]:
+        return self.nstates, self.ninputs, self.noutputs
+
+
+def _strip(coefficients: list[float]) -> list[float]:
+    """Coefficients without leading zeros ([0, 1, 2] is s + 2)."""
+    out = list(coefficients)
+    while out and out[0] == 0:
+        out.pop(0)
+    return out
+
+
+def _model_kind(value: object) -> str:
+    if isinstance(value, dict):
+        return value.get("kind", "ss")
+    return getattr(value, "kind", "ss")
+
+
+# A model: state space (kind: ss, the default) or transfer functions (kind: tf).
+Model = Annotated[
+    Annotated[LTIModel, Tag("ss")] | Annotated[TransferFunction, Tag("tf")],
+    Discriminator(_model_kind),
+]
 
 
 class PaperCircle(_Schema):
@@ -218,12 +370,12 @@ class ExperimentConfig(_Schema):
     )
     dt: Number = Field(gt=0, description="Sample time in s.")
     duration: Number = Field(gt=0, description="Trial length in s; N = duration / dt.")
-    plant: LTIModel | None = Field(
+    plant: Model | None = Field(
         None,
         description="The ACTUAL system, continuous time; null for a config used only to "
         "learn on a real machine (`ilctrack learn`), which runs no simulation.",
     )
-    nominal: LTIModel = Field(description="The model the controller believes (paper eq. 7-9).")
+    nominal: Model = Field(description="The model the controller believes (paper eq. 7-9).")
     x0: list[Number] | None = Field(None, description="Initial state; default zeros.")
     reference: Reference = Field(default_factory=PaperCircle, description="What to track.")
     input_limits: tuple[Number, Number] | None = Field(
@@ -270,14 +422,19 @@ class ExperimentConfig(_Schema):
 
     @field_validator("nominal")
     @classmethod
-    def _same_dims(cls, nominal: LTIModel, info: ValidationInfo) -> LTIModel:
+    def _same_dims(cls, nominal: Model, info: ValidationInfo) -> Model:
+        # The plant may have states the nominal model lacks (unmodelled dynamics); inputs
+        # and outputs must be the same. With x0 given, the state counts must agree too.
         plant = info.data.get("plant")
-        if plant is not None and nominal.dims() != plant.dims():
+        if plant is None:
+            return nominal
+        if nominal.dims()[1:] != plant.dims()[1:]:
+            sizes = {"plant": _sizes(plant), "nominal": _sizes(nominal)}
             differ = [
-                f"nominal.{name} is {_size(getattr(nominal, name))}, "
-                f"plant.{name} is {_size(getattr(plant, name))}"
+                f"nominal.{name} is {sizes['nominal'][name]}, "
+                f"plant.{name} is {sizes['plant'][name]}"
                 for name in ("A", "B", "C")
-                if _size(getattr(nominal, name)) != _size(getattr(plant, name))
+                if sizes["nominal"][name] != sizes["plant"][name]
             ]
             raise ValueError(
                 "must have the plant's dimensions (nstates, ninputs, noutputs) = "
@@ -298,6 +455,11 @@ class ExperimentConfig(_Schema):
         N = self.steps
         if self.x0 is not None and len(self.x0) != n:
             raise ValueError(f"x0: must have nstates = {_entries(n)}, got {len(self.x0)}")
+        if self.x0 is not None and self.plant is not None and self.plant.nstates != n:
+            raise ValueError(
+                f"x0: the plant has nstates = {self.plant.nstates} and the nominal model {n}; "
+                "one x0 cannot start both: leave x0 out (both start at rest)"
+            )
         ref = self.reference
         if isinstance(ref, PaperCircle) and p != 2:
             raise ValueError(f"reference: paper_circle needs noutputs = 2, the plant has {p}")
@@ -396,8 +558,14 @@ class ExperimentConfig(_Schema):
         return int(round(self.duration / self.dt))
 
     def initial_state(self) -> np.ndarray:
+        """x0 of the nominal model (and of the plant, which then has as many states)."""
         n = self.nominal.nstates
         return np.zeros(n) if self.x0 is None else np.asarray(self.x0, dtype=float)
+
+    def plant_initial_state(self) -> np.ndarray:
+        """x0 of the plant: the given x0, or zeros of the plant's own size."""
+        assert self.plant is not None
+        return self.initial_state() if self.x0 is not None else np.zeros(self.plant.nstates)
 
 
 def _entries(n: int) -> str:
@@ -406,3 +574,8 @@ def _entries(n: int) -> str:
 
 def _size(matrix: list[list[float]]) -> str:
     return f"{len(matrix)}x{len(matrix[0])}"
+
+
+def _sizes(model) -> dict[str, str]:
+    A, B, C = model.state_space()
+    return {"A": _size(A), "B": _size(B), "C": _size(C)}

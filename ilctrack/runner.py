@@ -192,7 +192,7 @@ def run_experiment(
     experiment: Experiment = build_experiment(cfg)
     problem, params = experiment.problem, cfg.controller
     if source is None:
-        source = SimulatedPlant(experiment.actual_plant("a simulated run"), problem.x0)
+        source = SimulatedPlant(experiment.actual_plant("a simulated run"), experiment.plant_x0)
     trials = _Trials(
         problem.reference,
         params.norm,

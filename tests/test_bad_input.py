@@ -114,7 +114,14 @@ CASES: dict[str, tuple[str | bytes | dict, str]] = {
         "contoller: unknown key; did you mean 'controller'?",
     ),
     "unknown top-level key": ({**paper(), "zzz": 1}, "zzz: unknown key; known keys: name, dt,"),
-    "unknown plant key": (paper(plant__D=[[0]]), "plant.D: unknown key; known keys: A, B, C"),
+    "unknown plant key": (
+        paper(plant__Q=[[0]]),
+        "plant.Q: unknown key; known keys: kind, A, B, C, D, dt",
+    ),
+    "plant with feedthrough": (
+        paper(plant__D=[[0, 0], [0, 1.5]]),
+        "plant.D: direct feedthrough (D != 0) is not supported",
+    ),
     "misspelt controller key": (
         paper(controller__tolerence=0.1),
         "controller.tolerence: unknown key; did you mean 'tolerance'?",
@@ -129,10 +136,8 @@ CASES: dict[str, tuple[str | bytes | dict, str]] = {
     ),
     "a key that is a number": ({**paper(), 5: 1}, "5: keys must be names"),
     # missing or null sections
-    "no plant": (paper(plant=DROP), "plant: required, but missing"),
     "no name": (paper(name=DROP), "name: required, but missing"),
-    "plant null": (paper(plant=None), "plant: must be a mapping of keys A, B, C, got None"),
-    "plant a list": (paper(plant=[1, 2]), "plant: must be a mapping of keys A, B, C"),
+    "plant a list": (paper(plant=[1, 2]), "plant: must be a mapping of keys kind, A, B, C"),
     "controller null": (
         paper(controller=None),
         "controller: must be a mapping with a 'kind', one of 'mpc', 'dc', 'ilc_qp'",
@@ -434,6 +439,20 @@ def test_bad_config_is_one_line_naming_file_and_field(tmp_path, case):
     assert not (tmp_path / "results").exists()
 
 
+@pytest.mark.parametrize("plant", [DROP, None], ids=["no plant", "plant null"])
+def test_a_config_without_plant_validates_but_cannot_be_simulated(tmp_path, plant):
+    # a learning-only config (ilctrack learn on a real machine) has no plant
+    path = write(tmp_path, paper(plant=plant))
+    assert invoke("validate", path).exit_code == 0
+    for command in ("run", "check-contraction"):
+        result = invoke(
+            command, path, *(("--results-dir", tmp_path / "r") if command == "run" else ())
+        )
+        assert_one_error_line(
+            result, f"error: {path}: ", f"plant: {command} simulates the actual plant"
+        )
+
+
 def test_the_battery_starts_from_configs_that_are_valid(tmp_path):
     for kind in CONTROLLERS:
         assert invoke("validate", write(tmp_path, paper_config(kind))).exit_code == 0
@@ -579,7 +598,7 @@ def test_check_contraction_refuses_a_nominal_it_cannot_invert(tmp_path):
 EXAMPLES = {
     "run": 0,
     "validate": {0: 0, 1: 0, 2: 0},
-    "check-contraction": {0: 0, 1: 0, 2: 0},
+    "check-contraction": {0: 0, 1: 0, 2: 0, 3: 0},
 }
 MAX_EXAMPLES = 300
 
@@ -735,7 +754,10 @@ def test_mutated_configs_never_crash_validate_or_check_contraction(kind, data):
                 repr(result.exception),
             )
             assert "Traceback" not in result.output
-            assert result.exit_code in (0, 1, 2), (command, result.output)
+            # 3: check-contraction could not state the criterion to its accuracy
+            assert result.exit_code in (0, 1, 2, 3), (command, result.output)
+            if result.exit_code == 3:
+                assert command == "check-contraction" and "cannot be stated" in result.output
             EXAMPLES[command][result.exit_code] += 1
             if result.exit_code == 2:
                 lines = result.output.strip().splitlines()

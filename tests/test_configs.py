@@ -79,3 +79,95 @@ def test_every_schema_part_has_a_readable_name():
     reference = (CONFIGS.parent / "docs" / "config-reference.md").read_text()
     for field in ("tolerance", "growth_window", "kp", "horizon", "waypoints"):
         assert f"| `{field}` |" in reference
+
+
+def test_a_transfer_function_model_equals_the_same_model_in_state_space():
+    # 1 / s^2 per axis is the paper's double integrator; 0.8 / s^2 its plant (velocity gain)
+    from ilctrack.runner import run_experiment
+    from tests.conftest import make_config
+
+    def tf(gain):
+        zero = [[0.0], [1.0]]
+        return {
+            "kind": "tf",
+            "num": [[[gain], [0.0]], [[0.0], [gain]]],
+            "den": [[[1.0, 0.0, 0.0], zero[0] + [1.0]], [zero[0] + [1.0], [1.0, 0.0, 0.0]]],
+        }
+
+    ss_run = run_experiment(make_config("ilc_qp"))
+    tf_cfg = make_config("ilc_qp", plant=tf(0.8), nominal=tf(1.0), x0=None)
+    assert tf_cfg.nominal.dims() == (4, 2, 2)
+    tf_run = run_experiment(tf_cfg)
+    np.testing.assert_allclose(tf_run.error_history, ss_run.error_history, rtol=1e-9)
+
+
+def test_models_from_python_control_equal_the_yaml_ones():
+    control = pytest.importorskip("control")
+    import ilctrack
+    from ilctrack.runner import run_experiment
+    from tests.conftest import make_config
+
+    s = control.tf("s")
+    # SISO mass-spring-damper, continuous, as a TransferFunction and as a StateSpace
+    msd = 1 / (2.0 * s**2 + 0.5 * s + 3.0)
+    as_tf = ilctrack.model_from_control(msd)
+    as_ss = ilctrack.model_from_control(control.ss(msd))
+    reference = {"kind": "samples", "values": np.sin(np.linspace(0.1, 3, 100))[:, None].tolist()}
+    runs = []
+    for model in (as_tf, as_ss):
+        cfg = make_config(
+            "ilc_qp",
+            "controller.init=zeros",
+            plant=model,
+            nominal=model,
+            x0=None,
+            reference=reference,
+        )
+        runs.append(run_experiment(cfg))
+    np.testing.assert_allclose(runs[0].outputs[0], runs[1].outputs[0], atol=1e-12)
+    # and the YAML form of the same state space gives the same first trial
+    A, B, C = (np.asarray(as_ss[k]) for k in "ABC")
+    yaml_model = {"A": A.tolist(), "B": B.tolist(), "C": C.tolist()}
+    cfg = make_config(
+        "ilc_qp",
+        "controller.init=zeros",
+        plant=yaml_model,
+        nominal=yaml_model,
+        x0=None,
+        reference=reference,
+    )
+    np.testing.assert_allclose(run_experiment(cfg).error_history, runs[1].error_history, rtol=1e-9)
+    # a discrete model keeps its dt, which must be the config's
+    discrete = ilctrack.model_from_control(control.c2d(control.ss(msd), 0.1))
+    assert discrete["dt"] == 0.1
+    cfg = make_config(
+        "ilc_qp",
+        "controller.init=zeros",
+        plant=discrete,
+        nominal=discrete,
+        x0=None,
+        reference=reference,
+    )
+    np.testing.assert_allclose(run_experiment(cfg).outputs[0], runs[1].outputs[0], atol=1e-9)
+    from ilctrack.load import ConfigError
+
+    with pytest.raises(ConfigError, match="plant.dt: a discrete-time model sampled at 0.1 s"):
+        make_config(
+            "ilc_qp",
+            "controller.init=zeros",
+            "dt=0.05",
+            "duration=5.0",
+            plant=discrete,
+            nominal=discrete,
+            x0=None,
+            reference=reference,
+        )
+    # direct feedthrough is refused with the reason
+    with pytest.raises(ConfigError, match="direct feedthrough"):
+        make_config(
+            "ilc_qp",
+            plant=ilctrack.model_from_control(control.ss(msd + 1)),
+            nominal=as_ss,
+            x0=None,
+            reference=reference,
+        )
