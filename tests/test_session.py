@@ -283,3 +283,31 @@ def test_the_tutorial_runs_as_written(tmp_path):
         )
         assert done.returncode == 0, (command, done.stdout, done.stderr)
     assert (tmp_path / "session" / "progress.png").is_file()
+
+
+def test_the_bring_your_own_plant_tutorial_runs_as_written(tmp_path):
+    import re
+    import subprocess
+    import sys
+
+    text = (ROOT / "docs/bring-your-own-plant.md").read_text()
+    blocks = re.findall(r"```sh\n(.*?)```", text, re.S)
+    assert len(blocks) >= 4
+    env = {"PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin", "ILCTRACK_ROOT": str(ROOT)}
+    for block in blocks:  # a block is one bash script (it may hold a here-document)
+        done = subprocess.run(
+            ["bash", "-e", "-c", block],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=env,
+        )
+        assert done.returncode == 0, (block, done.stdout, done.stderr)
+    # the numbers the text quotes
+    (run,) = [p for p in (tmp_path / "results").iterdir() if p.name.endswith("-msd_qp")]
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["iterations"] == 6 and metrics["plant_trials"] == 7
+    np.testing.assert_allclose(
+        metrics["error_history"], [0.5, 0.057, 0.019, 0.0090, 0.0036, 0.0012, 0.00036], rtol=0.06
+    )
