@@ -52,6 +52,14 @@ def finite_markov(model: DiscreteStateSpace, N: int, field: str) -> np.ndarray:
     return markov
 
 
+# What check_invertible_lifted cannot promise; laws that invert G_nominal show it in validate.
+INVERSE_NOT_CHECKED = (
+    "validate checks that C B_d, the first Markov parameter, is invertible, not how well "
+    "conditioned G_nominal is over the whole trial (a sampled zero outside the unit circle "
+    "makes it ill-conditioned): check-contraction and the run report that"
+)
+
+
 def check_invertible_lifted(
     model: DiscreteStateSpace, N: int, law: str, *, square: bool, field: str = "controller.kind"
 ) -> None:

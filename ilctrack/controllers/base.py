@@ -85,6 +85,24 @@ class Controller(Protocol):
     def update(self, state: State, trial: Trial, measured: tuple[np.ndarray, ...]) -> Update: ...
 
 
+class LearningLaw:
+    """What most learning laws share: trial 0 runs the configured initial input (``init``:
+    collocation or zeros), no extra experiments are requested, and the state starts empty.
+    A law sets ``problem``, ``init`` and ``max_trials`` and defines ``update``."""
+
+    problem: TrackingProblem
+    init: str
+    max_trials: int
+
+    def start(self) -> tuple[Plan, State]:
+        from ilctrack.controllers.collocation import initial_input
+
+        return initial_input(self.problem, self.init), {}
+
+    def requests(self, state: State, trial: Trial) -> tuple[Request, ...]:
+        return ()
+
+
 class StaticController:
     """A controller that runs the same plan every trial (MPC, collocation): no requests,
     no state, no diagnostics."""

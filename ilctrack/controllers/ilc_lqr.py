@@ -16,9 +16,9 @@ import numpy as np
 import scipy.linalg
 from pydantic import Field
 
-from ilctrack.controllers.base import LawSpec, State, Trial, Update
-from ilctrack.controllers.collocation import initial_input
+from ilctrack.controllers.base import LawSpec, LearningLaw, State, Trial, Update
 from ilctrack.numerics import (
+    INVERSE_NOT_CHECKED,
     check_invertible_lifted,
     check_weight,
     positive_definite,
@@ -71,18 +71,12 @@ def gain(params: Config, problem: TrackingProblem) -> np.ndarray:
     return lqr_gain(problem.G.matrix, Q, R)
 
 
-class LQRLaw:
+class LQRLaw(LearningLaw):
     def __init__(self, problem: TrackingProblem, K: np.ndarray, *, init: str, max_iterations: int):
         self.problem = problem
         self.K = K
         self.init = init
         self.max_trials = max_iterations + 1
-
-    def start(self):
-        return initial_input(self.problem, self.init), {}
-
-    def requests(self, state: State, trial: Trial):
-        return ()
 
     def update(self, state: State, trial: Trial, measured) -> Update:
         # paper eq. 32: du = -K e_k
@@ -127,8 +121,6 @@ SPEC = LawSpec(
     config=Config,
     build=build,
     check=check,
-    validation_note="validate checks that C B_d, the first Markov parameter, is invertible, "
-    "not how well conditioned G_nominal is over the whole trial (a sampled zero outside the "
-    "unit circle makes it ill-conditioned): check-contraction and the run report that",
+    validation_note=INVERSE_NOT_CHECKED,
     learning_matrix=lambda params, problem: -gain(params, problem),
 )

@@ -17,8 +17,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from ilctrack.controllers.base import LawSpec, State, Trial, Update
-from ilctrack.controllers.collocation import initial_input
+from ilctrack.controllers.base import LawSpec, LearningLaw, State, Trial, Update
 from ilctrack.problem import TrackingProblem
 from ilctrack.schema import LearningConfig, ScalarOrMatrix, shape
 
@@ -45,7 +44,7 @@ def gain_matrix(gain: float | list[list[float]], ninputs: int, noutputs: int) ->
     return np.asarray(gain, dtype=float)
 
 
-class PDLaw:
+class PDLaw(LearningLaw):
     def __init__(
         self,
         problem: TrackingProblem,
@@ -59,12 +58,6 @@ class PDLaw:
         self.kp, self.kd = kp, kd
         self.init = init
         self.max_trials = max_iterations + 1
-
-    def start(self):
-        return initial_input(self.problem, self.init), {}
-
-    def requests(self, state: State, trial: Trial):
-        return ()
 
     def update(self, state: State, trial: Trial, measured) -> Update:
         e = trial.e

@@ -17,9 +17,9 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from ilctrack.controllers.base import LawSpec, State, Trial, Update
+from ilctrack.controllers.base import LawSpec, LearningLaw, State, Trial, Update
 from ilctrack.controllers.collocation import initial_input
-from ilctrack.numerics import check_invertible_lifted
+from ilctrack.numerics import INVERSE_NOT_CHECKED, check_invertible_lifted
 from ilctrack.problem import TrackingProblem
 from ilctrack.schema import LearningConfig
 from ilctrack.signals import lift, unlift
@@ -43,7 +43,7 @@ class ILCQPConfig(LearningConfig):
 Config = ILCQPConfig  # the name every law module gives its config model
 
 
-class QPLaw:
+class QPLaw(LearningLaw):
     def __init__(self, problem: TrackingProblem, *, init: str, max_iterations: int, solver: str):
         self.problem = problem
         self.G = problem.G
@@ -63,9 +63,6 @@ class QPLaw:
 
     def start(self):
         return initial_input(self.problem, self.init), {"updates": 0}
-
-    def requests(self, state: State, trial: Trial):
-        return ()
 
     def _check_conditioning(self, update: int) -> None:
         """G_nominal^+ e is only as good as G's conditioning: refuse to apply an update
@@ -125,7 +122,5 @@ SPEC = LawSpec(
     config=Config,
     build=build,
     check=check,
-    validation_note="validate checks that C B_d, the first Markov parameter, is invertible, "
-    "not how well conditioned G_nominal is over the whole trial (a sampled zero outside the "
-    "unit circle makes it ill-conditioned): check-contraction and the run report that",
+    validation_note=INVERSE_NOT_CHECKED,
 )
