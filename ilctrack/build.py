@@ -18,8 +18,10 @@ from ilctrack.config import ExperimentConfig, SampledReference
 from ilctrack.controllers import REGISTRY
 from ilctrack.controllers.base import LawSpec
 from ilctrack.controllers.collocation import CollocationPlan, waypoint_steps
+from ilctrack.filters import check_filter
 from ilctrack.models import DiscreteStateSpace
 from ilctrack.numerics import discretize
+from ilctrack.plant import PlantDisturbance
 from ilctrack.problem import TrackingProblem
 from ilctrack.reference import paper_circle
 
@@ -34,6 +36,7 @@ class Experiment:
     problem: TrackingProblem  # what the controller sees: the nominal model
     plant_model: DiscreteStateSpace  # the actual plant, for the trial source only
     spec: LawSpec
+    disturbance: PlantDisturbance | None = None  # for the trial source only
 
     @property
     def max_trials(self) -> int:
@@ -67,6 +70,59 @@ def collocation_plan(cfg: ExperimentConfig, nstates: int) -> CollocationPlan | N
     )
 
 
+def _levels(levels, width: int) -> np.ndarray:
+    return np.broadcast_to(np.asarray(levels, dtype=float), (width,)).copy()
+
+
+def _repeating(rep, cfg: ExperimentConfig, width: int) -> np.ndarray:
+    """The repeating disturbance ``(N, width)`` at the sample times of its signal."""
+    N = cfg.steps
+    if rep.kind == "constant":
+        return np.tile(_levels(rep.value, width), (N, 1))
+    if rep.kind == "sinusoid":
+        # inputs are held from t = k dt, outputs are sampled at t = (k + 1) dt (signals.py)
+        t = cfg.dt * (np.arange(N) + (1 if rep.at == "output" else 0))
+        wave = np.sin(2 * np.pi * rep.frequency_hz * t + rep.phase)
+        return wave[:, None] * _levels(rep.amplitude, width)
+    try:
+        values = np.loadtxt(rep.file, delimiter=",", ndmin=2, dtype=float)
+    except (OSError, ValueError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(f"disturbance.repeating.file: cannot read {rep.file}: {first}") from None
+    if values.shape != (N, width) or not np.all(np.isfinite(values)):
+        raise ValueError(
+            f"disturbance.repeating.file: must hold N x {rep.at}s = {N}x{width} finite "
+            f"numbers, got {values.shape[0]}x{values.shape[1]}"
+        )
+    return values
+
+
+def plant_disturbance(cfg: ExperimentConfig, nstates: int) -> PlantDisturbance | None:
+    """The config's ``disturbance:`` as the arrays the simulated plant applies."""
+    d = cfg.disturbance
+    if d is None:
+        return None
+    m, p, N = len(cfg.plant.B[0]), len(cfg.plant.C), cfg.steps
+    repeated = {"input": np.zeros((N, m)), "output": np.zeros((N, p))}
+    if d.repeating is not None:
+        width = m if d.repeating.at == "input" else p
+        repeated[d.repeating.at] = _repeating(d.repeating, cfg, width)
+    varying = {"input": np.zeros(m), "output": np.zeros(p)}
+    if d.trial_varying is not None:
+        at = d.trial_varying.at
+        varying[at] = _levels(d.trial_varying.sigma, m if at == "input" else p)
+    noise = d.measurement_noise
+    x0 = d.initial_state
+    return PlantDisturbance(
+        input=repeated["input"],
+        output=repeated["output"],
+        input_sigma=varying["input"],
+        output_sigma=varying["output"],
+        noise_sigma=np.zeros(p) if noise is None else _levels(noise.sigma, p),
+        x0_sigma=np.zeros(nstates) if x0 is None else _levels(x0.sigma, nstates),
+    )
+
+
 def build_experiment(cfg: ExperimentConfig) -> Experiment:
     """The built experiment of ``cfg`` (made once per config object and kept on it)."""
     built = cfg._built
@@ -84,7 +140,15 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
     )
     spec = REGISTRY[cfg.controller.kind]
     spec.check(cfg.controller, problem)
-    experiment = Experiment(config=cfg, problem=problem, plant_model=plant, spec=spec)
+    if getattr(cfg.controller, "q_filter", None) is not None:
+        check_filter(cfg.controller.q_filter, cfg.dt, problem.N)
+    experiment = Experiment(
+        config=cfg,
+        problem=problem,
+        plant_model=plant,
+        spec=spec,
+        disturbance=plant_disturbance(cfg, plant.nstates),
+    )
     cost = experiment.history_bytes()
     if cost > MAX_HISTORY_BYTES:
         raise ValueError(

@@ -17,7 +17,7 @@ from pydantic import Field, PrivateAttr, ValidationInfo, field_validator, model_
 
 from ilctrack.controllers import REGISTRY
 from ilctrack.controllers.collocation import waypoint_steps
-from ilctrack.schema import Integer, Matrix, Number, Schema, shape
+from ilctrack.schema import Integer, Levels, Matrix, Number, Schema, shape
 
 _Schema = Schema
 _shape = shape
@@ -153,6 +153,67 @@ class Signals(_Schema):
     )
 
 
+class MeasurementNoise(_Schema):
+    """White Gaussian noise added to every measured output sample."""
+
+    sigma: Levels = Field(description="Standard deviation: one number or one per output.")
+
+
+class RepeatingDisturbance(_Schema):
+    """A disturbance that is the same in every trial, added at the input or the output.
+
+    constant: ``value``; sinusoid: ``amplitude sin(2 pi frequency_hz t + phase)`` at the
+    sample times of the signal it is added to (t_u for inputs, t_y for outputs, see
+    :mod:`ilctrack.signals`); samples: an N x channels CSV file (no header, comma
+    separated; a path relative to the working directory)."""
+
+    at: Literal["input", "output"] = Field("output", description="Where it enters.")
+    kind: Literal["constant", "sinusoid", "samples"] = Field(description="Its shape.")
+    value: Levels = Field(0.0, description="constant: the level (one or one per channel).")
+    amplitude: Levels = Field(0.0, description="sinusoid: amplitude (one or one per channel).")
+    frequency_hz: Number = Field(0.0, ge=0, description="sinusoid: frequency in Hz.")
+    phase: Number = Field(0.0, description="sinusoid: phase in rad.")
+    file: str | None = Field(None, description="samples: the CSV file, N rows x channels.")
+
+    @model_validator(mode="after")
+    def _has_its_data(self) -> RepeatingDisturbance:
+        if self.kind == "samples" and self.file is None:
+            raise ValueError("file: kind samples needs a CSV file")
+        if self.kind != "samples" and self.file is not None:
+            raise ValueError(f"file: only kind samples reads a file, kind is {self.kind}")
+        return self
+
+
+class TrialVaryingDisturbance(_Schema):
+    """A disturbance drawn afresh in every trial: white Gaussian at every sample."""
+
+    at: Literal["input", "output"] = Field("input", description="Where it enters.")
+    sigma: Levels = Field(description="Standard deviation: one number or one per channel.")
+
+
+class InitialStateVariation(_Schema):
+    """Each trial starts at x0 + a fresh Gaussian offset."""
+
+    sigma: Levels = Field(description="Standard deviation: one number or one per state.")
+
+
+class Disturbance(_Schema):
+    """What the actual plant does that no model says: noise and disturbances, drawn from
+    a numpy Generator seeded with the config's ``seed``. Only the trial source
+    (:mod:`ilctrack.plant`) applies them; no law knows of them."""
+
+    measurement_noise: MeasurementNoise | None = Field(None, description="Noise on y.")
+    repeating: RepeatingDisturbance | None = Field(
+        None, description="Disturbance repeating every trial."
+    )
+    trial_varying: TrialVaryingDisturbance | None = Field(
+        None, description="Disturbance drawn afresh each trial."
+    )
+    initial_state: InitialStateVariation | None = Field(
+        None, description="Initial-state variation across trials."
+    )
+
+
 # One member per registered law (ilctrack.controllers.REGISTRY), chosen by `kind`.
 Controller = Annotated[
     Union[tuple(spec.config for spec in REGISTRY.values())],  # noqa: UP007 - built at run time
@@ -187,8 +248,13 @@ class ExperimentConfig(_Schema):
     )
     signals: Signals = Field(default_factory=Signals, description="Names and units, for plots.")
     controller: Controller = Field(description="The controller and its parameters.")
+    disturbance: Disturbance | None = Field(
+        None, description="Noise and disturbances on the actual plant (default: none)."
+    )
     seed: Integer = Field(
-        0, description="Random seed (recorded; no randomness in the paper setup)."
+        0,
+        description="Seed of the disturbance's random numbers (recorded; no randomness "
+        "in the paper setup).",
     )
     # What ilctrack.build.build_experiment made of this config, so that validation and the
     # run share one discretisation and one built problem.
@@ -269,7 +335,37 @@ class ExperimentConfig(_Schema):
         if needs_collocation:
             self._check_collocation()
         self._check_signals(m, p)
+        self._check_disturbance(n, m, p)
         return self
+
+    def _check_disturbance(self, n: int, m: int, p: int) -> None:
+        d = self.disturbance
+        if d is None:
+            return
+        width = {"input": m, "output": p}
+        checks = []
+        if d.measurement_noise is not None:
+            checks.append(("measurement_noise.sigma", d.measurement_noise.sigma, p, "output"))
+        if d.repeating is not None:
+            w = width[d.repeating.at]
+            checks += [
+                ("repeating.value", d.repeating.value, w, d.repeating.at),
+                ("repeating.amplitude", d.repeating.amplitude, w, d.repeating.at),
+            ]
+        if d.trial_varying is not None:
+            at = d.trial_varying.at
+            checks.append(("trial_varying.sigma", d.trial_varying.sigma, width[at], at))
+        if d.initial_state is not None:
+            checks.append(("initial_state.sigma", d.initial_state.sigma, n, "state"))
+        for name, levels, want, what in checks:
+            values = levels if isinstance(levels, list) else [levels]
+            if isinstance(levels, list) and len(levels) != want:
+                raise ValueError(
+                    f"disturbance.{name}: must be one number or one per {what} ({want}), "
+                    f"got {len(levels)}"
+                )
+            if name.endswith("sigma") and any(v < 0 for v in values):
+                raise ValueError(f"disturbance.{name}: a standard deviation must be >= 0")
 
     def _check_signals(self, m: int, p: int) -> None:
         for field, want in (("inputs", m), ("outputs", p)):

@@ -40,6 +40,38 @@ def config_hash(cfg) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+# The error floor is the mean and spread of the error over the last trials of a run.
+FLOOR_TRIALS = 10
+
+
+class ErrorFloor(BaseModel):
+    """Mean and standard deviation (population) of the configured error norm over the
+    last ``trials`` trials: where a noisy or filtered run settles."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mean: float | None
+    std: float | None
+    trials: int
+
+    @classmethod
+    def of(cls, history: list[float]) -> ErrorFloor:
+        last = np.asarray(history[-FLOOR_TRIALS:], dtype=float)
+        if last.size == 0 or not np.all(np.isfinite(last)):
+            return cls(mean=None, std=None, trials=int(last.size))
+        return cls(mean=float(last.mean()), std=float(last.std()), trials=int(last.size))
+
+
+def limit_violation(inputs: np.ndarray, limits) -> float:
+    """How far any input of any trial leaves ``limits`` [min, max]; 0 when inside or no
+    limits."""
+    if limits is None or inputs.size == 0:
+        return 0.0
+    with np.errstate(invalid="ignore"):
+        worst = np.max(np.maximum(limits[0] - inputs, inputs - limits[1]))
+    return float(max(worst, 0.0)) if math.isfinite(worst) else math.inf
+
+
 class Metrics(BaseModel):
     """One run's metrics; the field order is metrics.json's key order."""
 
@@ -62,6 +94,10 @@ class Metrics(BaseModel):
     max_abs_input: float | None
     input_limits: list[float] | None
     inputs_within_limits: bool | None
+    limit_violation: float | None
+    error_floor: ErrorFloor
+    noise_free_error_history: list[float | None] | None
+    noise_free_error_floor: ErrorFloor | None
     diagnostics: dict[str, list[float | None]]
     message: str
     solver_status: str | None
@@ -90,6 +126,7 @@ class Metrics(BaseModel):
                 n: finite_or_none(error_norm(last_error, n)) for n in ("inf", "2", "rms")
             }
         created = created or dt.datetime.now().astimezone()
+        clean = result.noise_free_error_history
         return cls(
             name=cfg.name,
             controller=params.kind,
@@ -108,6 +145,10 @@ class Metrics(BaseModel):
             max_abs_input=finite_or_none(max_input),
             input_limits=list(limits) if limits is not None else None,
             inputs_within_limits=within,
+            limit_violation=finite_or_none(limit_violation(result.inputs, limits)),
+            error_floor=ErrorFloor.of(result.error_history),
+            noise_free_error_history=None if clean is None else [finite_or_none(e) for e in clean],
+            noise_free_error_floor=None if clean is None else ErrorFloor.of(clean),
             diagnostics={
                 name: [finite_or_none(v) for v in values]
                 for name, values in sorted(result.diagnostics.items())

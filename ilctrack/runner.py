@@ -19,6 +19,7 @@ import numpy as np
 
 from ilctrack.build import Experiment, build_experiment
 from ilctrack.controllers.base import Controller, Policy, Trial
+from ilctrack.filters import robust
 from ilctrack.plant import SimulatedPlant
 from ilctrack.signals import NormKind, error_norm
 from ilctrack.solve import SolverFailure
@@ -58,6 +59,9 @@ class RunResult:
     solver_status: str | None = None  # how the failed solve ended, when status is solver_failed
     diagnostics: dict[str, list[float]] = field(default_factory=dict)
     artifacts: dict[str, np.ndarray] = field(default_factory=dict)
+    # norm of r - y_true per trial, y_true the output without measurement noise (noisy
+    # sources only: a source exposing ``last_noise_free``); None otherwise
+    noise_free_error_history: list[float] | None = None
 
     @property
     def converged(self) -> bool:
@@ -122,9 +126,15 @@ class _Trials:
         self.errors: list[float] = []
         self.on_trial = on_trial
         self.bound = math.inf
+        self.noise_free: list[float] = []
 
-    def add(self, u: np.ndarray, y: np.ndarray) -> RunStatus | None:
-        """Record a trial; return the final status if the run must stop here."""
+    def add(
+        self, u: np.ndarray, y: np.ndarray, clean: np.ndarray | None = None
+    ) -> RunStatus | None:
+        """Record a trial (``clean``: its output without measurement noise, when the source
+        knows it); return the final status if the run must stop here."""
+        if clean is not None:
+            self.noise_free.append(error_norm(self.reference - clean, self.norm))
         self.inputs.append(u)
         self.outputs.append(y)
         size = error_norm(self.reference - y, self.norm)
@@ -158,13 +168,17 @@ def run_loop(
     plan, state = controller.start()
     for k in range(controller.max_trials):
         u, y = _run(source, plan, N)
-        status = trials.add(u, y)
+        status = trials.add(u, y, getattr(source, "last_noise_free", None))
         if status is not None:
             return status
         if k == controller.max_trials - 1:
             break
         trial = Trial(u=u, y=y, e=trials.reference - y)
         measured = tuple(source.run(r.u) for r in controller.requests(state, trial))
+        # a law whose experiments depend on the first ones' results (an optional hook)
+        follow_up = getattr(controller, "follow_up", None)
+        if follow_up is not None:
+            measured += tuple(source.run(r.u) for r in follow_up(state, trial, measured))
         update = controller.update(state, trial, measured)
         plan, state = update.plan, update.state
         for name, value in update.diagnostics.items():
@@ -185,7 +199,9 @@ def run_experiment(
     experiment: Experiment = build_experiment(cfg)
     problem, params = experiment.problem, cfg.controller
     if source is None:
-        source = SimulatedPlant(experiment.plant_model, problem.x0)
+        source = SimulatedPlant(
+            experiment.plant_model, problem.x0, experiment.disturbance, seed=cfg.seed
+        )
     trials = _Trials(
         problem.reference,
         params.norm,
@@ -199,6 +215,9 @@ def run_experiment(
     try:
         controller = experiment.spec.build(params, problem)
         artifacts = experiment.spec.artifacts(controller)
+        if experiment.spec.learning:  # Q-filter and learning gain (ilctrack.filters)
+            limits = problem.input_limits if getattr(controller, "enforces_limits", False) else None
+            controller = robust(controller, params, problem.dt, limits)
         status = run_loop(controller, source, trials, diagnostics)
     except SolverFailure as failure:
         # Nothing from the failed solve is used: the trials so far are kept, and stop here.
@@ -213,6 +232,11 @@ def run_experiment(
             )
         else:
             message = f"trial {len(trials.errors) - 1}'s error is not a finite number: it blew up"
+    if status == RunStatus.MAX_ITERATIONS and _noisy(source):
+        message = (
+            f"stopped at max_iterations without reaching tolerance {params.tolerance:g}: "
+            "the measurement noise may keep the measured error above it"
+        )
     m, p, N = problem.nominal.ninputs, problem.nominal.noutputs, problem.N
     return RunResult(
         config=cfg,
@@ -227,4 +251,10 @@ def run_experiment(
         solver_status=solver_status,
         diagnostics=diagnostics,
         artifacts=artifacts,
+        noise_free_error_history=trials.noise_free if _noisy(source) else None,
     )
+
+
+def _noisy(source: TrialSource) -> bool:
+    disturbance = getattr(source, "disturbance", None)
+    return disturbance is not None and disturbance.noisy

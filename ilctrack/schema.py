@@ -17,6 +17,9 @@ from ilctrack.signals import NormKind
 Number = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 Integer = Annotated[int, Field(strict=True)]
 Matrix = list[list[Number]]
+# A per-channel level (a weight, a standard deviation): one number for every channel, or
+# one per channel.
+Levels = Number | list[Number]
 
 
 def _weight_form(value: object) -> str:
@@ -67,6 +70,16 @@ class ScoredConfig(Schema):
     )
 
 
+class QFilterConfig(Schema):
+    """A zero-phase Butterworth low-pass on every learned input (ilctrack.filters)."""
+
+    cutoff_hz: Number = Field(gt=0, description="Design cutoff in Hz (gain 1/2 there, zero phase).")
+    order: Integer = Field(2, ge=1, le=10, description="Butterworth order.")
+    padding: Literal["odd", "even", "constant"] = Field(
+        "odd", description="How the ends of the trial are extended before filtering."
+    )
+
+
 class LearningConfig(ScoredConfig):
     """What every learning law shares: its first input and when to stop."""
 
@@ -78,4 +91,10 @@ class LearningConfig(ScoredConfig):
     )
     divergence_factor: Number = Field(
         1e6, gt=1, description="Diverged when norm(e) > this times the first trial's norm(e)."
+    )
+    q_filter: QFilterConfig | None = Field(
+        None, description="Q-filter: u_{k+1} = Q(u_k + learning_gain du); default none."
+    )
+    learning_gain: Number = Field(
+        1.0, gt=0, le=1, description="gamma in u_{k+1} = Q(u_k + gamma du); default 1."
     )

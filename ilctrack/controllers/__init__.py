@@ -20,6 +20,9 @@ MODULES = (
     "ilc_lqr",
     "ilc_mf",
     "ilc_pd",
+    "ilc_constrained",
+    "ilc_norm_optimal",
+    "ilc_gradient",
 )
 
 REGISTRY: dict[str, LawSpec] = {
