@@ -9,10 +9,14 @@ zero-phase low-pass: a digital Butterworth low-pass of ``order`` and ``cutoff_hz
 (scipy.signal.butter, second-order sections), run forward and then backward over the
 trial (scipy.signal.sosfiltfilt). Running it both ways cancels the phase exactly and
 squares the magnitude: the gain at frequency f is |H(f)|^2, 1 at 0 Hz and 1/2 (-6 dB) at
-``cutoff_hz``. The ends of the trial are padded by odd extension (``padding: odd``,
-scipy's default: the signal mirrored through its end value, which keeps the end value
-and slope) over 3 * (2 * number of sections + 1) samples; ``even`` mirrors without the
-sign change, ``constant`` repeats the end sample.
+``cutoff_hz``. The ends of the trial are padded before filtering, over
+3 * (2 * number of sections + 1) samples (sosfiltfilt's length): ``padding: even`` (the
+default) mirrors the trial about its end sample, so the filtered input has zero slope
+there; ``odd`` mirrors it through the end value (scipy's default: keeps the end value and
+slope); ``constant`` repeats the end sample. Even is the default because the last inputs
+of a trial barely move its output: odd padding passes a ramp there unattenuated, and
+under noise that ramp drifts from trial to trial (configs/servo_noisy_filtered.yaml,
+4 Hz: error floor 0.13 with odd padding, 0.0073 with even, 0.0093 without a filter).
 
 A filter trades accuracy for robustness: the learning of the frequencies it removes
 stops, so the error converges to a floor set by what it passes (Bristow, Tharayil and
@@ -41,7 +45,7 @@ class QFilter:
     cutoff_hz: float
     order: int
     dt: float
-    padding: str = "odd"
+    padding: str = "even"
 
     @property
     def sos(self) -> np.ndarray:

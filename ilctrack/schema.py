@@ -75,8 +75,10 @@ class QFilterConfig(Schema):
 
     cutoff_hz: Number = Field(gt=0, description="Design cutoff in Hz (gain 1/2 there, zero phase).")
     order: Integer = Field(2, ge=1, le=10, description="Butterworth order.")
-    padding: Literal["odd", "even", "constant"] = Field(
-        "odd", description="How the ends of the trial are extended before filtering."
+    padding: Literal["even", "odd", "constant"] = Field(
+        "even",
+        description="How the ends of the trial are extended before filtering: even "
+        "(mirrored), odd (mirrored through the end value) or constant.",
     )
 
 

@@ -1,0 +1,32 @@
+# yaml-language-server: $schema=../docs/config.schema.json
+# Constrained ILC (README, 'Learning under real conditions') on the paper's setup with
+# input limits that bind: unconstrained ILC-QP needs |u| up to 1.10 m/s^2.
+name: constrained
+dt: 0.1                 # s
+duration: 10.0          # s, N = duration / dt = 100 steps
+plant:                  # the ACTUAL system (paper eq. 10): moves at 0.8 of the model's velocity
+  A: [[0, 0.8, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0.8], [0, 0, 0, 0]]
+  B: [[0, 0], [1, 0], [0, 0], [0, 1]]
+  C: [[1, 0, 0, 0], [0, 0, 1, 0]]
+nominal:                # the model the controller believes (paper eq. 7-9)
+  A: [[0, 1, 0, 0], [0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0]]
+  B: [[0, 0], [1, 0], [0, 0], [0, 1]]
+  C: [[1, 0, 0, 0], [0, 0, 1, 0]]
+x0: [0, 0, 0, 0]
+reference: {kind: paper_circle}     # eq. 1-3, sampled at t = dt, 2dt, ..., N dt
+input_limits: [-0.9, 0.9]           # m/s^2: binds (ILC-QP's input reaches 1.10)
+collocation:                        # direct collocation, paper eq. 25: outputs at N/4, N/2, 3N/4
+  waypoints:
+    - {fraction: 0.25, position: [-1.0, 1.0]}
+    - {fraction: 0.5, position: [-2.0, 0.0]}
+    - {fraction: 0.75, position: [-1.0, -1.0]}   # the text prints (1, -1) once; eq. 25 says (-1, -1)
+signals:                            # names and units for plots; the outputs are a planar position
+  outputs: [{name: x, unit: m}, {name: y, unit: m}]
+  inputs: [{name: a_x, unit: m/s^2}, {name: a_y, unit: m/s^2}]
+  planar: true
+controller:
+  kind: ilc_constrained
+  init: dc
+  max_iterations: 20
+  tolerance: 0.01
+  norm: inf
