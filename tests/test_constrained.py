@@ -58,6 +58,20 @@ def test_constrained_ilc_converges_to_the_box_constrained_least_squares_optimum(
     assert result.status == "max_iterations"  # the tolerance is below what the limit allows
 
 
+def test_with_an_input_weight_the_fixed_point_is_the_regularised_optimum():
+    # G_actual = c G_nominal (c = 0.8): the fixed point minimises
+    # ||r - G_actual u||^2 + c ||u||_S^2 over the box (module docstring)
+    S = 1e-4
+    cfg = shipped("constrained", f"controller.S={S}", "controller.max_iterations=12")
+    result = run_experiment(cfg)
+    G_a = discretize(cfg.plant, cfg.dt).lifted(cfg.steps)
+    A = np.vstack([G_a, np.sqrt(0.8 * S) * np.eye(200)])
+    b = np.concatenate([lift(result.reference), np.zeros(200)])
+    fit = scipy.optimize.lsq_linear(A, b, bounds=(-0.9, 0.9), method="bvls", tol=1e-14)
+    # the weight makes the optimum well determined: u itself agrees (5e-8 measured)
+    assert np.abs(lift(result.inputs[-1]) - fit.x).max() < 1e-6
+
+
 def test_every_trial_respects_the_limits_and_ilc_qp_leaves_them():
     constrained = run_experiment(shipped("constrained", "controller.max_iterations=5"))
     unconstrained = run_experiment(shipped("constrained_qp"))
