@@ -26,15 +26,16 @@ signals:                            # names and units for plots; the outputs are
   planar: true
 disturbance:
   measurement_noise: {sigma: 0.001}
-  repeating: {at: output, kind: constant, value: [0.05, -0.02]}
+  repeating: {at: input, kind: constant, value: [0.05, -0.02]}   # m/s^2
 seed: 3
 controller:
   kind: ilc_mf
   init: dc
-  max_iterations: 100
+  max_iterations: 150
   tolerance: 0.001
   norm: inf
   step: bb_safeguarded
+  curvature: direction_trial    # BB1 from the measured G h, not from noisy differences
   free_response: differential
   repeats: 2
   experiment_scale: 1.0

@@ -1,5 +1,7 @@
 """Model-free ILC's steps (bb, bb_safeguarded, fixed) and its experiments under noise."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from conftest import build, discretize, make_config, make_law, one_update
@@ -144,3 +146,51 @@ def test_repeats_average_the_noise_and_scale_keeps_the_adjoint():
     problem, plant = build(noiseless)
     h = one_update(make_law(noiseless), np.zeros_like(e), e, plant).plan
     np.testing.assert_allclose(lift(h), exact_adjoint(noiseless, e), rtol=1e-9, atol=1e-14)
+
+
+def test_direction_trial_curvature_is_the_lagged_cauchy_step():
+    result = run_experiment(
+        make_config(
+            "ilc_mf",
+            "controller.step=bb_safeguarded",
+            "controller.curvature=direction_trial",
+            "controller.max_iterations=30",
+        )
+    )
+    steps, cauchy = result.step_sizes, result.diagnostics["cauchy_step"]
+    assert steps[0] == cauchy[0]
+    for k in range(1, len(steps)):
+        # the lagged Cauchy step as it is when below alpha_c, else halved by the line
+        # search but never below alpha_c
+        lagged = cauchy[k - 1]
+        tried = (
+            [lagged]
+            if lagged <= cauchy[k]
+            else [max(lagged * 0.5**j, cauchy[k]) for j in range(60)]
+        )
+        assert any(np.isclose(steps[k], a, rtol=1e-12) for a in tried)
+    norms = two_norms(result)
+    assert norms.max() <= norms[0] * (1 + 1e-9)
+
+
+def test_noise_options_lower_the_model_free_floor():
+    # configs/ilc_mf_noisy.yaml (sigma = 1 mm, a constant input disturbance): differential
+    # experiments, repeats, scale and direction_trial curvature against plain BB
+    from ilctrack.load import apply_override, load_config, validate
+
+    path = Path(__file__).resolve().parent.parent / "configs" / "ilc_mf_noisy.yaml"
+
+    def floor(*overrides):
+        data = load_config(path).model_dump(mode="json")
+        for override in ("controller.max_iterations=60", *overrides):
+            apply_override(data, override)
+        result = run_experiment(validate(data, "test"))
+        return np.mean(result.noise_free_error_history[-10:])
+
+    plain = floor(
+        "controller.step=bb",
+        "controller.free_response=auto",
+        "controller.repeats=1",
+        "controller.experiment_scale=null",
+    )
+    assert floor() < 0.6 * plain  # 0.195 against 0.380 after 60 updates (measured)

@@ -34,7 +34,12 @@ Steps (``step``):
   ||e_0||_2 (for a linear, noise-free plant); three plant trials per update (trial,
   adjoint, direction) instead of two. The configured norm may still rise above its
   first value: on the paper's setup G^T e_0 raises max |e| for every step size (the
-  gradient of ||e||_2^2 is not a descent direction of max |e| there).
+  gradient of ||e||_2^2 is not a descent direction of max |e| there). ``curvature:
+  direction_trial`` takes the BB step from the last update's measured G h instead of
+  from differences of successive trials: alpha = ||h_{k-1}||^2 / ||G h_{k-1}||^2, the
+  lagged Cauchy step (BB1; Raydan and Svaiter 2002). It is the same step on a
+  noise-free plant up to the BB1/BB2 choice, but no difference of two noisy trials
+  enters it: under measurement noise the differences' curvature is mostly the noise's.
 
 Noise and disturbances (the law does not know of them; it is built to survive them):
 
@@ -90,6 +95,12 @@ class Config(LearningConfig):
     memory: Integer = Field(
         20, ge=1, description="bb_safeguarded: errors the non-monotone line search looks back on."
     )
+    curvature: Literal["differences", "direction_trial"] = Field(
+        "differences",
+        description="bb_safeguarded's BB step: differences (eq. 41-43, of successive "
+        "trials) or direction_trial (the last update's ||h||^2 / ||G h||^2, measured "
+        "by its direction trial: BB1, robust to noise).",
+    )
     free_response: Literal["auto", "every_update", "differential"] = Field(
         "auto",
         description="auto: a zero-input trial once when x0 != 0; every_update: one at every "
@@ -127,6 +138,7 @@ class ModelFreeLaw:
         self.adjoint = params.adjoint
         self.step = params.step
         self.memory = params.memory
+        self.curvature = params.curvature
         self.norm = params.norm
         self.free_response = params.free_response
         self.repeats = params.repeats
@@ -136,7 +148,7 @@ class ModelFreeLaw:
     def start(self):
         state = {"free": None, "u_prev": None, "e_prev": None, "h_prev": None}
         if self.step == "bb_safeguarded":
-            state |= {"norms_2": np.zeros(0), "norms": np.zeros(0)}
+            state |= {"norms_2": np.zeros(0), "norms": np.zeros(0), "cauchy_prev": None}
         return initial_input(self.problem, self.init), state
 
     def _adjoint_inputs(self, e: np.ndarray) -> list[np.ndarray]:
@@ -242,6 +254,11 @@ class ModelFreeLaw:
         norms = np.append(state["norms"], error_norm(e, self.norm))
         bound_2 = min(norms_2[0], norms_2[-self.memory :].max())
         bound = min(norms[0], norms[-self.memory :].max())
+        if self.curvature == "direction_trial":
+            # BB1 along the last direction, from its measured G h: the lagged Cauchy step
+            # (Raydan and Svaiter 2002), with no difference of two noisy trials in it
+            prev = state["cauchy_prev"]
+            bb = None if prev is None else float(prev)
         # a BB step below alpha_c also lowers ||e||_2 (any step in (0, 2 alpha_c) does)
         candidates = [cauchy if bb is None else bb]
         while candidates[-1] > cauchy:
@@ -253,7 +270,7 @@ class ModelFreeLaw:
             "cauchy_step": cauchy,
             "gain_estimate": float(np.sqrt(gg / hh)) if hh else 0.0,
         }
-        return alpha, {"norms_2": norms_2, "norms": norms}, diagnostics
+        return alpha, {"norms_2": norms_2, "norms": norms, "cauchy_prev": cauchy}, diagnostics
 
     def update(self, state: State, trial: Trial, measured: tuple[np.ndarray, ...]) -> Update:
         h, free, rest, baseline = self._measured_adjoint(state, trial, measured)
