@@ -12,7 +12,7 @@ ILC := $(BIN)/ilctrack
 PAPER := results/paper
 SRC := $(shell find ilctrack -name '*.py') pyproject.toml
 
-.PHONY: help venv test lint bench reproduce-paper docs-figures clean
+.PHONY: help venv test lint bench reproduce-paper docs-figures real-conditions-figures clean
 
 help: ## list the targets, and the paper's figures each file target makes
 	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z0-9_-]+:.*## / {printf "  %-36s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -69,6 +69,9 @@ PAPER_FILES := $(PAPER)/fig3_collocation.png $(PAPER)/fig4_mpc.png $(PAPER)/fig5
 
 reproduce-paper: $(PAPER_FILES) ## regenerate every paper figure and table into results/paper/
 	@echo "paper figures and tables in $(PAPER)/:"; ls -1 $(PAPER)
+
+real-conditions-figures: $(STAMP) ## the figures and numbers of the README's "learning under real conditions"
+	$(BIN)/python docs/figures/real_conditions.py
 
 docs-figures: reproduce-paper ## copy the paper figures into docs/figures/ for the README
 	mkdir -p docs/figures

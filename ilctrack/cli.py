@@ -458,6 +458,7 @@ def compare(
     as_json: AsJson = False,
 ) -> None:
     """Run several experiments and print the paper's Table 1 with measured columns."""
+    from ilctrack.compare import input_text
     from ilctrack.compare import compare as compare_runs
     from ilctrack.plotting import save_figure
     from ilctrack.results import AtomicFolder, write_json, write_run
@@ -500,6 +501,7 @@ def compare(
         "measured",
         "final error",
         "plant trials",
+        "max |u| (violation)",
     ):
         table.add_column(column, overflow="fold")
     for row in comparison.rows:
@@ -511,6 +513,7 @@ def compare(
             row["convergence"],
             final,
             str(row["plant_trials"]),
+            input_text(row),
         )
     human = err if as_json else out
     if not quiet:
@@ -761,6 +764,8 @@ _REQUEST_TEXT = {
     "time_reversed_error": "an extra trial for the adjoint: apply this input (the last error, "
     "time-reversed) as it is",
     "zero_input": "an extra trial with zero input, to measure the free response",
+    "gradient_direction": "an extra trial along the gradient direction, to check the step "
+    "before it is taken",
 }
 
 

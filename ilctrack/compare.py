@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ilctrack.controllers import REGISTRY
-from ilctrack.metrics import finite_or_none
+from ilctrack.metrics import Metrics, finite_or_none
 from ilctrack.runner import RunResult, RunStatus, run_experiment
 
 # What the paper's Table 1 says (it has no ILC-MF row; section 4.1 calls it slower).
@@ -33,6 +33,7 @@ def table_rows(results: list[RunResult]) -> list[dict]:
         spec = REGISTRY[kind]
         paper_model, paper_speed = PAPER_TABLE.get(kind, ("", ""))
         final = result.error_history[-1] if result.error_history else None
+        metrics = Metrics.of(result)
         rows.append(
             {
                 "name": result.config.name,
@@ -48,16 +49,30 @@ def table_rows(results: list[RunResult]) -> list[dict]:
                 "norm": result.config.controller.norm,
                 "tolerance": result.config.controller.tolerance,
                 "plant_trials": result.plant_trials,
+                "max_abs_input": metrics.max_abs_input,
+                "limit_violation": metrics.limit_violation,
             }
         )
     return rows
 
 
+def input_text(row: dict) -> str:
+    if row.get("max_abs_input") is None:
+        return "n/a"
+    violation = row.get("limit_violation")
+    return (
+        f"{row['max_abs_input']:.3g} ({violation:.3g})"
+        if violation
+        else f"{row['max_abs_input']:.3g}"
+    )
+
+
 def table_markdown(rows: list[dict]) -> str:
     header = (
         "| Controller | Model required | Paper: model | Paper: convergence "
-        "| Measured: convergence | Final error | Trials on the plant |\n"
-        "|---|---|---|---|---|---|---|\n"
+        "| Measured: convergence | Final error | Trials on the plant "
+        "| Max \\|u\\| (limit violation) |\n"
+        "|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
     for row in rows:
@@ -65,7 +80,7 @@ def table_markdown(rows: list[dict]) -> str:
         lines.append(
             f"| {row['controller']} | {row['model_required']} | {row['paper_model_required']} "
             f"| {row['paper_convergence']} | {row['convergence']} "
-            f"| {final} ({row['norm']}-norm) | {row['plant_trials']} |"
+            f"| {final} ({row['norm']}-norm) | {row['plant_trials']} | {input_text(row)} |"
         )
     return header + "\n".join(lines) + "\n"
 

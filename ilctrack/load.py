@@ -670,10 +670,14 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
 
 
 def _anchor_paths(data: dict[str, Any], base: Path) -> None:
-    """Files a config names (``reference.path``) are relative to the config's folder; made
-    absolute here, so the resolved config (config.yaml of a result) still finds them."""
-    reference = data.get("reference")
-    if isinstance(reference, dict) and isinstance(reference.get("path"), str):
-        path = Path(reference["path"]).expanduser()
-        if reference["path"] and not path.is_absolute():
-            reference["path"] = str((base / path).resolve())
+    """Files a config names (``reference.path``, ``disturbance.repeating.file``) are relative
+    to the config's folder; made absolute here, so the resolved config (config.yaml of a
+    result) still finds them."""
+    for section, inner, key in (("reference", None, "path"), ("disturbance", "repeating", "file")):
+        node = data.get(section)
+        if inner is not None and isinstance(node, dict):
+            node = node.get(inner)
+        if isinstance(node, dict) and isinstance(node.get(key), str) and node[key]:
+            path = Path(node[key]).expanduser()
+            if not path.is_absolute():
+                node[key] = str((base / path).resolve())

@@ -17,6 +17,9 @@ from ilctrack.signals import NormKind
 Number = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 Integer = Annotated[int, Field(strict=True)]
 Matrix = list[list[Number]]
+# A per-channel level (a weight, a standard deviation): one number for every channel, or
+# one per channel.
+Levels = Number | list[Number]
 
 
 def _weight_form(value: object) -> str:
@@ -67,6 +70,18 @@ class ScoredConfig(Schema):
     )
 
 
+class QFilterConfig(Schema):
+    """A zero-phase Butterworth low-pass on every learned input (ilctrack.filters)."""
+
+    cutoff_hz: Number = Field(gt=0, description="Design cutoff in Hz (gain 1/2 there, zero phase).")
+    order: Integer = Field(2, ge=1, le=10, description="Butterworth order.")
+    padding: Literal["even", "odd", "constant"] = Field(
+        "even",
+        description="How the ends of the trial are extended before filtering: even "
+        "(mirrored), odd (mirrored through the end value) or constant.",
+    )
+
+
 class LearningConfig(ScoredConfig):
     """What every learning law shares: its first input and when to stop."""
 
@@ -84,4 +99,10 @@ class LearningConfig(ScoredConfig):
         ge=0,
         description="Diverged when norm(e) rose at each of this many consecutive trials and "
         "stands above the first trial's (sustained growth, seen early); 0: never.",
+    )
+    q_filter: QFilterConfig | None = Field(
+        None, description="Q-filter: u_{k+1} = Q(u_k + learning_gain du); default none."
+    )
+    learning_gain: Number = Field(
+        1.0, gt=0, le=1, description="gamma in u_{k+1} = Q(u_k + gamma du); default 1."
     )

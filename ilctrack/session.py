@@ -331,46 +331,51 @@ def step(
     state = load_state(folder / meta["state"])
     writes: list[tuple[Path, str | bytes]] = []  # done in this order once all is computed
     size = None
+    fresh: dict[int, np.ndarray] = {}  # request inputs made in this step, by index
     if pending["kind"] == "trial":
         u = _issued_input(folder, cfg, pending["file"])
-        e = problem.reference - y
-        size = error_norm(e, cfg.controller.norm)
-        requests = law.requests(state, Trial(u=u, y=y, e=e))
+        y_trial = y
+        size = error_norm(problem.reference - y, cfg.controller.norm)
+        requests = law.requests(state, Trial(u=u, y=y, e=problem.reference - y))
         kinds = [r.kind for r in requests]
-        request_inputs = [r.u for r in requests]
+        fresh = {j: r.u for j, r in enumerate(requests)}
         answered: list[np.ndarray] = []
         writes.append((folder / f"trial-{trial:03d}-u.npy", _npy(u)))
         writes.append((folder / f"trial-{trial:03d}-y.npy", _npy(y)))
-        for j, request_u in enumerate(request_inputs):
-            writes.append((folder / f".request-{trial:03d}-{j}.npy", _npy(request_u)))
         errors = [*meta["errors"], size]
+        followed = False
     else:
-        kinds = meta["requests"]
+        u = _load_npy(folder / f"trial-{trial:03d}-u.npy")
+        y_trial = _load_npy(folder / f"trial-{trial:03d}-y.npy")
+        kinds = list(meta["requests"])
         done_before = int(pending["request"])
         answered = [_load_npy(folder / f".answer-{trial:03d}-{j}.npy") for j in range(done_before)]
         answered.append(y)
         writes.append((folder / f".answer-{trial:03d}-{done_before}.npy", _npy(y)))
-        request_inputs = None
         errors = meta["errors"]
+        followed = bool(meta.get("followed", False))
+    this_trial = Trial(u=u, y=y_trial, e=problem.reference - y_trial)
+    follow_up = getattr(law, "follow_up", None)
+    if len(answered) == len(kinds) and not followed and follow_up is not None:
+        # experiments that depend on what the first ones measured (see controllers.base)
+        followed = True
+        for request in follow_up(state, this_trial, tuple(answered)):
+            fresh[len(kinds)] = request.u
+            kinds.append(request.kind)
+    for j, request_u in fresh.items():
+        writes.append((folder / f".request-{trial:03d}-{j}.npy", _npy(request_u)))
     done = len(answered)
     warnings: list[str] = []
     if done < len(kinds):  # the next extra experiment
         kind = kinds[done]
         name = f"request-{trial:03d}-{done}-{kind}.csv"
-        if request_inputs is not None:
-            u_next = request_inputs[done]
-        else:
-            u_next = _load_npy(folder / f".request-{trial:03d}-{done}.npy")
+        u_next = (
+            fresh[done] if done in fresh else _load_npy(folder / f".request-{trial:03d}-{done}.npy")
+        )
         pending_next = {"file": name, "kind": kind, "request": done}
         next_trial, new_state = trial, None
     else:  # every experiment is in: the update
-        u = _load_npy(folder / f"trial-{trial:03d}-u.npy") if pending["kind"] != "trial" else u
-        y_trial = (
-            _load_npy(folder / f"trial-{trial:03d}-y.npy") if pending["kind"] != "trial" else y
-        )
-        update = law.update(
-            state, Trial(u=u, y=y_trial, e=problem.reference - y_trial), tuple(answered)
-        )
+        update = law.update(state, this_trial, tuple(answered))
         u_next, warning = _limited(cfg, np.asarray(update.plan, dtype=float), meta["limit_action"])
         if warning:
             warnings.append(warning)
@@ -387,7 +392,12 @@ def step(
         os.replace(folder / f".{state_name}.tmp.npz", folder / state_name)
         meta["state"] = state_name
     pending_next["sha256"] = _issue(folder, name, cfg, u_next)
-    meta.update(trial=next_trial, requests=kinds if new_state is None else [], errors=errors)
+    meta.update(
+        trial=next_trial,
+        requests=kinds if new_state is None else [],
+        errors=errors,
+        followed=followed if new_state is None else False,
+    )
     meta["pending"] = pending_next
     _save_meta(folder, meta)
     return Issued(folder / name, kind, next_trial), size, warnings

@@ -61,11 +61,15 @@ def drive(config: Path, session: Path, trials: int, overrides=()) -> list[float]
         ("ilc_lqr", ()),
         ("ilc_mf", ("controller.max_iterations=8",)),
         ("ilc_mf", ("controller.max_iterations=4", "x0=[0.05, 0, -0.05, 0]")),
+        ("ilc_mf", ("controller.max_iterations=4", "controller.step=bb_safeguarded")),
         ("ilc_pd", ("controller.max_iterations=8",)),
+        ("ilc_norm_optimal", ("controller.max_iterations=6",)),
+        ("ilc_gradient", ("controller.max_iterations=6",)),
+        ("ilc_constrained", ("controller.max_iterations=4",)),
     ],
 )
 def test_a_session_matches_ilctrack_run_on_the_same_plant(tmp_path, kind, overrides):
-    config = ROOT / "configs" / f"{kind}.yaml"
+    config = ROOT / "configs" / f"{ {'ilc_constrained': 'constrained'}.get(kind, kind) }.yaml"
     expected = run_experiment(load_config(config, list(overrides)))
     errors = drive(config, tmp_path / "s", len(expected.error_history), overrides)
     np.testing.assert_allclose(errors, expected.error_history, rtol=1e-9)
@@ -77,11 +81,13 @@ def test_a_session_matches_ilctrack_run_on_the_same_plant(tmp_path, kind, overri
     requests = sorted(p.name for p in session.glob("request-*.csv"))
     if kind == "ilc_mf":
         kinds = {r.split("-", 3)[3] for r in requests}
-        assert kinds <= {"time_reversed_error.csv", "zero_input.csv"}
-        # one per update (the last one issued for the update after the last trial), plus the
-        # zero-input trial that measures the free response once when x0 != 0
+        assert kinds <= {"time_reversed_error.csv", "zero_input.csv", "gradient_direction.csv"}
+        # per update one reversed trial (and the safeguarded step's direction trial), plus
+        # the zero-input trial that measures the free response once when x0 != 0
+        per_update = 2 if "bb_safeguarded" in "".join(overrides) else 1
         zero = 1 if "x0" in "".join(overrides) else 0
-        assert len(requests) == len(errors) + zero
+        # the update after the last measured trial has issued its first request
+        assert len(requests) == per_update * (len(errors) - 1) + 1 + zero
     else:
         assert requests == []
 

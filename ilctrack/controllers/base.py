@@ -7,6 +7,9 @@ nominal model, never the plant) and then answers three questions, trial after tr
 * :meth:`Controller.start` - what to run in trial 0, and the initial *state*;
 * :meth:`Controller.requests` - which extra experiments it needs before its next update
   (model-free ILC's time-reversed trial); the loop runs them through the trial source;
+* optionally ``follow_up(state, trial, measured)`` - experiments that depend on what the
+  first requests measured (the safeguarded model-free step measures G h along the
+  direction h it just measured); they are run and appended to ``measured``;
 * :meth:`Controller.update` - the pure step from (state, last trial, measured requests) to
   the next plan, the next state and this update's diagnostics.
 
