@@ -458,8 +458,8 @@ def compare(
     as_json: AsJson = False,
 ) -> None:
     """Run several experiments and print the paper's Table 1 with measured columns."""
-    from ilctrack.compare import input_text
     from ilctrack.compare import compare as compare_runs
+    from ilctrack.compare import input_text
     from ilctrack.plotting import save_figure
     from ilctrack.results import AtomicFolder, write_json, write_run
 
