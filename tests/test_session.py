@@ -317,3 +317,9 @@ def test_the_bring_your_own_plant_tutorial_runs_as_written(tmp_path):
     np.testing.assert_allclose(
         metrics["error_history"], [0.5, 0.057, 0.019, 0.0090, 0.0036, 0.0012, 0.00036], rtol=0.06
     )
+    (limited,) = [p for p in (tmp_path / "results").iterdir() if p.name.endswith("-msd_limited")]
+    metrics = json.loads((limited / "metrics.json").read_text())
+    assert metrics["max_abs_input"] == pytest.approx(0.8, abs=1e-9)
+    assert metrics["limit_violation"] == 0 and metrics["final_error"] == pytest.approx(
+        0.121, abs=1e-3
+    )
