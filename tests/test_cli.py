@@ -201,8 +201,8 @@ BAD = {
     ),
     "x0 length": (broken(x0=[0, 0]), "x0: must have nstates = 4 entries, got 2"),
     "missing": (
-        {k: v for k, v in paper_config("ilc_qp").items() if k != "plant"},
-        "plant: required, but missing",
+        {k: v for k, v in paper_config("ilc_qp").items() if k != "name"},
+        "name: required, but missing",
     ),
 }
 

@@ -548,7 +548,12 @@ def test_errors_of_a_large_file_name_line_and_column(tmp_path):
 A4 = [[0, 1, 0, 0], [0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0.5]]
 
 
-@pytest.mark.parametrize("config", CONFIGS, ids=lambda p: p.name)
+# The README's examples are written for the paper's plant (4 states, 2 outputs): every
+# shipped config of that plant takes them; the servo configs have another plant.
+PAPER_PLANT_CONFIGS = [p for p in CONFIGS if "servo" not in p.name]
+
+
+@pytest.mark.parametrize("config", PAPER_PLANT_CONFIGS, ids=lambda p: p.name)
 def test_the_readme_examples_work_on_every_shipped_config(config):
     cfg = load_config(
         config,

@@ -311,7 +311,7 @@ def test_the_bring_your_own_plant_tutorial_runs_as_written(tmp_path):
         )
         assert done.returncode == 0, (block, done.stdout, done.stderr)
     # the numbers the text quotes
-    (run,) = [p for p in (tmp_path / "results").iterdir() if p.name.endswith("-msd_qp")]
+    run = sorted(p for p in (tmp_path / "results").iterdir() if p.name.endswith("-msd_qp"))[0]
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["iterations"] == 6 and metrics["plant_trials"] == 7
     np.testing.assert_allclose(
