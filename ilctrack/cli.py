@@ -689,6 +689,154 @@ def figure(
         out.print(f"written: {path}", markup=False)
 
 
+class _PlainPointProgress:
+    """Sweep progress for a log: a line every HEARTBEAT_S seconds at most often, and at
+    the end."""
+
+    def __init__(self, name: str) -> None:
+        self.name, self.last = name, 0.0
+        self.start = time.perf_counter()
+
+    def update(self, row: dict, finished: int, total: int) -> None:
+        now = time.perf_counter()
+        if now - self.last >= HEARTBEAT_S or finished == total:
+            self.last = now
+            err.print(
+                f"{self.name}: point {finished}/{total} ({row['status']}), "
+                f"{now - self.start:.1f} s elapsed",
+                markup=False,
+            )
+
+
+@contextmanager
+def _sweep_progress(name: str, total: int, done: int, quiet: bool):
+    """A callback (row, finished, total) that shows finished points: a rich bar on a
+    terminal, a plain line off one, nothing with -q."""
+    if quiet:
+        yield None
+        return
+    if not err.is_terminal:
+        yield _PlainPointProgress(name).update
+        return
+    progress = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("points"),
+        TimeElapsedColumn(),
+        TextColumn("left"),
+        TimeRemainingColumn(),
+        console=err,
+        transient=True,
+        redirect_stdout=False,
+        redirect_stderr=False,
+    )
+    with progress:
+        task = progress.add_task(printable(name), total=total, completed=done)
+        yield lambda row, finished, total: progress.update(task, completed=finished)
+
+
+@app.command()
+def sweep(
+    sweep_file: Annotated[
+        str | None,
+        typer.Argument(
+            metavar="SWEEP.yaml",
+            help="Sweep file: a base config and axes over dotted keys. Optional with "
+            "--resume (the folder keeps its sweep.yaml).",
+            show_default=False,
+        ),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            "--workers", min=1, help="Worker processes of the local cluster (default: cores)."
+        ),
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(
+            "--scheduler",
+            metavar="ADDRESS",
+            help="Run on an existing Dask cluster (tcp://host:port) instead of a local one.",
+        ),
+    ] = None,
+    results_dir: ResultsDir = Path("results"),
+    resume: Annotated[
+        Path | None,
+        typer.Option(
+            "--resume",
+            metavar="DIR",
+            help="Continue the sweep folder DIR: run only the points it has no row for.",
+            show_default=False,
+        ),
+    ] = None,
+    quiet: Quiet = False,
+    as_json: AsJson = False,
+) -> None:
+    """Run a config over a grid or random draws of dotted keys, on Dask, into one table
+    (sweep.parquet, sweep.csv), summary.md and the convergence-map figures."""
+    from ilctrack.sweep import load_sweep
+    from ilctrack.sweep_run import NotASweepFolder, new_sweep_folder, read_sweep_file, run_sweep
+
+    if workers is not None and scheduler is not None:
+        raise fail("sweep: --workers is for the local cluster; not with --scheduler")
+    if sweep_file is None and resume is None:
+        raise fail("sweep: missing argument SWEEP.yaml (or --resume DIR)")
+    try:
+        if sweep_file is None:
+            sweep_file = str(read_sweep_file(resume))
+        spec = load_sweep(sweep_file)
+    except (ConfigError, NotASweepFolder) as exc:
+        raise fail(str(exc)) from None
+    if resume is not None:
+        try:
+            read_sweep_file(resume)
+        except NotASweepFolder as exc:
+            raise fail(f"--resume {exc}") from None
+        folder = resume
+    else:
+        _check_writable(results_dir)
+        folder = new_sweep_folder(results_dir, spec.name)
+    with _exit_on_interrupt():
+        try:
+            with _sweep_progress(spec.name, len(spec.points), 0, quiet or as_json) as on_point:
+                outcome = run_sweep(
+                    spec, folder, workers=workers, scheduler=scheduler, on_point=on_point
+                )
+        except KeyboardInterrupt:
+            err.print(
+                f"interrupted: finished points are kept in {printable(str(folder))}; "
+                f"continue with: ilctrack sweep --resume {printable(str(folder))}",
+                markup=False,
+            )
+            raise typer.Exit(INTERRUPTED) from None
+        except OSError as exc:
+            if exc.errno is None:  # a scheduler that cannot be reached
+                raise fail(f"sweep: {exc}", 1) from None
+            raise fail(f"sweep: cannot write under {folder}: {exc.strerror or exc}", 1) from None
+    statuses = ", ".join(f"{n} {s}" for s, n in sorted(outcome.statuses.items()))
+    if as_json:
+        _emit_json(
+            {
+                "folder": str(outcome.folder),
+                "points": len(outcome.rows),
+                "computed": outcome.computed,
+                "reused": outcome.reused,
+                "statuses": outcome.statuses,
+                "files": [p.name for p in outcome.written],
+            }
+        )
+    elif not quiet:
+        out.print(
+            f"{printable(spec.name)}: {len(outcome.rows)} points ({statuses}); "
+            f"{outcome.computed} computed, {outcome.reused} reused",
+            markup=False,
+            soft_wrap=True,
+        )
+        out.print(f"written: {printable(str(outcome.folder))}", markup=False)
+
+
 def main() -> None:
     """The program: Typer's own usage errors (an unknown option, a missing argument) get
     the same one line and exit code 2 as a bad config, not a boxed panel."""
