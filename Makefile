@@ -12,7 +12,7 @@ ILC := $(BIN)/ilctrack
 PAPER := results/paper
 SRC := $(shell find ilctrack -name '*.py') pyproject.toml
 
-.PHONY: help venv test lint bench reproduce-paper docs-figures clean
+.PHONY: help venv test lint bench bench-sweep reproduce-paper docs-figures clean
 
 help: ## list the targets, and the paper's figures each file target makes
 	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z0-9_-]+:.*## / {printf "  %-36s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -33,8 +33,11 @@ test: $(STAMP) ## run the whole test suite
 lint: $(STAMP) ## ruff: lint and format check
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .
 
-bench: $(STAMP) ## benchmarks; results in results/bench.json
+bench: $(STAMP) bench-sweep ## benchmarks; results in results/bench.json
 	$(BIN)/python benchmarks/bench.py --out results/bench.json
+
+bench-sweep: $(STAMP) ## sweep points/s on 1 and 2 local Dask workers; results/bench_sweep.json
+	$(BIN)/python benchmarks/bench_sweep.py --out results/bench_sweep.json
 
 # Fig. 3: the reference and the direct-collocation path against time (paper section 3.2).
 $(PAPER)/fig3_collocation.png: configs/dc.yaml $(SRC) | $(STAMP)

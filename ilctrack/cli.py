@@ -445,12 +445,20 @@ def compare(
     quiet: Quiet = False,
     as_json: AsJson = False,
 ) -> None:
-    """Run several experiments and print the paper's Table 1 with measured columns."""
+    """Run several experiments and print the paper's Table 1 with measured columns (or
+    read the rows of sweep tables: a sweep folder, sweep.parquet or sweep.csv)."""
     from ilctrack.compare import compare as compare_runs
+    from ilctrack.compare import sweep_table_rows
     from ilctrack.plotting import save_figure
     from ilctrack.results import AtomicFolder, write_json, write_run
+    from ilctrack.sweep_table import is_sweep_table
 
-    if configs:
+    tables = [path for path in configs or [] if is_sweep_table(path)]
+    if tables and (len(tables) < len(configs) or set_):
+        raise fail("compare: give configs or sweep tables, not both (and no --set on a table)")
+    if tables:  # nothing to run: the rows were measured by the sweep
+        summary = {"rows": [row for path in tables for row in sweep_table_rows(path)]}
+    elif configs:
         cfgs = [_load(path, set_) for path in configs]
     else:
         cfgs = []
@@ -462,22 +470,25 @@ def compare(
                 cfgs.append(validate(data, f"paper setup ({kind})"))
             except ConfigError as exc:
                 raise fail(str(exc)) from None
-    _check_writable(results_dir)
-    with _exit_on_interrupt():
-        comparison = compare_runs(cfgs, run=lambda cfg: _run_with_progress(cfg, quiet))
-        folder = AtomicFolder(results_dir, "compare")
-        # The runs go inside the compare folder, so one rename publishes all of them.
-        try:
-            with folder as tmp:
-                runs = [write_run(result, tmp / "runs") for result in comparison.results]
-                (tmp / "table.md").write_text(comparison.markdown())
-                save_figure(comparison.plot(), tmp / "error_vs_iteration.png")
-                summary = {"rows": comparison.rows, "runs": [p.name for p in runs]}
-                write_json(tmp / "compare.json", summary)
-        except OSError as exc:
-            raise _write_failed(exc, results_dir, comparison.results) from None
+    folder = None
+    if not tables:
+        _check_writable(results_dir)
+        with _exit_on_interrupt():
+            comparison = compare_runs(cfgs, run=lambda cfg: _run_with_progress(cfg, quiet))
+            folder = AtomicFolder(results_dir, "compare")
+            # The runs go inside the compare folder, so one rename publishes all of them.
+            try:
+                with folder as tmp:
+                    runs = [write_run(result, tmp / "runs") for result in comparison.results]
+                    (tmp / "table.md").write_text(comparison.markdown())
+                    save_figure(comparison.plot(), tmp / "error_vs_iteration.png")
+                    summary = {"rows": comparison.rows, "runs": [p.name for p in runs]}
+                    write_json(tmp / "compare.json", summary)
+            except OSError as exc:
+                raise _write_failed(exc, results_dir, comparison.results) from None
     if as_json:
-        _emit_json({"folder": str(folder.final), **summary})
+        written = {} if folder is None else {"folder": str(folder.final)}
+        _emit_json({**written, **summary})
     if quiet and not as_json:
         return
     table = Table(title="Table 1, measured")
@@ -490,7 +501,7 @@ def compare(
         "plant trials",
     ):
         table.add_column(column, overflow="fold")
-    for row in comparison.rows:
+    for row in summary["rows"]:
         final = "n/a" if row["final_error"] is None else f"{row['final_error']:.3g}"
         table.add_row(
             row["controller"],
@@ -503,7 +514,8 @@ def compare(
     human = err if as_json else out
     if not quiet:
         human.print(table)
-        human.print(f"written: {printable(str(folder.final))}", markup=False)
+        if folder is not None:
+            human.print(f"written: {printable(str(folder.final))}", markup=False)
 
 
 def _figure_text(figure) -> str:

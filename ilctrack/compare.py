@@ -92,3 +92,55 @@ def compare(configs, *, run=run_experiment) -> Comparison:
     tabulate them."""
     results = [run(cfg) for cfg in configs]
     return Comparison(results=results, rows=table_rows(results))
+
+
+def _sweep_convergence(row: dict) -> str:
+    if row.get("status") == RunStatus.CONVERGED.value:
+        return f"{row.get('iterations')} iterations"
+    return {
+        RunStatus.DIVERGED.value: "diverged",
+        RunStatus.SOLVER_FAILED.value: "solver failed",
+        RunStatus.MAX_ITERATIONS.value: "no convergence",
+    }.get(row.get("status"), str(row.get("status")))
+
+
+def _int_or_none(value) -> int | None:
+    return None if value in (None, "") else int(float(value))
+
+
+def _float_or_none(value) -> float | None:
+    return None if value in (None, "") else finite_or_none(float(value))
+
+
+def sweep_table_rows(path) -> list[dict]:
+    """The rows of a sweep's table (``sweep.parquet`` or ``sweep.csv``, or a sweep folder)
+    as Table-1 rows (the keys of :func:`table_rows`), one a point, named by its axis
+    values."""
+    from ilctrack.sweep import COLUMNS
+    from ilctrack.sweep_table import read_table
+
+    rows = []
+    for row in read_table(path):
+        kind = row.get("controller")
+        spec = REGISTRY.get(kind)
+        paper_model, paper_speed = PAPER_TABLE.get(kind, ("", ""))
+        axes = {k: v for k, v in row.items() if k not in COLUMNS and k != "key"}
+        point = ", ".join(f"{k}={v}" for k, v in axes.items())
+        rows.append(
+            {
+                "name": f"{row.get('name')} ({point})" if point else str(row.get("name")),
+                "controller": spec.label if spec is not None else str(kind),
+                "kind": kind,
+                "model_required": spec.model_required if spec is not None else "",
+                "paper_model_required": paper_model,
+                "paper_convergence": paper_speed,
+                "convergence": _sweep_convergence(row),
+                "status": row.get("status"),
+                "iterations": _int_or_none(row.get("iterations")),
+                "final_error": _float_or_none(row.get("final_error")),
+                "norm": row.get("norm"),
+                "tolerance": _float_or_none(row.get("tolerance")),
+                "plant_trials": _int_or_none(row.get("plant_trials")),
+            }
+        )
+    return rows

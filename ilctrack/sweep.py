@@ -417,11 +417,21 @@ COLUMNS = (
 )
 
 
+def axis_column(key: str) -> str:
+    """The table column of an axis: its dotted key, or ``axis:KEY`` when that is the name
+    of a result column (an axis ``controller`` of whole controllers, ``name``)."""
+    return f"axis:{key}" if key in COLUMNS or key == "key" else key
+
+
+def axis_values(values: dict[str, Any]) -> dict[str, Any]:
+    return {axis_column(k): v for k, v in values.items()}
+
+
 def complete_row(task: Task, result: dict[str, Any]) -> dict[str, Any]:
     """The table row of a task: key, axis values, the config's name and law, the result."""
     cfg = task.config or {}
     controller = cfg.get("controller") or {}
-    row = {"key": task.key, **task.values}
+    row = {"key": task.key, **axis_values(task.values)}
     row.update(
         name=cfg.get("name"),
         controller=controller.get("kind"),

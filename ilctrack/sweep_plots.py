@@ -41,7 +41,8 @@ def _group_name(row: dict[str, Any], groups: list[str]) -> str:
         if isinstance(value, dict) and "kind" in value:  # an axis of whole controllers
             parts.append(label(str(value["kind"])))
             continue
-        parts.append(label(str(value)) if key == "controller.kind" else f"{key}={value}")
+        is_kind = key in ("controller.kind", "axis:controller.kind")
+        parts.append(label(str(value)) if is_kind else f"{key}={value}")
     return ", ".join(parts)
 
 

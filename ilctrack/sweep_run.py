@@ -40,6 +40,8 @@ from ilctrack.sweep import (
     PointStore,
     Sweep,
     Task,
+    axis_column,
+    axis_values,
     complete_row,
     failed_row,
     run_point,
@@ -131,8 +133,8 @@ def dask_client(*, workers: int | None, scheduler: str | None):
         threads_per_worker=1,  # the points are numpy/cvxpy work: one process per core
         processes=True,
         host="127.0.0.1",
-        dashboard_address=None,
-        silence_logs=logging.ERROR,
+        dashboard_address="127.0.0.1:0",  # its HTTP server: loopback, any free port
+        silence_logs=logging.CRITICAL,  # a closing cluster logs lost heartbeats
     )
     try:
         client = Client(cluster)
@@ -182,7 +184,7 @@ def run_sweep(
     total, finished = len({t.key for t in all_tasks}), len(done)
     if todo:
         finished = _compute(todo, store, done, workers, scheduler, on_point, finished, total)
-    rows = [{**done[t.key], **t.values} for t in all_tasks]
+    rows = [{**done[t.key], **axis_values(t.values)} for t in all_tasks]
     written = write_outputs(rows, folder, sweep, figures=figures)
     return SweepOutcome(folder, rows, len(todo), reused, written)
 
@@ -249,8 +251,9 @@ def _is_number(value: Any) -> bool:
 
 
 def numeric_axes(sweep: Sweep) -> list[str]:
-    """The axes a convergence map is drawn over: numeric, and not a ``same_as`` copy of
-    an earlier axis (plant.A.2.3 following plant.A.0.1), with at least two values."""
+    """The axes a convergence map is drawn over (their table columns): numeric, and not a
+    ``same_as`` copy of an earlier axis (plant.A.2.3 following plant.A.0.1), with at least
+    two values."""
     keys = []
     for key in sweep.axes:
         values = [p[key] for p in sweep.points]
@@ -259,9 +262,11 @@ def numeric_axes(sweep: Sweep) -> list[str]:
         if any(all(p[key] == p[other] for p in sweep.points) for other in keys):
             continue
         keys.append(key)
-    return keys
+    return [axis_column(k) for k in keys]
 
 
 def categorical_axes(sweep: Sweep) -> list[str]:
-    """Axes that are not numbers (controller.kind, a solver name): one series each value."""
-    return [k for k in sweep.axes if not all(_is_number(p[k]) for p in sweep.points)]
+    """Axes that are not numbers (controller.kind, a solver name): one series a value.
+    Their table columns."""
+    keys = [k for k in sweep.axes if not all(_is_number(p[k]) for p in sweep.points)]
+    return [axis_column(k) for k in keys]

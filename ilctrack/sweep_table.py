@@ -31,6 +31,8 @@ def columns(rows: list[dict[str, Any]]) -> list[str]:
 def _arrow_column(values: list[Any]):
     import pyarrow as pa
 
+    if any(isinstance(v, dict) for v in values):  # whole controllers: JSON, as given
+        return pa.array([None if v is None else json.dumps(v) for v in values], pa.string())
     try:
         return pa.array(values)
     except (pa.ArrowInvalid, pa.ArrowTypeError):
@@ -115,13 +117,15 @@ def _truthy(value: Any) -> bool:
 def surprises(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
     """Where the criterion and the iteration disagree in the direction a user may not
     expect: ``conservative`` (2-norm >= 1, a sufficient condition only, yet the run
-    converged) and ``transient`` (spectral radius < 1, yet the error grew first)."""
+    converged) and ``transient`` (spectral radius < 1, yet the error grew first: some
+    trial's error exceeded the first trial's, peak transient > 1)."""
     out: dict[str, list[dict[str, Any]]] = {"conservative": [], "transient": []}
     for row in rows:
         norm_2, radius, _ = criterion_of(row)
         if norm_2 is not None and norm_2 >= 1 and row.get("status") == CONVERGED:
             out["conservative"].append(row)
-        if radius is not None and radius < 1 and row.get("monotone") in (False, "False"):
+        peak = _number(row.get("peak_transient"))
+        if radius is not None and radius < 1 and peak is not None and peak > 1:
             out["transient"].append(row)
     return out
 
@@ -134,9 +138,9 @@ def _axis_range(rows: list[dict[str, Any]], key: str) -> str:
 
 
 def summary_markdown(rows: list[dict[str, Any]], sweep: Sweep) -> str:
-    from ilctrack.sweep_run import categorical_axes, numeric_axes
+    from ilctrack.sweep_run import numeric_axes
 
-    mismatch, groups = numeric_axes(sweep), categorical_axes(sweep)
+    mismatch = numeric_axes(sweep)
     lines = [
         f"# Sweep {sweep.name}",
         "",
@@ -179,7 +183,9 @@ def summary_markdown(rows: list[dict[str, Any]], sweep: Sweep) -> str:
     ]
     for what, found_rows in found.items():
         for row in found_rows[:10]:
-            values = ", ".join(f"{k}={row.get(k)}" for k in [*groups, *mismatch])
+            values = ", ".join(
+                [str(row.get("controller"))] + [f"{k}={row.get(k)}" for k in mismatch]
+            )
             norm_2, radius, _ = criterion_of(row)
             lines.append(
                 f"  - {what}: {values}: 2-norm {norm_2:.3g}, spectral radius "
