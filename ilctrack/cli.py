@@ -721,13 +721,14 @@ class _PlainPointProgress:
 
 
 @contextmanager
-def _sweep_progress(name: str, total: int, done: int, quiet: bool):
+def _sweep_progress(name: str, total: int, quiet: bool):
     """A callback (row, finished, total) that shows finished points: a rich bar on a
     terminal, a plain line off one, nothing with -q."""
     if quiet:
         yield None
         return
     if not err.is_terminal:
+        err.print(f"{name}: {total} points, starting", markup=False)
         yield _PlainPointProgress(name).update
         return
     progress = Progress(
@@ -744,8 +745,8 @@ def _sweep_progress(name: str, total: int, done: int, quiet: bool):
         redirect_stderr=False,
     )
     with progress:
-        task = progress.add_task(printable(name), total=total, completed=done)
-        yield lambda row, finished, total: progress.update(task, completed=finished)
+        task = progress.add_task(printable(name), total=total)
+        yield lambda row, finished, total: progress.update(task, completed=finished, total=total)
 
 
 @app.command()
@@ -789,44 +790,53 @@ def sweep(
     """Run a config over a grid or random draws of dotted keys, on Dask, into one table
     (sweep.parquet, sweep.csv), summary.md and the convergence-map figures."""
     from ilctrack.sweep import load_sweep
-    from ilctrack.sweep_run import NotASweepFolder, new_sweep_folder, read_sweep_file, run_sweep
+    from ilctrack.sweep_run import (
+        NotASweepFolder,
+        SchedulerUnreachable,
+        new_sweep_folder,
+        read_sweep_file,
+        run_sweep,
+    )
 
     if workers is not None and scheduler is not None:
         raise fail("sweep: --workers is for the local cluster; not with --scheduler")
     if sweep_file is None and resume is None:
         raise fail("sweep: missing argument SWEEP.yaml (or --resume DIR)")
     try:
-        if sweep_file is None:
-            sweep_file = str(read_sweep_file(resume))
-        spec = load_sweep(sweep_file)
-    except (ConfigError, NotASweepFolder) as exc:
+        kept_file = read_sweep_file(resume) if resume is not None else None
+    except NotASweepFolder as exc:
+        raise fail(f"--resume {exc}") from None
+    try:
+        spec = load_sweep(sweep_file if sweep_file is not None else kept_file)
+    except ConfigError as exc:
         raise fail(str(exc)) from None
     if resume is not None:
-        try:
-            read_sweep_file(resume)
-        except NotASweepFolder as exc:
-            raise fail(f"--resume {exc}") from None
         folder = resume
     else:
         _check_writable(results_dir)
         folder = new_sweep_folder(results_dir, spec.name)
-    with _exit_on_interrupt():
-        try:
-            with _sweep_progress(spec.name, len(spec.points), 0, quiet or as_json) as on_point:
-                outcome = run_sweep(
-                    spec, folder, workers=workers, scheduler=scheduler, on_point=on_point
-                )
-        except KeyboardInterrupt:
-            err.print(
-                f"interrupted: finished points are kept in {printable(str(folder))}; "
-                f"continue with: ilctrack sweep --resume {printable(str(folder))}",
-                markup=False,
+    # Not _exit_on_interrupt: a Ctrl-C keeps every finished point, and says how to resume.
+    kept = (
+        f"interrupted: finished points are kept in {printable(str(folder))}; "
+        f"continue with: ilctrack sweep --resume {printable(str(folder))}"
+    )
+    try:
+        with _sweep_progress(spec.name, len(spec.points), quiet or as_json) as on_point:
+            outcome = run_sweep(
+                spec, folder, workers=workers, scheduler=scheduler, on_point=on_point
             )
+    except KeyboardInterrupt:
+        err.print(kept, markup=False)
+        raise typer.Exit(INTERRUPTED) from None
+    except SchedulerUnreachable as exc:
+        raise fail(str(exc), 1) from None
+    except Exception as exc:
+        if _after_interrupt(exc):  # clean-up that failed while a Ctrl-C was handled
+            err.print(kept, markup=False)
             raise typer.Exit(INTERRUPTED) from None
-        except OSError as exc:
-            if exc.errno is None:  # a scheduler that cannot be reached
-                raise fail(f"sweep: {exc}", 1) from None
+        if isinstance(exc, OSError):
             raise fail(f"sweep: cannot write under {folder}: {exc.strerror or exc}", 1) from None
+        raise
     statuses = ", ".join(f"{n} {s}" for s, n in sorted(outcome.statuses.items()))
     if as_json:
         _emit_json(

@@ -115,6 +115,10 @@ class SweepOutcome:
         return dict(Counter(row["status"] for row in self.rows))
 
 
+class SchedulerUnreachable(ValueError):
+    """``--scheduler ADDRESS`` that cannot be reached (one line for the user)."""
+
+
 @contextlib.contextmanager
 def dask_client(*, workers: int | None, scheduler: str | None):
     """A ``distributed.Client``: on the cluster at ``scheduler``, or on a new
@@ -122,7 +126,11 @@ def dask_client(*, workers: int | None, scheduler: str | None):
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
-        client = Client(scheduler, timeout="20s")
+        try:
+            client = Client(scheduler, timeout="20s")
+        except (OSError, ValueError, TypeError) as exc:  # unreachable, or not an address
+            why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise SchedulerUnreachable(f"--scheduler {scheduler}: cannot connect: {why}") from None
         try:
             yield client
         finally:

@@ -301,3 +301,29 @@ def test_killed_sweep_resumes_only_the_missing_points(tmp_path):
     assert report["computed"] == 10 - len(stored) and report["reused"] == len(stored)
     assert len(list((folder / "points").glob("*.json"))) == 10
     assert len(read_table(folder)) == 10
+
+
+def test_cli_refusals_are_one_line(tmp_path):
+    path = _sweep_file(tmp_path, [1.0])
+    cases = [
+        (["sweep"], 2, "missing argument SWEEP.yaml"),
+        (["sweep", str(path), "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], 2, "not with"),
+        (["sweep", "--resume", str(tmp_path)], 2, "not a sweep folder"),
+        (
+            [
+                "sweep",
+                str(path),
+                "-q",
+                "--scheduler",
+                "nonsense://x",
+                "--results-dir",
+                str(tmp_path),
+            ],
+            1,
+            "--scheduler nonsense://x",
+        ),
+    ]
+    for args, code, message in cases:
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code == code, (args, result.output)
+        assert result.output.count("\n") == 1 and message in result.output, result.output
