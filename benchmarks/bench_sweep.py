@@ -1,12 +1,12 @@
 """Sweep throughput: points per second on a local Dask cluster of 1 and of 2 workers.
 
-Each point is an ILC-PD run of the paper's setup (configs/ilc_pd.yaml's law, 300 trials
+Each point is an ILC-PD run of the paper's setup (configs/ilc_pd.yaml's law, 500 trials
 that do not reach the tolerance, so every point does the same work: about a second).
 The cluster is started and warmed (ilctrack imported on every worker) before the clock
 starts, so the figure is the sweep's own throughput through ``run_sweep``, storing and
 tabulating included, not the seconds a cluster takes to start.
 
-    python benchmarks/bench_sweep.py --out results/bench_sweep.json [--points 16]
+    python benchmarks/bench_sweep.py --out results/bench_sweep.json [--points 24]
 """
 
 from __future__ import annotations
@@ -35,8 +35,8 @@ def _sweep(folder: Path, points: int):
         "init": "dc",
         "kp": 0.0,
         "kd": 5.0,
-        "max_iterations": 300,
-        "tolerance": 1e-6,  # never reached: every point runs all 300 trials
+        "max_iterations": 500,
+        "tolerance": 1e-6,  # never reached: every point runs all 500 trials
         "norm": "inf",
     }
     base = folder / "base.yaml"
@@ -84,12 +84,16 @@ def _throughput(workers: int, points: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("results/bench_sweep.json"))
-    parser.add_argument("--points", type=int, default=16)
+    parser.add_argument("--points", type=int, default=24)
     args = parser.parse_args()
+    load_before = os.getloadavg()[0]
     runs = [_throughput(workers, args.points) for workers in (1, 2)]
     report = {
         "what": "sweep points per second, local Dask cluster (ILC-PD points of ~1 s each)",
         "cores": os.cpu_count(),
+        # other work on the machine: a 2-over-1 speed-up needs two idle cores
+        "load_average_before": round(load_before, 2),
+        "load_average_after": round(os.getloadavg()[0], 2),
         "machine": platform.machine(),
         "runs": runs,
         "speedup_2_over_1": round(runs[1]["points_per_s"] / runs[0]["points_per_s"], 3),
@@ -101,7 +105,10 @@ def main() -> None:
             f"sweep, {run['workers']} worker(s): {run['points_per_s']:.3f} points/s "
             f"({run['points']} points in {run['seconds']:.1f} s)"
         )
-    print(f"speed-up 2 over 1 worker: {report['speedup_2_over_1']:.2f}x; written: {args.out}")
+    print(
+        f"speed-up 2 over 1 worker: {report['speedup_2_over_1']:.2f}x (load average "
+        f"{load_before:.1f} before); written: {args.out}"
+    )
 
 
 if __name__ == "__main__":
