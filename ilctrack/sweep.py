@@ -303,8 +303,11 @@ def _invalid_key(values: dict[str, Any]) -> str:
 
 
 def tasks(sweep: Sweep) -> list[Task]:
-    """Resolve and validate every point (on the client). Points with the same resolved
-    config share one key and run once."""
+    """Resolve every point and validate it against the schema (on the client: a few
+    milliseconds a point). Points with the same resolved config share one key and run
+    once. The numerical checks on the built problem (``ilctrack.load.validate``) run on
+    the worker, in :func:`run_point`: a point they refuse is an ``invalid_config`` row."""
+    from ilctrack.config import ExperimentConfig
     from ilctrack.load import validate
     from ilctrack.metrics import config_dump, config_hash
 
@@ -312,7 +315,11 @@ def tasks(sweep: Sweep) -> list[Task]:
     for i, values in enumerate(sweep.points):
         try:
             data = resolve_point(sweep.base, values)
-            cfg = validate(data, f"point {i}")
+            try:
+                cfg = ExperimentConfig.model_validate(data)
+            except (ValidationError, RecursionError):
+                validate(data, f"point {i}")  # raises, with the one-line message
+                raise AssertionError("validate accepted what the schema refused") from None
         except ConfigError as exc:
             out.append(Task(_invalid_key(values), values, None, str(exc)))
             continue
@@ -373,7 +380,10 @@ def run_point(config: dict[str, Any]) -> dict[str, Any]:
         import ilctrack.load
         import ilctrack.runner
 
-        cfg = ilctrack.load.validate(config, "point")
+        try:
+            cfg = ilctrack.load.validate(config, "point")
+        except ilctrack.load.ConfigError as exc:  # a numerical check on the built problem
+            return {"status": INVALID, "message": str(exc), "wall_time_s": _since(start)}
         result = ilctrack.runner.run_experiment(cfg)
         errors = list(result.error_history)
         row: dict[str, Any] = {
@@ -389,8 +399,12 @@ def run_point(config: dict[str, Any]) -> dict[str, Any]:
         row.update(contraction_figures(cfg))
     except Exception as exc:  # noqa: BLE001 - a point's failure is its row, never the sweep's
         row = {"status": ERROR, "message": f"{type(exc).__name__}: {exc}".splitlines()[0]}
-    row["wall_time_s"] = round(time.perf_counter() - start, 6)
+    row["wall_time_s"] = _since(start)
     return row
+
+
+def _since(start: float) -> float:
+    return round(time.perf_counter() - start, 6)
 
 
 # The table's columns after the key and the axes, in this order.

@@ -327,3 +327,52 @@ def test_cli_refusals_are_one_line(tmp_path):
         result = CliRunner().invoke(app, args)
         assert result.exit_code == code, (args, result.output)
         assert result.output.count("\n") == 1 and message in result.output, result.output
+
+
+def test_point_refused_by_a_numerical_check_is_an_invalid_row(tmp_path):
+    """The schema passes on the client; the law's check on the built problem (ILC-QP
+    needs an invertible G_nominal) refuses it on the worker: a row, not an error."""
+    singular = "  nominal.B: [[[0, 0], [0, 0], [0, 0], [0, 1]]]\n"
+    sweep = parse_sweep(_sweep_file(tmp_path, [1.0], singular).read_text(), "s")
+    (task,) = tasks(sweep)
+    assert task.config is not None
+    row = run_point(task.config)
+    assert row["status"] == "invalid_config" and "nominal" in row["message"], row
+
+
+def test_a_point_whose_worker_died_is_a_row_and_a_resume_runs_it_again(tmp_path):
+    """With no retries allowed, a point on a killed worker is a ``worker_died`` row (the
+    sweep goes on); a resume computes exactly those points again."""
+    import dask
+    from distributed import LocalCluster
+
+    from ilctrack.sweep_run import run_sweep
+
+    sweep = parse_sweep(_sweep_file(tmp_path, [0.1, 0.12, 0.14, 0.16, 0.18, 0.2]).read_text(), "s")
+    folder = tmp_path / "sweep"
+    killed = []
+
+    with (
+        dask.config.set({"distributed.scheduler.allowed-failures": 0}),
+        LocalCluster(
+            n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address="127.0.0.1:0"
+        ) as cluster,
+    ):
+
+        def kill_workers(row, finished, total):
+            if not killed:  # after the first point: both workers hold a running point
+                for nanny in cluster.workers.values():
+                    killed.append(nanny.process.pid)
+                    os.kill(nanny.process.pid, signal.SIGKILL)
+
+        first = run_sweep(
+            sweep,
+            folder,
+            scheduler=cluster.scheduler_address,
+            on_point=kill_workers,
+            figures=False,
+        )
+        died = first.statuses.get("worker_died", 0)
+        assert killed and died >= 1 and len(first.rows) == 6
+        again = run_sweep(sweep, folder, scheduler=cluster.scheduler_address, figures=False)
+    assert again.computed == died and "worker_died" not in again.statuses
