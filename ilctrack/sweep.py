@@ -37,7 +37,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from ilctrack.load import ConfigError, apply_override, parse_yaml, read_yaml
+from ilctrack.load import ConfigError, _yaml_problem, apply_override, parse_yaml, read_yaml
 
 # Row statuses beyond a run's own (RunStatus): the point never ran to a result.
 INVALID = "invalid_config"  # the resolved config fails validation (on the client)
@@ -213,7 +213,7 @@ def parse_sweep(text: str, source: str, *, base_dir: Path | None = None) -> Swee
     try:
         data = parse_yaml(text)
     except Exception as exc:  # parse_yaml's errors are YAML's, value and recursion errors
-        raise ConfigError(f"{source}: invalid YAML: {str(exc).splitlines()[0]}") from None
+        raise ConfigError(f"{source}: invalid YAML: {_yaml_problem(exc, text)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: must be a mapping of keys (base, axes, random)")
     try:
@@ -224,7 +224,10 @@ def parse_sweep(text: str, source: str, *, base_dir: Path | None = None) -> Swee
     if not base_path.is_absolute() and not base_path.exists() and base_dir is not None:
         if (base_dir / base_path).exists():
             base_path = base_dir / base_path
-    base = read_yaml(base_path)
+    try:
+        base = read_yaml(base_path)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: base: {exc}") from None
     kinds = {key: _parse_axis(key, value, spec.axes) for key, value in spec.axes.items()}
     free = [key for key, (kind, _) in kinds.items() if kind != "same_as"]
     try:
@@ -245,6 +248,11 @@ def parse_sweep(text: str, source: str, *, base_dir: Path | None = None) -> Swee
         for key, (kind, value) in kinds.items():
             point[key] = copy.deepcopy(combo[value]) if kind == "same_as" else combo[key]
         points.append(point)
+    if points:  # a key the base config has no place for is the file's error, not a row's
+        try:
+            resolve_point(base, points[0])
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: axes: {str(exc).removeprefix('--set ')}") from None
     name = spec.name or Path(source).stem
     return Sweep(name, base_path, base, tuple(spec.axes), tuple(points), text)
 

@@ -92,6 +92,7 @@ def test_random_draws_are_seeded(tmp_path):
         ("  plant.A.0.1: {same_as: nowhere}", "axes.plant.A.0.1: same_as names no other axis"),
         ("  plant.A.0.1: {uniform: [0, 1]}", "axes.plant.A.0.1: uniform is a distribution"),
         ("  plant.A.0.1: []", "axes.plant.A.0.1: an empty list"),
+        ("  plant.A.9.9: [1]", "axes: plant.A.9.9=1: plant.A is a list of 4"),
     ],
 )
 def test_bad_sweep_file_is_one_line_exit_2(tmp_path, axes, message):
