@@ -483,7 +483,7 @@ class PointStore:
 
     def put(self, row: dict[str, Any]) -> None:
         text = json.dumps(row, sort_keys=True, allow_nan=False)
-        fd, tmp = tempfile.mkstemp(dir=self.folder, prefix=".tmp-", suffix=".json")
+        fd, tmp = tempfile.mkstemp(dir=self.folder, prefix=".", suffix=".partial")
         try:
             with os.fdopen(fd, "w") as f:
                 f.write(text)
@@ -503,9 +503,7 @@ class PointStore:
     def finished(self) -> dict[str, dict[str, Any]]:
         """Every stored row that a resume keeps (not the RETRIED statuses), by key."""
         rows = {}
-        for path in self.folder.glob("*.json"):
-            if path.name.startswith(".tmp-"):
-                continue
+        for path in self.folder.glob("[!.]*.json"):  # not a ".*.partial" being written
             row = self.get(path.stem)
             if row is not None and row.get("status") not in RETRIED:
                 rows[path.stem] = row

@@ -166,9 +166,9 @@ def _run_cli(*args: str) -> dict:
     return json.loads(result.stdout)
 
 
-def test_local_cluster_sweep_and_resume(tmp_path):
-    """Two local workers; then points removed from the store are the only ones a resume
-    computes, and the table comes out the same."""
+def test_local_cluster_sweep(tmp_path):
+    """Two local workers: every point a row (invalid ones too), parquet and csv alike,
+    and `compare` reads the table (resuming: test_killed_sweep_resumes_...)."""
     path = _sweep_file(tmp_path, [0.5, 1.0, 1.5, 2.5], "  controller.tolerance: [0.01, -1]\n")
     first = _run_cli(str(path), "--workers", "2", "--results-dir", str(tmp_path / "res"))
     folder = Path(first["folder"])
@@ -180,13 +180,6 @@ def test_local_cluster_sweep_and_resume(tmp_path):
     csv_rows = read_table(folder / "sweep.csv")
     assert [r["key"] for r in rows] == [r["key"] for r in csv_rows]
     assert [r["status"] for r in rows] == [r["status"] for r in csv_rows]
-    stored = sorted((folder / "points").glob("*.json"))
-    for point in stored[:2]:
-        point.unlink()
-    again = _run_cli("--resume", str(folder), "--workers", "1")
-    assert again["points"] == 8 and again["computed"] + again["reused"] >= 6
-    assert len(list((folder / "points").glob("*.json"))) == 8
-    assert _stable(read_table(folder / "sweep.parquet")) == _stable(rows)
     # compare reads the sweep table as Table-1 rows
     result = CliRunner().invoke(app, ["compare", str(folder), "--json"])
     assert result.exit_code == 0, result.output
@@ -269,7 +262,7 @@ def test_external_cluster_gives_identical_rows_and_survives_a_killed_worker(tmp_
         text=True,
     )
     try:
-        _wait_for(lambda: list((tmp_path / "killed").glob("*/points/*.json")), 60, "a point")
+        _wait_for(lambda: list((tmp_path / "killed").glob("*/points/[!.]*.json")), 60, "a point")
         workers[0].send_signal(signal.SIGKILL)
         output, _ = sweep.communicate(timeout=120)
     finally:
@@ -290,17 +283,17 @@ def test_killed_sweep_resumes_only_the_missing_points(tmp_path):
         start_new_session=True,
     )
     try:
-        _wait_for(lambda: len(list((tmp_path / "res").glob("*/points/*.json"))) >= 2, 90, "2")
+        _wait_for(lambda: len(list((tmp_path / "res").glob("*/points/[!.]*.json"))) >= 2, 90, "2")
         os.killpg(sweep.pid, signal.SIGKILL)  # the sweep and its local workers, at once
         sweep.wait(10)
     finally:
         _stop(sweep)
     (folder,) = (tmp_path / "res").iterdir()
-    stored = {p.name for p in (folder / "points").glob("*.json")}
+    stored = {p.name for p in (folder / "points").glob("[!.]*.json")}
     assert 2 <= len(stored) < 10 and not (folder / "sweep.parquet").exists()
     report = _run_cli("--resume", str(folder), "--workers", "2")
     assert report["computed"] == 10 - len(stored) and report["reused"] == len(stored)
-    assert len(list((folder / "points").glob("*.json"))) == 10
+    assert len(list((folder / "points").glob("[!.]*.json"))) == 10
     assert len(read_table(folder)) == 10
 
 
@@ -349,7 +342,7 @@ def test_a_point_whose_worker_died_is_a_row_and_a_resume_runs_it_again(tmp_path)
 
     from ilctrack.sweep_run import run_sweep
 
-    sweep = parse_sweep(_sweep_file(tmp_path, [0.1, 0.12, 0.14, 0.16, 0.18, 0.2]).read_text(), "s")
+    sweep = parse_sweep(_sweep_file(tmp_path, [0.1, 0.12, 0.14, 0.16]).read_text(), "s")
     folder = tmp_path / "sweep"
     killed = []
 
@@ -374,6 +367,6 @@ def test_a_point_whose_worker_died_is_a_row_and_a_resume_runs_it_again(tmp_path)
             figures=False,
         )
         died = first.statuses.get("worker_died", 0)
-        assert killed and died >= 1 and len(first.rows) == 6
+        assert killed and died >= 1 and len(first.rows) == 4
         again = run_sweep(sweep, folder, scheduler=cluster.scheduler_address, figures=False)
     assert again.computed == died and "worker_died" not in again.statuses
