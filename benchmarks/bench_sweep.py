@@ -77,6 +77,11 @@ def _throughput(workers: int, points: int) -> dict:
         "points": points,
         "seconds": round(elapsed, 3),
         "points_per_s": round(points / elapsed, 4),
+        # the points' own wall time over workers x elapsed: 1 when the workers never wait
+        # for the sweep (scheduling, storing, tabulating); what is left is the machine
+        "worker_busy_fraction": round(
+            sum(row["wall_time_s"] for row in outcome.rows) / (workers * elapsed), 3
+        ),
         "statuses": outcome.statuses,
     }
 
@@ -103,7 +108,8 @@ def main() -> None:
     for run in runs:
         print(
             f"sweep, {run['workers']} worker(s): {run['points_per_s']:.3f} points/s "
-            f"({run['points']} points in {run['seconds']:.1f} s)"
+            f"({run['points']} points in {run['seconds']:.1f} s; workers busy "
+            f"{run['worker_busy_fraction']:.0%} of the time)"
         )
     print(
         f"speed-up 2 over 1 worker: {report['speedup_2_over_1']:.2f}x (load average "
