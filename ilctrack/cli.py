@@ -457,13 +457,20 @@ def compare(
     quiet: Quiet = False,
     as_json: AsJson = False,
 ) -> None:
-    """Run several experiments and print the paper's Table 1 with measured columns."""
+    """Run several experiments and print the paper's Table 1 with measured columns (or
+    read the rows of sweep tables: a sweep folder, sweep.parquet or sweep.csv)."""
     from ilctrack.compare import compare as compare_runs
-    from ilctrack.compare import input_text
+    from ilctrack.compare import input_text, sweep_table_rows
     from ilctrack.plotting import save_figure
     from ilctrack.results import AtomicFolder, write_json, write_run
+    from ilctrack.sweep_table import is_sweep_table
 
-    if configs:
+    tables = [path for path in configs or [] if is_sweep_table(path)]
+    if tables and (len(tables) < len(configs) or set_):
+        raise fail("compare: give configs or sweep tables, not both (and no --set on a table)")
+    if tables:  # nothing to run: the rows were measured by the sweep
+        summary = {"rows": [row for path in tables for row in sweep_table_rows(path)]}
+    elif configs:
         cfgs = [_load(path, set_, simulated="compare") for path in configs]
     else:
         cfgs = []
@@ -475,22 +482,25 @@ def compare(
                 cfgs.append(validate(data, f"paper setup ({kind})"))
             except ConfigError as exc:
                 raise fail(str(exc)) from None
-    _check_writable(results_dir)
-    with _exit_on_interrupt():
-        comparison = compare_runs(cfgs, run=lambda cfg: _run_with_progress(cfg, quiet))
-        folder = AtomicFolder(results_dir, "compare")
-        # The runs go inside the compare folder, so one rename publishes all of them.
-        try:
-            with folder as tmp:
-                runs = [write_run(result, tmp / "runs") for result in comparison.results]
-                (tmp / "table.md").write_text(comparison.markdown())
-                save_figure(comparison.plot(), tmp / "error_vs_iteration.png")
-                summary = {"rows": comparison.rows, "runs": [p.name for p in runs]}
-                write_json(tmp / "compare.json", summary)
-        except OSError as exc:
-            raise _write_failed(exc, results_dir, comparison.results) from None
+    folder = None
+    if not tables:
+        _check_writable(results_dir)
+        with _exit_on_interrupt():
+            comparison = compare_runs(cfgs, run=lambda cfg: _run_with_progress(cfg, quiet))
+            folder = AtomicFolder(results_dir, "compare")
+            # The runs go inside the compare folder, so one rename publishes all of them.
+            try:
+                with folder as tmp:
+                    runs = [write_run(result, tmp / "runs") for result in comparison.results]
+                    (tmp / "table.md").write_text(comparison.markdown())
+                    save_figure(comparison.plot(), tmp / "error_vs_iteration.png")
+                    summary = {"rows": comparison.rows, "runs": [p.name for p in runs]}
+                    write_json(tmp / "compare.json", summary)
+            except OSError as exc:
+                raise _write_failed(exc, results_dir, comparison.results) from None
     if as_json:
-        _emit_json({"folder": str(folder.final), **summary})
+        written = {} if folder is None else {"folder": str(folder.final)}
+        _emit_json({**written, **summary})
     if quiet and not as_json:
         return
     table = Table(title="Table 1, measured")
@@ -504,7 +514,7 @@ def compare(
         "max |u| (violation)",
     ):
         table.add_column(column, overflow="fold")
-    for row in comparison.rows:
+    for row in summary["rows"]:
         final = "n/a" if row["final_error"] is None else f"{row['final_error']:.3g}"
         table.add_row(
             row["controller"],
@@ -518,7 +528,8 @@ def compare(
     human = err if as_json else out
     if not quiet:
         human.print(table)
-        human.print(f"written: {printable(str(folder.final))}", markup=False)
+        if folder is not None:
+            human.print(f"written: {printable(str(folder.final))}", markup=False)
 
 
 def _figure_text(figure) -> str:
@@ -872,6 +883,164 @@ def learn_status(
         out.print(f"  trial {k}: {cfg.controller.norm}-norm error {size:.4g}{flag}", markup=False)
     out.print(f"next: {printable(data['next'])} ({data['next_kind']})", markup=False)
     out.print(f"drawn: {printable(data['progress'])}", markup=False)
+
+
+class _PlainPointProgress:
+    """Sweep progress for a log: a line every HEARTBEAT_S seconds at most often, and at
+    the end."""
+
+    def __init__(self, name: str) -> None:
+        self.name, self.last = name, 0.0
+        self.start = time.perf_counter()
+
+    def update(self, row: dict, finished: int, total: int) -> None:
+        now = time.perf_counter()
+        if now - self.last >= HEARTBEAT_S or finished == total:
+            self.last = now
+            err.print(
+                f"{self.name}: point {finished}/{total} ({row['status']}), "
+                f"{now - self.start:.1f} s elapsed",
+                markup=False,
+            )
+
+
+@contextmanager
+def _sweep_progress(name: str, total: int, quiet: bool):
+    """A callback (row, finished, total) that shows finished points: a rich bar on a
+    terminal, a plain line off one, nothing with -q."""
+    if quiet:
+        yield None
+        return
+    if not err.is_terminal:
+        err.print(f"{name}: {total} points, starting", markup=False)
+        yield _PlainPointProgress(name).update
+        return
+    progress = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("points"),
+        TimeElapsedColumn(),
+        TextColumn("left"),
+        TimeRemainingColumn(),
+        console=err,
+        transient=True,
+        redirect_stdout=False,
+        redirect_stderr=False,
+    )
+    with progress:
+        task = progress.add_task(printable(name), total=total)
+        yield lambda row, finished, total: progress.update(task, completed=finished, total=total)
+
+
+@app.command()
+def sweep(
+    sweep_file: Annotated[
+        str | None,
+        typer.Argument(
+            metavar="SWEEP.yaml",
+            help="Sweep file: a base config and axes over dotted keys. Optional with "
+            "--resume (the folder keeps its sweep.yaml).",
+            show_default=False,
+        ),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            "--workers", min=1, help="Worker processes of the local cluster (default: cores)."
+        ),
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(
+            "--scheduler",
+            metavar="ADDRESS",
+            help="Run on an existing Dask cluster (tcp://host:port) instead of a local one.",
+        ),
+    ] = None,
+    results_dir: ResultsDir = Path("results"),
+    resume: Annotated[
+        Path | None,
+        typer.Option(
+            "--resume",
+            metavar="DIR",
+            help="Continue the sweep folder DIR: run only the points it has no row for.",
+            show_default=False,
+        ),
+    ] = None,
+    quiet: Quiet = False,
+    as_json: AsJson = False,
+) -> None:
+    """Run a config over a grid or random draws of dotted keys, on Dask, into one table
+    (sweep.parquet, sweep.csv), summary.md and the convergence-map figures."""
+    from ilctrack.sweep import load_sweep
+    from ilctrack.sweep_run import (
+        NotASweepFolder,
+        SchedulerUnreachable,
+        new_sweep_folder,
+        read_sweep_file,
+        run_sweep,
+    )
+
+    if workers is not None and scheduler is not None:
+        raise fail("sweep: --workers is for the local cluster; not with --scheduler")
+    if sweep_file is None and resume is None:
+        raise fail("sweep: missing argument SWEEP.yaml (or --resume DIR)")
+    try:
+        kept_file = read_sweep_file(resume) if resume is not None else None
+    except NotASweepFolder as exc:
+        raise fail(f"--resume {exc}") from None
+    try:
+        spec = load_sweep(sweep_file if sweep_file is not None else kept_file)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    if resume is not None:
+        folder = resume
+    else:
+        _check_writable(results_dir)
+        folder = new_sweep_folder(results_dir, spec.name)
+    # Not _exit_on_interrupt: a Ctrl-C keeps every finished point, and says how to resume.
+    kept = (
+        f"interrupted: finished points are kept in {printable(str(folder))}; "
+        f"continue with: ilctrack sweep --resume {printable(str(folder))}"
+    )
+    try:
+        with _sweep_progress(spec.name, len(spec.points), quiet or as_json) as on_point:
+            outcome = run_sweep(
+                spec, folder, workers=workers, scheduler=scheduler, on_point=on_point
+            )
+    except KeyboardInterrupt:
+        err.print(kept, markup=False)
+        raise typer.Exit(INTERRUPTED) from None
+    except SchedulerUnreachable as exc:
+        raise fail(str(exc), 1) from None
+    except Exception as exc:
+        if _after_interrupt(exc):  # clean-up that failed while a Ctrl-C was handled
+            err.print(kept, markup=False)
+            raise typer.Exit(INTERRUPTED) from None
+        if isinstance(exc, OSError):
+            raise fail(f"sweep: cannot write under {folder}: {exc.strerror or exc}", 1) from None
+        raise
+    statuses = ", ".join(f"{n} {s}" for s, n in sorted(outcome.statuses.items()))
+    if as_json:
+        _emit_json(
+            {
+                "folder": str(outcome.folder),
+                "points": len(outcome.rows),
+                "computed": outcome.computed,
+                "reused": outcome.reused,
+                "statuses": outcome.statuses,
+                "files": [p.name for p in outcome.written],
+            }
+        )
+    elif not quiet:
+        out.print(
+            f"{printable(spec.name)}: {len(outcome.rows)} points ({statuses}); "
+            f"{outcome.computed} computed, {outcome.reused} reused",
+            markup=False,
+            soft_wrap=True,
+        )
+        out.print(f"written: {printable(str(outcome.folder))}", markup=False)
 
 
 def main() -> None:

@@ -43,7 +43,8 @@ from ilctrack.runner import run_experiment
 from ilctrack.textsafe import printable
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
+# experiment configs (a sweep file names a base config and is not one)
+CONFIGS = sorted(p for p in (ROOT / "configs").glob("*.yaml") if not p.name.startswith("sweep_"))
 cli = CliRunner()
 
 
