@@ -8,6 +8,13 @@ At each step k, with the measured state x_k, solve on the NOMINAL model::
     s.t. x_{k+j+1} = A x_{k+j} + B u_{k+j},  u_min <= u <= u_max     (eq. 19-22)
 
 and apply the first input to the plant (eq. 23-24).
+
+Two backends solve the same problem. ``cvxpy`` (the default, the reference) models it
+once with Parameters (DPP) and re-solves it through cvxpy every step (about 1.6 ms).
+``condensed`` eliminates the states once, ``U^T W U - 2 g^T U`` with a constant Hessian
+``W``, and solves each step directly (:class:`ilctrack.qp.CondensedQP`: the unconstrained
+minimiser when no bound is active, DAQP's active-set solve, warm, when one is); a test
+holds both to the same trajectory within 1e-6, with limits inactive and binding.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ from pydantic import Field
 from ilctrack.controllers.base import LawSpec, StaticController
 from ilctrack.numerics import check_weight, weight_matrix
 from ilctrack.problem import TrackingProblem
+from ilctrack.qp import CondensedQP
 from ilctrack.schema import Integer, ScoredConfig, SolverName, Weight
 from ilctrack.solve import solve
 
@@ -33,6 +41,12 @@ class Config(ScoredConfig):
     Q: Weight = Field(10.0, description="Output-error weight (noutputs x noutputs), eq. 21.")
     R: Weight = Field(0.1, description="Input weight (ninputs x ninputs), eq. 22.")
     solver: SolverName = Field("clarabel", description="cvxpy solver backend.")
+    backend: Literal["cvxpy", "condensed"] = Field(
+        "cvxpy",
+        description="cvxpy: the problem through cvxpy (the reference); condensed: the "
+        "condensed QP built once, unconstrained solution or DAQP per step (same "
+        "trajectory within 1e-6, about 100x faster).",
+    )
 
 
 def psd_sqrt(W: np.ndarray) -> np.ndarray:
@@ -99,8 +113,45 @@ def check(params: Config, problem: TrackingProblem) -> None:
     check_weight(params.R, (problem.nominal.ninputs,), "controller.R")
 
 
+class CondensedMPC:
+    """The policy of eq. 19-24 as :class:`MPC`, on the condensed QP
+    (:class:`ilctrack.qp.CondensedQP`): the reference part of every step's QP is computed
+    once for the whole trial, so a step is one matrix-vector product and a bounds check
+    when no limit is active."""
+
+    def __init__(
+        self, problem: TrackingProblem, *, horizon: int, Q: np.ndarray, R: np.ndarray
+    ) -> None:
+        model, H, N = problem.nominal, horizon, problem.N
+        self.horizon = horizon
+        self.qp = CondensedQP(model, H, Q, R, problem.input_limits)
+        window = np.vstack([problem.reference, np.repeat(problem.reference[-1:], H, 0)])
+        p = model.noutputs
+        # lifted window of step k: window[k : k + H] flattened, for k = 0 ... N - 1
+        index = np.arange(N)[:, None] + np.arange(H)[None, :]
+        windows = window[index].reshape(N, H * p)
+        self._Ur, self._gr = self.qp.reference_terms(windows)
+        self._ninputs = model.ninputs
+
+    def reset(self) -> None:
+        """Nothing carries over between trials (DAQP's working set is only a warm start)."""
+
+    def __call__(self, k: int, measurement: np.ndarray) -> np.ndarray:
+        # a non-finite state gives non-finite inputs (see MPC.__call__; CondensedQP.solve)
+        U = self.qp.solve(measurement, (self._Ur[k], self._gr[k]), f"MPC step {k}")
+        return U[: self._ninputs]
+
+
 def build(params: Config, problem: TrackingProblem) -> StaticController:
     model = problem.nominal
+    if params.backend == "condensed":
+        fast = CondensedMPC(
+            problem,
+            horizon=params.horizon,
+            Q=weight_matrix(params.Q, model.noutputs),
+            R=weight_matrix(params.R, model.ninputs),
+        )
+        return StaticController(fast, max_trials=params.iterations)
     policy = MPC(
         problem,
         horizon=params.horizon,
