@@ -6,6 +6,12 @@
 with K the discrete LQR gain for the error weight Q and the input-change weight R (eq.
 35-36), as MATLAB's dlqr returns it. Each weight is a scalar (times I), a per-sample block
 repeated over the trial, or a full lifted matrix.
+
+The gain comes in closed form from one SVD (:func:`lqr_gain_svd`), not from a Riccati
+solver: with A = I the Riccati equation decouples along the singular vectors of G (after
+scaling by the weights' Cholesky factors) into one scalar equation per singular value. It
+equals scipy's ``solve_discrete_are`` gain (:func:`lqr_gain`, kept as the reference) to
+1e-8 (a test), and takes one (N p)^3 SVD instead of a Riccati solve on (N p)^2 unknowns.
 """
 
 from __future__ import annotations
@@ -29,9 +35,10 @@ from ilctrack.schema import LearningConfig, Weight
 from ilctrack.signals import lift, unlift
 from ilctrack.solve import SolverFailure, SolveStatus
 
-# The Riccati solve is O((N p)^3) in time and keeps several (N p)^2 matrices: 800 rows
-# take about 20 s and 50 MB here; 4000 would take hours.
-MAX_LQR = 800
+# The gain is a dense (N p)^2 matrix and its SVD keeps about five of them: 4000 rows are
+# 128 MB each, 640 MB in all (and a 4000-row SVD takes minutes here; 2000 rows about 15 s
+# under load, 1000 about 2 s). Past it the dense gain does not fit.
+MAX_LQR = 4_000
 
 
 class Config(LearningConfig):
@@ -61,11 +68,65 @@ def lqr_gain(G: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
     return K
 
 
+def lqr_gain_svd(G: np.ndarray, Q: np.ndarray | float, R: np.ndarray | float) -> np.ndarray:
+    """The gain of :func:`lqr_gain` in closed form, for a square G and Q, R positive
+    definite (a float means that multiple of I; a semidefinite weight falls back to
+    :func:`lqr_gain`).
+
+    With Q = L_q L_q^T, R = L_r L_r^T, the scaled e' = L_q^T e, du' = L_r^T du make the
+    weights I and the system e'_{k+1} = e'_k - Gt du', Gt = L_q^T G L_r^{-T} = U S V^T.
+    P = U diag(p_i) U^T then solves the Riccati equation, each p_i the positive root of
+    s_i^2 p^2 - s_i^2 p - 1 = 0, and the gain of du' = -K' e' is
+    K' = -V diag(k_i) U^T with k_i = s_i p_i / (1 + s_i^2 p_i) = 2 / (s_i + sqrt(s_i^2 + 4))
+    (the form without cancellation; k_i -> 1 as s_i -> 0). Back in the original
+    variables K = L_r^{-T} K' L_q^T. Closed loop: e'_{k+1} = U diag(1 - s_i k_i) U^T e'_k,
+    every factor in [0, 1): the stabilising solution.
+    """
+    n, scalar = G.shape[0], np.ndim(Q) == 0 and np.ndim(R) == 0
+    try:
+        if scalar:
+            if float(R) <= 0:
+                raise np.linalg.LinAlgError("R is not positive definite")
+            q, r = float(Q), float(R)
+            Gt = G * np.sqrt(q / r)
+        else:
+            Lq = np.linalg.cholesky(_full(Q, n))
+            Lr = np.linalg.cholesky(_full(R, G.shape[1]))
+            Gt = scipy.linalg.solve_triangular(Lr, (Lq.T @ G).T, lower=True).T
+    except np.linalg.LinAlgError:
+        # a weight only semidefinite (R = 0, say): no scaling exists; the Riccati solver
+        return lqr_gain(G, _full(Q, n), _full(R, G.shape[1]))
+    try:
+        U, s, Vt = scipy.linalg.svd(Gt, lapack_driver="gesdd", check_finite=False)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise SolverFailure("ILC-LQR gain", SolveStatus.ERROR, str(exc).splitlines()[0]) from exc
+    k = 2.0 / (s + np.sqrt(s * s + 4.0))
+    K = -(Vt.T * k) @ U.T  # K' = -V diag(k) U^T
+    if scalar:
+        K *= np.sqrt(q / r)  # L_r^{-T} K' L_q^T with L_q = sqrt(q) I, L_r = sqrt(r) I
+    else:
+        K = scipy.linalg.solve_triangular(Lr.T, K, lower=False) @ Lq.T
+    if not np.all(np.isfinite(K)):
+        raise SolverFailure("ILC-LQR gain", SolveStatus.ERROR, "the gain is not finite")
+    return K
+
+
+def _full(W: np.ndarray | float, n: int) -> np.ndarray:
+    return float(W) * np.eye(n) if np.ndim(W) == 0 else np.asarray(W, dtype=float)
+
+
+def _weight(weight, block: int, N: int) -> np.ndarray | float:
+    """A config weight lifted over the trial: a scalar stays a scalar (times I)."""
+    if isinstance(weight, float | int):
+        return float(weight)
+    return weight_matrix(weight, block, N)
+
+
 def gain(params: Config, problem: TrackingProblem) -> np.ndarray:
     model, N = problem.nominal, problem.N
-    Q = weight_matrix(params.Q, model.noutputs, N)
-    R = weight_matrix(params.R, model.ninputs, N)
-    return lqr_gain(problem.G.matrix, Q, R)
+    Q = _weight(params.Q, model.noutputs, N)
+    R = _weight(params.R, model.ninputs, N)
+    return lqr_gain_svd(problem.G.matrix, Q, R)
 
 
 class LQRLaw:
@@ -102,9 +163,10 @@ def check(params: Config, problem: TrackingProblem) -> None:
     check_invertible_lifted(model, N, "ilc_lqr", square=True)
     if N * p > MAX_LQR:
         raise ValueError(
-            f"duration: ilc_lqr solves a Riccati equation of size N noutputs = {N * p} "
-            f"(N = {N}); at most {MAX_LQR} here (its cost grows with the cube of the size): "
-            "shorten duration or lengthen dt"
+            f"duration: ilc_lqr forms a dense gain of size (N noutputs)^2 = {N * p}^2 "
+            f"(N = {N}) from an SVD of G_nominal; at most {MAX_LQR} rows here (about "
+            f"{5 * 8 * MAX_LQR**2 / 1e6:.0f} MB; the SVD's cost grows with the cube of the "
+            "size): shorten duration or lengthen dt"
         )
 
 
