@@ -20,11 +20,16 @@ from ilctrack.controllers.base import LawSpec
 from ilctrack.controllers.collocation import CollocationPlan, waypoint_steps
 from ilctrack.models import DiscreteStateSpace
 from ilctrack.numerics import discretize
+from ilctrack.operators import MAX_LIFTED, DenseLifted
 from ilctrack.problem import TrackingProblem
 from ilctrack.reference import paper_circle
 
 # What the trial history of one run may take in memory (inputs and outputs of every trial,
-# kept twice while the result is assembled). Runs past it are refused before they start.
+# kept twice while the result is assembled). Past FULL_HISTORY_BYTES only the first and the
+# last trial's arrays are kept (every trial's error norm still is): at N = 100,000 with 2
+# inputs and 2 outputs, 51 trials would keep 326 MB, the two ends 13 MB. Runs whose two
+# ends alone pass MAX_HISTORY_BYTES are refused before they start.
+FULL_HISTORY_BYTES = 64 * 1024**2
 MAX_HISTORY_BYTES = 2 * 1024**3
 
 
@@ -39,11 +44,17 @@ class Experiment:
     def max_trials(self) -> int:
         return self.spec.max_trials(self.config.controller)
 
-    def history_bytes(self) -> int:
-        """Memory of the kept trials (u and y of every main trial, twice)."""
+    def history_bytes(self, trials: int | None = None) -> int:
+        """Memory of ``trials`` kept trials (default all: u and y of every main trial,
+        twice)."""
         model = self.problem.nominal
         per_trial = self.problem.N * (model.ninputs + model.noutputs) * 8
-        return 2 * per_trial * self.max_trials
+        return 2 * per_trial * (self.max_trials if trials is None else trials)
+
+    @property
+    def keep_all_trials(self) -> bool:
+        """Whether every trial's u and y are kept, or only the first and the last."""
+        return self.history_bytes() <= FULL_HISTORY_BYTES
 
 
 def sample_reference(cfg: ExperimentConfig) -> np.ndarray:
@@ -81,11 +92,19 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
         x0=cfg.initial_state(),
         input_limits=cfg.input_limits,
         collocation=collocation_plan(cfg, nominal.nstates),
+        representation=cfg.nominal.representation,
     )
+    m, p, N = nominal.ninputs, nominal.noutputs, problem.N
+    if cfg.nominal.representation == "lifted" and not DenseLifted.fits(N, m, p):
+        raise ValueError(
+            f"nominal.representation: a dense lifted G is (N noutputs) x (N ninputs) = "
+            f"{N * p}x{N * m} for N = {N}; at most {MAX_LIFTED} rows and columns: use "
+            "representation operator (or auto)"
+        )
     spec = REGISTRY[cfg.controller.kind]
     spec.check(cfg.controller, problem)
     experiment = Experiment(config=cfg, problem=problem, plant_model=plant, spec=spec)
-    cost = experiment.history_bytes()
+    cost = experiment.history_bytes(None if experiment.keep_all_trials else 2)
     if cost > MAX_HISTORY_BYTES:
         raise ValueError(
             f"duration: {experiment.max_trials} trials of N = {problem.N} samples would keep "

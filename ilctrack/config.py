@@ -85,6 +85,16 @@ class LTIModel(_Schema):
         return self.nstates, self.ninputs, self.noutputs
 
 
+class NominalModel(LTIModel):
+    """The model the controller believes, and how its lifted G (eq. 17) is held."""
+
+    representation: Literal["auto", "lifted", "operator"] = Field(
+        "auto",
+        description="How G_nominal is held: lifted (the dense matrix, up to 4000 rows or "
+        "columns), operator (simulations, any N), auto (dense while it fits).",
+    )
+
+
 class PaperCircle(_Schema):
     """Paper eq. 1-3: a circle run once with theta(t) = 2 pi (3 s^2 - 2 s^3), s = t / T.
 
@@ -174,7 +184,7 @@ class ExperimentConfig(_Schema):
     dt: Number = Field(gt=0, description="Sample time in s.")
     duration: Number = Field(gt=0, description="Trial length in s; N = duration / dt.")
     plant: LTIModel = Field(description="The ACTUAL system, continuous time.")
-    nominal: LTIModel = Field(description="The model the controller believes (paper eq. 7-9).")
+    nominal: NominalModel = Field(description="The model the controller believes (paper eq. 7-9).")
     x0: list[Number] | None = Field(None, description="Initial state; default zeros.")
     reference: Reference = Field(default_factory=PaperCircle, description="What to track.")
     input_limits: tuple[Number, Number] | None = Field(
@@ -221,7 +231,7 @@ class ExperimentConfig(_Schema):
 
     @field_validator("nominal")
     @classmethod
-    def _same_dims(cls, nominal: LTIModel, info: ValidationInfo) -> LTIModel:
+    def _same_dims(cls, nominal: NominalModel, info: ValidationInfo) -> NominalModel:
         plant = info.data.get("plant")
         if plant is not None and nominal.dims() != plant.dims():
             differ = [

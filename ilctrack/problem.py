@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ilctrack.models import DiscreteStateSpace
-from ilctrack.operators import DenseLifted
+from ilctrack.operators import DenseLifted, SimulatedLifted, lifted_operator
 
 if TYPE_CHECKING:
     from ilctrack.controllers.collocation import CollocationPlan
@@ -26,6 +26,9 @@ class TrackingProblem:
     x0: np.ndarray  # (nstates,)
     input_limits: tuple[float, float] | None
     collocation: CollocationPlan | None = None  # for init: dc and the dc controller
+    # how G is held: "lifted" (dense), "operator" (simulated) or "auto" (dense while it
+    # fits); see ilctrack.operators
+    representation: str = "auto"
 
     @property
     def N(self) -> int:
@@ -36,9 +39,17 @@ class TrackingProblem:
         return self.nominal.dt
 
     @cached_property
-    def G(self) -> DenseLifted:
+    def G(self) -> DenseLifted | SimulatedLifted:
         """G_nominal of paper eq. 17 as an operator (built on first use)."""
-        return DenseLifted(self.nominal, self.N)
+        return lifted_operator(self.nominal, self.N, self.representation)
+
+    @property
+    def dense(self) -> bool:
+        """Whether ``G`` is (or will be) the dense matrix."""
+        return self.representation == "lifted" or (
+            self.representation == "auto"
+            and DenseLifted.fits(self.N, self.nominal.ninputs, self.nominal.noutputs)
+        )
 
     @property
     def nominal_lifted(self) -> np.ndarray:

@@ -44,7 +44,10 @@ class RunResult:
     (see :mod:`ilctrack.signals`), ``error_history[k]`` the configured norm of trial k's
     error. ``diagnostics[name]`` holds one value per update (a law's step sizes,
     residuals, ...); ``artifacts`` holds named arrays a controller made (collocation's
-    planned path, ``planned_y``)."""
+    planned path, ``planned_y``). ``trials_kept`` says which trials ``inputs`` and
+    ``outputs`` hold: None for every trial; for long runs (past
+    ``ilctrack.build.FULL_HISTORY_BYTES``) only the first and the last, ``(0, K - 1)``,
+    while ``error_history`` always has every trial."""
 
     config: ExperimentConfig
     status: RunStatus
@@ -58,6 +61,7 @@ class RunResult:
     solver_status: str | None = None  # how the failed solve ended, when status is solver_failed
     diagnostics: dict[str, list[float]] = field(default_factory=dict)
     artifacts: dict[str, np.ndarray] = field(default_factory=dict)
+    trials_kept: tuple[int, ...] | None = None
 
     @property
     def converged(self) -> bool:
@@ -114,6 +118,7 @@ class _Trials:
         tolerance: float,
         divergence_factor: float | None,
         on_trial: OnTrial | None,
+        keep_all: bool = True,
     ):
         self.reference = reference
         self.norm, self.tolerance, self.divergence_factor = norm, tolerance, divergence_factor
@@ -122,9 +127,13 @@ class _Trials:
         self.errors: list[float] = []
         self.on_trial = on_trial
         self.bound = math.inf
+        self.keep_all = keep_all
 
     def add(self, u: np.ndarray, y: np.ndarray) -> RunStatus | None:
         """Record a trial; return the final status if the run must stop here."""
+        if not self.keep_all and len(self.inputs) == 2:  # keep the first and the latest
+            self.inputs.pop()
+            self.outputs.pop()
         self.inputs.append(u)
         self.outputs.append(y)
         size = error_norm(self.reference - y, self.norm)
@@ -192,6 +201,7 @@ def run_experiment(
         params.tolerance,
         getattr(params, "divergence_factor", None),
         on_trial,
+        keep_all=experiment.keep_all_trials,
     )
     diagnostics: dict[str, list[float]] = {}
     artifacts: dict[str, np.ndarray] = {}
@@ -214,6 +224,8 @@ def run_experiment(
         else:
             message = f"trial {len(trials.errors) - 1}'s error is not a finite number: it blew up"
     m, p, N = problem.nominal.ninputs, problem.nominal.noutputs, problem.N
+    K = len(trials.errors)
+    kept = None if trials.keep_all else (tuple(range(K)) if K <= 2 else (0, K - 1))
     return RunResult(
         config=cfg,
         status=status,
@@ -227,4 +239,5 @@ def run_experiment(
         solver_status=solver_status,
         diagnostics=diagnostics,
         artifacts=artifacts,
+        trials_kept=kept,
     )

@@ -351,9 +351,15 @@ CASES: dict[str, tuple[str | bytes | dict, str]] = {
         siso(7000.0),
         "nominal.A: the lifted model G overflows: C A^k B is not a finite number from k = 1",
     ),
+    # (solver direct runs at any N on the simulated G; cvxpy needs the dense matrix)
     "lifted G too large": (
-        paper(duration=300.0),
-        "duration: ilc_qp builds the lifted G_nominal, (N noutputs) x (N ninputs) = 6000x6000",
+        paper(duration=300.0, controller__solver="clarabel"),
+        "duration: ilc_qp with solver clarabel builds the lifted G_nominal, (N noutputs) x "
+        "(N ninputs) = 6000x6000",
+    ),
+    "dense representation too large": (
+        paper(duration=300.0, nominal__representation="lifted"),
+        "nominal.representation: a dense lifted G is (N noutputs) x (N ninputs) = 6000x6000",
     ),
     "ILC-QP with fewer inputs than outputs": (
         paper(plant=ONE_INPUT, nominal=ONE_INPUT),

@@ -68,3 +68,14 @@ def test_ilc_lqr_runs_past_the_old_riccati_limit():
     )
     assert result.status.value in ("converged", "max_iterations")
     assert len(result.error_history) >= 2
+
+
+def test_a_gain_the_riccati_solver_could_not_find():
+    """R = 1e23: scipy's solve_discrete_are fails; the closed form gives K = sqrt(q / r)
+    V diag(k) U^T with k = 2 / (s' + sqrt(s'^2 + 4)) -> 1 as s' = s sqrt(q / r) -> 0."""
+    problem, _ = build(make_config("ilc_lqr"))
+    G = problem.G.matrix
+    K = lqr_gain_svd(G, 10.0, 1e23)
+    U, s, Vt = np.linalg.svd(G)
+    expected = -np.sqrt(10.0 / 1e23) * (Vt.T @ U.T)  # k = 1 to within s' ~ 1e-11
+    assert relative(K, expected) <= 1e-9

@@ -115,8 +115,10 @@ def test_osqp_on_the_papers_ill_conditioned_qp_is_reported_not_used():
     assert scs.status == "converged" and scs.iterations == 3
 
 
-def test_lqr_gain_the_riccati_solver_cannot_find_is_a_status():
-    result = run_experiment(make_config("ilc_lqr", "controller.R=1e23"))
+def test_lqr_gain_that_cannot_be_computed_is_a_status():
+    # (R = 1e23 used to fail scipy's Riccati solver; the closed form from the SVD finds that
+    # gain, sqrt(Q / R) about 1e-11: tests/test_lqr_svd.py.) sqrt(Q / R) overflows here.
+    result = run_experiment(make_config("ilc_lqr", "controller.Q=1e300", "controller.R=1e-300"))
     assert result.status == "solver_failed" and result.solver_status == "solver_error"
     assert result.message.startswith("ILC-LQR gain: ")
     assert result.plant_trials == 0  # the gain is computed before the first trial

@@ -88,7 +88,8 @@ def lqr_gain_svd(G: np.ndarray, Q: np.ndarray | float, R: np.ndarray | float) ->
             if float(R) <= 0:
                 raise np.linalg.LinAlgError("R is not positive definite")
             q, r = float(Q), float(R)
-            Gt = G * np.sqrt(q / r)
+            with np.errstate(all="ignore"):  # an overflow fails the SVD below
+                Gt = G * np.sqrt(q / r)
         else:
             Lq = np.linalg.cholesky(_full(Q, n))
             Lr = np.linalg.cholesky(_full(R, G.shape[1]))

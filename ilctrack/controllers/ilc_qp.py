@@ -5,9 +5,11 @@
 The paper prints b_eq = zeros (eq. 31), which gives du = 0; eq. 45 says the right-hand
 side is e_k. The solution is the minimum-norm du = G_nominal^+ e_k (G_nominal^{-1} e_k when
 square). ``solver: direct`` (the default) applies it from a factorisation of G_nominal made
-once per run; ``clarabel``, ``osqp`` and ``scs`` solve the QP through cvxpy, built once with
-e_k as a Parameter and re-solved every trial. Diagnostic per update: ``constraint_residual``,
-max |G du - e_k| / max |e_k|, how exactly the update met eq. 45.
+once per run (above the dense size, :class:`~ilctrack.operators.SimulatedLifted`: a
+simulation of the inverse system, any N); ``clarabel``, ``osqp`` and ``scs`` solve the QP
+through cvxpy, built once with e_k as a Parameter and re-solved every trial. Diagnostic
+per update: ``constraint_residual``, max |G du - e_k| / max |e_k|, how exactly the update
+met eq. 45.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pydantic import Field
 from ilctrack.controllers.base import LawSpec, State, Trial, Update
 from ilctrack.controllers.collocation import initial_input
 from ilctrack.numerics import check_invertible_lifted
+from ilctrack.operators import DenseLifted
 from ilctrack.problem import TrackingProblem
 from ilctrack.schema import LearningConfig
 from ilctrack.signals import lift, unlift
@@ -85,6 +88,15 @@ class QPLaw:
 def check(params: Config, problem: TrackingProblem) -> None:
     model = problem.nominal
     check_invertible_lifted(model, problem.N, "ilc_qp", square=False)
+    m, p, N = model.ninputs, model.noutputs, problem.N
+    if params.solver != "direct":
+        DenseLifted.check_dense(N, m, p, f"ilc_qp with solver {params.solver}")
+    if not problem.dense and m != p:
+        raise ValueError(
+            f"controller.kind: ilc_qp on the simulated G (N = {N}, above the dense size) "
+            f"inverts G_nominal by its inverse system, which needs ninputs = noutputs, got "
+            f"{m} inputs and {p} outputs"
+        )
 
 
 def build(params: Config, problem: TrackingProblem) -> QPLaw:

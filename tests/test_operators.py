@@ -1,0 +1,133 @@
+"""The simulated lifted operator (ilctrack.operators.SimulatedLifted) against the dense G of
+eq. 17, the block simulation against the plain recursion, and the operator path end to end."""
+
+import numpy as np
+import pytest
+
+from ilctrack.build import FULL_HISTORY_BYTES, build_experiment
+from ilctrack.models import SHORT, DiscreteStateSpace, StateSpace, propagate
+from ilctrack.operators import DenseLifted, SimulatedLifted, lifted_operator
+from ilctrack.runner import run_experiment
+from ilctrack.solve import SolverFailure
+from tests.conftest import make_config, random_plant
+
+
+def loop(A, B, u, x0):
+    x = np.empty((len(u) + 1, len(x0)))
+    x[0] = x0
+    for k in range(len(u)):
+        x[k + 1] = A @ x[k] + B @ u[k]
+    return x
+
+
+def rel(a, b):
+    return float(np.abs(a - b).max() / np.abs(b).max())
+
+
+def random_model(seed, n, m, p, dt=0.05) -> DiscreteStateSpace:
+    plant = random_plant(np.random.default_rng(seed), n, m, p)
+    A, B, C = (np.asarray(plant[k], dtype=float) for k in "ABC")
+    return StateSpace(A, B, C).discretize(dt)
+
+
+@pytest.mark.parametrize("N", [SHORT + 1, 1000, 3001])
+def test_block_propagation_equals_the_recursion(N):
+    rng = np.random.default_rng(N)
+    model = random_model(N, 5, 2, 3)
+    u, x0 = rng.normal(size=(N, 2)), rng.normal(size=5)
+    assert rel(propagate(model.A, model.B, u, x0), loop(model.A, model.B, u, x0)) <= 1e-12
+
+
+def test_markov_parameters_by_doubling_equal_the_recursion():
+    model = random_model(7, 4, 2, 2)
+    N = 1000
+    reference = np.empty((N, 2, 2))
+    AkB = model.B
+    for k in range(N):
+        reference[k] = model.C @ AkB
+        AkB = model.A @ AkB
+    assert rel(model.markov_parameters(N), reference) <= 1e-12
+
+
+@pytest.mark.parametrize(("seed", "m", "p", "N"), [(1, 2, 2, 600), (2, 1, 1, 1500), (3, 3, 2, 400)])
+def test_simulated_operator_equals_the_dense_matrix(seed, m, p, N):
+    model = random_model(seed, 4, m, p)
+    dense, simulated = DenseLifted(model, N), SimulatedLifted(model, N)
+    rng = np.random.default_rng(seed)
+    u, v = rng.normal(size=N * m), rng.normal(size=N * p)
+    assert rel(simulated.matvec(u), dense.matvec(u)) <= 1e-9
+    assert rel(simulated.rmatvec(v), dense.rmatvec(v)) <= 1e-9
+
+
+def test_inverse_system_solve_equals_the_dense_solve_on_the_paper_model():
+    problem = build_experiment(make_config("ilc_qp", "dt=0.01", "duration=10.0")).problem
+    model, N = problem.nominal, 1000
+    dense, simulated = DenseLifted(model, N), SimulatedLifted(model, N)
+    e = np.random.default_rng(0).normal(size=2 * N)
+    assert rel(simulated.solve(e), dense.solve(e)) <= 1e-9
+    assert rel(simulated.matvec(simulated.solve(e)), e) <= 1e-9
+
+
+def test_inverse_of_a_model_with_an_outside_zero_is_refused():
+    """y_{k+1} = u_k + 3 u_{k-1}: a zero at z = -3, so the inverse grows like 3^k."""
+    model = DiscreteStateSpace(
+        A=np.array([[0.0, 0.0], [1.0, 0.0]]),
+        B=np.array([[1.0], [0.0]]),
+        C=np.array([[1.0, 3.0]]),
+        dt=1.0,
+    )
+    G = SimulatedLifted(model, 500)
+    assert G.inverse_growth == pytest.approx(3.0)
+    with pytest.raises(SolverFailure, match="inverse system grows"):
+        G.solve(np.ones(500))
+
+
+def test_normal_solve_agrees_between_representations():
+    model = random_model(5, 3, 2, 2)
+    N = 300
+    dense, simulated = DenseLifted(model, N), SimulatedLifted(model, N)
+    v = np.random.default_rng(1).normal(size=2 * N)
+    x = simulated.normal_solve(v, q=2.0, r=0.5)
+    assert rel(x, dense.normal_solve(v, q=2.0, r=0.5)) <= 1e-8
+
+
+def test_representation_picks_the_operator():
+    auto = build_experiment(make_config("ilc_qp", "controller.init=zeros")).problem
+    assert isinstance(auto.G, DenseLifted)
+    forced = build_experiment(
+        make_config("ilc_qp", "controller.init=zeros", "nominal.representation=operator")
+    ).problem
+    assert isinstance(forced.G, SimulatedLifted)
+    big = build_experiment(make_config("ilc_qp", "controller.init=zeros", "dt=0.001")).problem
+    assert isinstance(big.G, SimulatedLifted)  # N = 10,000 > MAX_LIFTED / 2
+    with pytest.raises(ValueError, match="nominal.representation"):
+        build_experiment(
+            make_config(
+                "ilc_qp", "controller.init=zeros", "dt=0.001", "nominal.representation=lifted"
+            )
+        )
+    assert lifted_operator(auto.nominal, 50, "operator").shape == (100, 100)
+
+
+def test_ilc_qp_runs_the_same_on_both_representations():
+    common = ("controller.init=zeros", "dt=0.02", "controller.max_iterations=5")
+    lifted = run_experiment(make_config("ilc_qp", *common, "nominal.representation=lifted"))
+    operator = run_experiment(make_config("ilc_qp", *common, "nominal.representation=operator"))
+    assert operator.status == lifted.status
+    assert operator.error_history == pytest.approx(lifted.error_history, rel=1e-9, abs=1e-12)
+    assert rel(operator.inputs, lifted.inputs) <= 1e-9
+
+
+def test_long_runs_keep_the_first_and_last_trial():
+    cfg = make_config(
+        "ilc_qp", "controller.init=zeros", "dt=0.001", "controller.max_iterations=300"
+    )
+    experiment = build_experiment(cfg)
+    assert experiment.history_bytes() > FULL_HISTORY_BYTES
+    assert not experiment.keep_all_trials
+    result = run_experiment(cfg)
+    K = len(result.error_history)
+    assert K > 2
+    assert result.trials_kept == (0, K - 1) and result.inputs.shape[0] == 2
+    short = run_experiment(make_config("ilc_qp", "controller.init=zeros"))
+    assert short.trials_kept is None and len(short.inputs) == len(short.error_history)
