@@ -15,8 +15,15 @@ import numpy as np
 
 from ilctrack.build import build_experiment
 from ilctrack.config import ExperimentConfig
-from ilctrack.criterion import CriterionFigures, Figure, operator_figures, paper_criterion
+from ilctrack.criterion import (
+    CriterionFigures,
+    Figure,
+    operator_criterion,
+    operator_figures,
+    paper_criterion,
+)
 from ilctrack.numerics import check_invertible_lifted, finite_markov
+from ilctrack.operators import SimulatedLifted
 from ilctrack.solve import SolverFailure
 
 GUARANTEES = {
@@ -120,9 +127,10 @@ def require_invertible_nominal(cfg: ExperimentConfig) -> None:
     """Refuse a config whose G_nominal cannot be inverted, for the criterion of eq. 47.
 
     Raises ValueError("dotted.field: problem"), like validation, when ninputs != noutputs,
-    when C B_d of the nominal model is singular, when a lifted G would not fit in memory
-    or when G_actual or G_nominal overflows. An inverse that exists but cannot be applied
-    accurately is not refused here: its figures come back ill_conditioned.
+    when C B_d of the nominal model is singular, or when G_actual or G_nominal overflows.
+    (Above the dense size the figures come from the simulated operators.) An inverse that
+    exists but cannot be applied accurately is not refused here: its figures come back
+    ill_conditioned.
     """
     experiment = build_experiment(cfg)
     problem = experiment.problem
@@ -138,11 +146,17 @@ def check_contraction(cfg: ExperimentConfig) -> ContractionReport:
     experiment = build_experiment(cfg)
     problem = experiment.problem
     N = problem.N
+    params = cfg.controller
+    if not problem.dense:
+        # long trials: the same figures on the simulated operators (criterion docstring);
+        # a law's own operator needs its dense L and is not stated
+        actual = SimulatedLifted(experiment.plant_model, N)
+        paper = OperatorNorms(operator_criterion(actual, SimulatedLifted(problem.nominal, N)))
+        return ContractionReport(paper=paper, law=params.kind, law_operator=None)
     with np.errstate(all="ignore"):
         markov_actual = experiment.plant_model.markov_parameters(N)
         markov_nominal = problem.nominal.markov_parameters(N)
     paper = OperatorNorms(paper_criterion(markov_actual, markov_nominal))
-    params = cfg.controller
     law_operator = None
     if experiment.spec.learning_matrix is not None:
         # the law the run uses, du = L e (for ILC-LQR, L = -K of eq. 32)

@@ -470,3 +470,134 @@ def operator_figures(M: np.ndarray, *, tolerance: float = DEFAULT_TOLERANCE) -> 
         except np.linalg.LinAlgError as error:
             fig_rho = Figure.failed("not_converged", f"eigenvalues of M did not converge: {error}")
     return CriterionFigures(fig_2, fig_inf, fig_rho, None, method)
+
+
+def operator_criterion(
+    actual,
+    nominal,
+    *,
+    tolerance: float = DEFAULT_TOLERANCE,
+    lanczos_tol: float = 1e-10,
+) -> CriterionFigures:
+    """Figures of ``M = I - G_actual G_nominal^{-1}`` (eq. 46-47) for long trials, on the
+    operators (:class:`ilctrack.operators.SimulatedLifted`, square, ``D = C B_d``
+    invertible), never forming a lifted matrix. Cost: O(N) per application of M.
+
+    * ``||M||_inf`` exactly as :func:`paper_criterion` reads it: M is block lower-triangular
+      Toeplitz, so its largest row sum is that of its last block row, which holds every
+      Markov parameter ``m_k`` of M; they are M applied to the ``p`` unit impulses at
+      t = 0 (``p`` simulations of the inverse nominal and the actual plant).
+    * ``||M||_2`` by Lanczos bidiagonalisation (ARPACK ``svds``, relative tolerance
+      ``lanczos_tol``) on ``M`` and ``M^T = I - G_nominal^{-T} G_actual^T`` (time-reversed
+      adjoint simulations). The residuals ``|M v - s w|`` and ``|M^T w - s v|`` of the
+      returned pair bound its distance to a singular value of M (that it is the largest
+      is what Lanczos from a generic start gives, not a proof).
+    * the spectral radius from the first Markov parameters, as :func:`paper_criterion`.
+
+    Stated accuracy, as in :func:`paper_criterion` a posteriori: M's Markov parameters are
+    recomputed on models whose A, B, C are moved by their rounding (twice), and four times
+    the largest change (plus ``N p eps``) is stated; for the 2-norm the Lanczos residual is
+    added. A zero of the nominal model outside the unit circle (``inverse_growth``) makes
+    the inverse not computable at all.
+    """
+    from ilctrack.operators import SimulatedLifted  # (no cycle: operators needs solve only)
+    from ilctrack.solve import SolverFailure
+
+    assert isinstance(actual, SimulatedLifted) and isinstance(nominal, SimulatedLifted)
+    N, p, m = nominal.N, nominal.noutputs, nominal.ninputs
+    method = (
+        "operator path (large N): M's Markov parameters by simulating impulses through "
+        "G_nominal^-1 and G_actual (inf-norm, exact row sum), Lanczos on M and M^T (2-norm), "
+        "first Markov parameters (spectral radius)"
+    )
+    if p != m:
+        return _all_failed(
+            "not_square", f"G_nominal is {N * p}x{N * m} (p={p}, m={m}): no inverse", method
+        )
+    D_n = nominal.model.C @ nominal.model.B
+    D_a = actual.model.C @ actual.model.B
+    cond_D = float(np.linalg.cond(D_n))
+    if not np.isfinite(cond_D) or cond_D * EPS >= 1:
+        return _all_failed(
+            "not_invertible",
+            f"D_nominal = C B_d is singular to working precision (cond {cond_D:.1e})",
+            method,
+        )
+    u = N * p * EPS
+    rho = _paper_spectral_radius(D_a, D_n, cond_D, u, tolerance)
+
+    def M(e: np.ndarray) -> np.ndarray:
+        e = np.ravel(e)
+        return e - actual.matvec(nominal.solve(e))
+
+    def MT(w: np.ndarray) -> np.ndarray:
+        w = np.ravel(w)
+        return w - nominal.solve_transpose(actual.rmatvec(w))
+
+    def markov_of_M(act, nom) -> np.ndarray:
+        """M's Markov parameters (N, p, p): M applied to the unit impulses at t = 0."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            impulses = np.zeros((N * p, p))
+            impulses[:p] = np.eye(p)
+            columns = [impulse - act.matvec(nom.solve(impulse)) for impulse in impulses.T]
+        return np.stack(columns, axis=1).reshape(N, p, p)
+
+    try:
+        markov_M = markov_of_M(actual, nominal)
+        if not np.all(np.isfinite(markov_M)):
+            return _all_failed("overflow", "M's Markov parameters overflow", method)
+        # accuracy a posteriori, as paper_criterion: the same on models whose matrices are
+        # moved by their rounding (each entry by up to sqrt(N p) eps max|entry|), twice
+        rng = np.random.default_rng(0)
+        size = np.sqrt(N * p) * EPS
+        change_inf = change_2 = 0.0
+        for _ in range(2):
+            moved = markov_of_M(_moved(actual, size, rng), _moved(nominal, size, rng))
+            dM = moved - markov_M
+            change_inf = max(change_inf, _toeplitz_norm_inf(dM))
+            change_2 = max(change_2, _toeplitz_norm_2_bound(dM))
+    except SolverFailure as failure:
+        return _all_failed("ill_conditioned", str(failure), method)
+    norm_inf = _toeplitz_norm_inf(markov_M)
+    error_inf = 4 * change_inf + u * norm_inf
+    cond_text = "rerun on models moved by their rounding"
+    fig_inf = Figure.bounded(norm_inf, error_inf, tolerance, cond_text, "||M||_inf")
+    fig_2 = _lanczos_norm_2(M, MT, N * p, 4 * change_2 + u, tolerance, lanczos_tol)
+    return CriterionFigures(fig_2, fig_inf, rho, None, method)
+
+
+def _moved(op, size: float, rng: np.random.Generator):
+    """The simulated operator of ``op``'s model with A, B, C moved by up to ``size`` max|X|."""
+    from dataclasses import replace
+
+    from ilctrack.operators import SimulatedLifted
+
+    model = op.model
+    moved = replace(
+        model,
+        A=_perturbed(model.A, size, rng),
+        B=_perturbed(model.B, size, rng),
+        C=_perturbed(model.C, size, rng),
+    )
+    return SimulatedLifted(moved, op.N)
+
+
+def _lanczos_norm_2(
+    M, MT, n: int, data_error: float, tolerance: float, lanczos_tol: float
+) -> Figure:
+    """||M||_2 by Lanczos, its error the residual bound plus ``data_error`` (1 + value)."""
+    import scipy.sparse.linalg as spla
+
+    op = spla.LinearOperator((n, n), matvec=M, rmatvec=MT, dtype=float)
+    v0 = np.cos(np.arange(n) + 1.0)  # deterministic, generic
+    try:
+        w, s, vt = spla.svds(op, k=1, tol=lanczos_tol, v0=v0, maxiter=max(1000, n // 10))
+    except (spla.ArpackNoConvergence, spla.ArpackError) as error:
+        return Figure.failed("not_converged", f"Lanczos on M did not converge: {error}")
+    sigma, left, right = float(s[0]), w[:, 0], vt[0]
+    residual = max(
+        float(np.linalg.norm(M(right) - sigma * left)),
+        float(np.linalg.norm(MT(left) - sigma * right)),
+    )
+    error = residual + data_error * (1 + sigma)
+    return Figure.bounded(sigma, error, tolerance, f"Lanczos residual {residual:.1e}", "||M||_2")

@@ -178,20 +178,33 @@ class SimulatedLifted:
         Ai = self._inverse[0]
         return float(np.max(np.abs(np.linalg.eigvals(Ai)))) if Ai.size else 0.0
 
-    def solve(self, e: np.ndarray) -> np.ndarray:
-        """G^{-1} e by simulating the inverse system from x = 0."""
-        Ai, Bi, Ci, Di = self._inverse
-        growth = self.inverse_growth**self.N if self.inverse_growth > 1 else 1.0
-        if not growth < 1e8:
+    def _growth_check(self) -> None:
+        log_growth = self.N * np.log(max(self.inverse_growth, 1.0))
+        if not log_growth < np.log(1e8):
             raise SolverFailure(
                 "G_nominal^-1",
                 SolveStatus.ERROR,
-                f"the inverse system grows by {self.inverse_growth:.6g}^N = {growth:.3g} over "
-                "the trial (a zero of the model outside the unit circle): not computable",
+                f"the inverse system grows by {self.inverse_growth:.6g}^N = "
+                f"1e{log_growth / np.log(10):.0f} over the trial (a zero of the model outside "
+                "the unit circle): not computable",
             )
+
+    def solve(self, e: np.ndarray) -> np.ndarray:
+        """G^{-1} e by simulating the inverse system from x = 0."""
+        Ai, Bi, Ci, Di = self._inverse
+        self._growth_check()
         e = e.reshape(self.N, self.noutputs)
         x = propagate(Ai, Bi, e, np.zeros(Ai.shape[0]))
         return (x[:-1] @ Ci.T + e @ Di.T).reshape(-1)
+
+    def solve_transpose(self, w: np.ndarray) -> np.ndarray:
+        """G^{-T} w: the inverse system's lifted matrix transposed, run backwards in time
+        (its blocks are D^{-1} on the diagonal and C_i A_i^j B_i below)."""
+        Ai, Bi, Ci, Di = self._inverse
+        self._growth_check()
+        w = w.reshape(self.N, self.noutputs)[::-1]
+        s = propagate(Ai.T, Ci.T, w, np.zeros(Ai.shape[0]))
+        return (s[:-1] @ Bi + w @ Di)[::-1].reshape(-1)
 
     def normal_solve(
         self,

@@ -552,10 +552,10 @@ def test_ilc_qp_with_more_inputs_than_outputs_is_valid(tmp_path):
             "got 3 inputs and 2 outputs",
         ),
         (paper("mpc", plant=UNREACHED, nominal=UNREACHED), "nominal.C: C B_d, the nominal"),
-        (paper("mpc", duration=300.0), "duration: check-contraction builds the lifted"),
+        # (a long trial is no longer refused: tests/test_contraction_operator.py)
         (siso(7000.0, kind="mpc", controller={"kind": "mpc", "horizon": 5}), "nominal.A: the"),
     ],
-    ids=["not square", "singular C B_d", "too large", "overflows"],
+    ids=["not square", "singular C B_d", "overflows"],
 )
 def test_require_invertible_nominal_names_the_field(data, expected):
     cfg = validate(data, "test")  # valid for its own controller
@@ -585,7 +585,7 @@ def test_check_contraction_refuses_a_nominal_it_cannot_invert(tmp_path):
 EXAMPLES = {
     "run": 0,
     "validate": {0: 0, 1: 0, 2: 0},
-    "check-contraction": {0: 0, 1: 0, 2: 0},
+    "check-contraction": {0: 0, 1: 0, 2: 0, 3: 0},
 }
 MAX_EXAMPLES = 300
 
@@ -741,7 +741,8 @@ def test_mutated_configs_never_crash_validate_or_check_contraction(kind, data):
                 repr(result.exception),
             )
             assert "Traceback" not in result.output
-            assert result.exit_code in (0, 1, 2), (command, result.output)
+            # check-contraction exits 3 when the criterion cannot be stated (ill-conditioned)
+            assert result.exit_code in (0, 1, 2, 3), (command, result.output)
             EXAMPLES[command][result.exit_code] += 1
             if result.exit_code == 2:
                 lines = result.output.strip().splitlines()
