@@ -11,25 +11,20 @@ import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
-from rich.table import Table
 
 import ilctrack
 from ilctrack.__main__ import INTERRUPTED, INTERRUPTED_MESSAGE
-from ilctrack.config import ExperimentConfig
-from ilctrack.load import ConfigError, apply_override, load_config, validate
-from ilctrack.paper import COMPARED, paper_config
+
+# The schema, the law registry, numpy and scipy load inside the commands that use them, so
+# that `ilctrack --help` and a mistyped command answer at once.
+if TYPE_CHECKING:
+    from rich.table import Table
+
+    from ilctrack.config import ExperimentConfig
 
 try:  # Typer >= 0.25 carries its own copy of click
     from typer._click.exceptions import UsageError
@@ -152,6 +147,8 @@ def _exit_on_interrupt():
 
 
 def _load(path: str, overrides: list[str] | None) -> ExperimentConfig:
+    from ilctrack.load import ConfigError, load_config
+
     try:
         return load_config(path, overrides or [])
     except ConfigError as exc:
@@ -229,6 +226,15 @@ def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
     if not err.is_terminal:
         with _PlainProgress(cfg.name, total) as plain:
             return run_experiment(cfg, on_trial=plain.update)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
     columns = [
         TextColumn("{task.description}"),
         BarColumn(),
@@ -294,6 +300,8 @@ def _limit_warning(result) -> str | None:
 
 
 def _summary(result) -> Table:
+    from rich.table import Table
+
     """One run, a field a row (a row a run would cut the status short at 80 columns)."""
     params = result.config.controller
     final = f"{result.error_history[-1]:.4g}" if result.error_history else "n/a"
@@ -447,6 +455,8 @@ def compare(
 ) -> None:
     """Run several experiments and print the paper's Table 1 with measured columns."""
     from ilctrack.compare import compare as compare_runs
+    from ilctrack.load import ConfigError, apply_override, validate
+    from ilctrack.paper import COMPARED, paper_config
     from ilctrack.plotting import save_figure
     from ilctrack.results import AtomicFolder, write_json, write_run
 
@@ -480,6 +490,8 @@ def compare(
         _emit_json({"folder": str(folder.final), **summary})
     if quiet and not as_json:
         return
+    from rich.table import Table
+
     table = Table(title="Table 1, measured")
     for column in (
         "controller",
@@ -533,6 +545,8 @@ def check_contraction_cmd(
     if as_json:
         _emit_json(report.to_dict())
     elif not quiet:
+        from rich.table import Table
+
         table = Table(title="||I - G_actual G_nominal^-1||  (paper eq. 47)")
         table.add_column("measure")
         table.add_column("value", justify="right")
@@ -568,6 +582,7 @@ def validate_cmd(
 ) -> None:
     """Check a config without running it, and say what a run will cost."""
     from ilctrack.build import build_experiment
+    from ilctrack.load import ConfigError, load_config
 
     try:
         cfg = load_config(config, set_ or [])
@@ -658,6 +673,8 @@ def laws(as_json: AsJson = False, quiet: Quiet = False) -> None:
 def schema(quiet: Quiet = False) -> None:
     """Print the JSON Schema of experiment configs (-q is accepted and changes nothing:
     the schema is the output)."""
+    from ilctrack.config import ExperimentConfig
+
     typer.echo(json.dumps(ExperimentConfig.model_json_schema(), indent=2))
 
 
