@@ -92,3 +92,78 @@ def make_figure(
         ),
     )
     return [table, data, plot]
+
+
+# The files of `make reproduce-paper`: name -> (file, the config kinds behind it).
+PAPER_FILES: dict[str, tuple[str, tuple[str, ...]]] = {
+    "fig3": ("fig3_collocation.png", ("dc",)),
+    "fig4": ("fig4_mpc.png", ("mpc",)),
+    "fig5": ("fig5_ilc_qp.png", ("ilc_qp",)),
+    "fig6": ("fig6_ilc_lqr.png", ("ilc_lqr",)),
+    "fig7": ("fig7_ilc_mf.png", ("ilc_mf",)),
+    "table1": ("table1.md", ("mpc", "ilc_qp", "ilc_lqr", "ilc_mf")),
+}
+CONTRACTION_FILE, CONTRACTION_KIND = "contraction.json", "ilc_lqr"
+
+
+def make_paper(
+    cfgs: dict[str, ExperimentConfig],
+    out_dir: Path,
+    run: Callable[[ExperimentConfig], RunResult] = run_experiment,
+) -> list[Path]:
+    """Every file of :data:`PAPER_FILES` and ``contraction.json`` in ``out_dir``, from one
+    run per experiment: ``cfgs`` maps a controller kind to its config, each is run once
+    and every figure and table that needs it is drawn from that stored result. The files
+    are the ones ``ilctrack figure NAME ... --out`` and ``ilctrack check-contraction
+    --json`` write (what `make reproduce-paper` did with seven processes)."""
+    from ilctrack.contraction import check_contraction, require_invertible_nominal
+
+    missing = sorted({k for _, kinds in PAPER_FILES.values() for k in kinds} - set(cfgs))
+    if missing:
+        raise ValueError(f"needs a config for each of: {', '.join(missing)}")
+    results: dict[str, RunResult] = {}
+
+    def once(cfg: ExperimentConfig) -> RunResult:
+        kind = cfg.controller.kind
+        if kind not in results:
+            results[kind] = run(cfg)
+        return results[kind]
+
+    written: list[Path] = []
+    for name, (file, kinds) in PAPER_FILES.items():
+        written += make_figure(name, [cfgs[k] for k in kinds], out_dir / file, run=once)
+    cfg = cfgs[CONTRACTION_KIND]
+    require_invertible_nominal(cfg)
+    report = check_contraction(cfg)
+    written.append(_replace(out_dir / CONTRACTION_FILE, lambda p: write_json(p, report.to_dict())))
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m ilctrack.figures OUT_DIR CONFIG...``: :func:`make_paper` (one process for
+    `make reproduce-paper`). A bad config is one line and exit 2."""
+    import argparse
+    import sys
+
+    from ilctrack.load import ConfigError, load_config
+
+    parser = argparse.ArgumentParser(prog="python -m ilctrack.figures")
+    parser.add_argument("out_dir", type=Path)
+    parser.add_argument("configs", nargs="+")
+    args = parser.parse_args(argv)
+    try:
+        cfgs = {}
+        for path in args.configs:
+            cfg = load_config(path, [])
+            cfgs[cfg.controller.kind] = cfg
+        written = make_paper(cfgs, args.out_dir)
+    except (ConfigError, ValueError) as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return 2
+    for path in written:
+        sys.stdout.write(f"wrote {path}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -79,7 +79,11 @@ class CondensedQP:
         W = Gamma.T @ Qbar @ Gamma + Rbar
         self.hessian = (W + W.T) / 2
         self._F, self._FPsi = F, F @ Psi  # g = F r - F Psi x
-        factor = scipy.linalg.cho_factor(self.hessian)
+        try:
+            factor = scipy.linalg.cho_factor(self.hessian)
+        except (np.linalg.LinAlgError, ValueError) as exc:  # not PD, or overflowed to inf
+            detail = f"the Hessian cannot be factored: {str(exc).splitlines()[0]}"
+            raise SolverFailure("MPC condensed QP", SolveStatus.ERROR, detail) from exc
         self._Kr = scipy.linalg.cho_solve(factor, F)
         self._Kx = self._Kr @ Psi
         self.size = horizon * model.ninputs
@@ -117,8 +121,8 @@ class CondensedQP:
         # no bound active: the unconstrained minimiser is the answer (a NaN fails both tests)
         if self.limits is None or (self._lo <= _min(U) and _max(U) <= self._hi):
             return U
-        if not np.isfinite(U).all():
-            return U  # a non-finite state: non-finite inputs, the run reports it diverged
+        if not np.isfinite(U).all():  # a non-finite state: NaN inputs, the run reports it
+            return np.full(self.size, np.nan)
         solver = self._solver()
         solver.update(f=self._FPsi @ x - terms[1])  # f = -g = -(F r - F Psi x)
         U, _, flag, _ = solver.solve()

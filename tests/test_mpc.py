@@ -81,7 +81,14 @@ def test_mpc_respects_active_input_limits():
 
 
 def test_mpc_with_full_weight_matrices_and_osqp_backend_agrees_with_clarabel():
-    a = make_config("mpc", "controller.iterations=1", "controller.Q=[[10, 0], [0, 10]]")
-    b = make_config("mpc", "controller.iterations=1", "controller.solver=osqp")
+    a = make_config(
+        "mpc",
+        "controller.iterations=1",
+        "controller.Q=[[10, 0], [0, 10]]",
+        "controller.backend=cvxpy",
+    )
+    b = make_config(
+        "mpc", "controller.iterations=1", "controller.solver=osqp", "controller.backend=cvxpy"
+    )
     ra, rb = run_experiment(a), run_experiment(b)
     np.testing.assert_allclose(ra.inputs, rb.inputs, atol=1e-5)

@@ -21,7 +21,7 @@ def trajectories(cfg_cvxpy, cfg_condensed):
 
 @pytest.mark.parametrize("limits", ["[-5.0, 5.0]", "[-1.0, 1.0]", "[-0.3, 0.3]", "null"])
 def test_condensed_equals_cvxpy_on_the_paper_plant(limits):
-    cvx = make_config("mpc", f"input_limits={limits}")
+    cvx = make_config("mpc", f"input_limits={limits}", "controller.backend=cvxpy")
     fast = make_config("mpc", f"input_limits={limits}", "controller.backend=condensed")
     (_, u_ref, y_ref), (policy, u, y) = trajectories(cvx, fast)
     assert np.abs(u - u_ref).max() <= 1e-6
@@ -48,7 +48,13 @@ def test_condensed_equals_cvxpy_on_random_plants(seed):
         "input_limits=[-0.5, 0.5]",
     )
     cvx = make_config(
-        "mpc", *common, plant=plant, nominal=nominal, collocation=None, x0=[0.3, -0.2, 0.1]
+        "mpc",
+        *common,
+        "controller.backend=cvxpy",
+        plant=plant,
+        nominal=nominal,
+        collocation=None,
+        x0=[0.3, -0.2, 0.1],
     )
     fast = make_config(
         "mpc",
@@ -86,7 +92,7 @@ def test_condensed_cost_is_the_mpc_cost():
 
 
 def test_condensed_run_matches_cvxpy_run_metrics():
-    cvx = run_experiment(make_config("mpc", "controller.iterations=1"))
+    cvx = run_experiment(make_config("mpc", "controller.iterations=1", "controller.backend=cvxpy"))
     fast = run_experiment(
         make_config("mpc", "controller.iterations=1", "controller.backend=condensed")
     )

@@ -75,7 +75,10 @@ def make_config(kind: str):
 
 def config_file(tmp_path: Path, kind: str) -> Path:
     path = tmp_path / f"{kind}.yaml"
-    path.write_text(yaml.safe_dump(paper_config(kind)))
+    data = paper_config(kind)
+    if kind == "mpc":  # the slow run of the scenarios below: cvxpy's 1.6 ms a step
+        data["controller"]["backend"] = "cvxpy"
+    path.write_text(yaml.safe_dump(data))
     return path
 
 

@@ -70,18 +70,21 @@ def test_mpc_on_a_plant_that_blows_up_is_a_status_not_a_crash():
     # An unstable scalar plant the limited input cannot hold: x grows 22026x per step,
     # until the MPC problem's data are too large to solve.
     unstable = {"A": [[100.0]], "B": [[1.0]], "C": [[1.0]]}
-    cfg = make_config(
-        "mpc",
-        "controller.iterations=2",
+    common = dict(
         plant=unstable,
         nominal=unstable,
         x0=[1.0],
         reference={"kind": "samples", "values": [[0.0]] * 100},
     )
+    cfg = make_config("mpc", "controller.iterations=2", "controller.backend=cvxpy", **common)
     result = run_experiment(cfg)
     assert result.status == "solver_failed" and result.message.startswith("MPC step ")
     # the unfinished trial is not recorded as if it were one
     assert result.error_history == [] and result.plant_trials == 1
+    # the condensed QP of this model (A^20 ~ 1e87) cannot even be factored: before trial 0
+    condensed = run_experiment(make_config("mpc", "controller.iterations=2", **common))
+    assert condensed.status == "solver_failed"
+    assert condensed.message.startswith("MPC condensed QP: ") and condensed.plant_trials == 0
 
 
 def test_mpc_given_a_non_finite_state_returns_a_non_finite_input():
@@ -125,7 +128,11 @@ def test_lqr_gain_that_cannot_be_computed_is_a_status():
 
 
 def test_mpc_data_cvxpy_refuses_is_a_status():
-    result = run_experiment(make_config("mpc", "controller.Q=1e160", "controller.iterations=1"))
+    result = run_experiment(
+        make_config(
+            "mpc", "controller.Q=1e160", "controller.iterations=1", "controller.backend=cvxpy"
+        )
+    )
     assert result.status == "solver_failed" and result.message.startswith("MPC step 0: ")
 
 

@@ -9,12 +9,15 @@ At each step k, with the measured state x_k, solve on the NOMINAL model::
 
 and apply the first input to the plant (eq. 23-24).
 
-Two backends solve the same problem. ``cvxpy`` (the default, the reference) models it
-once with Parameters (DPP) and re-solves it through cvxpy every step (about 1.6 ms).
-``condensed`` eliminates the states once, ``U^T W U - 2 g^T U`` with a constant Hessian
-``W``, and solves each step directly (:class:`ilctrack.qp.CondensedQP`: the unconstrained
-minimiser when no bound is active, DAQP's active-set solve, warm, when one is); a test
-holds both to the same trajectory within 1e-6, with limits inactive and binding.
+Two backends solve the same problem. ``condensed`` (the default) eliminates the states
+once, ``U^T W U - 2 g^T U`` with a constant Hessian ``W``, and solves each step directly
+(:class:`ilctrack.qp.CondensedQP`: the unconstrained minimiser when no bound is active,
+DAQP's active-set solve, warm, when one is): microseconds a step. ``cvxpy`` (the
+reference) models it once with Parameters (DPP) and re-solves it through cvxpy every step
+(about 1.6 ms). A test holds both to the same trajectory within 1e-6 with the limits
+inactive and binding; on the paper's setup they differ by 1e-13, so its numbers are the
+ones cvxpy gave. The default is condensed so that a 1,000-step trial takes milliseconds
+and `make reproduce-paper` seconds.
 """
 
 from __future__ import annotations
@@ -40,12 +43,12 @@ class Config(ScoredConfig):
     iterations: Integer = Field(10, ge=1, description="How often the task is repeated.")
     Q: Weight = Field(10.0, description="Output-error weight (noutputs x noutputs), eq. 21.")
     R: Weight = Field(0.1, description="Input weight (ninputs x ninputs), eq. 22.")
-    solver: SolverName = Field("clarabel", description="cvxpy solver backend.")
-    backend: Literal["cvxpy", "condensed"] = Field(
-        "cvxpy",
-        description="cvxpy: the problem through cvxpy (the reference); condensed: the "
-        "condensed QP built once, unconstrained solution or DAQP per step (same "
-        "trajectory within 1e-6, about 100x faster).",
+    solver: SolverName = Field("clarabel", description="cvxpy solver (backend: cvxpy only).")
+    backend: Literal["condensed", "cvxpy"] = Field(
+        "condensed",
+        description="condensed: the condensed QP built once, the unconstrained solution or "
+        "DAQP per step (the trajectory of cvxpy's within 1e-6, about 100x faster); cvxpy: "
+        "the problem through cvxpy and `solver` (the reference).",
     )
 
 
