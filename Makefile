@@ -10,7 +10,16 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 ILC := $(BIN)/ilctrack
 PAPER := results/paper
+PAPER_STAMP := $(PAPER)/.made
 SRC := $(shell find ilctrack -name '*.py') pyproject.toml
+CONFIGS := configs/dc.yaml configs/mpc.yaml configs/ilc_qp.yaml configs/ilc_lqr.yaml configs/ilc_mf.yaml
+# One BLAS thread: on this shared 2-core machine multithreaded OpenBLAS made the paper
+# 1.3-1.6x slower and small Riccati/QP solves up to 10x slower (measured; bench.json
+# records the settings it ran with). Override on the command line: make BLAS_THREADS=2 ...
+BLAS_THREADS ?= 1
+export OPENBLAS_NUM_THREADS := $(BLAS_THREADS)
+export OMP_NUM_THREADS := $(BLAS_THREADS)
+export MKL_NUM_THREADS := $(BLAS_THREADS)
 
 .PHONY: help venv test lint bench reproduce-paper docs-figures clean
 
@@ -33,8 +42,8 @@ test: $(STAMP) ## run the whole test suite
 lint: $(STAMP) ## ruff: lint and format check
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .
 
-bench: $(STAMP) ## benchmarks; results in results/bench.json
-	$(BIN)/python benchmarks/bench.py --out results/bench.json
+bench: $(STAMP) ## benchmarks; results in results/bench/bench.json and bench.md
+	$(BIN)/python benchmarks/bench.py --out results/bench/bench.json
 
 # Fig. 3: the reference and the direct-collocation path against time (paper section 3.2).
 $(PAPER)/fig3_collocation.png: configs/dc.yaml $(SRC) | $(STAMP)
@@ -67,7 +76,14 @@ $(PAPER)/contraction.json: configs/ilc_lqr.yaml $(SRC) | $(STAMP)
 PAPER_FILES := $(PAPER)/fig3_collocation.png $(PAPER)/fig4_mpc.png $(PAPER)/fig5_ilc_qp.png \
 	$(PAPER)/fig6_ilc_lqr.png $(PAPER)/fig7_ilc_mf.png $(PAPER)/table1.md $(PAPER)/contraction.json
 
-reproduce-paper: $(PAPER_FILES) ## regenerate every paper figure and table into results/paper/
+# All of them at once (what reproduce-paper does): one process runs each experiment once
+# and draws every file from the stored results (ilctrack.figures.make_paper). The file
+# targets above remake one file each, with the ilctrack command a reader would type.
+$(PAPER_STAMP): $(CONFIGS) $(SRC) | $(STAMP)
+	$(BIN)/python -m ilctrack.figures $(PAPER) $(CONFIGS) > /dev/null
+	touch $@
+
+reproduce-paper: $(PAPER_STAMP) ## regenerate every paper figure and table into results/paper/
 	@echo "paper figures and tables in $(PAPER)/:"; ls -1 $(PAPER)
 
 docs-figures: reproduce-paper ## copy the paper figures into docs/figures/ for the README
