@@ -188,7 +188,11 @@ def bench_mpc(repeats: int) -> dict[str, Any]:
 
     def closed_loop(solver: str) -> Callable[[], None]:
         variant = cfg.model_copy(
-            update={"controller": cfg.controller.model_copy(update={"solver": solver})}
+            update={
+                "controller": cfg.controller.model_copy(
+                    update={"solver": solver, "backend": "cvxpy"}
+                )
+            }
         )
         mpc = make_law(variant).start()[0]
 
@@ -264,6 +268,395 @@ def bench_lqr_gain(repeats: int) -> dict[str, Any]:
     return {"N": N, "G_shape": list(G.shape), **asdict(timing)}
 
 
+# --------------------------------------------------------------------------- issue 12
+
+
+def _variant(cfg: ExperimentConfig, **controller: Any) -> ExperimentConfig:
+    return cfg.model_copy(update={"controller": cfg.controller.model_copy(update=controller)})
+
+
+def _percentiles(samples: list[float]) -> dict[str, float]:
+    a = np.asarray(samples)
+    return {
+        "median_us": float(np.median(a) * 1e6),
+        "p90_us": float(np.percentile(a, 90) * 1e6),
+        "p99_us": float(np.percentile(a, 99) * 1e6),
+        "max_us": float(a.max() * 1e6),
+        "steps": int(a.size),
+    }
+
+
+def _timed_closed_loop(policy, plant_model, x0, N: int) -> tuple[list[float], np.ndarray]:
+    """One closed-loop trial as SimulatedPlant.run_closed_loop runs it, each step timed:
+    the policy (solver call), the state update and the bookkeeping together."""
+    policy.reset()
+    A, B = plant_model.A, plant_model.B
+    u = np.empty((N, plant_model.ninputs))
+    states = np.empty((N, plant_model.nstates))
+    x = np.asarray(x0, dtype=float).copy()
+    times = []
+    clock = time.perf_counter
+    for k in range(N):
+        t = clock()
+        u[k] = policy(k, x)
+        x = A @ x + B @ u[k]
+        states[k] = x
+        times.append(clock() - t)
+    return times, u
+
+
+def bench_mpc_backends(horizons=(10, 20, 40), loops: int = 3) -> dict[str, Any]:
+    """MPC step times per backend and horizon on the paper's setup (limits +-5: inactive)
+    and with limits +-1 (binding at times), measured side by side in this process."""
+    out: dict[str, Any] = {}
+    for limits in ((-5.0, 5.0), (-1.0, 1.0)):
+        base = paper("mpc").model_copy(update={"input_limits": limits})
+        for H in horizons:
+            row: dict[str, Any] = {}
+            runs = {}
+            for backend in ("cvxpy", "condensed"):
+                cfg = _variant(base, horizon=H, backend=backend)
+                problem, plant = build(cfg)
+                experiment = build_experiment(cfg)
+                policy = make_law(cfg).start()[0]
+                runs[backend] = (policy, experiment.plant_model, problem)
+            samples = {b: [] for b in runs}
+            inputs = {}
+            for _ in range(loops):  # interleaved: load changes hit both
+                for backend, (policy, model, problem) in runs.items():
+                    times, u = _timed_closed_loop(policy, model, problem.x0, problem.N)
+                    samples[backend] += times
+                    inputs[backend] = u
+            for backend in runs:
+                row[backend] = _percentiles(samples[backend][problem.N :])  # first loop: warm-up
+            row["ratio_cvxpy_over_condensed_median"] = (
+                row["cvxpy"]["median_us"] / row["condensed"]["median_us"]
+            )
+            row["max_abs_diff_u"] = float(np.abs(inputs["cvxpy"] - inputs["condensed"]).max())
+            policy = runs["condensed"][0]
+            row["condensed_active_set_solves"] = int(policy.qp.active_set_solves)
+            out[f"limits {limits[1]:g} H={H}"] = row
+    # a whole 1,000-step closed-loop trial (dt = 0.01), condensed, as the plant runs it
+    cfg = _variant(paper("mpc").model_copy(update={"dt": 0.01}), backend="condensed", iterations=1)
+    problem, plant = build(cfg)
+    policy = make_law(cfg).start()[0]
+    trial = measure(lambda: plant.run_closed_loop(policy, problem.N), 5, min_batch_s=0.0)
+    out["trial_1000_steps_condensed"] = {"N": problem.N, **asdict(trial)}
+    return out
+
+
+def bench_qp_solvers(repeats: int = 2000) -> dict[str, Any]:
+    """The bound-active condensed QP of the paper's MPC (H = 20, limits +-1) solved by DAQP,
+    proxsuite and OSQP called directly, set up once and updated: why DAQP."""
+    from ilctrack.qp import CondensedQP
+
+    problem, _ = build(paper("mpc"))
+    qp = CondensedQP(problem.nominal, 20, 10 * np.eye(2), 0.1 * np.eye(2), (-1.0, 1.0))
+    rng = np.random.default_rng(SEED)
+    x, r = 3 * rng.standard_normal(4), rng.standard_normal(40)
+    g = qp._F @ r - qp._FPsi @ x
+    lo, hi = -np.ones(40), np.ones(40)
+    reference = qp.solve(x, qp.reference_terms(r))
+    out: dict[str, Any] = {"active_bounds": int(np.sum(np.abs(reference) > 1 - 1e-9))}
+    solvers: dict[str, Callable[[], np.ndarray]] = {}
+    daqp_model = qp._solver()
+
+    def daqp_solve():
+        daqp_model.update(f=-g)
+        return daqp_model.solve()[0]
+
+    solvers["daqp"] = daqp_solve
+    try:
+        import proxsuite
+
+        ps = proxsuite.proxqp.dense.QP(40, 0, 0, True)
+        ps.settings.eps_abs = 1e-10
+        ps.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        ps.init(qp.hessian, -g, None, None, None, None, None, lo, hi)
+
+        def prox_solve():
+            ps.update(g=-g)
+            ps.solve()
+            return ps.results.x
+
+        solvers["proxsuite"] = prox_solve
+    except ImportError:
+        out["proxsuite"] = "not installed"
+    import osqp
+    import scipy.sparse as sp
+
+    o = osqp.OSQP()
+    o.setup(
+        sp.csc_matrix(np.triu(qp.hessian)),
+        -g,
+        sp.eye(40, format="csc"),
+        lo,
+        hi,
+        verbose=False,
+        eps_abs=1e-10,
+        eps_rel=1e-10,
+        polishing=True,
+        max_iter=100_000,
+    )
+
+    def osqp_solve():
+        o.update(q=-g)
+        return o.solve().x
+
+    solvers["osqp"] = osqp_solve
+    solvers["unconstrained (fast exit)"] = lambda: qp._Kr @ r - qp._Kx @ x
+    timings = measure_many(solvers, 7)
+    for name, t in timings.items():
+        diff = float(np.abs(solvers[name]() - reference).max())
+        out[name] = {"median_us": t.median_s * 1e6, "best_us": t.best_s * 1e6, "max_abs_diff": diff}
+    return out
+
+
+LAWS_AT_SCALE = {
+    "ilc_qp": {},
+    "ilc_mf": {},
+    "ilc_pd": {"kp": 0.0, "kd": 5.0},
+}
+
+
+def _scale_config(kind: str, N: int, representation: str) -> ExperimentConfig:
+    data = paper_config("ilc_qp")
+    data.pop("collocation")
+    data["dt"] = 10.0 / N
+    data["nominal"] = {**data["nominal"], "representation": representation}
+    data["controller"] = {
+        "kind": kind,
+        "init": "zeros",
+        "max_iterations": 3,
+        "tolerance": 1e-12,
+        "norm": "inf",
+        **LAWS_AT_SCALE[kind],
+    }
+    return validate(data, f"bench:{kind}:{N}")
+
+
+def bench_ilc_scaling(sizes=(100, 1000, 10_000, 100_000)) -> dict[str, Any]:
+    """Time of one learning iteration (the update plus the next trial) and the peak traced
+    memory of a 4-trial run, against N, on the lifted and the operator paths."""
+    import tracemalloc
+
+    from ilctrack.operators import DenseLifted
+
+    out: dict[str, Any] = {}
+    for kind in LAWS_AT_SCALE:
+        for representation in ("lifted", "operator"):
+            for N in sizes:
+                if representation == "lifted" and not DenseLifted.fits(N, 2, 2):
+                    continue
+                cfg = _scale_config(kind, N, representation)
+                tracemalloc.start()
+                t0 = time.perf_counter()
+                result = run_experiment(cfg)
+                wall = time.perf_counter() - t0
+                _, peak = tracemalloc.get_traced_memory()
+                tracemalloc.stop()
+                trials = len(result.error_history)
+                out[f"{kind} {representation} N={N}"] = {
+                    "kind": kind,
+                    "representation": representation,
+                    "N": N,
+                    "status": result.status.value,
+                    "trials": trials,
+                    "plant_trials": result.plant_trials,
+                    "run_s": wall,
+                    "per_iteration_s": wall / max(trials, 1),
+                    "peak_traced_MB": peak / 1e6,
+                }
+    return out
+
+
+def bench_lqr_svd_vs_dare(sizes=(100, 200, 400)) -> dict[str, Any]:
+    from ilctrack.controllers.ilc_lqr import lqr_gain_svd
+
+    out = {}
+    for N in sizes:
+        cfg = paper("ilc_lqr").model_copy(update={"dt": 10.0 / N})
+        problem, _ = build(cfg)
+        G = problem.G.matrix
+        n = G.shape[0]
+        Q, R = 10.0 * np.eye(n), 0.1 * np.eye(n)
+        timings = measure_many(
+            {
+                "dare": lambda G=G, Q=Q, R=R: lqr_gain(G, Q, R),
+                "svd": lambda G=G: lqr_gain_svd(G, 10.0, 0.1),
+            },
+            3,
+            min_batch_s=0.0,
+        )
+        K_dare, K_svd = lqr_gain(G, Q, R), lqr_gain_svd(G, 10.0, 0.1)
+        out[f"N={N}"] = {
+            "rows": n,
+            "dare_s": timings["dare"].median_s,
+            "svd_s": timings["svd"].median_s,
+            "ratio_dare_over_svd": timings["dare"].median_s / timings["svd"].median_s,
+            "max_rel_diff": float(np.abs(K_dare - K_svd).max() / np.abs(K_dare).max()),
+        }
+    return out
+
+
+def bench_reproduce_paper() -> dict[str, Any]:
+    """Wall time of what `make reproduce-paper` runs, from an empty folder, as a subprocess."""
+    import subprocess
+    import tempfile
+
+    configs = [f"configs/{k}.yaml" for k in ("dc", "mpc", "ilc_qp", "ilc_lqr", "ilc_mf")]
+    with tempfile.TemporaryDirectory() as folder:
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            [sys.executable, "-m", "ilctrack.figures", folder, *configs],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        wall = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "ilctrack", "--help"], capture_output=True, check=False)
+    help_s = time.perf_counter() - t0
+    return {"paper_s": wall, "returncode": proc.returncode, "help_s": help_s}
+
+
+def scaling_figure(scaling: dict[str, Any], path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4))
+    ax_t, ax_m = fig.subplots(1, 2)
+    for kind in LAWS_AT_SCALE:
+        for representation, style in (("lifted", "o--"), ("operator", "s-")):
+            rows = [
+                r
+                for r in scaling.values()
+                if r["kind"] == kind and r["representation"] == representation
+            ]
+            if not rows:
+                continue
+            N = [r["N"] for r in rows]
+            label = f"{kind} ({representation})"
+            ax_t.loglog(N, [r["per_iteration_s"] for r in rows], style, label=label)
+            ax_m.loglog(N, [r["peak_traced_MB"] for r in rows], style, label=label)
+    ax_t.set_xlabel("N (samples per trial)")
+    ax_t.set_ylabel("s per learning iteration")
+    ax_m.set_xlabel("N (samples per trial)")
+    ax_m.set_ylabel("peak traced memory of a run, MB")
+    ax_t.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def _row(*cells: object) -> str:
+    return "| " + " | ".join(str(c) for c in cells) + " |"
+
+
+def report_markdown(report: dict[str, Any]) -> str:
+    """bench.md: the tables of the issue-12 benchmarks, all ratios from this one run."""
+    m = report["machine"]
+    lines = [
+        "# ilctrack benchmarks",
+        "",
+        f"BLAS threads: `{json.dumps(m['thread_env'])}`; pools: `{json.dumps(m['threadpools'])}`",
+        "",
+        "## MPC step (solver + state update + bookkeeping), per backend and horizon",
+        "",
+        _row(
+            "case",
+            "backend",
+            "median us",
+            "p90 us",
+            "p99 us",
+            "max us",
+            "cvxpy/condensed",
+            "max abs diff u",
+            "active-set steps",
+        ),
+        _row(*["---"] * 9),
+    ]
+    for case, row in report["mpc_backends"].items():
+        if not case.startswith("limits"):
+            continue
+        for backend in ("cvxpy", "condensed"):
+            p = row[backend]
+            extra = ["", "", ""]
+            if backend == "condensed":
+                extra = [
+                    f"{row['ratio_cvxpy_over_condensed_median']:.0f}x",
+                    f"{row['max_abs_diff_u']:.1e}",
+                    row["condensed_active_set_solves"],
+                ]
+            times = [f"{p[k]:.1f}" for k in ("median_us", "p90_us", "p99_us", "max_us")]
+            lines.append(_row(case, backend, *times, *extra))
+    t = report["mpc_backends"]["trial_1000_steps_condensed"]
+    lines += [
+        "",
+        f"A whole 1,000-step closed-loop trial (condensed): median {t['median_s'] * 1e3:.1f} ms,"
+        f" best {t['best_s'] * 1e3:.1f} ms.",
+        "",
+        "## The bound-active QP (H = 20, 40 variables) by solver, called directly",
+        "",
+        _row("solver", "median us", "best us", "max abs diff to DAQP"),
+        _row(*["---"] * 4),
+    ]
+    for name, row in report["qp_solvers"].items():
+        if isinstance(row, dict):
+            diff = f"{row['max_abs_diff']:.1e}"
+            lines.append(_row(name, f"{row['median_us']:.1f}", f"{row['best_us']:.1f}", diff))
+    lines += [
+        "",
+        "## ILC iteration time and peak memory against N (figure: ilc_scaling.png)",
+        "",
+        _row("law", "representation", "N", "status", "trials", "s / iteration", "peak MB"),
+        _row(*["---"] * 7),
+    ]
+    for r in report["ilc_scaling"].values():
+        lines.append(
+            _row(
+                r["kind"],
+                r["representation"],
+                r["N"],
+                r["status"],
+                r["trials"],
+                f"{r['per_iteration_s']:.4f}",
+                f"{r['peak_traced_MB']:.1f}",
+            )
+        )
+    lines += [
+        "",
+        "## ILC-LQR gain: scipy DARE against one SVD",
+        "",
+        _row("N", "rows", "DARE s", "SVD s", "DARE/SVD", "max rel diff"),
+        _row(*["---"] * 6),
+    ]
+    for name, r in report["lqr_svd_vs_dare"].items():
+        lines.append(
+            _row(
+                name,
+                r["rows"],
+                f"{r['dare_s']:.3f}",
+                f"{r['svd_s']:.4f}",
+                f"{r['ratio_dare_over_svd']:.0f}x",
+                f"{r['max_rel_diff']:.1e}",
+            )
+        )
+    qp, rp = report["ilc_qp_update"], report["reproduce_paper"]
+    lines += [
+        "",
+        "## ILC-QP update: direct against cvxpy, the paper and the CLI",
+        "",
+        f"ILC-QP cvxpy / direct: {qp['ratio_cvxpy_over_direct']['median']:.3g} (median); "
+        f"max |du_direct - du_solve| = {qp['max_abs_diff_du_direct']:.2e}",
+        "",
+        f"`python -m ilctrack.figures` (what make reproduce-paper runs): {rp['paper_s']:.2f} s "
+        f"(rc {rp['returncode']}); `ilctrack --help`: {rp['help_s']:.2f} s",
+        "",
+        f"load average at the end: {os.getloadavg()}; bench time {report['bench_wall_s']:.0f} s",
+        "",
+    ]
+    return "\n".join(lines)
+
+
 def bench_experiments(repeats: int, budget_s: float = 10.0) -> dict[str, Any]:
     """Whole runs, no warm-up; a slow one (mpc) stops repeating after ``budget_s``."""
     out = {}
@@ -299,6 +692,18 @@ def source_digest() -> str:
     return digest.hexdigest()
 
 
+def _threadpools() -> list[dict[str, Any]]:
+    """The BLAS/OpenMP pools numpy and scipy loaded and their thread counts (threadpoolctl)."""
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:
+        return []
+    return [
+        {k: pool.get(k) for k in ("user_api", "internal_api", "num_threads", "version")}
+        for pool in threadpool_info()
+    ]
+
+
 def machine() -> dict[str, Any]:
     def version(package: str) -> str | None:
         try:
@@ -317,8 +722,19 @@ def machine() -> dict[str, Any]:
         # Multithreaded BLAS stalls when the machine is oversubscribed: record the settings.
         "numpy_blas": f"{blas.get('name')} {blas.get('version')}",
         "thread_env": {v: os.environ.get(v) for v in THREAD_VARIABLES},
+        "threadpools": _threadpools(),
         "versions": {
-            p: version(p) for p in ("ilctrack", "numpy", "scipy", "cvxpy", "clarabel", "osqp")
+            p: version(p)
+            for p in (
+                "ilctrack",
+                "numpy",
+                "scipy",
+                "cvxpy",
+                "clarabel",
+                "osqp",
+                "daqp",
+                "proxsuite",
+            )
         },
         "ilctrack_source_sha256": source_digest(),
     }
@@ -390,15 +806,22 @@ def main(argv: list[str] | None = None) -> int:
     report: dict[str, Any] = {"machine": machine(), "seed": SEED}
     report["models"] = bench_models(args.repeats)
     report["mpc_step"] = bench_mpc(args.repeats)
+    report["mpc_backends"] = bench_mpc_backends()
+    report["qp_solvers"] = bench_qp_solvers()
     report["ilc_qp_update"] = bench_ilc_qp(args.repeats)
     report["lqr_gain"] = bench_lqr_gain(args.repeats)
+    report["lqr_svd_vs_dare"] = bench_lqr_svd_vs_dare()
+    report["ilc_scaling"] = bench_ilc_scaling()
     report["run_experiment"] = bench_experiments(args.experiment_repeats)
+    report["reproduce_paper"] = bench_reproduce_paper()
     report["bench_wall_s"] = time.perf_counter() - start
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
+    scaling_figure(report["ilc_scaling"], args.out.with_name("ilc_scaling.png"))
+    args.out.with_name("bench.md").write_text(report_markdown(report))
     print(table(report))
-    print(f"wrote {args.out}")
+    print(f"wrote {args.out}, bench.md and ilc_scaling.png beside it")
     return 0
 
 

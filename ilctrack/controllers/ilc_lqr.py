@@ -127,7 +127,9 @@ def gain(params: Config, problem: TrackingProblem) -> np.ndarray:
     model, N = problem.nominal, problem.N
     Q = _weight(params.Q, model.noutputs, N)
     R = _weight(params.R, model.ninputs, N)
-    return lqr_gain_svd(problem.G.matrix, Q, R)
+    # the gain is dense whatever holds G (check keeps N p within MAX_LQR)
+    G = problem.G.matrix if problem.dense else problem.nominal.lifted(N)
+    return lqr_gain_svd(G, Q, R)
 
 
 class LQRLaw:

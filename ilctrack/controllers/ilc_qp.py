@@ -51,7 +51,8 @@ class QPLaw:
         if solver != "direct":
             import cvxpy as cp
 
-            G = self.G.matrix
+            # cvxpy needs the matrix (check keeps it within the dense size)
+            G = self.G.matrix if problem.dense else problem.nominal.lifted(problem.N)
             self._error = cp.Parameter(G.shape[0])
             self._du = cp.Variable(G.shape[1])
             self._qp = cp.Problem(
