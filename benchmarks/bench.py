@@ -372,12 +372,14 @@ def bench_qp_solvers(repeats: int = 2000) -> dict[str, Any]:
         ps = proxsuite.proxqp.dense.QP(40, 0, 0, True)
         ps.settings.eps_abs = 1e-10
         ps.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-        ps.init(qp.hessian, -g, None, None, None, None, None, lo, hi)
+        minus_g = -g  # proxsuite keeps references to its data: keep them alive
+        ps.init(qp.hessian, minus_g, None, None, None, None, None, lo, hi)
+        ps.solve()
 
         def prox_solve():
-            ps.update(g=-g)
+            ps.update(g=minus_g)
             ps.solve()
-            return ps.results.x
+            return np.array(ps.results.x)
 
         solvers["proxsuite"] = prox_solve
     except ImportError:

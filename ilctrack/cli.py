@@ -117,7 +117,14 @@ def _interrupted() -> typer.Exit:
     else:
         message = INTERRUPTED_MESSAGE
     err.print(message, markup=False)
+    _REPORTED.append(message)
     return typer.Exit(INTERRUPTED)
+
+
+# What a Ctrl-C handler of a command has said. Typer turns a Ctrl-C that lands outside
+# them (while it parses the arguments, before a command's guard) into a silent exit 130;
+# main() then says the one line itself (nothing can have been written by then).
+_REPORTED: list[str] = []
 
 
 def _after_interrupt(exc: BaseException) -> bool:
@@ -383,6 +390,7 @@ def run(
             _emit_json({"folder": str(folder), "metrics": metrics(result)})
     except KeyboardInterrupt:
         err.print(f"interrupted: the result was written: {folder}", markup=False)
+        _REPORTED.append("written")
         raise typer.Exit(INTERRUPTED) from None
 
 
@@ -722,6 +730,8 @@ def main() -> None:
         raise SystemExit(INTERRUPTED) from None
     except OSError as exc:  # standard output on a full disk or a closed pipe
         _output_failed(exc)
+    if code == INTERRUPTED and not _REPORTED:
+        err.print(INTERRUPTED_MESSAGE, markup=False)
     try:
         sys.stdout.flush()
     except OSError as exc:

@@ -130,11 +130,12 @@ def test_run_json_is_one_document_on_stdout(tmp_path, write_config):
 def test_a_run_piped_to_a_file_shows_progress_lines(tmp_path, write_config):
     from ilctrack.paper import paper_config
 
-    # MPC, 30 trials: several seconds, so at least one heartbeat (every 2 s)
+    # MPC through cvxpy, 30 trials: several seconds, so at least one heartbeat (every 2 s)
     config = write_config(paper_config("mpc"))
     log = tmp_path / "log.txt"
     command = [sys.executable, "-m", "ilctrack", "run", str(config)]
-    command += ["--set", "controller.iterations=30", "--results-dir", str(tmp_path / "r")]
+    command += ["--set", "controller.iterations=30", "--set", "controller.backend=cvxpy"]
+    command += ["--results-dir", str(tmp_path / "r")]
     with log.open("w") as stderr:
         done = subprocess.run(command, stdout=subprocess.DEVNULL, stderr=stderr, timeout=300)
     assert done.returncode == 0
