@@ -10,26 +10,21 @@ import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
-from rich.table import Table
 
 import ilctrack
 from ilctrack.__main__ import INTERRUPTED, INTERRUPTED_MESSAGE
-from ilctrack.config import ExperimentConfig
-from ilctrack.load import ConfigError, apply_override, load_config, validate
-from ilctrack.paper import COMPARED, paper_config
 from ilctrack.textsafe import printable
+
+# The schema, the law registry, numpy and scipy load inside the commands that use them, so
+# that `ilctrack --help` and a mistyped command answer at once.
+if TYPE_CHECKING:
+    from rich.table import Table
+
+    from ilctrack.config import ExperimentConfig
 
 try:  # Typer >= 0.25 carries its own copy of click
     from typer._click.exceptions import UsageError
@@ -113,7 +108,14 @@ def _interrupted() -> typer.Exit:
     else:
         message = INTERRUPTED_MESSAGE
     err.print(message, markup=False)
+    _REPORTED.append(message)
     return typer.Exit(INTERRUPTED)
+
+
+# What a Ctrl-C handler of a command has said. Typer turns a Ctrl-C that lands outside
+# them (while it parses the arguments, before a command's guard) into a silent exit 130;
+# main() then says the one line itself (nothing can have been written by then).
+_REPORTED: list[str] = []
 
 
 def _after_interrupt(exc: BaseException) -> bool:
@@ -147,6 +149,8 @@ def _load(
 ) -> ExperimentConfig:
     """The validated config at ``path``; ``simulated`` names a command that runs the actual
     plant, which a learning-only config (no ``plant``) cannot."""
+    from ilctrack.load import ConfigError, load_config
+
     try:
         cfg = load_config(path, overrides or [])
     except ConfigError as exc:
@@ -230,6 +234,15 @@ def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
     if not err.is_terminal:
         with _PlainProgress(cfg.name, total) as plain:
             return run_experiment(cfg, on_trial=plain.update)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
     columns = [
         TextColumn("{task.description}"),
         BarColumn(),
@@ -295,6 +308,8 @@ def _limit_warning(result) -> str | None:
 
 
 def _summary(result) -> Table:
+    from rich.table import Table
+
     """One run, a field a row (a row a run would cut the status short at 80 columns)."""
     params = result.config.controller
     final = f"{result.error_history[-1]:.4g}" if result.error_history else "n/a"
@@ -376,6 +391,7 @@ def run(
             _emit_json({"folder": str(folder), "metrics": metrics(result)})
     except KeyboardInterrupt:
         err.print(f"interrupted: the result was written: {folder}", markup=False)
+        _REPORTED.append("written")
         raise typer.Exit(INTERRUPTED) from None
 
 
@@ -461,6 +477,8 @@ def compare(
     read the rows of sweep tables: a sweep folder, sweep.parquet or sweep.csv)."""
     from ilctrack.compare import compare as compare_runs
     from ilctrack.compare import input_text, sweep_table_rows
+    from ilctrack.load import ConfigError, apply_override, validate
+    from ilctrack.paper import COMPARED, paper_config
     from ilctrack.plotting import save_figure
     from ilctrack.results import AtomicFolder, write_json, write_run
     from ilctrack.sweep_table import is_sweep_table
@@ -503,6 +521,8 @@ def compare(
         _emit_json({**written, **summary})
     if quiet and not as_json:
         return
+    from rich.table import Table
+
     table = Table(title="Table 1, measured")
     for column in (
         "controller",
@@ -559,6 +579,8 @@ def check_contraction_cmd(
     if as_json:
         _emit_json(report.to_dict())
     elif not quiet:
+        from rich.table import Table
+
         table = Table(title="||I - G_actual G_nominal^-1||  (paper eq. 47)")
         table.add_column("measure")
         table.add_column("value", justify="right")
@@ -594,6 +616,7 @@ def validate_cmd(
 ) -> None:
     """Check a config without running it, and say what a run will cost."""
     from ilctrack.build import build_experiment
+    from ilctrack.load import ConfigError, load_config
 
     try:
         cfg = load_config(config, set_ or [])
@@ -697,6 +720,8 @@ def schema(
 
         typer.echo(config_reference_markdown(), nl=False)
         return
+    from ilctrack.config import ExperimentConfig
+
     typer.echo(json.dumps(ExperimentConfig.model_json_schema(), indent=2))
 
 
@@ -915,6 +940,15 @@ def _sweep_progress(name: str, total: int, quiet: bool):
         err.print(f"{name}: {total} points, starting", markup=False)
         yield _PlainPointProgress(name).update
         return
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
     progress = Progress(
         TextColumn("{task.description}"),
         BarColumn(),
@@ -990,6 +1024,8 @@ def sweep(
         kept_file = read_sweep_file(resume) if resume is not None else None
     except NotASweepFolder as exc:
         raise fail(f"--resume {exc}") from None
+    from ilctrack.load import ConfigError
+
     try:
         spec = load_sweep(sweep_file if sweep_file is not None else kept_file)
     except ConfigError as exc:
@@ -1059,6 +1095,8 @@ def main() -> None:
         raise SystemExit(INTERRUPTED) from None
     except OSError as exc:  # standard output on a full disk or a closed pipe
         _output_failed(exc)
+    if code == INTERRUPTED and not _REPORTED:
+        err.print(INTERRUPTED_MESSAGE, markup=False)
     try:
         sys.stdout.flush()
     except OSError as exc:

@@ -237,6 +237,29 @@ Model = Annotated[
 ]
 
 
+class _Held(_Schema):
+    representation: Literal["auto", "lifted", "operator"] = Field(
+        "auto",
+        description="How G_nominal is held: lifted (the dense matrix, up to 4000 rows or "
+        "columns), operator (simulations, any N), auto (dense while it fits).",
+    )
+
+
+class NominalModel(LTIModel, _Held):
+    """The model the controller believes, in state space, and how its lifted G (eq. 17) is
+    held."""
+
+
+class NominalTransferFunction(TransferFunction, _Held):
+    """The model the controller believes, as transfer functions, and how its G is held."""
+
+
+NominalModelKind = Annotated[
+    Annotated[NominalModel, Tag("ss")] | Annotated[NominalTransferFunction, Tag("tf")],
+    Discriminator(_model_kind),
+]
+
+
 class PaperCircle(_Schema):
     """Paper eq. 1-3: a circle run once with theta(t) = 2 pi (3 s^2 - 2 s^3), s = t / T.
 
@@ -436,7 +459,9 @@ class ExperimentConfig(_Schema):
         description="The ACTUAL system, continuous time; null for a config used only to "
         "learn on a real machine (`ilctrack learn`), which runs no simulation.",
     )
-    nominal: Model = Field(description="The model the controller believes (paper eq. 7-9).")
+    nominal: NominalModelKind = Field(
+        description="The model the controller believes (paper eq. 7-9)."
+    )
     x0: list[Number] | None = Field(None, description="Initial state; default zeros.")
     reference: Reference = Field(default_factory=PaperCircle, description="What to track.")
     input_limits: tuple[Number, Number] | None = Field(

@@ -46,7 +46,10 @@ class RunResult:
     (see :mod:`ilctrack.signals`), ``error_history[k]`` the configured norm of trial k's
     error. ``diagnostics[name]`` holds one value per update (a law's step sizes,
     residuals, ...); ``artifacts`` holds named arrays a controller made (collocation's
-    planned path, ``planned_y``)."""
+    planned path, ``planned_y``). ``trials_kept`` says which trials ``inputs`` and
+    ``outputs`` hold: None for every trial; for long runs (past
+    ``ilctrack.build.FULL_HISTORY_BYTES``) only the first and the last, ``(0, K - 1)``,
+    while ``error_history`` always has every trial."""
 
     config: ExperimentConfig
     status: RunStatus
@@ -63,6 +66,7 @@ class RunResult:
     # norm of r - y_true per trial, y_true the output without measurement noise (noisy
     # sources only: a source exposing ``last_noise_free``); None otherwise
     noise_free_error_history: list[float] | None = None
+    trials_kept: tuple[int, ...] | None = None
 
     @property
     def converged(self) -> bool:
@@ -120,6 +124,7 @@ class _Trials:
         divergence_factor: float | None,
         on_trial: OnTrial | None,
         growth_window: int = 0,
+        keep_all: bool = True,
     ):
         self.reference = reference
         self.norm, self.tolerance, self.divergence_factor = norm, tolerance, divergence_factor
@@ -131,6 +136,7 @@ class _Trials:
         self.on_trial = on_trial
         self.bound = math.inf
         self.noise_free: list[float] = []
+        self.keep_all = keep_all
 
     def add(
         self, u: np.ndarray, y: np.ndarray, clean: np.ndarray | None = None
@@ -139,6 +145,9 @@ class _Trials:
         knows it); return the final status if the run must stop here."""
         if clean is not None:
             self.noise_free.append(error_norm(self.reference - clean, self.norm))
+        if not self.keep_all and len(self.inputs) == 2:  # keep the first and the latest
+            self.inputs.pop()
+            self.outputs.pop()
         self.inputs.append(u)
         self.outputs.append(y)
         size = error_norm(self.reference - y, self.norm)
@@ -219,6 +228,7 @@ def run_experiment(
         getattr(params, "divergence_factor", None),
         on_trial,
         growth_window=getattr(params, "growth_window", 0),
+        keep_all=experiment.keep_all_trials,
     )
     diagnostics: dict[str, list[float]] = {}
     artifacts: dict[str, np.ndarray] = {}
@@ -257,6 +267,8 @@ def run_experiment(
             "the measurement noise may keep the measured error above it"
         )
     m, p, N = problem.nominal.ninputs, problem.nominal.noutputs, problem.N
+    K = len(trials.errors)
+    kept = None if trials.keep_all else (tuple(range(K)) if K <= 2 else (0, K - 1))
     return RunResult(
         config=cfg,
         status=status,
@@ -271,6 +283,7 @@ def run_experiment(
         diagnostics=diagnostics,
         artifacts=artifacts,
         noise_free_error_history=trials.noise_free if _noisy(source) else None,
+        trials_kept=kept,
     )
 
 

@@ -356,9 +356,15 @@ CASES: dict[str, tuple[str | bytes | dict, str]] = {
         siso(7000.0),
         "nominal.A: the lifted model G overflows: C A^k B is not a finite number from k = 1",
     ),
+    # (solver direct runs at any N on the simulated G; cvxpy needs the dense matrix)
     "lifted G too large": (
-        paper(duration=300.0),
-        "duration: ilc_qp builds the lifted G_nominal, (N noutputs) x (N ninputs) = 6000x6000",
+        paper(duration=300.0, controller__solver="clarabel"),
+        "duration: ilc_qp with solver clarabel builds the lifted G_nominal, (N noutputs) x "
+        "(N ninputs) = 6000x6000",
+    ),
+    "dense representation too large": (
+        paper(duration=300.0, nominal__representation="lifted"),
+        "nominal.representation: a dense lifted G is (N noutputs) x (N ninputs) = 6000x6000",
     ),
     "ILC-QP with fewer inputs than outputs": (
         paper(plant=ONE_INPUT, nominal=ONE_INPUT),
@@ -565,10 +571,10 @@ def test_ilc_qp_with_more_inputs_than_outputs_is_valid(tmp_path):
             "got 3 inputs and 2 outputs",
         ),
         (paper("mpc", plant=UNREACHED, nominal=UNREACHED), "nominal.C: C B_d, the nominal"),
-        (paper("mpc", duration=300.0), "duration: check-contraction builds the lifted"),
+        # (a long trial is no longer refused: tests/test_contraction_operator.py)
         (siso(7000.0, kind="mpc", controller={"kind": "mpc", "horizon": 5}), "nominal.A: the"),
     ],
-    ids=["not square", "singular C B_d", "too large", "overflows"],
+    ids=["not square", "singular C B_d", "overflows"],
 )
 def test_require_invertible_nominal_names_the_field(data, expected):
     cfg = validate(data, "test")  # valid for its own controller

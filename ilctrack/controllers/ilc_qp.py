@@ -5,9 +5,11 @@
 The paper prints b_eq = zeros (eq. 31), which gives du = 0; eq. 45 says the right-hand
 side is e_k. The solution is the minimum-norm du = G_nominal^+ e_k (G_nominal^{-1} e_k when
 square). ``solver: direct`` (the default) applies it from a factorisation of G_nominal made
-once per run; ``clarabel``, ``osqp`` and ``scs`` solve the QP through cvxpy, built once with
-e_k as a Parameter and re-solved every trial. Diagnostic per update: ``constraint_residual``,
-max |G du - e_k| / max |e_k|, how exactly the update met eq. 45.
+once per run (above the dense size, :class:`~ilctrack.operators.SimulatedLifted`: a
+simulation of the inverse system, any N); ``clarabel``, ``osqp`` and ``scs`` solve the QP
+through cvxpy, built once with e_k as a Parameter and re-solved every trial. Diagnostic
+per update: ``constraint_residual``, max |G du - e_k| / max |e_k|, how exactly the update
+met eq. 45.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pydantic import Field
 from ilctrack.controllers.base import LawSpec, LearningLaw, State, Trial, Update
 from ilctrack.controllers.collocation import initial_input
 from ilctrack.numerics import INVERSE_NOT_CHECKED, check_invertible_lifted
+from ilctrack.operators import DenseLifted
 from ilctrack.problem import TrackingProblem
 from ilctrack.schema import LearningConfig
 from ilctrack.signals import lift, unlift
@@ -54,7 +57,8 @@ class QPLaw(LearningLaw):
         if solver != "direct":
             import cvxpy as cp
 
-            G = self.G.matrix
+            # cvxpy needs the matrix (check keeps it within the dense size)
+            G = self.G.matrix if problem.dense else problem.nominal.lifted(problem.N)
             self._error = cp.Parameter(G.shape[0])
             self._du = cp.Variable(G.shape[1])
             self._qp = cp.Problem(
@@ -66,8 +70,12 @@ class QPLaw(LearningLaw):
 
     def _check_conditioning(self, update: int) -> None:
         """G_nominal^+ e is only as good as G's conditioning: refuse to apply an update
-        whose rounding error alone would be large (whatever the solver says)."""
-        condition = self.G.condition_estimate()
+        whose rounding error alone would be large (whatever the solver says). The simulated
+        G checks its inverse system's growth itself (operators.SimulatedLifted.solve)."""
+        estimate = getattr(self.G, "condition_estimate", None)
+        if estimate is None:
+            return
+        condition = estimate()
         if condition * np.finfo(float).eps > MAX_RELATIVE_ROUNDING:
             raise SolverFailure(
                 f"ILC-QP update {update}",
@@ -104,6 +112,15 @@ class QPLaw(LearningLaw):
 def check(params: Config, problem: TrackingProblem) -> None:
     model = problem.nominal
     check_invertible_lifted(model, problem.N, "ilc_qp", square=False)
+    m, p, N = model.ninputs, model.noutputs, problem.N
+    if params.solver != "direct":
+        DenseLifted.check_dense(N, m, p, f"ilc_qp with solver {params.solver}")
+    if not problem.dense and m != p:
+        raise ValueError(
+            f"controller.kind: ilc_qp on the simulated G (N = {N}, above the dense size) "
+            f"inverts G_nominal by its inverse system, which needs ninputs = noutputs, got "
+            f"{m} inputs and {p} outputs"
+        )
 
 
 def build(params: Config, problem: TrackingProblem) -> QPLaw:
