@@ -83,6 +83,10 @@ class Experiment:
         """Whether every trial's u and y are kept, or only the first and the last."""
         return self.history_bytes() <= FULL_HISTORY_BYTES
 
+    def kept_history_bytes(self) -> int:
+        """Memory of the trials a run keeps (all of them, or the first and the last)."""
+        return self.history_bytes(None if self.keep_all_trials else 2)
+
 
 def sample_reference(cfg: ExperimentConfig) -> np.ndarray:
     """The reference ``(N, noutputs)`` at t = dt ... N dt (see ilctrack.signals)."""
@@ -226,7 +230,7 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
         spec=spec,
         disturbance=None if plant is None else plant_disturbance(cfg, plant.nstates),
     )
-    cost = experiment.history_bytes(None if experiment.keep_all_trials else 2)
+    cost = experiment.kept_history_bytes()
     if cost > MAX_HISTORY_BYTES:
         raise ValueError(
             f"duration: {experiment.max_trials} trials of N = {problem.N} samples would keep "

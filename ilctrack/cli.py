@@ -633,7 +633,8 @@ def validate_cmd(
         "ninputs": cfg.nominal.ninputs,
         "noutputs": cfg.nominal.noutputs,
         "max_trials": experiment.max_trials,
-        "history_bytes": experiment.history_bytes(),
+        "history_bytes": experiment.kept_history_bytes(),
+        "keeps_every_trial": experiment.keep_all_trials,
         "not_checked": experiment.spec.validation_note or None,
     }
     if as_json:
@@ -645,7 +646,8 @@ def validate_cmd(
         f"{printable(config)}: valid ({cfg.controller.kind}, N = {cfg.steps}, "
         f"{cfg.nominal.nstates} states, {cfg.nominal.ninputs} inputs, "
         f"{cfg.nominal.noutputs} outputs; at most {experiment.max_trials} trials, "
-        f"{report['history_bytes'] / 1e6:.2g} MB of trial history)",
+        f"{report['history_bytes'] / 1e6:.3g} MB of trial history"
+        f"{'' if experiment.keep_all_trials else ': the first and last trials kept'})",
         markup=False,
         soft_wrap=True,
     )

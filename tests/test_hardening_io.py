@@ -4,6 +4,7 @@ complete; where the computation finished, the message says where it was kept."""
 
 import datetime as dt
 import errno
+import json
 import os
 import signal
 import subprocess
@@ -192,14 +193,14 @@ def test_work_a_valid_config_implies_is_bounded_and_stated(write_config):
     assert "duration: direct collocation over N = 100000 samples has 600000 variables" in (
         one_error(result, 2)
     )
-    # a learning run whose trial history would not fit is refused, naming what to change
+    # a long run keeps only its first and last trials' arrays (every error norm), and says so
     data = paper_config("ilc_mf")
     data.update(dt=1e-5, duration=10.0)
     data["controller"]["init"] = "zeros"
-    result = runner.invoke(app, ["validate", str(write_config(data))])
-    assert "duration: 201 trials of N = 1000000 samples would keep 12.0 GB" in one_error(result, 2)
+    result = runner.invoke(app, ["validate", str(write_config(data)), "--json"])
+    report = json.loads(result.stdout)
+    assert report["history_bytes"] == 2 * 2 * 1_000_000 * 4 * 8
+    assert report["keeps_every_trial"] is False
     # and validate says what an accepted one costs
     result = runner.invoke(app, ["validate", str(write_config(paper_config("ilc_qp"))), "--json"])
-    import json
-
     assert json.loads(result.stdout)["history_bytes"] == 2 * 51 * 100 * 4 * 8

@@ -98,7 +98,7 @@ def test_condensed_run_matches_cvxpy_run_metrics():
     )
     assert fast.status == cvx.status
     assert fast.error_history == pytest.approx(cvx.error_history, abs=1e-6)
-    assert fast.status in (RunStatus.MAX_ITERATIONS, RunStatus.CONVERGED)
+    assert fast.status in (RunStatus.COMPLETED, RunStatus.CONVERGED)
 
 
 def test_non_finite_state_gives_non_finite_input():

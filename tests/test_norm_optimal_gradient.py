@@ -38,7 +38,7 @@ def test_norm_optimal_update_is_the_weighted_least_squares_solution():
 def test_norm_optimal_error_falls_monotonically_by_its_bound():
     # matched model (G_actual = G): ||e_{k+1}|| <= ||e_k|| / (1 + sigma_min^2), sigma_min of
     # Q^1/2 G R^-1/2 (Q = I here), every trial
-    plant = make_config("ilc_qp").nominal.model_dump()
+    plant = make_config("ilc_qp").nominal.model_dump(exclude={"representation"})
     cfg = config(
         {"kind": "ilc_norm_optimal", "R": 1e-2, "max_iterations": 6, "tolerance": 1e-9},
         plant=plant,
@@ -84,7 +84,7 @@ def test_gradient_step_and_its_largest_stable_value():
 
 
 def test_gradient_ilc_decreases_the_error_every_trial_below_the_bound():
-    plant = make_config("ilc_qp").nominal.model_dump()
+    plant = make_config("ilc_qp").nominal.model_dump(exclude={"representation"})
     cfg = config(
         {"kind": "ilc_gradient", "beta_fraction": 1.9, "max_iterations": 20},
         plant=plant,

@@ -73,7 +73,11 @@ def test_an_inaccurate_solve_is_a_status_not_a_stray_warning(recwarn):
     # OSQP on MPC with Q = 1e8 stops "inaccurate" (cvxpy warns "Solution may be inaccurate"
     # on stderr, with a source path): the status says it, and the warning is not shown.
     cfg = make_config(
-        "mpc", "controller.solver=osqp", "controller.iterations=1", "controller.Q=1e8"
+        "mpc",
+        "controller.backend=cvxpy",
+        "controller.solver=osqp",
+        "controller.iterations=1",
+        "controller.Q=1e8",
     )
     result = run_experiment(cfg)
     assert result.status == "solver_failed" and result.solver_status == "inaccurate"
