@@ -96,3 +96,36 @@ def test_gradient_ilc_decreases_the_error_every_trial_below_the_bound():
     assert check_contraction(cfg).law_operator.norm_2 <= 1 + 1e-12
     with pytest.raises(Exception, match="beta_fraction"):
         config({"kind": "ilc_gradient", "beta_fraction": 2.0})
+
+
+def test_norm_optimal_on_the_operator_equals_the_dense_gain():
+    # above the dense size the gain is applied by conjugate gradients on the simulated G
+    from ilctrack.runner import run_experiment
+
+    def cfg(representation):
+        return make_config(
+            "ilc_qp",
+            f"nominal.representation={representation}",
+            controller={
+                "kind": "ilc_norm_optimal",
+                "init": "zeros",
+                "max_iterations": 4,
+                "Q": 1.0,
+                "R": 1e-3,
+            },
+        )
+
+    dense, operator = run_experiment(cfg("lifted")), run_experiment(cfg("operator"))
+    np.testing.assert_allclose(operator.error_history, dense.error_history, rtol=1e-9)
+    np.testing.assert_allclose(operator.inputs, dense.inputs, rtol=1e-7, atol=1e-10)
+
+
+def test_constrained_ilc_refuses_above_the_dense_size():
+    from ilctrack.load import ConfigError
+
+    with pytest.raises(ConfigError, match="duration: ilc_constrained builds the lifted G_nominal"):
+        make_config(
+            "ilc_qp",
+            "dt=0.001",
+            controller={"kind": "ilc_constrained", "init": "zeros"},
+        )

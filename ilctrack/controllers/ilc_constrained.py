@@ -38,6 +38,7 @@ from pydantic import Field, field_validator
 from ilctrack.controllers.base import LawSpec, State, Trial, Update
 from ilctrack.controllers.collocation import initial_input
 from ilctrack.controllers.ilc_norm_optimal import check_levels, lifted_weights
+from ilctrack.operators import DenseLifted
 from ilctrack.problem import TrackingProblem
 from ilctrack.schema import LearningConfig, Levels, Number, SolverName
 from ilctrack.signals import lift, unlift
@@ -149,7 +150,8 @@ def check(params: Config, problem: TrackingProblem) -> None:
     check_levels(params.Q, model.noutputs, "controller.Q", "output")
     check_levels(params.R, model.ninputs, "controller.R", "input", positive=False)
     check_levels(params.S, model.ninputs, "controller.S", "input", positive=False)
-    type(problem.G).check_size(problem.N, model.ninputs, model.noutputs, "ilc_constrained")
+    # one dense QP per update: refused above the dense size (no sparse formulation yet)
+    DenseLifted.check_dense(problem.N, model.ninputs, model.noutputs, "ilc_constrained")
     if problem.input_limits is None and params.rate_limit is None and params.output_limits is None:
         raise ValueError(
             "controller.kind: ilc_constrained needs a constraint: set input_limits, "

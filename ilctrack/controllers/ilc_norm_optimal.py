@@ -14,8 +14,9 @@ Under mismatch it falls monotonically in the Q-norm when ||Q^{1/2} (I - G_actual
 Q^{-1/2}||_2 < 1; ``check-contraction`` reports ||I - G_actual L|| for this law (its
 ``law_operator``), which is that condition when q is one number for every output.
 
-The gain is applied from a Cholesky factorisation of G^T Q G + R made once per run, on
-the dense G (``_dense_gain``, the one place this law assumes a dense lifted G).
+The gain is applied from a Cholesky factorisation of G^T Q G + R made once per run on the
+dense G (``_dense_gain``), and above the dense size by conjugate gradients on the operator
+(``_operator_gain``: G^T Q G + R applied by two simulations, tolerance 1e-13).
 Diagnostic per update: ``predicted_error_ratio`` ||e_k - G du||_Q / ||e_k||_Q, the
 nominal model's prediction of the next error.
 """
@@ -76,6 +77,32 @@ def _dense_gain(G: np.ndarray, q: np.ndarray, r: np.ndarray):
     return apply
 
 
+def _operator_gain(G, q: np.ndarray, r: np.ndarray):
+    """``apply(e)`` returns L e = (G^T Q G + R)^{-1} G^T Q e by conjugate gradients on the
+    operator G (matvec, rmatvec): nothing of size (N m)^2 is formed."""
+    import scipy.sparse.linalg as spla
+
+    from ilctrack.solve import SolverFailure, SolveStatus
+
+    n = len(r)
+    normal = spla.LinearOperator(
+        (n, n), matvec=lambda x: G.rmatvec(q * G.matvec(x)) + r * x, dtype=float
+    )
+
+    def apply(e: np.ndarray) -> np.ndarray:
+        rhs = G.rmatvec(q * e)
+        du, info = spla.cg(normal, rhs, rtol=1e-13, atol=0.0, maxiter=20000)
+        if info != 0:
+            raise SolverFailure(
+                "ILC norm-optimal update",
+                SolveStatus.INACCURATE,
+                f"conjugate gradients did not reach 1e-13 in {info} iterations",
+            )
+        return du
+
+    return apply
+
+
 class NormOptimalLaw:
     def __init__(self, problem: TrackingProblem, *, Q, R, init: str, max_iterations: int):
         model, N = problem.nominal, problem.N
@@ -85,7 +112,10 @@ class NormOptimalLaw:
         self.max_trials = max_iterations + 1
         self.q = lifted_weights(Q, model.noutputs, N)
         self.r = lifted_weights(R, model.ninputs, N)
-        self._gain = _dense_gain(self.G.matrix, self.q, self.r)
+        if problem.dense:
+            self._gain = _dense_gain(self.G.matrix, self.q, self.r)
+        else:
+            self._gain = _operator_gain(self.G, self.q, self.r)
         self._ninputs = model.ninputs
 
     def start(self):
