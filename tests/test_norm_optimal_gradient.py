@@ -3,7 +3,7 @@ largest stable step."""
 
 import numpy as np
 import pytest
-from conftest import build, discretize, make_config, make_law, one_update
+from conftest import build, discretize, make_config, make_law, one_update, random_plant
 
 from ilctrack.contraction import check_contraction
 from ilctrack.load import validate
@@ -98,8 +98,8 @@ def test_gradient_ilc_decreases_the_error_every_trial_below_the_bound():
         config({"kind": "ilc_gradient", "beta_fraction": 2.0})
 
 
-def test_norm_optimal_on_the_operator_equals_the_dense_gain():
-    # above the dense size the gain is applied by conjugate gradients on the simulated G
+def test_norm_optimal_by_the_riccati_sweep_equals_the_dense_gain():
+    # above the dense size the gain is applied by a Riccati sweep over the trial
     from ilctrack.runner import run_experiment
 
     def cfg(representation):
@@ -129,3 +129,26 @@ def test_constrained_ilc_refuses_above_the_dense_size():
             "dt=0.001",
             controller={"kind": "ilc_constrained", "init": "zeros"},
         )
+
+
+def test_the_riccati_sweep_equals_the_dense_gain_with_weights_per_channel():
+    from ilctrack.controllers.ilc_norm_optimal import _dense_gain, _riccati_gain, lifted_weights
+
+    rng = np.random.default_rng(5)
+    for plant in (random_plant(rng, 5, 2, 2), random_plant(rng, 3, 1, 1)):
+        cfg = make_config(
+            "ilc_qp",
+            "controller.init=zeros",
+            plant=plant,
+            nominal=plant,
+            x0=None,
+            reference={"kind": "samples", "values": np.zeros((100, len(plant["C"]))).tolist()},
+        )
+        problem, _ = build(cfg)
+        p, m = problem.nominal.noutputs, problem.nominal.ninputs
+        q = lifted_weights(list(rng.uniform(0.5, 2, p)), p, problem.N)
+        r = lifted_weights(list(rng.uniform(1e-3, 1e-2, m)), m, problem.N)
+        e = rng.normal(size=problem.N * p)
+        dense = _dense_gain(problem.G.matrix, q, r)(e)
+        sweep = _riccati_gain(problem.nominal, problem.N, q, r)(e)
+        np.testing.assert_allclose(sweep, dense, rtol=1e-9, atol=1e-9 * np.abs(dense).max())
