@@ -20,7 +20,16 @@ def main() -> None:
     except KeyboardInterrupt:
         sys.stderr.write(INTERRUPTED_MESSAGE + "\n")
         raise SystemExit(INTERRUPTED) from None
-    cli_main()
+    try:
+        cli_main()
+    except KeyboardInterrupt:  # between cli_main's own guards (its clean-up, say)
+        folders = sys.modules.get("ilctrack.folders")
+        folder = folders.last_folder() if folders is not None else None
+        if folder is not None and folder.state == "published":
+            sys.stderr.write(f"interrupted: the result was written: {folder.final}\n")
+        else:
+            sys.stderr.write(INTERRUPTED_MESSAGE + "\n")
+        raise SystemExit(INTERRUPTED) from None
 
 
 if __name__ == "__main__":

@@ -1095,6 +1095,10 @@ def main() -> None:
     except typer.Abort:
         err.print(INTERRUPTED_MESSAGE, markup=False)
         raise SystemExit(INTERRUPTED) from None
+    except KeyboardInterrupt:
+        # a Ctrl-C outside every command's guard (a lazy import, Typer's own parsing):
+        # the same one line, saying what is on disk
+        raise SystemExit(_interrupted().exit_code) from None
     except OSError as exc:  # standard output on a full disk or a closed pipe
         _output_failed(exc)
     if code == INTERRUPTED and not _REPORTED:
