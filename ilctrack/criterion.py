@@ -112,6 +112,19 @@ def _all_failed(status: str, reason: str, method: str, condition=None) -> Criter
     return CriterionFigures(fig, fig, fig, condition, method)
 
 
+def _singular(cond_D: float) -> bool:
+    """D_nominal = C B_d singular to working precision (its condition number)."""
+    return not np.isfinite(cond_D) or cond_D * EPS >= 1
+
+
+def _not_invertible(cond_D: float, method: str) -> CriterionFigures:
+    return _all_failed(
+        "not_invertible",
+        f"D_nominal = C B_d is singular to working precision (cond {cond_D:.1e})",
+        method,
+    )
+
+
 def _lifted(markov: np.ndarray) -> np.ndarray:
     """Block lower-triangular Toeplitz matrix ``(N p, N m)`` of ``markov`` ``(N, p, m)``.
 
@@ -300,12 +313,8 @@ def paper_criterion(
     try:
         D_n, D_a = h_n[0], h_a[0]
         cond_D = float(np.linalg.cond(D_n))
-        if not np.isfinite(cond_D) or cond_D * EPS >= 1:
-            return _all_failed(
-                "not_invertible",
-                f"D_nominal = C B_d is singular to working precision (cond {cond_D:.1e})",
-                method,
-            )
+        if _singular(cond_D):
+            return _not_invertible(cond_D, method)
         spectral_radius = _paper_spectral_radius(D_a, D_n, cond_D, u, tolerance)
         norm_2, norm_inf, condition = _paper_norms(h_a, h_n, u, tolerance)
     except np.linalg.LinAlgError as error:
@@ -517,12 +526,8 @@ def operator_criterion(
     D_n = nominal.model.C @ nominal.model.B
     D_a = actual.model.C @ actual.model.B
     cond_D = float(np.linalg.cond(D_n))
-    if not np.isfinite(cond_D) or cond_D * EPS >= 1:
-        return _all_failed(
-            "not_invertible",
-            f"D_nominal = C B_d is singular to working precision (cond {cond_D:.1e})",
-            method,
-        )
+    if _singular(cond_D):
+        return _not_invertible(cond_D, method)
     u = N * p * EPS
     rho = _paper_spectral_radius(D_a, D_n, cond_D, u, tolerance)
 
