@@ -71,7 +71,7 @@ def forget_last() -> None:
     _last = None
 
 
-def _candidates(results_dir: Path, name: str, now: dt.datetime):
+def candidates(results_dir: Path, name: str, now: dt.datetime):
     base = f"{now.strftime('%Y%m%d-%H%M%S')}-{name}"
     yield results_dir / base
     n = 2
@@ -118,7 +118,7 @@ class AtomicFolder:
 
     def _claim(self) -> None:
         self.results_dir.mkdir(parents=True, exist_ok=True)
-        for final in _candidates(self.results_dir, self.name, self.now):
+        for final in candidates(self.results_dir, self.name, self.now):
             tmp = partial_path(final)
             try:
                 tmp.mkdir()

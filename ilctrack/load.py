@@ -245,7 +245,7 @@ def _line_column(text: str, index: int) -> str:
     return f"line {line}, column {column}"
 
 
-def _yaml_problem(exc: Exception, text: str) -> str:
+def yaml_problem(exc: Exception, text: str) -> str:
     """One line for a failure of :func:`parse_yaml`: where, and what."""
     if isinstance(exc, yaml.MarkedYAMLError):
         mark = exc.problem_mark or exc.context_mark
@@ -345,7 +345,7 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     except _TooLarge as exc:
         raise ConfigError(f"{path}: {exc}") from None
     except _PARSE_ERRORS as exc:
-        raise ConfigError(f"{path}: invalid YAML: {_yaml_problem(exc, text)}") from None
+        raise ConfigError(f"{path}: invalid YAML: {yaml_problem(exc, text)}") from None
     if data is None:
         raise ConfigError(f"{path}: is empty; a config is a mapping of keys (name, dt, plant, ...)")
     if not isinstance(data, dict):
@@ -373,7 +373,7 @@ def apply_override(data: dict[str, Any], override: str) -> None:
         raise ConfigError(f"--set {override}: the value {exc}") from None
     except _PARSE_ERRORS as exc:
         raise ConfigError(
-            f"--set {override}: the value is not valid YAML: {_yaml_problem(exc, raw)}"
+            f"--set {override}: the value is not valid YAML: {yaml_problem(exc, raw)}"
         ) from None
     node: Any = data
     schema: Any = ExperimentConfig  # the annotation of what `node` holds; None: unknown

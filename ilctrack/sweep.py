@@ -37,7 +37,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from ilctrack.load import ConfigError, _yaml_problem, apply_override, parse_yaml, read_yaml
+from ilctrack.load import ConfigError, apply_override, parse_yaml, read_yaml, yaml_problem
 
 # Row statuses beyond a run's own (RunStatus): the point never ran to a result.
 INVALID = "invalid_config"  # the resolved config fails validation (on the client)
@@ -213,7 +213,7 @@ def parse_sweep(text: str, source: str, *, base_dir: Path | None = None) -> Swee
     try:
         data = parse_yaml(text)
     except Exception as exc:  # parse_yaml's errors are YAML's, value and recursion errors
-        raise ConfigError(f"{source}: invalid YAML: {_yaml_problem(exc, text)}") from None
+        raise ConfigError(f"{source}: invalid YAML: {yaml_problem(exc, text)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: must be a mapping of keys (base, axes, random)")
     try:

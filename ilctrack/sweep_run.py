@@ -32,7 +32,7 @@ from typing import Any
 
 import yaml
 
-from ilctrack.folders import _candidates
+from ilctrack.folders import candidates
 from ilctrack.sweep import (
     ERROR,
     INVALID,
@@ -72,7 +72,7 @@ def _write_text(path: Path, text: str) -> None:
 def new_sweep_folder(results_dir: Path, name: str) -> Path:
     """Claim ``results_dir/<YYYYmmdd-HHMMSS>-sweep-<name>`` (``-2``, ... when taken)."""
     results_dir.mkdir(parents=True, exist_ok=True)
-    for candidate in _candidates(results_dir, f"sweep-{name}", dt.datetime.now()):
+    for candidate in candidates(results_dir, f"sweep-{name}", dt.datetime.now()):
         try:
             candidate.mkdir()
         except FileExistsError:

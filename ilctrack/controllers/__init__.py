@@ -29,7 +29,3 @@ REGISTRY: dict[str, LawSpec] = {
     spec.kind: spec
     for spec in (import_module(f"ilctrack.controllers.{name}").SPEC for name in MODULES)
 }
-
-
-def spec(kind: str) -> LawSpec:
-    return REGISTRY[kind]
