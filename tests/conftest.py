@@ -91,3 +91,16 @@ def one_update(law, u, e, plant=None, state=None):
     trial = Trial(u=u, y=np.full_like(e, np.nan), e=e)
     measured = tuple(plant.run(r.u) for r in law.requests(state, trial))
     return law.update(state, trial, measured)
+
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+def shipped(name: str, *overrides: str) -> ExperimentConfig:
+    """The shipped ``configs/<name>.yaml``, resolved, with ``--set``-style overrides."""
+    from ilctrack.load import load_config
+
+    data = load_config(CONFIGS / f"{name}.yaml").model_dump(mode="json")
+    for override in overrides:
+        apply_override(data, override)
+    return validate(data, "test")

@@ -1,27 +1,14 @@
 """Constrained ILC (ilctrack.controllers.ilc_constrained): every trial inside the limits,
 and the fixed point against an independent solve of the constrained optimum."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import scipy.optimize
-from conftest import build, discretize
+from conftest import build, discretize, shipped
 
-from ilctrack.load import apply_override, load_config, validate
 from ilctrack.metrics import Metrics
 from ilctrack.runner import run_experiment
 from ilctrack.signals import lift
-
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-
-
-def shipped(name: str, *overrides: str):
-    cfg = load_config(CONFIGS / f"{name}.yaml")
-    data = cfg.model_dump(mode="json")
-    for override in overrides:
-        apply_override(data, override)
-    return validate(data, "test")
 
 
 def box_least_squares(cfg) -> np.ndarray:

@@ -1,26 +1,15 @@
 """Noise and disturbances on the actual plant (ilctrack.plant): what each adds, seeded
 and reproducible, recorded in the metrics; the laws never see them."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
-from conftest import build, discretize, make_config
+from conftest import CONFIGS, build, discretize, make_config, shipped
 
 from ilctrack.build import build_experiment
-from ilctrack.load import ConfigError, apply_override, load_config, validate
+from ilctrack.load import ConfigError
 from ilctrack.metrics import Metrics
 from ilctrack.plant import SimulatedPlant
 from ilctrack.runner import run_experiment
-
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-
-
-def shipped(name: str, *overrides: str):
-    data = load_config(CONFIGS / f"{name}.yaml").model_dump(mode="json")
-    for override in overrides:
-        apply_override(data, override)
-    return validate(data, "test")
 
 
 def source(cfg):

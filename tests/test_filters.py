@@ -1,26 +1,14 @@
 """The Q-filter and the learning gain (ilctrack.filters): zero phase, the designed gain,
 u_{k+1} = Q(u_k + gamma du) for any law, off by default, and a lower noise floor."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import scipy.signal
-from conftest import make_config, make_law, one_update
+from conftest import make_config, make_law, one_update, shipped
 
 from ilctrack.filters import QFilter, Robust, check_filter, robust
-from ilctrack.load import apply_override, load_config, validate
 from ilctrack.metrics import Metrics
 from ilctrack.runner import run_experiment
-
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-
-
-def shipped(name: str, *overrides: str):
-    data = load_config(CONFIGS / f"{name}.yaml").model_dump(mode="json")
-    for override in overrides:
-        apply_override(data, override)
-    return validate(data, "test")
 
 
 @pytest.mark.parametrize("frequency", [0.5, 2.0, 5.0, 12.0])
