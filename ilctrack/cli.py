@@ -581,7 +581,10 @@ def check_contraction_cmd(
     elif not quiet:
         from rich.table import Table
 
-        table = Table(title="||I - G_actual G_nominal^-1||  (paper eq. 47)")
+        title = "||I - G_actual G_nominal^-1||  (paper eq. 47)"
+        if report.system == "closed_loop":
+            title = "||I - T_actual T_nominal^-1||  (eq. 47 on the closed loops under MPC)"
+        table = Table(title=title)
         table.add_column("measure")
         table.add_column("value", justify="right")
         table.add_column("what it guarantees")
@@ -593,8 +596,10 @@ def check_contraction_cmd(
                 err.print(f"{key}: {figure.status}: {printable(figure.reason)}", markup=False)
         if report.law_operator is not None:
             law = dict(report.law_operator.items())
+            G = "T_actual" if report.system == "closed_loop" else "G_actual"
+            name = report.law if report.learner is None else f"{report.law} ({report.learner})"
             out.print(
-                f"the {report.law} law itself, ||I - G_actual L||: "
+                f"the {name} law itself, ||I - {G} L||: "
                 f"2-norm {_figure_text(law['norm_2'])}, "
                 f"inf-norm {_figure_text(law['norm_inf'])}, "
                 f"spectral radius {_figure_text(law['spectral_radius'])}"
@@ -603,7 +608,15 @@ def check_contraction_cmd(
             verdict = "cannot be stated (the 2-norm is not computable to its accuracy)"
         else:
             verdict = "guaranteed" if report.guaranteed else "NOT guaranteed"
-        out.print(f"monotonic convergence of ILC-QP in the 2-norm: {verdict}")
+        if report.system == "closed_loop":
+            out.print(
+                "T: the lifted closed loop under the MPC, from the learned feedforward to y "
+                "(T_actual on the plant, T_nominal on the nominal model)",
+                markup=False,
+            )
+            out.print(f"monotonic convergence of ILC-QP on the closed loop: {verdict}")
+        else:
+            out.print(f"monotonic convergence of ILC-QP in the 2-norm: {verdict}")
     raise typer.Exit(report.exit_code)
 
 
@@ -662,6 +675,8 @@ def _law_parameters(spec) -> list[dict]:
         if name == "kind":
             continue
         default = None if info.is_required() else info.get_default(call_default_factory=True)
+        if hasattr(default, "model_dump"):  # a section (an observer, the inner MPC)
+            default = default.model_dump(mode="json")
         out_fields.append(
             {
                 "name": name,

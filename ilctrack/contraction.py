@@ -5,6 +5,11 @@ ILC-QP has L = G_nominal^{-1} (eq. 45-46), so the paper's criterion is
 ||I - G_actual G_nominal^{-1}|| < 1 (eq. 47). Any other law with a linear update
 (its ``LawSpec.learning_matrix``: ILC-LQR's L = -K, ILC-PD's bidiagonal L) has its own
 operator, reported too when it is the config's controller.
+
+``mpc_ilc`` learns a feedforward on the closed loop under its MPC, so for it both G are
+the lifted closed loops from the feedforward to the output (the actual plant and the
+nominal model under the same MPC, :mod:`ilctrack.closed_loop`), and the law operator is
+its learning law's ``I - T_actual L``.
 """
 
 from __future__ import annotations
@@ -79,6 +84,10 @@ class ContractionReport:
     paper: OperatorNorms  # I - G_actual G_nominal^{-1}, eq. 47
     law: str  # the controller the law operator belongs to
     law_operator: OperatorNorms | None  # I - G_actual L for the config's own law, if linear
+    # what G is: "plant" (eq. 47 as printed), or "closed_loop" (mpc_ilc: G_actual and
+    # G_nominal are the lifted closed loops under its MPC, from the feedforward to y)
+    system: str = "plant"
+    learner: str | None = None  # mpc_ilc: the learning law of its feedforward
 
     @property
     def guaranteed(self) -> bool:
@@ -100,7 +109,10 @@ class ContractionReport:
             "condition_nominal": self.paper.figures.condition_nominal,
             "method": self.paper.figures.method,
             "law": self.law,
+            "system": self.system,
         }
+        if self.learner is not None:
+            out["learner"] = self.learner
         if self.law_operator is not None:
             law = self.law_operator
             out["law_operator"] = {
@@ -144,30 +156,43 @@ def check_contraction(cfg: ExperimentConfig) -> ContractionReport:
     """The figures of eq. 47 for ``cfg`` (see :func:`require_invertible_nominal` for what
     must hold first), and of its law's own operator when the law is linear."""
     experiment = build_experiment(cfg)
-    problem = experiment.problem
+    problem, plant, spec = experiment.problem, experiment.plant_model, experiment.spec
     N = problem.N
     params = cfg.controller
+    system, learner = "plant", None
+    if spec.learns_on is not None:  # mpc_ilc: the closed loops under its MPC
+        learned = spec.learns_on(params, problem, plant)
+        plant, problem, spec, params = learned.actual, learned.problem, learned.spec, learned.params
+        system, learner = "closed_loop", spec.kind
     if not problem.dense:
         # long trials: the same figures on the simulated operators (criterion docstring);
         # a law's own operator needs its dense L and is not stated
-        actual = SimulatedLifted(experiment.plant_model, N)
+        actual = SimulatedLifted(plant, N)
         paper = OperatorNorms(operator_criterion(actual, SimulatedLifted(problem.nominal, N)))
-        return ContractionReport(paper=paper, law=params.kind, law_operator=None)
+        return ContractionReport(
+            paper=paper, law=cfg.controller.kind, law_operator=None, system=system, learner=learner
+        )
     with np.errstate(all="ignore"):
-        markov_actual = experiment.plant_model.markov_parameters(N)
+        markov_actual = plant.markov_parameters(N)
         markov_nominal = problem.nominal.markov_parameters(N)
     paper = OperatorNorms(paper_criterion(markov_actual, markov_nominal))
     law_operator = None
-    if experiment.spec.learning_matrix is not None:
+    if spec.learning_matrix is not None:
         # the law the run uses, du = L e (for ILC-LQR, L = -K of eq. 32)
         try:
-            L = experiment.spec.learning_matrix(params, problem)
+            L = spec.learning_matrix(params, problem)
         except SolverFailure as failure:  # the law's own gain cannot be computed
             failed = Figure.failed("solver_failed", str(failure))
             figures = CriterionFigures(failed, failed, failed, None, "the law's L")
         else:
             with np.errstate(all="ignore"):
-                M = iteration_operator(experiment.plant_model.lifted(N), L)
+                M = iteration_operator(plant.lifted(N), L)
             figures = operator_figures(M)
         law_operator = OperatorNorms(figures)
-    return ContractionReport(paper=paper, law=params.kind, law_operator=law_operator)
+    return ContractionReport(
+        paper=paper,
+        law=cfg.controller.kind,
+        law_operator=law_operator,
+        system=system,
+        learner=learner,
+    )

@@ -49,7 +49,8 @@ class PlantDisturbance:
 class SimulatedPlant:
     """Runs trials on the actual system (paper eq. 23-24 and 26), with the disturbance
     of the module docstring when one is given. A closed-loop policy measures the full
-    state (the paper's MPC assumes it): it sees neither output disturbance nor noise."""
+    state (the paper's MPC assumes it: no output disturbance, no noise) or, when it says
+    so, the measured output (:meth:`run_closed_loop`)."""
 
     def __init__(
         self,
@@ -89,19 +90,35 @@ class SimulatedPlant:
             return y + noise
 
     def run_closed_loop(self, policy: Policy, N: int) -> tuple[np.ndarray, np.ndarray]:
+        """One trial under ``u_k = policy(k, measurement_k)``. What the policy measures is
+        its ``measures`` attribute: ``"state"`` (the default, the paper's MPC) is the true
+        x_k, free of noise; ``"output"`` is the measured output of x_k, i.e. the sample
+        ``y[k-1]`` this trial records (noise and output disturbance included), and None at
+        k = 0, before any output is measured (``ilctrack.observers``)."""
         self.trials += 1
         model = self._model
         x0, d_in, d_out, noise = self._draw(N)
         d_in = np.broadcast_to(d_in, (N, model.ninputs))
+        measured_output = getattr(policy, "measures", "state") == "output"
         policy.reset()
         u = np.empty((N, model.ninputs))
         x = np.array(x0, dtype=float)
         states = np.empty((N, model.nstates))
         with np.errstate(over="ignore", invalid="ignore"):
-            for k in range(N):
-                u[k] = policy(k, x)
-                x = model.step(x, u[k] + d_in[k])
-                states[k] = x
+            if measured_output:
+                d_out = np.broadcast_to(d_out, (N, model.noutputs))
+                noise = np.broadcast_to(noise, (N, model.noutputs))
+                measurement = None
+                for k in range(N):
+                    u[k] = policy(k, measurement)
+                    x = model.step(x, u[k] + d_in[k])
+                    states[k] = x
+                    measurement = model.C @ x + d_out[k] + noise[k]  # y[k], seen at k + 1
+            else:
+                for k in range(N):
+                    u[k] = policy(k, x)
+                    x = model.step(x, u[k] + d_in[k])
+                    states[k] = x
             y = states @ model.C.T + d_out
             self.last_noise_free = y
             return u, y + noise

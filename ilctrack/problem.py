@@ -29,6 +29,14 @@ class TrackingProblem:
     # how G is held: "lifted" (dense), "operator" (simulated) or "auto" (dense while it
     # fits); see ilctrack.operators
     representation: str = "auto"
+    # the output moves with zero input even from x0 = 0 (mpc_ilc's closed loop, driven by
+    # its reference): a law that measures G v subtracts the free response then too
+    driven: bool = False
+
+    @property
+    def has_free_response(self) -> bool:
+        """Whether a zero input gives a nonzero output (x0 != 0, or a driven system)."""
+        return self.driven or bool(np.any(self.x0))
 
     @property
     def N(self) -> int:

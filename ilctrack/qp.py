@@ -12,6 +12,10 @@ and ``g = Gamma^T Qbar (r - Psi x)``: only ``g`` moves with the state and the re
 
     min_U  1/2 U^T W U - g^T U   s.t.  u_min <= U <= u_max
 
+An optional input target (offset-free MPC's steady-state input, linear in the reference
+and the state: ``U_s = S_r r + S_x x``) makes the input cost ``|U - U_s|_Rbar^2``; it only
+adds ``Rbar U_s`` to ``g``, so ``g = F_r r - F_x x`` with constant ``F_r``, ``F_x`` either way.
+
 with a fast exit: the unconstrained minimiser ``W^{-1} g = K_r r - K_x x`` (two small
 matrix-vector products) is the answer whenever it lies inside the bounds. Otherwise DAQP
 (a dual active-set solver for dense QPs, set up once and updated with the new ``g``; it
@@ -71,6 +75,7 @@ class CondensedQP:
         Q: np.ndarray,
         R: np.ndarray,
         input_limits: tuple[float, float] | None,
+        input_target: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         Psi, Gamma = prediction_matrices(model, horizon)
         Qbar = np.kron(np.eye(horizon), Q)
@@ -79,13 +84,19 @@ class CondensedQP:
         W = Gamma.T @ Qbar @ Gamma + Rbar
         self.hessian = (W + W.T) / 2
         self._F, self._FPsi = F, F @ Psi  # g = F r - F Psi x
+        if input_target is not None:  # U_s = S_r r + S_x x adds Rbar U_s to g
+            S_r, S_x = input_target
+            self._F, self._FPsi = F + Rbar @ S_r, F @ Psi - Rbar @ S_x
         try:
             factor = scipy.linalg.cho_factor(self.hessian)
         except (np.linalg.LinAlgError, ValueError) as exc:  # not PD, or overflowed to inf
             detail = f"the Hessian cannot be factored: {str(exc).splitlines()[0]}"
             raise SolverFailure("MPC condensed QP", SolveStatus.ERROR, detail) from exc
-        self._Kr = scipy.linalg.cho_solve(factor, F)
-        self._Kx = self._Kr @ Psi
+        self._Kr = scipy.linalg.cho_solve(factor, self._F)
+        if input_target is None:
+            self._Kx = self._Kr @ Psi  # (the rounding the paper's numbers were made with)
+        else:
+            self._Kx = scipy.linalg.cho_solve(factor, self._FPsi)
         self.size = horizon * model.ninputs
         self.limits = input_limits
         self.active_set_solves = 0  # steps that needed the QP solver (bounds active)
@@ -104,6 +115,11 @@ class CondensedQP:
             # feasibility to 1e-10 (the default 1e-6 would let bounds be overstepped by it)
             self._daqp.settings = {"primal_tol": 1e-10}
         return self._daqp
+
+    def gains(self, ninputs: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(K_r, K_x)`` of the first move, ``u_k = K_r r - K_x x`` when no bound is active:
+        the MPC as a linear controller (``ilctrack.closed_loop``)."""
+        return self._Kr[:ninputs], self._Kx[:ninputs]
 
     def reference_terms(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(K_r r, F r)`` for lifted reference windows ``r`` ``(..., H p)``: the parts of

@@ -190,11 +190,11 @@ def run_loop(
         if k == controller.max_trials - 1:
             break
         trial = Trial(u=u, y=y, e=trials.reference - y)
-        measured = tuple(source.run(r.u) for r in controller.requests(state, trial))
+        measured = tuple(_run(source, r.u, N)[1] for r in controller.requests(state, trial))
         # a law whose experiments depend on the first ones' results (an optional hook)
         follow_up = getattr(controller, "follow_up", None)
         if follow_up is not None:
-            measured += tuple(source.run(r.u) for r in follow_up(state, trial, measured))
+            measured += tuple(_run(source, r.u, N)[1] for r in follow_up(state, trial, measured))
         update = controller.update(state, trial, measured)
         plan, state = update.plan, update.state
         for name, value in update.diagnostics.items():

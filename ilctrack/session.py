@@ -222,6 +222,12 @@ def _law(cfg: ExperimentConfig):
             f"controller.kind: {spec.kind} does not learn from trial to trial; a learning "
             f"session needs one of {', '.join(k for k, s in REGISTRY.items() if s.learning)}"
         )
+    if spec.closed_loop:
+        raise SessionError(
+            f"controller.kind: {spec.kind} learns around a feedback loop (its trials are "
+            "closed loop, with the MPC in the loop), which a session of measured open-loop "
+            "trials cannot run"
+        )
     return experiment, spec.build(cfg.controller, experiment.problem)
 
 

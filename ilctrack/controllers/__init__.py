@@ -23,6 +23,8 @@ MODULES = (
     "ilc_constrained",
     "ilc_norm_optimal",
     "ilc_gradient",
+    "mpc_offset_free",
+    "mpc_ilc",
 )
 
 REGISTRY: dict[str, LawSpec] = {

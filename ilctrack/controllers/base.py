@@ -39,12 +39,14 @@ State = dict[str, Any]
 class Policy(Protocol):
     """A closed-loop policy: the input at step k from what was measured at step k.
 
-    For the paper's MPC the measurement is the full state x_k (the paper assumes it);
-    the trial source decides what is measured, the policy never sees the plant."""
+    What is measured is the policy's ``measures`` attribute, read by the trial source:
+    ``"state"`` (the default when it has none; the paper's MPC) is the full state x_k;
+    ``"output"`` is the measured output of x_k, None at k = 0 (output-feedback MPC,
+    :mod:`ilctrack.observers`). The policy never sees the plant."""
 
     def reset(self) -> None: ...
 
-    def __call__(self, k: int, measurement: np.ndarray) -> np.ndarray: ...
+    def __call__(self, k: int, measurement: np.ndarray | None) -> np.ndarray: ...
 
 
 Plan = np.ndarray | Policy
@@ -62,13 +64,15 @@ class Trial:
 
 @dataclass(frozen=True)
 class Request:
-    """An extra experiment a law asks for: run ``u`` open loop and hand back ``y``.
+    """An extra experiment a law asks for: run the plan ``u`` and hand back ``y``.
 
-    ``kind`` names what the input is, for a person running it on a machine
-    (``time_reversed_error``, ``zero_input``)."""
+    ``u`` is an input ``(N, ninputs)`` run open loop, or (for a law that learns around a
+    feedback loop, ``mpc_ilc``) a :class:`Policy` run closed loop. ``kind`` names what
+    the experiment is, for a person running it on a machine (``time_reversed_error``,
+    ``zero_input``)."""
 
     kind: str
-    u: np.ndarray
+    u: Plan
 
 
 @dataclass(frozen=True)
@@ -148,6 +152,14 @@ class LawSpec:
     learning_matrix: Callable[[Any, TrackingProblem], np.ndarray] | None = None
     artifacts: Callable[[Controller], dict[str, np.ndarray]] = lambda controller: {}
     validation_note: str = ""  # what validation cannot promise for this law, shown by validate
+    # its plans are closed-loop policies (MPC and the laws built on it): a learning
+    # session from measured CSV trials cannot run them
+    closed_loop: bool = False
+    # for a law that learns on a system other than the plant (mpc_ilc: the closed loop
+    # under MPC), ``learns_on(params, problem, plant_model)`` returns what it learns on
+    # (``actual``, the nominal ``problem``, and the inner law's ``spec`` and ``params``),
+    # for check-contraction
+    learns_on: Callable[[Any, TrackingProblem, Any], Any] | None = None
 
     def max_trials(self, params: Any) -> int:
         if hasattr(params, "max_iterations"):

@@ -146,7 +146,7 @@ class ModelFreeLaw:
         self.free_response = params.free_response
         self.repeats = params.repeats
         self.scale = params.experiment_scale
-        self._measure_free = bool(np.any(problem.x0)) or params.free_response == "every_update"
+        self._measure_free = problem.has_free_response or params.free_response == "every_update"
 
     def start(self):
         state = {"free": None, "u_prev": None, "e_prev": None, "h_prev": None}

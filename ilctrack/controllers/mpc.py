@@ -18,21 +18,45 @@ reference) models it once with Parameters (DPP) and re-solves it through cvxpy e
 inactive and binding; on the paper's setup they differ by 1e-13, so its numbers are the
 ones cvxpy gave. The default is condensed so that a 1,000-step trial takes milliseconds
 and `make reproduce-paper` seconds.
+
+Output feedback (``observer:``, condensed backend or cvxpy): the MPC sees only the
+measured outputs, noise included, and acts on the estimate of a steady-state Kalman filter
+on the nominal model (:mod:`ilctrack.observers`; the noise covariances are the config's
+``process_noise`` and ``measurement_noise``). The default, no observer, is the paper's
+full-state MPC. It cannot remove an offset a disturbance or a gain mismatch causes; that
+is ``mpc_offset_free``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
 from pydantic import Field
 
-from ilctrack.controllers.base import LawSpec, StaticController
+from ilctrack.closed_loop import LinearMPC
+from ilctrack.controllers.base import LawSpec, Policy, StaticController
 from ilctrack.numerics import check_weight, weight_matrix
+from ilctrack.observers import KalmanEstimator, covariance, kalman_gain
 from ilctrack.problem import TrackingProblem
 from ilctrack.qp import CondensedQP
-from ilctrack.schema import Integer, ScoredConfig, SolverName, Weight
+from ilctrack.schema import Integer, Schema, ScoredConfig, SolverName, Weight
 from ilctrack.solve import solve
+
+
+class KalmanConfig(Schema):
+    """A steady-state Kalman filter on the model the MPC predicts with (ilctrack.observers):
+    the MPC then sees only the measured outputs. W and V are tuning knobs: a larger W / V
+    trusts the measurements more (a faster, noisier estimate)."""
+
+    process_noise: Weight = Field(
+        1e-4, description="W: covariance of the model's state noise (scalar, or nstates x nstates)."
+    )
+    measurement_noise: Weight = Field(
+        1e-4, description="V: covariance of the output noise (scalar, or noutputs x noutputs)."
+    )
 
 
 class MPCConfig(ScoredConfig):
@@ -49,6 +73,11 @@ class MPCConfig(ScoredConfig):
         description="condensed: the condensed QP built once, the unconstrained solution or "
         "DAQP per step (the trajectory of cvxpy's within 1e-6, about 100x faster); cvxpy: "
         "the problem through cvxpy and `solver` (the reference).",
+    )
+    observer: KalmanConfig | None = Field(
+        None,
+        description="Output feedback: a Kalman filter on the nominal model estimates the "
+        "state from the measured outputs; default none, the paper's full-state MPC.",
     )
 
 
@@ -117,6 +146,17 @@ def check(params: Config, problem: TrackingProblem) -> None:
         )
     check_weight(params.Q, (problem.nominal.noutputs,), "controller.Q")
     check_weight(params.R, (problem.nominal.ninputs,), "controller.R")
+    if params.observer is not None:
+        kalman(params.observer, problem.nominal, "controller.observer")
+
+
+def kalman(observer: KalmanConfig, model, field: str, W=None) -> np.ndarray:
+    """The Kalman gain L of ``observer`` on ``model`` (its C measured); ``W`` replaces the
+    process-noise covariance (offset-free MPC's augmented one)."""
+    if W is None:
+        W = covariance(observer.process_noise, model.nstates, f"{field}.process_noise")
+    V = covariance(observer.measurement_noise, model.noutputs, f"{field}.measurement_noise")
+    return kalman_gain(model.A, model.C, W, V, field)[0]
 
 
 class CondensedMPC:
@@ -126,11 +166,18 @@ class CondensedMPC:
     when no limit is active."""
 
     def __init__(
-        self, problem: TrackingProblem, *, horizon: int, Q: np.ndarray, R: np.ndarray
+        self,
+        problem: TrackingProblem,
+        *,
+        horizon: int,
+        Q: np.ndarray,
+        R: np.ndarray,
+        qp: CondensedQP | None = None,
     ) -> None:
         model, H, N = problem.nominal, horizon, problem.N
         self.horizon = horizon
-        self.qp = CondensedQP(model, H, Q, R, problem.input_limits)
+        # qp: another model's QP with the same inputs and outputs (offset-free MPC's)
+        self.qp = CondensedQP(model, H, Q, R, problem.input_limits) if qp is None else qp
         window = np.vstack([problem.reference, np.repeat(problem.reference[-1:], H, 0)])
         p = model.noutputs
         # lifted window of step k: window[k : k + H] flattened, for k = 0 ... N - 1
@@ -148,35 +195,107 @@ class CondensedMPC:
         return U[: self._ninputs]
 
 
-def build(params: Config, problem: TrackingProblem) -> StaticController:
+class Observed:
+    """Output feedback: the state policy acts on the estimate of ``estimator``, which is
+    corrected with each measured output and predicts with each input applied."""
+
+    measures = "output"
+
+    def __init__(self, policy: Policy, estimator: KalmanEstimator) -> None:
+        self.policy, self.estimator = policy, estimator
+
+    def reset(self) -> None:
+        self.policy.reset()
+        self.estimator.reset()
+
+    def __call__(self, k: int, measurement: np.ndarray | None) -> np.ndarray:
+        x_hat = self.estimator.correct(measurement)
+        u = self.policy(k, x_hat)
+        self.estimator.predict(x_hat, u)
+        return u
+
+
+class Feedforward:
+    """``u_k = policy(k, x) + f_k``, clipped to the input limits (``mpc_ilc``'s learned
+    feedforward). The policy acts as if it were alone; the closed loop it makes with the
+    feedforward is :func:`ilctrack.closed_loop.closed_loop`."""
+
+    def __init__(self, policy: Policy, f: np.ndarray, limits: tuple[float, float] | None):
+        self.policy, self.f, self.limits = policy, np.asarray(f, dtype=float), limits
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def __call__(self, k: int, measurement: np.ndarray) -> np.ndarray:
+        u = self.policy(k, measurement) + self.f[k]
+        return u if self.limits is None else np.clip(u, *self.limits)
+
+
+class MPCLoop:
+    """An MPC built once (its QP, reference terms and estimator): :meth:`policy` gives the
+    policy of a trial, with a feedforward when one is given; ``gain`` is the first-move
+    state gain K of the MPC without limits (:meth:`ilctrack.qp.CondensedQP.gains`)."""
+
+    def __init__(
+        self,
+        state_policy: Policy,
+        gain: Callable[[], np.ndarray],
+        estimator: KalmanEstimator | None,
+        limits: tuple[float, float] | None,
+    ) -> None:
+        self.state_policy, self.estimator, self.limits = state_policy, estimator, limits
+        self._gain = gain
+
+    @cached_property
+    def linear(self) -> LinearMPC:
+        """The MPC as a linear controller (:mod:`ilctrack.closed_loop`)."""
+        K, e = self._gain(), self.estimator
+        if e is None:
+            return LinearMPC(K)
+        return LinearMPC(K, e.A, e.B, e.C, e.L)
+
+    def policy(self, feedforward: np.ndarray | None = None) -> Policy:
+        policy = self.state_policy
+        if feedforward is not None:
+            policy = Feedforward(policy, feedforward, self.limits)
+        if self.estimator is not None:
+            policy = Observed(policy, self.estimator)
+        return policy
+
+
+def mpc_loop(params: Config, problem: TrackingProblem) -> MPCLoop:
     model = problem.nominal
+    Q = weight_matrix(params.Q, model.noutputs)
+    R = weight_matrix(params.R, model.ninputs)
     if params.backend == "condensed":
-        fast = CondensedMPC(
-            problem,
-            horizon=params.horizon,
-            Q=weight_matrix(params.Q, model.noutputs),
-            R=weight_matrix(params.R, model.ninputs),
-        )
-        return StaticController(fast, max_trials=params.iterations)
-    policy = MPC(
-        problem,
-        horizon=params.horizon,
-        Q=weight_matrix(params.Q, model.noutputs),
-        R=weight_matrix(params.R, model.ninputs),
-        solver=params.solver,
-    )
-    return StaticController(policy, max_trials=params.iterations)
+        policy = CondensedMPC(problem, horizon=params.horizon, Q=Q, R=R)
+        qp = policy.qp
+        gain = lambda: qp.gains(model.ninputs)[1]  # noqa: E731
+    else:
+        policy = MPC(problem, horizon=params.horizon, Q=Q, R=R, solver=params.solver)
+        gain = lambda: CondensedQP(model, params.horizon, Q, R, None).gains(model.ninputs)[1]  # noqa: E731
+    estimator = None
+    if params.observer is not None:
+        L = kalman(params.observer, model, "controller.observer")
+        estimator = KalmanEstimator(model.A, model.B, model.C, L, problem.x0)
+    return MPCLoop(policy, gain, estimator, problem.input_limits)
+
+
+def build(params: Config, problem: TrackingProblem) -> StaticController:
+    return StaticController(mpc_loop(params, problem).policy(), max_trials=params.iterations)
 
 
 SPEC = LawSpec(
     kind="mpc",
     label="MPC",
-    summary="receding-horizon MPC on the nominal model, full-state feedback (eq. 19-24)",
+    summary="receding-horizon MPC on the nominal model (eq. 19-24): full-state feedback, "
+    "or output feedback through a Kalman filter (observer:)",
     equation="u_k = first input of argmin sum_j |r - C x|_Q^2 + |u|_R^2 over the horizon",
     model_required="nominal model, every step",
-    plant_access="closed loop: the measured state at every step",
+    plant_access="closed loop: the measured state (or, with observer, output) at every step",
     config=Config,
     build=build,
     check=check,
     learning=False,
+    closed_loop=True,
 )

@@ -1,0 +1,246 @@
+"""``mpc_ilc``: MPC with a feedforward learned from trial to trial. Feedback handles what
+changes from trial to trial, learning what repeats.
+
+Every trial runs the configured MPC (``mpc:``: ``mpc`` with or without an observer, or
+``mpc_offset_free``) in closed loop, with a feedforward ``f`` added to its input (the sum
+clipped to ``input_limits``)::
+
+    u_k = clip(MPC(k, measurement_k) + f_k)
+
+The feedforward is learned by a learning law chosen in the config (``learning:``: ILC-QP,
+norm-optimal, model-free, PD, gradient or LQR), exactly as that law learns an input, but
+on the closed-loop system: without active limits, the MPC is a linear controller, so the
+output is ``y = T f + y_0`` with ``T`` the lifted map of the closed loop from ``f`` to
+``y`` (:func:`ilctrack.closed_loop.closed_loop`) and ``y_0`` the trial of plain MPC. The
+law is given ``T`` of the NOMINAL model under the MPC as its model (a model-free law is
+given nothing and measures ``T`` on the plant: its experiments are closed-loop trials with
+the MPC in the loop), so its update ``f_{k+1} = f_k + L e_k`` contracts when
+``||I - T_actual L|| < 1``; ``ilctrack check-contraction`` states the figures for the
+closed loops (``T_actual``: the same MPC on the actual plant). Trial 0 is plain MPC
+(``f = 0``). Every trial, the law's extra experiments included, is a plant trial.
+
+Where the limits are active the map is no longer linear and ``T`` is its unconstrained
+model; the clip keeps every input applied within the limits. ``q_filter`` and
+``learning_gain`` act on the feedforward.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal, Union
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from ilctrack.closed_loop import closed_loop
+from ilctrack.controllers import (
+    ilc_gradient,
+    ilc_lqr,
+    ilc_mf,
+    ilc_norm_optimal,
+    ilc_pd,
+    ilc_qp,
+    mpc,
+    mpc_offset_free,
+)
+from ilctrack.controllers.base import LawSpec, Request, State, Trial, Update
+from ilctrack.controllers.mpc import MPCLoop
+from ilctrack.filters import robust
+from ilctrack.models import DiscreteStateSpace
+from ilctrack.problem import TrackingProblem
+from ilctrack.schema import LearningConfig
+
+LEARNERS = (ilc_qp, ilc_norm_optimal, ilc_mf, ilc_pd, ilc_gradient, ilc_lqr)
+FEEDBACK = (mpc, mpc_offset_free)
+LEARNER_SPECS: dict[str, LawSpec] = {module.SPEC.kind: module.SPEC for module in LEARNERS}
+FEEDBACK_MODULES = {module.SPEC.kind: module for module in FEEDBACK}
+# what the run loop reads: set on the mpc_ilc controller, not in `mpc:` or `learning:`
+LOOP_FIELDS = tuple(LearningConfig.model_fields)
+
+InnerMPC = Annotated[
+    Union[tuple(module.Config for module in FEEDBACK)],  # noqa: UP007 - built at run time
+    Field(discriminator="kind"),
+]
+Learner = Annotated[
+    Union[tuple(module.Config for module in LEARNERS)],  # noqa: UP007 - built at run time
+    Field(discriminator="kind"),
+]
+
+
+class MPCILCConfig(LearningConfig):
+    """MPC with a feedforward learned trial to trial on the closed loop."""
+
+    kind: Literal["mpc_ilc"] = "mpc_ilc"
+    init: Literal["zeros"] = Field(
+        "zeros", description="Trial 0 is plain MPC: a zero feedforward (the only choice)."
+    )
+    mpc: InnerMPC = Field(
+        default_factory=mpc.MPCConfig,
+        description="The feedback: an mpc or mpc_offset_free section (kind, horizon, Q, R, "
+        "observer, ...); its iterations, tolerance and norm are this controller's.",
+    )
+    learning: Learner = Field(
+        default_factory=ilc_qp.ILCQPConfig,
+        description="The learning law for the feedforward: its own parameters (kind, solver, "
+        "Q, R, step, ...); max_iterations, tolerance and the other loop settings are this "
+        "controller's.",
+    )
+
+    @model_validator(mode="after")
+    def _loop_settings_here(self) -> MPCILCConfig:
+        for name in ("iterations", "tolerance", "norm"):
+            if name in self.mpc.model_fields_set:
+                raise ValueError(
+                    f"mpc.{name}: the trials are mpc_ilc's; set controller."
+                    f"{'max_iterations' if name == 'iterations' else name} instead"
+                )
+        for name in LOOP_FIELDS:
+            if name in self.learning.model_fields_set:
+                raise ValueError(
+                    f"learning.{name}: mpc_ilc runs the trials; set controller.{name} instead"
+                )
+        return self
+
+
+Config = MPCILCConfig  # the name every law module gives its config model
+
+
+def learner_params(params: Config) -> Any:
+    """The learning law's config with the loop settings of ``params`` (and init zeros)."""
+    return params.learning.model_copy(
+        update={name: getattr(params, name) for name in LOOP_FIELDS} | {"init": "zeros"}
+    )
+
+
+def feedback(params: Config, problem: TrackingProblem) -> MPCLoop:
+    return FEEDBACK_MODULES[params.mpc.kind].mpc_loop(params.mpc, problem)
+
+
+def learned_problem(problem: TrackingProblem, loop: MPCLoop) -> TrackingProblem:
+    """What the learning law sees: the nominal closed loop under the MPC as its model
+    (input: the feedforward), the same reference, driven by it even at f = 0."""
+    model = closed_loop(problem.nominal, loop.linear)
+    return TrackingProblem(
+        nominal=model,
+        reference=problem.reference,
+        x0=np.zeros(model.nstates),
+        input_limits=None,
+        representation=problem.representation,
+        driven=True,
+    )
+
+
+def _prefixed(error: ValueError, section: str) -> ValueError:
+    text = str(error)
+    if text.startswith("controller."):
+        text = f"controller.{section}.{text.removeprefix('controller.')}"
+    return ValueError(text)
+
+
+def check(params: Config, problem: TrackingProblem) -> None:
+    try:
+        FEEDBACK_MODULES[params.mpc.kind].check(params.mpc, problem)
+        loop = feedback(params, problem)
+    except ValueError as exc:
+        raise _prefixed(exc, "mpc") from None
+    inner = learned_problem(problem, loop)
+    radius = float(np.abs(np.linalg.eigvals(inner.nominal.A)).max())
+    if not radius < 1:
+        raise ValueError(
+            f"controller.mpc: the MPC does not stabilise the nominal model (closed-loop "
+            f"spectral radius {radius:.6g}); learning needs a stable loop: change its "
+            "horizon or weights"
+        )
+    try:
+        LEARNER_SPECS[params.learning.kind].check(learner_params(params), inner)
+    except ValueError as exc:
+        raise _prefixed(exc, "learning") from None
+
+
+class MPCILC:
+    """The controller: every plan is the MPC's policy with the learning law's current
+    feedforward; the law's state and plans are kept as they are, under ``learning.``."""
+
+    def __init__(self, loop: MPCLoop, law, max_trials: int) -> None:
+        self.loop, self.law, self.max_trials = loop, law, max_trials
+
+    @staticmethod
+    def _inner(state: State) -> State:
+        return {k.removeprefix("learning."): v for k, v in state.items() if k != "feedforward"}
+
+    def _state(self, feedforward: np.ndarray, inner: State) -> State:
+        return {"feedforward": feedforward} | {f"learning.{k}": v for k, v in inner.items()}
+
+    def _trial(self, state: State, trial: Trial) -> Trial:
+        return Trial(u=state["feedforward"], y=trial.y, e=trial.e)
+
+    def _requests(self, requests) -> tuple[Request, ...]:
+        return tuple(Request(r.kind, self.loop.policy(r.u)) for r in requests)
+
+    def start(self):
+        f, inner = self.law.start()
+        return self.loop.policy(f), self._state(f, inner)
+
+    def requests(self, state: State, trial: Trial) -> tuple[Request, ...]:
+        return self._requests(self.law.requests(self._inner(state), self._trial(state, trial)))
+
+    def follow_up(self, state: State, trial: Trial, measured) -> tuple[Request, ...]:
+        follow_up = getattr(self.law, "follow_up", None)
+        if follow_up is None:
+            return ()
+        return self._requests(follow_up(self._inner(state), self._trial(state, trial), measured))
+
+    def update(self, state: State, trial: Trial, measured) -> Update:
+        update = self.law.update(self._inner(state), self._trial(state, trial), measured)
+        f = update.plan
+        diagnostics = {**update.diagnostics, "max_abs_feedforward": float(np.abs(f).max())}
+        return Update(self.loop.policy(f), self._state(f, update.state), diagnostics)
+
+
+def build(params: Config, problem: TrackingProblem) -> MPCILC:
+    loop = feedback(params, problem)
+    inner = learned_problem(problem, loop)
+    inner_params = learner_params(params)
+    law = LEARNER_SPECS[params.learning.kind].build(inner_params, inner)
+    law = robust(law, inner_params, problem.dt)  # q_filter, learning_gain: on f
+    return MPCILC(loop, law, max_trials=params.max_iterations + 1)
+
+
+@dataclass(frozen=True)
+class LearnedSystem:
+    """What a law learns on when it is not the plant itself: the actual and the nominal
+    system (as the problem the learning law sees), and that law's spec and params."""
+
+    actual: DiscreteStateSpace
+    problem: TrackingProblem
+    spec: LawSpec
+    params: Any
+
+
+def learns_on(params: Config, problem: TrackingProblem, plant: DiscreteStateSpace):
+    """The closed loops under the MPC: on the actual plant and on the nominal model."""
+    loop = feedback(params, problem)
+    try:
+        actual = closed_loop(plant, loop.linear)
+    except ValueError as exc:
+        raise ValueError(f"controller.mpc: {exc}") from None
+    spec = LEARNER_SPECS[params.learning.kind]
+    return LearnedSystem(actual, learned_problem(problem, loop), spec, learner_params(params))
+
+
+SPEC = LawSpec(
+    kind="mpc_ilc",
+    label="MPC + ILC",
+    summary="MPC in closed loop with a feedforward learned on the closed loop by the "
+    "configured learning law (learning: ilc_qp, ilc_norm_optimal, ilc_mf, ...)",
+    equation="u_k = clip(MPC(k, measurement) + f_k),  f_{j+1} = f_j + L_T e_j on T, the "
+    "closed loop from f to y",
+    model_required="nominal model (the MPC's, and the learning law's model of the closed loop)",
+    plant_access="closed-loop trials: one per update, plus the learning law's experiments "
+    "(each a closed-loop trial)",
+    config=Config,
+    build=build,
+    check=check,
+    closed_loop=True,
+    learns_on=learns_on,
+)

@@ -1,0 +1,194 @@
+"""``mpc_offset_free``: MPC with a disturbance model, an observer and a steady-state target
+at every step (Muske and Badgwell 2002; Pannocchia and Rawlings 2003; Maeder, Borrelli
+and Morari 2009). Not a learning law: every trial is run the same way.
+
+The nominal model is augmented with ``n_d = noutputs`` constant disturbances ``d``::
+
+    x_{k+1} = A x_k + B u_k + B_d d_k,   d_{k+1} = d_k,   y = C x + C_d d
+
+``disturbance_model: input`` is ``B_d = B``, ``C_d = 0`` (needs as many inputs as
+outputs); ``output`` is ``B_d = 0``, ``C_d = I`` (not detectable on a model with an
+integrator, such as the paper's double integrator). A steady-state Kalman filter on the
+augmented model (:mod:`ilctrack.observers`) estimates ``x`` and ``d`` from the measured
+outputs. At every step the target of each reference sample ``r`` in the horizon solves
+
+    [I - A, -B; C, 0] [x_s; u_s] = [B_d d^; r - C_d d^]
+
+(the minimum-norm solution when there are more inputs than outputs), and the QP is the
+paper's with the prediction through the augmented model and the input cost taken from
+the target, ``|u - u_s|_R^2`` (:class:`ilctrack.qp.CondensedQP` with an input target).
+
+What it removes: a constant disturbance at the input or the output, and a constant model
+error (a gain mismatch), on a constant reference. If the closed loop settles, the
+estimator's innovation is zero at the fixed point, so the measured output equals the
+estimate ``C x^ + C_d d^``; the target makes that estimate equal to ``r``; the steady error
+is zero (the condition: ``[I - A, -B_d; C, C_d]`` of full column rank, checked). What it
+cannot remove: error that keeps changing. On a time-varying reference under gain mismatch
+the "disturbance" the estimator sees is the mismatch times a changing input, which it
+tracks only with the observer's lag, so the circle of the paper still lags (less than
+plain MPC's); zero-mean noise and trial-varying disturbances stay in the error. A
+disturbance that repeats every trial is learning's job (``mpc_ilc``).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+import scipy.linalg
+from pydantic import Field
+
+from ilctrack.controllers.base import LawSpec, StaticController
+from ilctrack.controllers.mpc import CondensedMPC, KalmanConfig, MPCLoop, kalman
+from ilctrack.controllers.mpc import check as check_mpc
+from ilctrack.models import DiscreteStateSpace
+from ilctrack.numerics import weight_matrix
+from ilctrack.observers import KalmanEstimator, covariance
+from ilctrack.problem import TrackingProblem
+from ilctrack.qp import CondensedQP
+from ilctrack.schema import Integer, ScoredConfig, Weight
+
+
+class MPCOffsetFreeConfig(ScoredConfig):
+    """MPC with a disturbance model, an observer and steady-state targets (no offset)."""
+
+    kind: Literal["mpc_offset_free"] = "mpc_offset_free"
+    horizon: Integer = Field(20, ge=1, description="Prediction horizon in steps.")
+    iterations: Integer = Field(10, ge=1, description="How often the task is repeated.")
+    Q: Weight = Field(10.0, description="Output-error weight (noutputs x noutputs).")
+    R: Weight = Field(0.1, description="Weight on u - u_s, the input's distance from its target.")
+    disturbance_model: Literal["input", "output"] = Field(
+        "input",
+        description="Where the modelled constant disturbance enters: input (B_d = B, needs "
+        "ninputs = noutputs) or output (C_d = I, not for models with an integrator).",
+    )
+    observer: KalmanConfig = Field(
+        default_factory=KalmanConfig,
+        description="The Kalman filter on the augmented model (W of the states, V).",
+    )
+    disturbance_noise: Weight = Field(
+        1e-3,
+        description="W_d: covariance of the disturbance's random walk (scalar, or noutputs x "
+        "noutputs): larger is a faster, noisier disturbance estimate.",
+    )
+
+
+Config = MPCOffsetFreeConfig  # the name every law module gives its config model
+
+
+def disturbance_matrices(params: Config, model: DiscreteStateSpace) -> tuple[np.ndarray, ...]:
+    """``(B_d, C_d)`` of the configured disturbance model."""
+    n, p = model.nstates, model.noutputs
+    if params.disturbance_model == "input":
+        return model.B, np.zeros((p, model.ninputs))
+    return np.zeros((n, p)), np.eye(p)
+
+
+def augmented(model: DiscreteStateSpace, B_d: np.ndarray, C_d: np.ndarray) -> DiscreteStateSpace:
+    """The nominal model with the constant disturbance as extra states."""
+    n, nd, m = model.nstates, B_d.shape[1], model.ninputs
+    A = np.block([[model.A, B_d], [np.zeros((nd, n)), np.eye(nd)]])
+    B = np.vstack([model.B, np.zeros((nd, m))])
+    C = np.hstack([model.C, C_d])
+    return DiscreteStateSpace(A=A, B=B, C=C, dt=model.dt)
+
+
+def _full_rank(M: np.ndarray, rank: int) -> bool:
+    s = np.linalg.svd(M, compute_uv=False)
+    return bool(len(s) >= rank and s[rank - 1] > 1e-9 * max(s[0], 1.0))
+
+
+def check(params: Config, problem: TrackingProblem) -> None:
+    check_mpc(params, problem)
+    model = problem.nominal
+    n, m, p = model.nstates, model.ninputs, model.noutputs
+    if params.disturbance_model == "input" and m != p:
+        raise ValueError(
+            f"controller.disturbance_model: an input disturbance model has one disturbance "
+            f"per input ({m}) and offset-free tracking needs one per output ({p}): use output"
+        )
+    B_d, C_d = disturbance_matrices(params, model)
+    if not _full_rank(np.block([[np.eye(n) - model.A, -B_d], [model.C, C_d]]), n + p):
+        why = (
+            "the nominal model has an eigenvalue at 1 (an integrator): use input"
+            if params.disturbance_model == "output"
+            else "the nominal model has a transmission zero at z = 1: use output"
+        )
+        raise ValueError(
+            f"controller.disturbance_model: the {params.disturbance_model} disturbance is not "
+            f"observable in steady state ([I - A, -B_d; C, C_d] is rank deficient): {why}"
+        )
+    if m < p or not _full_rank(
+        np.block([[np.eye(n) - model.A, -model.B], [model.C, np.zeros((p, m))]]), n + p
+    ):
+        raise ValueError(
+            "nominal: offset-free targets need [I - A, -B; C, 0] of full row rank (at least as "
+            "many inputs as outputs and no transmission zero at z = 1): no steady state "
+            "reaches every reference"
+        )
+    observer(params, problem)  # the augmented Kalman filter exists
+
+
+def observer(params: Config, problem: TrackingProblem) -> KalmanEstimator:
+    model = problem.nominal
+    B_d, C_d = disturbance_matrices(params, model)
+    aug = augmented(model, B_d, C_d)
+    p = model.noutputs
+    W = scipy.linalg.block_diag(
+        covariance(
+            params.observer.process_noise, model.nstates, "controller.observer.process_noise"
+        ),
+        covariance(params.disturbance_noise, p, "controller.disturbance_noise"),
+    )
+    L = kalman(params.observer, aug, "controller.observer", W=W)
+    z0 = np.concatenate([problem.x0, np.zeros(p)])
+    return KalmanEstimator(aug.A, aug.B, aug.C, L, z0)
+
+
+def target_terms(
+    model: DiscreteStateSpace, B_d: np.ndarray, C_d: np.ndarray, horizon: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(S_r, S_x)`` with the horizon's target inputs ``U_s = S_r r + S_x z`` for the
+    lifted reference window ``r`` ``(H p,)`` and the augmented state ``z = [x; d]``."""
+    n, m, p = model.nstates, model.ninputs, model.noutputs
+    M = np.block([[np.eye(n) - model.A, -model.B], [model.C, np.zeros((p, m))]])
+    P_u = np.linalg.pinv(M)[n:]  # u_s = P_u [B_d d; r - C_d d]
+    P_ub, P_ur = P_u[:, :n], P_u[:, n:]
+    per_d = P_ub @ B_d - P_ur @ C_d  # u_s = P_ur r + per_d d
+    S_r = np.kron(np.eye(horizon), P_ur)
+    S_x = np.tile(np.hstack([np.zeros((m, n)), per_d]), (horizon, 1))
+    return S_r, S_x
+
+
+def mpc_loop(params: Config, problem: TrackingProblem) -> MPCLoop:
+    model = problem.nominal
+    Q = weight_matrix(params.Q, model.noutputs)
+    R = weight_matrix(params.R, model.ninputs)
+    B_d, C_d = disturbance_matrices(params, model)
+    aug = augmented(model, B_d, C_d)
+    target = target_terms(model, B_d, C_d, params.horizon)
+    qp = CondensedQP(aug, params.horizon, Q, R, problem.input_limits, input_target=target)
+    policy = CondensedMPC(problem, horizon=params.horizon, Q=Q, R=R, qp=qp)
+    return MPCLoop(
+        policy, lambda: qp.gains(model.ninputs)[1], observer(params, problem), problem.input_limits
+    )
+
+
+def build(params: Config, problem: TrackingProblem) -> StaticController:
+    return StaticController(mpc_loop(params, problem).policy(), max_trials=params.iterations)
+
+
+SPEC = LawSpec(
+    kind="mpc_offset_free",
+    label="Offset-free MPC",
+    summary="MPC on the nominal model augmented with a constant disturbance, a Kalman filter "
+    "and steady-state targets: no steady offset under constant disturbances or gain mismatch",
+    equation="u_k = first input of argmin sum_j |r - C x - C_d d^|_Q^2 + |u - u_s(r, d^)|_R^2",
+    model_required="nominal model and a disturbance model, every step",
+    plant_access="closed loop: the measured output at every step",
+    config=Config,
+    build=build,
+    check=check,
+    learning=False,
+    closed_loop=True,
+)
