@@ -22,6 +22,12 @@ closed loops (``T_actual``: the same MPC on the actual plant). Trial 0 is plain 
 Where the limits are active the map is no longer linear and ``T`` is its unconstrained
 model; the clip keeps every input applied within the limits. ``q_filter`` and
 ``learning_gain`` act on the feedforward.
+
+The default learning law is norm-optimal ILC, not ILC-QP: ILC-QP applies ``T^{-1}``, and
+``T`` of the paper's closed loop has condition number 5e3, so under measurement noise its
+feedforward is mostly amplified noise (2 mm of noise gives inputs of 29 m/s^2 and, clipped
+to the limits, a diverging run), while norm-optimal's ``R`` bounds the gain of every
+direction (same convergence on the noise-free paper setup: 3 trials).
 """
 
 from __future__ import annotations
@@ -80,10 +86,10 @@ class MPCILCConfig(LearningConfig):
         "observer, ...); its iterations, tolerance and norm are this controller's.",
     )
     learning: Learner = Field(
-        default_factory=ilc_qp.ILCQPConfig,
-        description="The learning law for the feedforward: its own parameters (kind, solver, "
-        "Q, R, step, ...); max_iterations, tolerance and the other loop settings are this "
-        "controller's.",
+        default_factory=ilc_norm_optimal.ILCNormOptimalConfig,
+        description="The learning law for the feedforward (default ilc_norm_optimal): its "
+        "own parameters (kind, solver, Q, R, step, ...); max_iterations, tolerance and the "
+        "other loop settings are this controller's.",
     )
 
     @model_validator(mode="after")
