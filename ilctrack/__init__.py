@@ -21,7 +21,7 @@ TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing
 if TYPE_CHECKING:
     from typing import Any
 
-    from ilctrack.compare import Comparison
+    from ilctrack.comparison import Comparison
     from ilctrack.config import ExperimentConfig
     from ilctrack.contraction import ContractionReport
     from ilctrack.controllers.base import LawSpec
@@ -84,7 +84,7 @@ def run(config: ExperimentConfig, *, on_trial=None) -> RunResult:
 
 def compare(configs: list[ExperimentConfig], *, on_trial=None) -> Comparison:
     """Run several experiments and tabulate them (the paper's Table 1, measured)."""
-    from ilctrack.compare import compare as _compare
+    from ilctrack.comparison import compare as _compare
     from ilctrack.runner import run_experiment
 
     return _compare(configs, run=lambda cfg: run_experiment(cfg, on_trial))

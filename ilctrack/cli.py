@@ -475,8 +475,8 @@ def compare(
 ) -> None:
     """Run several experiments and print the paper's Table 1 with measured columns (or
     read the rows of sweep tables: a sweep folder, sweep.parquet or sweep.csv)."""
-    from ilctrack.compare import compare as compare_runs
-    from ilctrack.compare import input_text, sweep_table_rows
+    from ilctrack.comparison import compare as compare_runs
+    from ilctrack.comparison import input_text, sweep_table_rows
     from ilctrack.load import ConfigError, apply_override, validate
     from ilctrack.paper import COMPARED, paper_config
     from ilctrack.plotting import save_figure

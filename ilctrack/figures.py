@@ -11,7 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ilctrack import plotting
-from ilctrack.compare import table_markdown, table_rows
+from ilctrack.comparison import table_markdown, table_rows
 from ilctrack.config import ExperimentConfig
 from ilctrack.metrics import metrics
 from ilctrack.results import write_json

@@ -175,14 +175,21 @@ def plot_compare(results: list[RunResult], ax=None, title: str | None = None) ->
     fig, ax = _axes(ax, (7, 4.5))
     for result in results:
         errors = np.asarray(result.error_history, dtype=float)
-        kind = result.config.controller.kind
-        ax.semilogy(
-            np.arange(len(errors)),
-            errors,
-            "o-",
-            ms=3,
-            label=f"{label(kind)} ({result.config.name})",
+        params = result.config.controller
+        name = REGISTRY[params.kind].label_for(params)
+        (line,) = ax.semilogy(
+            np.arange(len(errors)), errors, "o-", ms=3, label=f"{name} ({result.config.name})"
         )
+        if result.noise_free_error_history:  # measured under noise: what the plant did, too
+            clean = np.asarray(result.noise_free_error_history, dtype=float)
+            ax.semilogy(
+                np.arange(len(clean)),
+                clean,
+                "--",
+                color=line.get_color(),
+                lw=1,
+                label=f"{name}, noise-free",
+            )
     for tol in sorted({r.config.controller.tolerance for r in results}):
         ax.axhline(tol, color="k", ls=":", lw=1, label=f"tolerance {tol:g}")
     norms = {NORM_NAMES[r.config.controller.norm] for r in results}

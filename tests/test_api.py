@@ -223,3 +223,20 @@ def test_a_learning_run_that_leaves_its_limits_warns(tmp_path, write_config):
         app, ["run", str(write_config(data)), "-q", "--results-dir", str(tmp_path / "r")]
     )
     assert "warning:" not in result.output
+
+
+def test_no_submodule_hides_a_public_function():
+    """Importing every submodule (as a test run or a plugin may) leaves ilctrack.compare,
+    run, laws and check_contraction the API's functions (a submodule named like one would
+    replace the package attribute on import)."""
+    import importlib
+    import inspect
+    import pkgutil
+
+    import ilctrack
+
+    for module in pkgutil.walk_packages(ilctrack.__path__, "ilctrack."):
+        if module.name != "ilctrack.__main__":
+            importlib.import_module(module.name)
+    for name in ("compare", "run", "laws", "check_contraction", "load_config"):
+        assert inspect.isfunction(getattr(ilctrack, name)), name

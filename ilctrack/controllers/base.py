@@ -160,6 +160,13 @@ class LawSpec:
     # (``actual``, the nominal ``problem``, and the inner law's ``spec`` and ``params``),
     # for check-contraction
     learns_on: Callable[[Any, TrackingProblem, Any], Any] | None = None
+    # the label of one configured instance, where the kind alone does not say enough
+    # ("MPC + ILC-NO", "MPC (output feedback)"); default ``label``
+    describe: Callable[[Any], str] | None = None
+
+    def label_for(self, params: Any) -> str:
+        """The label of this law configured by ``params`` (tables and legends)."""
+        return self.label if self.describe is None else self.describe(params)
 
     def max_trials(self, params: Any) -> int:
         if hasattr(params, "max_iterations"):

@@ -298,4 +298,5 @@ SPEC = LawSpec(
     check=check,
     learning=False,
     closed_loop=True,
+    describe=lambda params: "MPC" if params.observer is None else "MPC (output feedback)",
 )

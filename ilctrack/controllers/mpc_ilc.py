@@ -249,4 +249,8 @@ SPEC = LawSpec(
     check=check,
     closed_loop=True,
     learns_on=learns_on,
+    describe=lambda params: (
+        f"{FEEDBACK_MODULES[params.mpc.kind].SPEC.label_for(params.mpc)} + "
+        f"{LEARNER_SPECS[params.learning.kind].label}"
+    ),
 )

@@ -37,7 +37,7 @@ def table_rows(results: list[RunResult]) -> list[dict]:
         rows.append(
             {
                 "name": result.config.name,
-                "controller": spec.label,
+                "controller": spec.label_for(result.config.controller),
                 "kind": kind,
                 "model_required": spec.model_required,
                 "paper_model_required": paper_model,
@@ -51,6 +51,10 @@ def table_rows(results: list[RunResult]) -> list[dict]:
                 "plant_trials": result.plant_trials,
                 "max_abs_input": metrics.max_abs_input,
                 "limit_violation": metrics.limit_violation,
+                # under measurement noise: what the plant really did (the output without n)
+                "noise_free_final_error": None
+                if not result.noise_free_error_history
+                else finite_or_none(result.noise_free_error_history[-1]),
             }
         )
     return rows
@@ -68,19 +72,26 @@ def input_text(row: dict) -> str:
 
 
 def table_markdown(rows: list[dict]) -> str:
+    noisy = any(row.get("noise_free_final_error") is not None for row in rows)
     header = (
         "| Controller | Model required | Paper: model | Paper: convergence "
-        "| Measured: convergence | Final error | Trials on the plant "
-        "| Max \\|u\\| (limit violation) |\n"
-        "|---|---|---|---|---|---|---|---|\n"
+        "| Measured: convergence | Final error "
+        + ("| Final error, noise-free " if noisy else "")
+        + "| Trials on the plant | Max \\|u\\| (limit violation) |\n"
+        + "|---" * (9 if noisy else 8)
+        + "|\n"
     )
     lines = []
     for row in rows:
         final = "n/a" if row["final_error"] is None else f"{row['final_error']:.3g}"
+        clean = row.get("noise_free_final_error")
+        clean_cell = ("n/a" if clean is None else f"{clean:.3g}") if noisy else None
         lines.append(
             f"| {row['controller']} | {row['model_required']} | {row['paper_model_required']} "
             f"| {row['paper_convergence']} | {row['convergence']} "
-            f"| {final} ({row['norm']}-norm) | {row['plant_trials']} | {input_text(row)} |"
+            f"| {final} ({row['norm']}-norm) "
+            + ("" if clean_cell is None else f"| {clean_cell} ")
+            + f"| {row['plant_trials']} | {input_text(row)} |"
         )
     return header + "\n".join(lines) + "\n"
 
