@@ -171,3 +171,13 @@ def test_models_from_python_control_equal_the_yaml_ones():
             x0=None,
             reference=reference,
         )
+
+
+def test_every_shipped_config_validates_again_from_its_dump():
+    """A run writes its resolved config (config.yaml); it must validate to the same
+    config, nested law sections (mpc_ilc's mpc and learning) included."""
+    for path in sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml")):
+        if path.name.startswith("sweep_"):
+            continue
+        cfg = load_config(path)
+        assert validate(cfg.model_dump(mode="json"), path.name) == cfg, path.name

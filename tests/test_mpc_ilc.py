@@ -291,3 +291,44 @@ def test_a_learning_session_refuses_closed_loop_laws(tmp_path):
     result = run_cli("learn", "init", "configs/mpc_ilc.yaml", "--session", str(tmp_path / "s"))
     assert result.exit_code == 2, result.output
     assert "closed loop" in result.output
+
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+def readme_compare_command() -> list[str]:
+    import re
+    import shlex
+
+    readme = (ROOT / "README.md").read_text()
+    block = re.search(
+        r"```sh\n(\.venv/bin/ilctrack compare configs/mpc\.yaml .*?)```", readme, re.S
+    )
+    assert block, "the README has the disturbed comparison"
+    return shlex.split(block.group(1).replace("\\\n", " "))[2:]
+
+
+def test_the_readme_comparison_is_the_tested_setup_and_its_table_is_generated():
+    """The README's command sets exactly DISTURBED (seed 1) on every config, and its
+    tables are docs/figures/mpc_copes.md's, whose MPC + ILC-NO floor a run reproduces."""
+    from ilctrack.load import load_config
+
+    args = readme_compare_command()
+    configs = [a for a in args if a.endswith(".yaml")]
+    overrides = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
+    for path in configs:
+        cfg = load_config(ROOT / path, overrides)
+        assert cfg.disturbance.model_dump(exclude_none=True) == validate(
+            {**paper_config("mpc"), "disturbance": DISTURBED}, "t"
+        ).disturbance.model_dump(exclude_none=True)
+        assert cfg.seed == 1
+    generated = (ROOT / "docs/figures/mpc_copes.md").read_text()
+    readme = (ROOT / "README.md").read_text()
+    for table in generated.split("### ")[1:]:
+        rows = [line for line in table.splitlines() if line.startswith("| ")]
+        assert all(row in readme for row in rows)
+    cfg = load_config(ROOT / "configs/mpc_ilc.yaml", overrides)
+    floor = np.mean(ilctrack.run(cfg).noise_free_error_history[-5:])
+    disturbed = generated.split("### noisy and disturbed")[1]
+    row = next(line for line in disturbed.splitlines() if line.startswith("| MPC + ILC-NO |"))
+    assert f"| {floor:.3g} |" in row, (floor, row)

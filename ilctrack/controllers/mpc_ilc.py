@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from typing import Annotated, Any, Literal, Union
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, SerializationInfo, field_serializer, model_validator
 
 from ilctrack.closed_loop import closed_loop
 from ilctrack.controllers import (
@@ -62,6 +62,7 @@ LEARNER_SPECS: dict[str, LawSpec] = {module.SPEC.kind: module.SPEC for module in
 FEEDBACK_MODULES = {module.SPEC.kind: module for module in FEEDBACK}
 # what the run loop reads: set on the mpc_ilc controller, not in `mpc:` or `learning:`
 LOOP_FIELDS = tuple(LearningConfig.model_fields)
+MPC_LOOP_FIELDS = ("iterations", "tolerance", "norm")
 
 InnerMPC = Annotated[
     Union[tuple(module.Config for module in FEEDBACK)],  # noqa: UP007 - built at run time
@@ -94,7 +95,7 @@ class MPCILCConfig(LearningConfig):
 
     @model_validator(mode="after")
     def _loop_settings_here(self) -> MPCILCConfig:
-        for name in ("iterations", "tolerance", "norm"):
+        for name in MPC_LOOP_FIELDS:
             if name in self.mpc.model_fields_set:
                 raise ValueError(
                     f"mpc.{name}: the trials are mpc_ilc's; set controller."
@@ -106,6 +107,16 @@ class MPCILCConfig(LearningConfig):
                     f"learning.{name}: mpc_ilc runs the trials; set controller.{name} instead"
                 )
         return self
+
+    # A dump (the resolved config.yaml of a run) holds the sections without the settings
+    # that are this controller's, so that it validates again as it was given.
+    @field_serializer("mpc")
+    def _mpc_own(self, section, info: SerializationInfo):
+        return section.model_dump(mode=info.mode, exclude=set(MPC_LOOP_FIELDS))
+
+    @field_serializer("learning")
+    def _learning_own(self, section, info: SerializationInfo):
+        return section.model_dump(mode=info.mode, exclude=set(LOOP_FIELDS))
 
 
 Config = MPCILCConfig  # the name every law module gives its config model

@@ -1,0 +1,132 @@
+"""The tables and figures of README's "MPC that copes with mismatch": plain MPC, output
+feedback, offset-free MPC, the ILC laws and MPC + ILC, on the paper's setup and on a
+noisy, disturbed one (written to docs/figures/mpc_copes.md, .json and two .png).
+
+    .venv/bin/python docs/figures/mpc_copes.py    # from the repository root (make mpc-figures)
+
+Every row is also one `ilctrack compare` away: the commands are in the markdown.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import numpy as np  # noqa: E402
+
+from ilctrack.controllers import REGISTRY  # noqa: E402
+from ilctrack.load import apply_override, load_config, validate  # noqa: E402
+from ilctrack.plotting import plot_compare, save_figure  # noqa: E402
+from ilctrack.runner import run_experiment  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+OUT = ROOT / "docs" / "figures"
+
+# (config, extra overrides): the rows of both tables
+ROWS = [
+    ("mpc", ()),
+    ("mpc_output_feedback", ()),
+    ("mpc_offset_free", ()),
+    ("ilc_qp", ()),
+    ("ilc_norm_optimal", ()),
+    ("ilc_mf", ()),
+    ("mpc_ilc", ()),
+    ("mpc_ilc", ("controller.learning={kind: ilc_qp}",)),
+    ("mpc_ilc", ("controller.mpc={kind: mpc_offset_free}",)),
+    ("mpc_ilc_mf", ()),
+]
+# the noisy, disturbed setup: 2 mm of measurement noise, a trial-varying input
+# disturbance (0.05 m/s^2 white) and a repeating output one (a 0.3 Hz sinusoid)
+DISTURBED = (
+    "disturbance.measurement_noise.sigma=0.002",
+    "disturbance.trial_varying.at=input",
+    "disturbance.trial_varying.sigma=0.05",
+    "disturbance.repeating.at=output",
+    "disturbance.repeating.kind=sinusoid",
+    "disturbance.repeating.amplitude=[0.02,0.01]",
+    "disturbance.repeating.frequency_hz=0.3",
+    "seed=1",
+)
+
+
+def run(name: str, overrides: tuple[str, ...]):
+    data = load_config(ROOT / "configs" / f"{name}.yaml").model_dump(mode="json")
+    for override in overrides:
+        apply_override(data, override)
+    return run_experiment(validate(data, name))
+
+
+def row(result, name: str, overrides: tuple[str, ...]) -> dict:
+    params = result.config.controller
+    clean = result.noise_free_error_history
+    return {
+        "controller": REGISTRY[params.kind].label_for(params),
+        "config": name + "".join(f" --set {o}" for o in overrides),
+        "status": result.status.value,
+        "plant_trials": result.plant_trials,
+        "first_error": result.error_history[0],
+        "final_error": result.error_history[-1],
+        "best_error": min(result.error_history),
+        "noise_free_final": None if not clean else clean[-1],
+        # mean of the last 5 trials' noise-free error: where the run settles
+        "noise_free_floor": None if not clean else float(np.mean(clean[-5:])),
+    }
+
+
+def cell(value) -> str:
+    return "n/a" if value is None or not np.isfinite(value) else f"{value:.3g}"
+
+
+def table(rows: list[dict], noisy: bool) -> str:
+    if noisy:
+        head = (
+            "| Controller | Config | Status | Trials on the plant | Final max \\|e\\| measured "
+            "| noise-free | Noise-free floor (last 5) |\n|---|---|---|---|---|---|---|\n"
+        )
+        body = [
+            f"| {r['controller']} | `{r['config']}` | {r['status']} | {r['plant_trials']} "
+            f"| {cell(r['final_error'])} | {cell(r['noise_free_final'])} "
+            f"| {cell(r['noise_free_floor'])} |"
+            for r in rows
+        ]
+    else:
+        head = (
+            "| Controller | Config | Status | Trials on the plant | First max \\|e\\| "
+            "| Final max \\|e\\| |\n|---|---|---|---|---|---|\n"
+        )
+        body = [
+            f"| {r['controller']} | `{r['config']}` | {r['status']} | {r['plant_trials']} "
+            f"| {cell(r['first_error'])} | {cell(r['final_error'])} |"
+            for r in rows
+        ]
+    return head + "\n".join(body) + "\n"
+
+
+def main() -> None:
+    numbers, markdown = {}, []
+    for setup, extra, title in (
+        ("paper", (), "the paper's setup"),
+        ("disturbed", DISTURBED, "noisy and disturbed"),
+    ):
+        results = [run(name, overrides + extra) for name, overrides in ROWS]
+        rows = [row(r, name, o) for r, (name, o) in zip(results, ROWS, strict=True)]
+        numbers[setup] = rows
+        markdown.append(f"### {title}\n\n{table(rows, noisy=bool(extra))}")
+        fig = plot_compare(results, title=f"error per trial: {title}")
+        fig.set_size_inches(10, 6)
+        save_figure(fig, OUT / f"mpc_copes_{setup}.png")
+    markdown.append(
+        "Disturbed setup: every config with\n\n```\n"
+        + " ".join(f"--set {o}" for o in DISTURBED)
+        + "\n```\n"
+    )
+    (OUT / "mpc_copes.md").write_text("\n".join(markdown))
+    (OUT / "mpc_copes.json").write_text(json.dumps(numbers, indent=1) + "\n")
+    print("\n".join(markdown))
+
+
+if __name__ == "__main__":
+    main()
