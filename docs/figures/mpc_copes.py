@@ -15,11 +15,11 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ilctrack.controllers import REGISTRY  # noqa: E402
 from ilctrack.load import apply_override, load_config, validate  # noqa: E402
-from ilctrack.plotting import plot_compare, save_figure  # noqa: E402
 from ilctrack.runner import run_experiment  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -105,6 +105,28 @@ def table(rows: list[dict], noisy: bool) -> str:
     return head + "\n".join(body) + "\n"
 
 
+def plot(results, rows, title: str, noisy: bool):
+    """Error per trial: feedback (and feedback + learning) left, open-loop ILC right; the
+    noise-free error under noise (the measured one is in the table)."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), sharey=True)
+    for result, r in zip(results, rows, strict=True):
+        kind = result.config.controller.kind
+        ax = axes[1] if kind.startswith("ilc_") else axes[0]
+        errors = result.noise_free_error_history if noisy else result.error_history
+        ax.semilogy(
+            np.arange(1, len(errors) + 1), errors, "o-", ms=2.5, lw=1.2, label=r["controller"]
+        )
+    what = "noise-free max |e| [m]" if noisy else "max |e| [m]"
+    axes[0].set(title="MPC, and MPC + ILC", xlabel="trial (1 = the first)", ylabel=what, xscale="log")
+    axes[1].set(title="open-loop ILC (from direct collocation)", xlabel="trial (1 = the first)", xscale="log")
+    for ax in axes:
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"error per trial: {title}")
+    fig.tight_layout()
+    return fig
+
+
 def main() -> None:
     numbers, markdown = {}, []
     for setup, extra, title in (
@@ -115,9 +137,9 @@ def main() -> None:
         rows = [row(r, name, o) for r, (name, o) in zip(results, ROWS, strict=True)]
         numbers[setup] = rows
         markdown.append(f"### {title}\n\n{table(rows, noisy=bool(extra))}")
-        fig = plot_compare(results, title=f"error per trial: {title}")
-        fig.set_size_inches(10, 6)
-        save_figure(fig, OUT / f"mpc_copes_{setup}.png")
+        plot(results, rows, title, noisy=bool(extra)).savefig(
+            OUT / f"mpc_copes_{setup}.png", dpi=110
+        )
     markdown.append(
         "Disturbed setup: every config with\n\n```\n"
         + " ".join(f"--set {o}" for o in DISTURBED)
