@@ -392,9 +392,12 @@ def run_point(config: dict[str, Any]) -> dict[str, Any]:
             cfg = ilctrack.load.validate(config, "point")
         except ilctrack.load.ConfigError as exc:  # a numerical check on the built problem
             return {"status": INVALID, "message": str(exc), "wall_time_s": _since(start)}
+        from ilctrack.controllers import REGISTRY
+
         result = ilctrack.runner.run_experiment(cfg)
         errors = list(result.error_history)
         row: dict[str, Any] = {
+            "label": REGISTRY[cfg.controller.kind].label_for(cfg.controller),
             "status": result.status.value,
             "message": result.message,
             "iterations": result.iterations,
@@ -419,6 +422,7 @@ def _since(start: float) -> float:
 COLUMNS = (
     "name",
     "controller",
+    "label",  # the configured law's label (MPC + ILC-NO), where the kind says too little
     "status",
     "message",
     "iterations",

@@ -34,12 +34,12 @@ def _axes(ax, figsize):
 
 def _group_name(row: dict[str, Any], groups: list[str]) -> str:
     if not groups:
-        return label(str(row.get("controller")))
+        return str(row.get("label") or label(str(row.get("controller"))))
     parts = []
     for key in groups:
         value = row.get(key)
         if isinstance(value, dict) and "kind" in value:  # an axis of whole controllers
-            parts.append(label(str(value["kind"])))
+            parts.append(str(row.get("label") or label(str(value["kind"]))))
             continue
         is_kind = key in ("controller.kind", "axis:controller.kind")
         parts.append(label(str(value)) if is_kind else f"{key}={value}")

@@ -154,7 +154,7 @@ def summary_markdown(rows: list[dict[str, Any]], sweep: Sweep) -> str:
     ]
     by_law: dict[str, list[dict]] = defaultdict(list)
     for row in rows:
-        by_law[str(row.get("controller"))].append(row)
+        by_law[str(row.get("label") or row.get("controller"))].append(row)
     for law, law_rows in by_law.items():
         counts = Counter(r["status"] for r in law_rows)
         cells = " | ".join(str(counts.get(s, 0)) for s in _statuses(rows))
@@ -162,6 +162,8 @@ def summary_markdown(rows: list[dict[str, Any]], sweep: Sweep) -> str:
     if mismatch:
         lines += ["", "## Where learning converged", ""]
         for law, law_rows in by_law.items():
+            if all(r["status"] == "completed" for r in law_rows):
+                continue  # a controller that does not learn (MPC): nothing to converge
             ok = [r for r in law_rows if r["status"] == CONVERGED]
             for key in mismatch:
                 lines.append(f"- {law}: `{key}` {_axis_range(ok, key)}")
@@ -192,7 +194,9 @@ def summary_markdown(rows: list[dict[str, Any]], sweep: Sweep) -> str:
                 f"{radius if radius is None else f'{radius:.3g}'}, peak transient "
                 f"{row.get('peak_transient')}, status {row['status']}"
             )
-    failed = [r for r in rows if r["status"] not in (CONVERGED, "max_iterations", "diverged")]
+    # completed: a controller that does not learn ran its trials, a result like any other
+    outcomes = (CONVERGED, "max_iterations", "diverged", "completed")
+    failed = [r for r in rows if r["status"] not in outcomes]
     if failed:
         lines += ["", "## Points without a result", ""]
         for row in failed[:20]:

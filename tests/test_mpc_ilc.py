@@ -332,3 +332,15 @@ def test_the_readme_comparison_is_the_tested_setup_and_its_table_is_generated():
     disturbed = generated.split("### noisy and disturbed")[1]
     row = next(line for line in disturbed.splitlines() if line.startswith("| MPC + ILC-NO |"))
     assert f"| {floor:.3g} |" in row, (floor, row)
+
+
+def test_a_sweep_point_runs_mpc_ilc_with_its_label_and_closed_loop_figures():
+    """A sweep runs every law: the row of an mpc_ilc point names its learning law and
+    carries eq. 47 of the closed loops (check-contraction's figures)."""
+    from ilctrack.metrics import config_dump
+    from ilctrack.sweep import run_point
+
+    cfg = config({"kind": "mpc_ilc", "max_iterations": 3, "learning": {"kind": "ilc_mf"}})
+    row = run_point(config_dump(cfg))
+    assert row["label"] == "MPC + ILC-MF" and row["status"] in ("converged", "max_iterations")
+    assert row["eq47_norm_2"] == check_contraction(cfg).paper.norm_2
