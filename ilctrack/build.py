@@ -213,6 +213,13 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
         )
     spec = REGISTRY[cfg.controller.kind]
     spec.check(cfg.controller, problem)
+    measures_state = spec.measures_state is not None and spec.measures_state(cfg.controller)
+    if plant is not None and measures_state and plant.nstates != nominal.nstates:
+        raise ValueError(
+            f"plant: {spec.label_for(cfg.controller)} measures the plant's full state, and "
+            f"the plant has {plant.nstates} states where the nominal model has "
+            f"{nominal.nstates}; give the MPC an observer (output feedback) to run on it"
+        )
     if problem.collocation is not None and _uses_collocation(cfg):
         variables = problem.N * (nominal.nstates + nominal.ninputs)
         if variables > MAX_COLLOCATION_VARIABLES:

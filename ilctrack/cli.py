@@ -316,8 +316,11 @@ def _summary(result) -> Table:
     table = Table(title=f"ilctrack: {result.config.name}", show_header=False)
     table.add_column("field", style="bold")
     table.add_column("value")
+    from ilctrack.controllers import REGISTRY
+
+    label = REGISTRY[params.kind].label_for(params)
     rows = [
-        ("controller", params.kind),
+        ("controller", params.kind if label == params.kind else f"{params.kind} ({label})"),
         ("status", result.status),
         ("iterations", "-" if result.iterations is None else str(result.iterations)),
         (f"final error ({params.norm}-norm)", f"{final} (tolerance {params.tolerance:g})"),

@@ -117,8 +117,14 @@ def plot(results, rows, title: str, noisy: bool):
             np.arange(1, len(errors) + 1), errors, "o-", ms=2.5, lw=1.2, label=r["controller"]
         )
     what = "noise-free max |e| [m]" if noisy else "max |e| [m]"
-    axes[0].set(title="MPC, and MPC + ILC", xlabel="trial (1 = the first)", ylabel=what, xscale="log")
-    axes[1].set(title="open-loop ILC (from direct collocation)", xlabel="trial (1 = the first)", xscale="log")
+    axes[0].set(
+        title="MPC, and MPC + ILC", xlabel="trial (1 = the first)", ylabel=what, xscale="log"
+    )
+    axes[1].set(
+        title="open-loop ILC (from direct collocation)",
+        xlabel="trial (1 = the first)",
+        xscale="log",
+    )
     for ax in axes:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)

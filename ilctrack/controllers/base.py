@@ -163,6 +163,9 @@ class LawSpec:
     # the label of one configured instance, where the kind alone does not say enough
     # ("MPC + ILC-NO", "MPC (output feedback)"); default ``label``
     describe: Callable[[Any], str] | None = None
+    # a closed-loop law whose policy measures the plant's full state (full-state MPC):
+    # the plant must have the nominal model's states
+    measures_state: Callable[[Any], bool] | None = None
 
     def label_for(self, params: Any) -> str:
         """The label of this law configured by ``params`` (tables and legends)."""

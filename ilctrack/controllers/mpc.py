@@ -299,4 +299,5 @@ SPEC = LawSpec(
     learning=False,
     closed_loop=True,
     describe=lambda params: "MPC" if params.observer is None else "MPC (output feedback)",
+    measures_state=lambda params: params.observer is None,
 )

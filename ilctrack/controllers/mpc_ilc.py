@@ -260,6 +260,10 @@ SPEC = LawSpec(
     check=check,
     closed_loop=True,
     learns_on=learns_on,
+    measures_state=lambda params: bool(
+        (spec := FEEDBACK_MODULES[params.mpc.kind].SPEC).measures_state
+        and spec.measures_state(params.mpc)
+    ),
     describe=lambda params: (
         f"{FEEDBACK_MODULES[params.mpc.kind].SPEC.label_for(params.mpc)} + "
         f"{LEARNER_SPECS[params.learning.kind].label}"

@@ -107,24 +107,20 @@ def check(params: Config, problem: TrackingProblem) -> None:
             f"controller.disturbance_model: an input disturbance model has one disturbance "
             f"per input ({m}) and offset-free tracking needs one per output ({p}): use output"
         )
+    target = np.block([[np.eye(n) - model.A, -model.B], [model.C, np.zeros((p, m))]])
+    if m < p or not _full_rank(target, n + p):
+        raise ValueError(
+            "nominal: offset-free tracking needs [I - A, -B; C, 0] of full row rank (at "
+            "least as many inputs as outputs and no transmission zero at z = 1): no steady "
+            "state reaches every reference, with any disturbance model"
+        )
     B_d, C_d = disturbance_matrices(params, model)
     if not _full_rank(np.block([[np.eye(n) - model.A, -B_d], [model.C, C_d]]), n + p):
-        why = (
-            "the nominal model has an eigenvalue at 1 (an integrator): use input"
-            if params.disturbance_model == "output"
-            else "the nominal model has a transmission zero at z = 1: use output"
-        )
+        # (the input model's matrix is the target's, full rank here: only output fails)
         raise ValueError(
-            f"controller.disturbance_model: the {params.disturbance_model} disturbance is not "
-            f"observable in steady state ([I - A, -B_d; C, C_d] is rank deficient): {why}"
-        )
-    if m < p or not _full_rank(
-        np.block([[np.eye(n) - model.A, -model.B], [model.C, np.zeros((p, m))]]), n + p
-    ):
-        raise ValueError(
-            "nominal: offset-free targets need [I - A, -B; C, 0] of full row rank (at least as "
-            "many inputs as outputs and no transmission zero at z = 1): no steady state "
-            "reaches every reference"
+            "controller.disturbance_model: an output disturbance is not observable in steady "
+            "state on this nominal model ([I - A, 0; C, I] is rank deficient: it has an "
+            "eigenvalue at 1, an integrator): use input"
         )
     observer(params, problem)  # the augmented Kalman filter exists
 
