@@ -36,9 +36,10 @@ def is_incomplete(folder: Path) -> bool:
 
 
 @contextmanager
-def _sigint_held():
-    """Hold back SIGINT (Ctrl-C) for a few file operations that must not be cut in two:
-    publishing a folder (marker out, rename) and removing a partial one. A Ctrl-C that
+def sigint_held():
+    """Hold back SIGINT (Ctrl-C) for a few operations that must not be cut in two:
+    publishing a folder (marker out, rename), removing a partial one, and dumping a config
+    (:func:`ilctrack.metrics.config_dump`). A Ctrl-C that
     arrives meanwhile is delivered right after, when what is on disk is settled.
 
     Python runs signal handlers in the main thread only, so swapping the handler there is
@@ -111,7 +112,7 @@ class AtomicFolder:
         self.state = "new"  # -> claimed -> published | removed | left (partial on disk)
 
     def _remove_partial(self) -> None:
-        with _sigint_held():
+        with sigint_held():
             if self.tmp is not None:
                 shutil.rmtree(self.tmp, ignore_errors=True)
                 self.state = "left" if os.path.lexists(self.tmp) else "removed"
@@ -158,7 +159,7 @@ class AtomicFolder:
         try:
             # The marker goes just before the rename; a kill between the two leaves a
             # folder still named .partial. A Ctrl-C waits until both are done.
-            with _sigint_held():
+            with sigint_held():
                 (self.tmp / INCOMPLETE).unlink()
                 os.rename(self.tmp, self.final)
                 self.state = "published"

@@ -32,7 +32,13 @@ def finite_or_none(value: float) -> float | None:
 
 
 def config_dump(cfg) -> dict:
-    return cfg.model_dump(mode="json")
+    """The config as JSON data. A Ctrl-C is held back until it is made: raised inside
+    pydantic's serializer (in a union's discriminator) it would become a warning and be
+    lost, and the command would go on as if never interrupted."""
+    from ilctrack.folders import sigint_held
+
+    with sigint_held():
+        return cfg.model_dump(mode="json")
 
 
 def config_hash(cfg) -> str:

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from ilctrack import folders
 from ilctrack.cli import app
-from ilctrack.folders import AtomicFolder, _sigint_held
+from ilctrack.folders import AtomicFolder, sigint_held
 from ilctrack.paper import paper_config
 
 runner = CliRunner()
@@ -128,7 +128,7 @@ def test_sigint_is_held_while_a_folder_is_published():
     # A Ctrl-C during the rename waits until the folder is settled, then arrives.
     settled = False
     with pytest.raises(KeyboardInterrupt):
-        with _sigint_held():
+        with sigint_held():
             os.kill(os.getpid(), signal.SIGINT)
             for _ in range(1000):  # give the signal every chance to land here
                 sum(range(100))
@@ -204,3 +204,29 @@ def test_work_a_valid_config_implies_is_bounded_and_stated(write_config):
     # and validate says what an accepted one costs
     result = runner.invoke(app, ["validate", str(write_config(paper_config("ilc_qp"))), "--json"])
     assert json.loads(result.stdout)["history_bytes"] == 2 * 51 * 100 * 4 * 8
+
+
+def test_a_ctrl_c_during_a_config_dump_is_delivered_after_it(monkeypatch):
+    """Raised inside pydantic's serializer (a union's discriminator) a KeyboardInterrupt
+    becomes a warning and is lost; config_dump holds it back and raises it once the dump
+    is whole (the flaky SIGINT test that exited 0 mid-write)."""
+    import signal
+
+    from ilctrack.config import ExperimentConfig
+    from ilctrack.metrics import config_dump
+    from tests.conftest import make_config
+
+    cfg = make_config("mpc")
+    done = []
+    original = ExperimentConfig.model_dump
+
+    def interrupted(self, **kwargs):
+        signal.raise_signal(signal.SIGINT)  # Ctrl-C in the middle of the dump
+        out = original(self, **kwargs)
+        done.append(out)
+        return out
+
+    monkeypatch.setattr(ExperimentConfig, "model_dump", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        config_dump(cfg)
+    assert done and done[0]["controller"]["kind"] == "mpc"
