@@ -345,6 +345,38 @@ def bench_mpc_backends(horizons=(10, 20, 40), loops: int = 3) -> dict[str, Any]:
     return out
 
 
+def bench_mpc_variants(repeats: int = 20) -> dict[str, Any]:
+    """Whole 100-step closed-loop trials of the paper's setup for each MPC that copes
+    (output feedback, offset-free, MPC + ILC's policy with a feedforward) beside the
+    paper's full-state MPC, interleaved in this process; ratios to full state."""
+    from ilctrack.controllers import mpc_ilc
+
+    base = paper_config("mpc")
+    variants = {
+        "full_state": {"kind": "mpc"},
+        "output_feedback": {"kind": "mpc", "observer": {}},
+        "offset_free": {"kind": "mpc_offset_free"},
+        "mpc_ilc_feedforward": {"kind": "mpc_ilc"},
+    }
+    fns = {}
+    for name, controller in variants.items():
+        cfg = validate({**base, "controller": controller}, f"bench:{name}")
+        experiment = build_experiment(cfg)
+        problem = experiment.problem
+        if controller["kind"] == "mpc_ilc":
+            f = np.full((problem.N, problem.nominal.ninputs), 0.01)
+            policy = mpc_ilc.feedback(cfg.controller, problem).policy(f)
+        else:
+            policy = make_law(cfg).start()[0]
+        plant = SimulatedPlant(experiment.plant_model, experiment.plant_x0)
+        fns[name] = lambda plant=plant, policy=policy, N=problem.N: plant.run_closed_loop(policy, N)
+    timings = measure_many(fns, repeats)
+    full = timings["full_state"]
+    return {
+        name: {**asdict(t), "ratio_to_full_state": ratio(t, full)} for name, t in timings.items()
+    }
+
+
 def bench_qp_solvers(repeats: int = 2000) -> dict[str, Any]:
     """The bound-active condensed QP of the paper's MPC (H = 20, limits +-1) solved by DAQP,
     proxsuite and OSQP called directly, set up once and updated: why DAQP."""
@@ -596,6 +628,20 @@ def report_markdown(report: dict[str, Any]) -> str:
         f"A whole 1,000-step closed-loop trial (condensed): median {t['median_s'] * 1e3:.1f} ms,"
         f" best {t['best_s'] * 1e3:.1f} ms.",
         "",
+        "## MPC that copes: a whole 100-step closed-loop trial, beside full-state MPC",
+        "",
+        _row("variant", "median ms", "best ms", "median / full state"),
+        _row(*["---"] * 4),
+        *(
+            _row(
+                name,
+                f"{v['median_s'] * 1e3:.2f}",
+                f"{v['best_s'] * 1e3:.2f}",
+                f"{v['ratio_to_full_state']['median']:.2f}",
+            )
+            for name, v in report["mpc_variants"].items()
+        ),
+        "",
         "## The bound-active QP (H = 20, 40 variables) by solver, called directly",
         "",
         _row("solver", "median us", "best us", "max abs diff to DAQP"),
@@ -809,6 +855,7 @@ def main(argv: list[str] | None = None) -> int:
     report["models"] = bench_models(args.repeats)
     report["mpc_step"] = bench_mpc(args.repeats)
     report["mpc_backends"] = bench_mpc_backends()
+    report["mpc_variants"] = bench_mpc_variants()
     report["qp_solvers"] = bench_qp_solvers()
     report["ilc_qp_update"] = bench_ilc_qp(args.repeats)
     report["lqr_gain"] = bench_lqr_gain(args.repeats)
