@@ -673,13 +673,19 @@ def validate_cmd(
 
 def _law_parameters(spec) -> list[dict]:
     """The fields of a law's config model: name, default, description."""
+    from pydantic import ValidationError
+
+    try:  # the defaults as a config dump writes them (its sections' own serializers)
+        dumped = spec.config().model_dump(mode="json")
+    except ValidationError:  # a law with a required field
+        dumped = {}
     out_fields = []
     for name, info in spec.config.model_fields.items():
         if name == "kind":
             continue
         default = None if info.is_required() else info.get_default(call_default_factory=True)
         if hasattr(default, "model_dump"):  # a section (an observer, the inner MPC)
-            default = default.model_dump(mode="json")
+            default = dumped.get(name, default.model_dump(mode="json"))
         out_fields.append(
             {
                 "name": name,
