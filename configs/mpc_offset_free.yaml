@@ -36,4 +36,4 @@ controller:
   observer:
     process_noise: 1.0e-4
     measurement_noise: 1.0e-4
-  disturbance_noise: 1.0e-3     # W_d: how fast the disturbance estimate moves
+  disturbance_noise: 1.0e-2     # W_d: how fast the disturbance estimate moves (README: its trade-off)

@@ -133,6 +133,30 @@ def plot(results, rows, title: str, noisy: bool):
     return fig
 
 
+def disturbance_noise_tradeoff() -> tuple[str, dict]:
+    """Offset-free MPC's circle error for W_d (disturbance_noise) against the velocity
+    gain of the plant (the paper's 0.8 among others): one trial each, plain MPC beside."""
+    gains, levels = (0.3, 0.5, 0.8, 1.5, 2.0, 3.0), (1e-3, 1e-2, 1e-1)
+    numbers: dict = {}
+    lines = [
+        "| velocity gain | " + " | ".join(f"W_d = {w:g}" for w in levels) + " | plain MPC |",
+        "|---" * (len(levels) + 2) + "|",
+    ]
+    for gain in gains:
+        A = f"plant.A=[[0,{gain},0,0],[0,0,0,0],[0,0,0,{gain}],[0,0,0,0]]"
+        cells = [
+            run("mpc_offset_free", (A, f"controller.disturbance_noise={w}")).error_history[0]
+            for w in levels
+        ]
+        plain = run("mpc", (A, "controller.iterations=1")).error_history[0]
+        numbers[str(gain)] = {
+            "offset_free": dict(zip(map(str, levels), cells, strict=True)),
+            "mpc": plain,
+        }
+        lines.append(f"| {gain:g} | " + " | ".join(cell(c) for c in [*cells, plain]) + " |")
+    return "\n".join(lines) + "\n", numbers
+
+
 def main() -> None:
     numbers, markdown = {}, []
     for setup, extra, title in (
@@ -146,6 +170,8 @@ def main() -> None:
         plot(results, rows, title, noisy=bool(extra)).savefig(
             OUT / f"mpc_copes_{setup}.png", dpi=110
         )
+    tradeoff, numbers["disturbance_noise"] = disturbance_noise_tradeoff()
+    markdown.append(f"### offset-free MPC: W_d against the velocity gain\n\n{tradeoff}")
     markdown.append(
         "Disturbed setup: every config with\n\n```\n"
         + " ".join(f"--set {o}" for o in DISTURBED)

@@ -67,7 +67,7 @@ class MPCOffsetFreeConfig(ScoredConfig):
         description="The Kalman filter on the augmented model (W of the states, V).",
     )
     disturbance_noise: Weight = Field(
-        1e-3,
+        1e-2,
         description="W_d: covariance of the disturbance's random walk (scalar, or noutputs x "
         "noutputs): larger is a faster, noisier disturbance estimate.",
     )
