@@ -323,3 +323,17 @@ def test_the_bring_your_own_plant_tutorial_runs_as_written(tmp_path):
     assert metrics["limit_violation"] == 0 and metrics["final_error"] == pytest.approx(
         0.121, abs=1e-3
     )
+    finals = {}
+    for name in ("msd_offset_free", "msd_mpc_ilc"):
+        folder = sorted(p for p in (tmp_path / "results").rglob(f"*-{name}") if p.is_dir())[-1]
+        finals[name] = json.loads((folder / "metrics.json").read_text())
+    assert finals["msd_offset_free"]["final_error"] == pytest.approx(0.014, abs=5e-4)
+    assert finals["msd_mpc_ilc"]["iterations"] == 2 and finals["msd_mpc_ilc"]["plant_trials"] == 3
+    assert finals["msd_mpc_ilc"]["final_error"] == pytest.approx(0.00018, rel=0.05)
+    import ilctrack
+
+    for name, held in (("msd_mpc", 0.0070), ("msd_offset_free", 0.0016)):  # end of the hold
+        result = ilctrack.run(ilctrack.load_config(tmp_path / f"{name}.yaml"))
+        hold = (result.t_y > 5.5) & (result.t_y < 6.6)
+        error = np.abs(result.reference - result.outputs[-1])[hold].max()
+        assert error == pytest.approx(held, abs=1e-4), name
