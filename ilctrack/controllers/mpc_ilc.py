@@ -27,7 +27,7 @@ The default learning law is norm-optimal ILC, not ILC-QP: ILC-QP applies ``T^{-1
 ``T`` of the paper's closed loop has condition number 5e3, so under measurement noise its
 feedforward is mostly amplified noise (2 mm of noise gives inputs of 29 m/s^2 and, clipped
 to the limits, a diverging run), while norm-optimal's ``R`` bounds the gain of every
-direction (same convergence on the noise-free paper setup: 3 trials).
+direction (the same convergence on the noise-free paper setup: below 1e-3 in 3 updates).
 """
 
 from __future__ import annotations
