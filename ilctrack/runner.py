@@ -46,10 +46,10 @@ class RunResult:
     (see :mod:`ilctrack.signals`), ``error_history[k]`` the configured norm of trial k's
     error. ``diagnostics[name]`` holds one value per update (a law's step sizes,
     residuals, ...); ``artifacts`` holds named arrays a controller made (collocation's
-    planned path, ``planned_y``). ``trials_kept`` says which trials ``inputs`` and
-    ``outputs`` hold: None for every trial; for long runs (past
-    ``ilctrack.build.FULL_HISTORY_BYTES``) only the first and the last, ``(0, K - 1)``,
-    while ``error_history`` always has every trial."""
+    planned path, ``planned_y``; mpc_ilc's learned ``feedforward`` of the last trial).
+    ``trials_kept`` says which trials ``inputs`` and ``outputs`` hold: None for every
+    trial; for long runs (past ``ilctrack.build.FULL_HISTORY_BYTES``) only the first and
+    the last, ``(0, K - 1)``, while ``error_history`` always has every trial."""
 
     config: ExperimentConfig
     status: RunStatus
@@ -233,9 +233,9 @@ def run_experiment(
     diagnostics: dict[str, list[float]] = {}
     artifacts: dict[str, np.ndarray] = {}
     message, solver_status = "", None
+    built = None
     try:
-        controller = experiment.spec.build(params, problem)
-        artifacts = experiment.spec.artifacts(controller)
+        built = controller = experiment.spec.build(params, problem)
         if experiment.spec.learning:  # Q-filter and learning gain (ilctrack.filters)
             limits = problem.input_limits if getattr(controller, "enforces_limits", False) else None
             controller = robust(controller, params, problem.dt, limits)
@@ -246,6 +246,8 @@ def run_experiment(
         # Nothing from the failed solve is used: the trials so far are kept, and stop here.
         status, message = RunStatus.SOLVER_FAILED, str(failure)
         solver_status = failure.status.value
+    if built is not None:  # what the controller made, as it stands after the last trial
+        artifacts = experiment.spec.artifacts(built)
     if status == RunStatus.DIVERGED:
         last = trials.errors[-1]
         if math.isfinite(last) and last <= trials.bound:

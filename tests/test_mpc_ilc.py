@@ -344,3 +344,23 @@ def test_a_sweep_point_runs_mpc_ilc_with_its_label_and_closed_loop_figures():
     row = run_point(config_dump(cfg))
     assert row["label"] == "MPC + ILC-MF" and row["status"] in ("converged", "max_iterations")
     assert row["eq47_norm_2"] == check_contraction(cfg).paper.norm_2
+
+
+def test_the_learned_feedforward_is_kept_and_replays_the_last_trial(tmp_path):
+    """The artifact `feedforward` is the last trial's: applied with the same MPC on the
+    plant it gives that trial's output again, and it is written to trials.npz."""
+    cfg = config({"kind": "mpc_ilc", "max_iterations": 3, "tolerance": 1e-9})
+    result = ilctrack.run(cfg)
+    f = result.artifacts["feedforward"]
+    experiment = build_experiment(cfg)
+    loop = mpc_ilc.feedback(cfg.controller, experiment.problem)
+    plant = SimulatedPlant(experiment.plant_model, experiment.plant_x0)
+    u, y = plant.run_closed_loop(loop.policy(f), experiment.problem.N)
+    np.testing.assert_array_equal(y, result.outputs[-1])
+    np.testing.assert_array_equal(u, result.inputs[-1])
+    assert np.abs(f).max() == result.diagnostics["max_abs_feedforward"][-1]
+    from ilctrack.results import write_run
+
+    folder = write_run(result, tmp_path)
+    with np.load(folder / "trials.npz") as data:
+        np.testing.assert_array_equal(data["feedforward"], f)

@@ -21,7 +21,8 @@ closed loops (``T_actual``: the same MPC on the actual plant). Trial 0 is plain 
 
 Where the limits are active the map is no longer linear and ``T`` is its unconstrained
 model; the clip keeps every input applied within the limits. ``q_filter`` and
-``learning_gain`` act on the feedforward.
+``learning_gain`` act on the feedforward. The feedforward of the last trial is the run's
+artifact ``feedforward`` (``trials.npz``), ready to be applied.
 
 The default learning law is norm-optimal ILC, not ILC-QP: ILC-QP applies ``T^{-1}``, and
 ``T`` of the paper's closed loop has condition number 5e3, so under measurement noise its
@@ -180,6 +181,7 @@ class MPCILC:
 
     def __init__(self, loop: MPCLoop, law, max_trials: int) -> None:
         self.loop, self.law, self.max_trials = loop, law, max_trials
+        self.feedforward: np.ndarray | None = None  # the last plan's (artifact feedforward)
 
     @staticmethod
     def _inner(state: State) -> State:
@@ -196,6 +198,7 @@ class MPCILC:
 
     def start(self):
         f, inner = self.law.start()
+        self.feedforward = f
         return self.loop.policy(f), self._state(f, inner)
 
     def requests(self, state: State, trial: Trial) -> tuple[Request, ...]:
@@ -209,7 +212,7 @@ class MPCILC:
 
     def update(self, state: State, trial: Trial, measured) -> Update:
         update = self.law.update(self._inner(state), self._trial(state, trial), measured)
-        f = update.plan
+        f = self.feedforward = update.plan
         diagnostics = {**update.diagnostics, "max_abs_feedforward": float(np.abs(f).max())}
         return Update(self.loop.policy(f), self._state(f, update.state), diagnostics)
 
@@ -260,6 +263,9 @@ SPEC = LawSpec(
     check=check,
     closed_loop=True,
     learns_on=learns_on,
+    artifacts=lambda controller: (
+        {} if controller.feedforward is None else {"feedforward": controller.feedforward}
+    ),
     measures_state=lambda params: bool(
         (spec := FEEDBACK_MODULES[params.mpc.kind].SPEC).measures_state
         and spec.measures_state(params.mpc)
