@@ -155,7 +155,7 @@ def sweep_table_rows(path) -> list[dict]:
         rows.append(
             {
                 "name": f"{row.get('name')} ({point})" if point else str(row.get("name")),
-                "controller": spec.label if spec is not None else str(kind),
+                "controller": row.get("label") or (spec.label if spec is not None else str(kind)),
                 "kind": kind,
                 "model_required": spec.model_required if spec is not None else "",
                 "paper_model_required": paper_model,
