@@ -80,10 +80,10 @@ PAPER_FILES := $(PAPER)/fig3_collocation.png $(PAPER)/fig4_mpc.png $(PAPER)/fig5
 	$(PAPER)/fig6_ilc_lqr.png $(PAPER)/fig7_ilc_mf.png $(PAPER)/table1.md $(PAPER)/contraction.json
 
 # All of them at once (what reproduce-paper does): one process runs each experiment once
-# and draws every file from the stored results (ilctrack.figures.make_paper). The file
+# and draws every file from the stored results (ilctrack.paper.figures.make_paper). The file
 # targets above remake one file each, with the ilctrack command a reader would type.
 $(PAPER_STAMP): $(CONFIGS) $(SRC) | $(STAMP)
-	$(BIN)/python -m ilctrack.figures $(PAPER) $(CONFIGS) > /dev/null
+	$(BIN)/python -m ilctrack.paper.figures $(PAPER) $(CONFIGS) > /dev/null
 	touch $@
 
 reproduce-paper: $(PAPER_STAMP) ## regenerate every paper figure and table into results/paper/

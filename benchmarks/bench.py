@@ -1,6 +1,6 @@
 """Speed benchmarks for ilctrack: ``make bench`` (``benchmarks/bench.py --out FILE``).
 
-What is measured, all on the paper's setup (``ilctrack.paper``, N = 100 samples, dt = 0.1):
+What is measured, all on the paper's setup (``ilctrack.paper.configs``, N = 100 samples, dt = 0.1):
 
 1. ``lifted``     -- ``DiscreteStateSpace.lifted(N)`` of the nominal model, N = 100, 400, 1000;
    ``simulate``   -- ``DiscreteStateSpace.simulate`` on seeded random inputs, N = 100 ... 100 000.
@@ -53,18 +53,18 @@ from typing import Any
 import numpy as np
 
 import ilctrack
-from ilctrack.build import build_experiment
-from ilctrack.config import ExperimentConfig
+from ilctrack.experiment.build import build_experiment
+from ilctrack.config.experiment import ExperimentConfig
 from ilctrack.controllers import REGISTRY
-from ilctrack.controllers.base import Trial
-from ilctrack.controllers.collocation import direct_collocation
+from ilctrack.core.protocol import Trial
+from ilctrack.core.collocation import direct_collocation
 from ilctrack.controllers.ilc_lqr import lqr_gain
-from ilctrack.load import validate
-from ilctrack.numerics import weight_matrix
-from ilctrack.paper import paper_config
-from ilctrack.plant import SimulatedPlant
-from ilctrack.runner import RunResult, run_experiment
-from ilctrack.signals import lift, unlift
+from ilctrack.config.load import validate
+from ilctrack.core.numerics import weight_matrix
+from ilctrack.paper.configs import paper_config
+from ilctrack.experiment.plant import SimulatedPlant
+from ilctrack.experiment.runner import RunResult, run_experiment
+from ilctrack.core.signals import lift, unlift
 
 
 def build(cfg: ExperimentConfig):
@@ -380,7 +380,7 @@ def bench_mpc_variants(repeats: int = 20) -> dict[str, Any]:
 def bench_qp_solvers(repeats: int = 2000) -> dict[str, Any]:
     """The bound-active condensed QP of the paper's MPC (H = 20, limits +-1) solved by DAQP,
     proxsuite and OSQP called directly, set up once and updated: why DAQP."""
-    from ilctrack.qp import CondensedQP
+    from ilctrack.core.qp import CondensedQP
 
     problem, _ = build(paper("mpc"))
     qp = CondensedQP(problem.nominal, 20, 10 * np.eye(2), 0.1 * np.eye(2), (-1.0, 1.0))
@@ -474,7 +474,7 @@ def bench_ilc_scaling(sizes=(100, 1000, 10_000, 100_000)) -> dict[str, Any]:
     memory of a 4-trial run, against N, on the lifted and the operator paths."""
     import tracemalloc
 
-    from ilctrack.operators import DenseLifted
+    from ilctrack.core.operators import DenseLifted
 
     out: dict[str, Any] = {}
     for kind in LAWS_AT_SCALE:
@@ -542,7 +542,7 @@ def bench_reproduce_paper() -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as folder:
         t0 = time.perf_counter()
         proc = subprocess.run(
-            [sys.executable, "-m", "ilctrack.figures", folder, *configs],
+            [sys.executable, "-m", "ilctrack.paper.figures", folder, *configs],
             capture_output=True,
             text=True,
             check=False,
@@ -696,7 +696,7 @@ def report_markdown(report: dict[str, Any]) -> str:
         f"ILC-QP cvxpy / direct: {qp['ratio_cvxpy_over_direct']['median']:.3g} (median); "
         f"max |du_direct - du_solve| = {qp['max_abs_diff_du_direct']:.2e}",
         "",
-        f"`python -m ilctrack.figures` (what make reproduce-paper runs): {rp['paper_s']:.2f} s "
+        f"`python -m ilctrack.paper.figures` (what make reproduce-paper runs): {rp['paper_s']:.2f} s "
         f"(rc {rp['returncode']}); `ilctrack --help`: {rp['help_s']:.2f} s",
         "",
         f"load average at the end: {os.getloadavg()}; bench time {report['bench_wall_s']:.0f} s",

@@ -23,9 +23,9 @@ from pathlib import Path
 
 import yaml
 
-from ilctrack.paper import paper_config
-from ilctrack.sweep import parse_sweep
-from ilctrack.sweep_run import run_sweep
+from ilctrack.paper.configs import paper_config
+from ilctrack.sweeps.spec import parse_sweep
+from ilctrack.sweeps.run import run_sweep
 
 
 def _sweep(folder: Path, points: int):
@@ -64,7 +64,7 @@ def _throughput(workers: int, points: int) -> dict:
             Client(cluster) as client,
         ):
             # warm-up: the imports of a point (numpy, scipy, cvxpy, ilctrack) on every worker
-            for module in ("ilctrack.runner", "ilctrack.contraction", "ilctrack.sweep"):
+            for module in ("ilctrack.experiment.runner", "ilctrack.criterion.contraction", "ilctrack.sweeps.spec"):
                 client.run(importlib.import_module, module)
             start = time.perf_counter()
             outcome = run_sweep(

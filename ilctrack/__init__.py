@@ -21,11 +21,11 @@ TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing
 if TYPE_CHECKING:
     from typing import Any
 
-    from ilctrack.comparison import Comparison
-    from ilctrack.config import ExperimentConfig
-    from ilctrack.contraction import ContractionReport
+    from ilctrack.results.comparison import Comparison
+    from ilctrack.config.experiment import ExperimentConfig
+    from ilctrack.criterion.contraction import ContractionReport
     from ilctrack.controllers.base import LawSpec
-    from ilctrack.runner import RunResult
+    from ilctrack.experiment.runner import RunResult
 
 __all__ = [
     "__version__",
@@ -53,12 +53,12 @@ def __getattr__(name: str) -> Any:
 
 def load_config(source: Any, *, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
     """A validated config from a YAML file (path) or a mapping, with ``--set``-style
-    ``overrides`` (``"controller.tolerance=1e-4"``). Raises ``ilctrack.load.ConfigError``
+    ``overrides`` (``"controller.tolerance=1e-4"``). Raises ``ilctrack.config.load.ConfigError``
     (a ValueError) with a one-line message naming the field."""
     from pathlib import Path
 
-    from ilctrack.load import ConfigError, apply_override, validate
-    from ilctrack.load import load_config as _load_file
+    from ilctrack.config.load import ConfigError, apply_override, validate
+    from ilctrack.config.load import load_config as _load_file
 
     if isinstance(source, str | Path):
         return _load_file(source, list(overrides))
@@ -77,23 +77,23 @@ def load_config(source: Any, *, overrides: list[str] | tuple[str, ...] = ()) -> 
 
 def run(config: ExperimentConfig, *, on_trial=None) -> RunResult:
     """Run one experiment; ``on_trial(k, error_norm)`` is called after every trial."""
-    from ilctrack.runner import run_experiment
+    from ilctrack.experiment.runner import run_experiment
 
     return run_experiment(config, on_trial)
 
 
 def compare(configs: list[ExperimentConfig], *, on_trial=None) -> Comparison:
     """Run several experiments and tabulate them (the paper's Table 1, measured)."""
-    from ilctrack.comparison import compare as _compare
-    from ilctrack.runner import run_experiment
+    from ilctrack.results.comparison import compare as _compare
+    from ilctrack.experiment.runner import run_experiment
 
     return _compare(configs, run=lambda cfg: run_experiment(cfg, on_trial))
 
 
 def check_contraction(config: ExperimentConfig) -> ContractionReport:
     """Paper eq. 47 for the config's plant and nominal model (and the law's own operator)."""
-    from ilctrack.contraction import check_contraction as _check
-    from ilctrack.contraction import require_invertible_nominal
+    from ilctrack.criterion.contraction import check_contraction as _check
+    from ilctrack.criterion.contraction import require_invertible_nominal
 
     require_invertible_nominal(config)
     return _check(config)

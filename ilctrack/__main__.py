@@ -9,21 +9,19 @@ from __future__ import annotations
 
 import sys
 
-# 128 + SIGINT: what a shell reports for a command stopped with Ctrl-C.
-INTERRUPTED = 130
-INTERRUPTED_MESSAGE = "interrupted: no result written"
+from ilctrack.cli.codes import INTERRUPTED, INTERRUPTED_MESSAGE
 
 
 def main() -> None:
     try:
-        from ilctrack.cli import main as cli_main
+        from ilctrack.cli.app import main as cli_main
     except KeyboardInterrupt:
         sys.stderr.write(INTERRUPTED_MESSAGE + "\n")
         raise SystemExit(INTERRUPTED) from None
     try:
         cli_main()
     except KeyboardInterrupt:  # between cli_main's own guards (its clean-up, say)
-        folders = sys.modules.get("ilctrack.folders")
+        folders = sys.modules.get("ilctrack.results.folders")
         folder = folders.last_folder() if folders is not None else None
         if folder is not None and folder.state == "published":
             sys.stderr.write(f"interrupted: the result was written: {folder.final}\n")

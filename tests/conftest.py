@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import yaml
 
-from ilctrack.config import ExperimentConfig
-from ilctrack.load import apply_override, validate
-from ilctrack.paper import paper_config
+from ilctrack.config.experiment import ExperimentConfig
+from ilctrack.config.load import apply_override, validate
+from ilctrack.paper.configs import paper_config
 
 
 def make_config(kind: str, *overrides: str, **top) -> ExperimentConfig:
@@ -58,16 +58,16 @@ def write_config(tmp_path: Path):
 
 def build(cfg: ExperimentConfig):
     """The problem a controller sees and the simulated plant of ``cfg``."""
-    from ilctrack.build import build_experiment
-    from ilctrack.plant import SimulatedPlant
+    from ilctrack.experiment.build import build_experiment
+    from ilctrack.experiment.plant import SimulatedPlant
 
     experiment = build_experiment(cfg)
     return experiment.problem, SimulatedPlant(experiment.plant_model, experiment.problem.x0)
 
 
 def discretize(model_cfg, dt: float):
-    """The ZOH discretisation of a config's model, computed apart from ilctrack.build."""
-    from ilctrack.models import StateSpace
+    """The ZOH discretisation of a config's model, computed apart from ilctrack.experiment.build."""
+    from ilctrack.core.models import StateSpace
 
     A, B, C = (np.asarray(M, dtype=float) for M in (model_cfg.A, model_cfg.B, model_cfg.C))
     return StateSpace(A=A, B=B, C=C).discretize(dt)
@@ -84,7 +84,7 @@ def make_law(cfg: ExperimentConfig):
 def one_update(law, u, e, plant=None, state=None):
     """One update of ``law`` from input ``u`` and error ``e``: the experiments it requests
     run on ``plant``. Returns the :class:`~ilctrack.controllers.base.Update`."""
-    from ilctrack.controllers.base import Trial
+    from ilctrack.core.protocol import Trial
 
     if state is None:
         state = law.start()[1]
@@ -98,7 +98,7 @@ CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 def shipped(name: str, *overrides: str) -> ExperimentConfig:
     """The shipped ``configs/<name>.yaml``, resolved, with ``--set``-style overrides."""
-    from ilctrack.load import load_config
+    from ilctrack.config.load import load_config
 
     data = load_config(CONFIGS / f"{name}.yaml").model_dump(mode="json")
     for override in overrides:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from ilctrack.cli import app
+from ilctrack.cli.app import app
 from tests.conftest import make_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -63,7 +63,7 @@ def test_api_run_result_has_times_figures_and_the_cli_numbers():
 
 def test_api_arguments_are_keyword_only_and_errors_name_the_field():
     import ilctrack
-    from ilctrack.load import ConfigError
+    from ilctrack.config.load import ConfigError
 
     cfg = make_config("ilc_qp")
     with pytest.raises(TypeError):
@@ -100,7 +100,7 @@ def test_to_dataframe_has_a_row_per_trial_and_sample():
 
 
 def test_run_json_is_one_document_on_stdout(tmp_path, write_config):
-    from ilctrack.paper import paper_config
+    from ilctrack.paper.configs import paper_config
 
     config = write_config(paper_config("ilc_qp"))
     done = subprocess.run(
@@ -126,7 +126,7 @@ def test_run_json_is_one_document_on_stdout(tmp_path, write_config):
 
 
 def test_a_run_piped_to_a_file_shows_progress_lines(tmp_path, write_config):
-    from ilctrack.paper import paper_config
+    from ilctrack.paper.configs import paper_config
 
     # MPC through cvxpy, 30 trials: several seconds, so at least one heartbeat (every 2 s)
     config = write_config(paper_config("mpc"))
@@ -148,8 +148,7 @@ def test_heartbeat_prints_while_a_long_trial_runs(monkeypatch, capsys):
     # A plain line at least every HEARTBEAT_S seconds, even when no trial finishes.
     import time
 
-    from ilctrack import cli
-
+    from ilctrack.cli import app as cli
     monkeypatch.setattr(cli, "HEARTBEAT_S", 0.05)
     with cli._PlainProgress("slow", 3) as progress:
         time.sleep(0.3)
@@ -164,7 +163,7 @@ def test_heartbeat_prints_while_a_long_trial_runs(monkeypatch, capsys):
     [(["validate"], "valid"), (["compare"], "rows")],
 )
 def test_json_of_validate_and_compare(tmp_path, write_config, args, key):
-    from ilctrack.paper import paper_config
+    from ilctrack.paper.configs import paper_config
 
     config = write_config(paper_config("ilc_qp"))
     extra = ["--results-dir", str(tmp_path / "r")] if args[0] == "compare" else []
@@ -175,7 +174,7 @@ def test_json_of_validate_and_compare(tmp_path, write_config, args, key):
 
 
 def test_validate_json_for_a_bad_config_says_why(write_config):
-    from ilctrack.paper import paper_config
+    from ilctrack.paper.configs import paper_config
 
     data = paper_config("ilc_qp")
     data["controller"]["tolerance"] = -1
@@ -195,16 +194,16 @@ def test_version_and_help():
 
 def test_importing_ilctrack_sets_no_backend_and_imports_little():
     code = (
-        "import sys, matplotlib\nmatplotlib.use('svg')\nimport ilctrack, ilctrack.plotting\n"
+        "import sys, matplotlib\nmatplotlib.use('svg')\nimport ilctrack, ilctrack.plots.runs\n"
         "assert matplotlib.get_backend() == 'svg'\n"
-        "import ilctrack.cli\nassert 'cvxpy' not in sys.modules, 'cvxpy imported at start'\n"
+        "import ilctrack.cli.app\nassert 'cvxpy' not in sys.modules, 'cvxpy imported at start'\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
 
 
 def test_a_learning_run_that_leaves_its_limits_warns(tmp_path, write_config):
-    from ilctrack.paper import paper_config
+    from ilctrack.paper.configs import paper_config
 
     data = paper_config("ilc_qp")
     data["input_limits"] = [-0.5, 0.5]  # collocation stays inside; ILC-QP does not

@@ -19,10 +19,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from ilctrack.cli import app
-from ilctrack.contraction import require_invertible_nominal
-from ilctrack.load import load_config, parse_yaml, validate
-from ilctrack.paper import CONTROLLERS, paper_config
+from ilctrack.cli.app import app
+from ilctrack.criterion.contraction import require_invertible_nominal
+from ilctrack.config.load import load_config, parse_yaml, validate
+from ilctrack.paper.configs import CONTROLLERS, paper_config
 
 runner = CliRunner()
 COMMANDS = ("validate", "check-contraction", "run")

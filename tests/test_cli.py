@@ -8,9 +8,9 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from ilctrack.cli import app
-from ilctrack.paper import paper_config
-from ilctrack.runner import run_experiment
+from ilctrack.cli.app import app
+from ilctrack.paper.configs import paper_config
+from ilctrack.experiment.runner import run_experiment
 from tests.conftest import make_config, velocity_gain_plant
 
 runner = CliRunner()
@@ -270,7 +270,7 @@ def test_unwritable_results_dir(tmp_path, write_config):
     ],
 )
 def test_usage_errors_of_the_program_are_one_line(args, message):
-    # The real program (CliRunner bypasses ilctrack.cli.main, which formats these).
+    # The real program (CliRunner bypasses ilctrack.cli.app.main, which formats these).
     import subprocess
     import sys
 

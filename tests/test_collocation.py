@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from ilctrack.controllers.collocation import direct_collocation, waypoint_steps
-from ilctrack.runner import run_experiment
-from ilctrack.solve import SolverFailure, SolveStatus
+from ilctrack.core.collocation import direct_collocation, waypoint_steps
+from ilctrack.experiment.runner import run_experiment
+from ilctrack.core.solve import SolverFailure, SolveStatus
 from tests.conftest import build, make_config
 
 
@@ -49,7 +49,7 @@ def test_collocation_meets_the_waypoints_on_the_nominal_model():
     u, x = direct_collocation(problem, problem.collocation)
     _, y = problem.nominal.simulate(u, problem.x0)
     assert waypoint_steps([wp.fraction for wp in cfg.collocation.waypoints], 100) == [25, 50, 75]
-    # y[k] is the output at step k + 1 (ilctrack.signals)
+    # y[k] is the output at step k + 1 (ilctrack.core.signals)
     np.testing.assert_allclose(y[[24, 49, 74]], [[-1, 1], [-2, 0], [-1, -1]], atol=1e-8)
     np.testing.assert_allclose(x[-1], 0, atol=1e-8)
     np.testing.assert_allclose(x[1:] @ problem.nominal.C.T, y, atol=1e-8)

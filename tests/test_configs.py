@@ -5,10 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ilctrack.config import ExperimentConfig
-from ilctrack.load import load_config, validate
-from ilctrack.numerics import weight_matrix
-from ilctrack.paper import CONTROLLERS, paper_config
+from ilctrack.config.experiment import ExperimentConfig
+from ilctrack.config.load import load_config, validate
+from ilctrack.core.numerics import weight_matrix
+from ilctrack.paper.configs import CONTROLLERS, paper_config
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -66,7 +66,7 @@ def test_committed_schema_is_current():
 
 def test_committed_config_reference_is_current():
     # docs/config-reference.md is generated from the schema: `ilctrack schema --markdown`
-    from ilctrack.reference_doc import config_reference_markdown
+    from ilctrack.config.reference_doc import config_reference_markdown
 
     committed = (CONFIGS.parent / "docs" / "config-reference.md").read_text()
     assert committed == config_reference_markdown()
@@ -83,7 +83,7 @@ def test_every_schema_part_has_a_readable_name():
 
 def test_a_transfer_function_model_equals_the_same_model_in_state_space():
     # 1 / s^2 per axis is the paper's double integrator; 0.8 / s^2 its plant (velocity gain)
-    from ilctrack.runner import run_experiment
+    from ilctrack.experiment.runner import run_experiment
     from tests.conftest import make_config
 
     def tf(gain):
@@ -104,7 +104,7 @@ def test_a_transfer_function_model_equals_the_same_model_in_state_space():
 def test_models_from_python_control_equal_the_yaml_ones():
     control = pytest.importorskip("control")
     import ilctrack
-    from ilctrack.runner import run_experiment
+    from ilctrack.experiment.runner import run_experiment
     from tests.conftest import make_config
 
     s = control.tf("s")
@@ -149,7 +149,7 @@ def test_models_from_python_control_equal_the_yaml_ones():
         reference=reference,
     )
     np.testing.assert_allclose(run_experiment(cfg).outputs[0], runs[1].outputs[0], atol=1e-9)
-    from ilctrack.load import ConfigError
+    from ilctrack.config.load import ConfigError
 
     with pytest.raises(ConfigError, match="plant.dt: a discrete-time model sampled at 0.1 s"):
         make_config(

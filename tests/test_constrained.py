@@ -6,9 +6,9 @@ import pytest
 import scipy.optimize
 from conftest import build, discretize, shipped
 
-from ilctrack.metrics import Metrics
-from ilctrack.runner import run_experiment
-from ilctrack.signals import lift
+from ilctrack.results.metrics import Metrics
+from ilctrack.experiment.runner import run_experiment
+from ilctrack.core.signals import lift
 
 
 def box_least_squares(cfg) -> np.ndarray:
@@ -106,7 +106,7 @@ def test_the_problem_is_parametrised_once():
 
 
 def test_a_constrained_config_without_any_constraint_is_refused():
-    from ilctrack.load import ConfigError
+    from ilctrack.config.load import ConfigError
 
     with pytest.raises(ConfigError, match="controller.kind: ilc_constrained needs a constraint"):
         shipped("constrained", "input_limits=null")

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from ilctrack.contraction import check_contraction, iteration_operator, paper_operator
-from ilctrack.runner import run_experiment
+from ilctrack.criterion.contraction import check_contraction, iteration_operator, paper_operator
+from ilctrack.experiment.runner import run_experiment
 from tests.conftest import (
     build,
     discretize,
@@ -190,8 +190,8 @@ def test_an_ill_conditioned_criterion_is_a_status_with_its_own_exit_code(write_c
 
     from typer.testing import CliRunner
 
-    from ilctrack.cli import app
-    from ilctrack.paper import paper_config
+    from ilctrack.cli.app import app
+    from ilctrack.paper.configs import paper_config
 
     data = paper_config(kind)
     data.update(plant=triple_integrator(0.8), nominal=triple_integrator(1.0), x0=None)

@@ -4,9 +4,9 @@ where both fit, and at a size the dense path cannot take."""
 import numpy as np
 import pytest
 
-from ilctrack.contraction import check_contraction
-from ilctrack.criterion import operator_criterion
-from ilctrack.operators import SimulatedLifted
+from ilctrack.criterion.contraction import check_contraction
+from ilctrack.criterion.norms import operator_criterion
+from ilctrack.core.operators import SimulatedLifted
 from tests.conftest import make_config, random_plant, velocity_gain_plant
 
 
@@ -40,7 +40,7 @@ def test_operator_figures_equal_the_dense_ones(top):
 
 
 def test_operator_norms_equal_the_dense_matrix_on_a_random_plant():
-    from ilctrack.models import StateSpace
+    from ilctrack.core.models import StateSpace
 
     def model(seed):
         data = random_plant(np.random.default_rng(seed), 3, 2, 2)

@@ -9,8 +9,8 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from ilctrack.criterion import CriterionFigures, operator_figures, paper_criterion
-from ilctrack.models import StateSpace
+from ilctrack.criterion.norms import CriterionFigures, operator_figures, paper_criterion
+from ilctrack.core.models import StateSpace
 
 FIGURES = ("norm_2", "norm_inf", "spectral_radius")
 

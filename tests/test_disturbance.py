@@ -1,15 +1,15 @@
-"""Noise and disturbances on the actual plant (ilctrack.plant): what each adds, seeded
+"""Noise and disturbances on the actual plant (ilctrack.experiment.plant): what each adds, seeded
 and reproducible, recorded in the metrics; the laws never see them."""
 
 import numpy as np
 import pytest
 from conftest import CONFIGS, build, discretize, make_config, shipped
 
-from ilctrack.build import build_experiment
-from ilctrack.load import ConfigError
-from ilctrack.metrics import Metrics
-from ilctrack.plant import SimulatedPlant
-from ilctrack.runner import run_experiment
+from ilctrack.experiment.build import build_experiment
+from ilctrack.config.load import ConfigError
+from ilctrack.results.metrics import Metrics
+from ilctrack.experiment.plant import SimulatedPlant
+from ilctrack.experiment.runner import run_experiment
 
 
 def source(cfg):

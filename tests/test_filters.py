@@ -1,4 +1,4 @@
-"""The Q-filter and the learning gain (ilctrack.filters): zero phase, the designed gain,
+"""The Q-filter and the learning gain (ilctrack.core.filters): zero phase, the designed gain,
 u_{k+1} = Q(u_k + gamma du) for any law, off by default, and a lower noise floor."""
 
 import numpy as np
@@ -6,9 +6,9 @@ import pytest
 import scipy.signal
 from conftest import make_config, make_law, one_update, shipped
 
-from ilctrack.filters import QFilter, Robust, check_filter, robust
-from ilctrack.metrics import Metrics
-from ilctrack.runner import run_experiment
+from ilctrack.core.filters import QFilter, Robust, check_filter, robust
+from ilctrack.results.metrics import Metrics
+from ilctrack.experiment.runner import run_experiment
 
 
 @pytest.mark.parametrize("frequency", [0.5, 2.0, 5.0, 12.0])
@@ -80,7 +80,7 @@ def test_without_filter_or_gain_the_law_is_its_own():
 
 
 def test_a_cutoff_past_nyquist_or_a_filter_longer_than_the_trial_is_refused():
-    from ilctrack.load import ConfigError
+    from ilctrack.config.load import ConfigError
 
     with pytest.raises(ConfigError, match="controller.q_filter.cutoff_hz: must be below the Nyq"):
         make_config("ilc_qp", "controller.q_filter={cutoff_hz: 5.0}")  # dt = 0.1: 5 Hz
@@ -90,7 +90,7 @@ def test_a_cutoff_past_nyquist_or_a_filter_longer_than_the_trial_is_refused():
 
 
 def _q(cutoff_hz):
-    from ilctrack.schema import QFilterConfig
+    from ilctrack.config.schema import QFilterConfig
 
     return QFilterConfig(cutoff_hz=cutoff_hz)
 

@@ -28,8 +28,8 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from ilctrack import load
-from ilctrack.check import (
+from ilctrack.config import load
+from ilctrack.results.check import (
     MISSING,
     CorruptResult,
     NotAResultFolder,
@@ -37,10 +37,10 @@ from ilctrack.check import (
     read_run_folder,
     validate_tolerances,
 )
-from ilctrack.cli import app
-from ilctrack.load import ConfigError, apply_override, load_config, parse_yaml, read_yaml
-from ilctrack.runner import run_experiment
-from ilctrack.textsafe import printable
+from ilctrack.cli.app import app
+from ilctrack.config.load import ConfigError, apply_override, load_config, parse_yaml, read_yaml
+from ilctrack.experiment.runner import run_experiment
+from ilctrack.core.textsafe import printable
 
 ROOT = Path(__file__).resolve().parents[1]
 # experiment configs (a sweep file names a base config and is not one)

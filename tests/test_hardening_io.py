@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from ilctrack import folders
-from ilctrack.cli import app
-from ilctrack.folders import AtomicFolder, sigint_held
-from ilctrack.paper import paper_config
+from ilctrack.results import folders
+from ilctrack.cli.app import app
+from ilctrack.results.folders import AtomicFolder, sigint_held
+from ilctrack.paper.configs import paper_config
 
 runner = CliRunner()
 
@@ -80,7 +80,7 @@ def test_a_disk_full_while_writing_keeps_the_computation_elsewhere(
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device", "trajectory.png")
 
-    monkeypatch.setattr("ilctrack.plotting.save_run_figures", full)
+    monkeypatch.setattr("ilctrack.plots.runs.save_run_figures", full)
     config = write_config(paper_config("ilc_qp"))
     results = tmp_path / "results"
     result = runner.invoke(app, ["run", str(config), "--results-dir", str(results), "-q"])
@@ -141,8 +141,7 @@ def test_sigint_is_held_while_a_folder_is_published():
 def test_the_interrupt_message_matches_what_is_on_disk(tmp_path, write_config, monkeypatch):
     config = write_config(paper_config("dc"))
     results = tmp_path / "r"
-    from ilctrack import cli
-
+    from ilctrack.cli import app as cli
     # Ctrl-C while printing the summary: the folder is published, and the message says so
     real = cli._summary
 
@@ -161,7 +160,7 @@ def test_the_interrupt_message_matches_what_is_on_disk(tmp_path, write_config, m
     def interrupted_plots(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("ilctrack.plotting.save_run_figures", interrupted_plots)
+    monkeypatch.setattr("ilctrack.plots.runs.save_run_figures", interrupted_plots)
     other = tmp_path / "r2"
     result = runner.invoke(app, ["run", str(config), "--results-dir", str(other)])
     assert result.exit_code == 130
@@ -212,8 +211,8 @@ def test_a_ctrl_c_during_a_config_dump_is_delivered_after_it(monkeypatch):
     is whole (the flaky SIGINT test that exited 0 mid-write)."""
     import signal
 
-    from ilctrack.config import ExperimentConfig
-    from ilctrack.metrics import config_dump
+    from ilctrack.config.experiment import ExperimentConfig
+    from ilctrack.results.metrics import config_dump
     from tests.conftest import make_config
 
     cfg = make_config("mpc")

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from ilctrack.controllers.collocation import direct_collocation
+from ilctrack.core.collocation import direct_collocation
 from ilctrack.controllers.ilc_lqr import lqr_gain
-from ilctrack.numerics import weight_matrix
-from ilctrack.runner import run_experiment
-from ilctrack.signals import error_norm, lift, unlift
+from ilctrack.core.numerics import weight_matrix
+from ilctrack.experiment.runner import run_experiment
+from ilctrack.core.signals import error_norm, lift, unlift
 from tests.conftest import (
     build,
     discretize,
@@ -268,7 +268,7 @@ def test_reversed_trial_adjoint_is_exact_for_symmetric_markov_parameters():
 
 
 def one_trial(e):
-    from ilctrack.controllers.base import Trial
+    from ilctrack.core.protocol import Trial
 
     return Trial(u=np.zeros_like(e), y=np.zeros_like(e), e=e)
 

@@ -11,14 +11,14 @@ import pytest
 import scipy.linalg
 from typer.testing import CliRunner
 
-from ilctrack.cli import app
-from ilctrack.contraction import check_contraction
-from ilctrack.runner import run_experiment
+from ilctrack.cli.app import app
+from ilctrack.criterion.contraction import check_contraction
+from ilctrack.experiment.runner import run_experiment
 from tests.conftest import make_config, random_plant
 
 
 def zoh(model: dict, dt: float):
-    """Exact ZOH from the block exponential (Van Loan), apart from ilctrack.models."""
+    """Exact ZOH from the block exponential (Van Loan), apart from ilctrack.core.models."""
     A, B, C = (np.asarray(model[k], dtype=float) for k in "ABC")
     n, m = B.shape
     block = scipy.linalg.expm(np.block([[A, B], [np.zeros((m, n + m))]]) * dt)
@@ -83,14 +83,14 @@ def check_against_reference(cfg, plant, updates):
 
 def test_ilc_pd_on_the_papers_setup_is_the_law():
     cfg = pd_config("controller.kp=0.5", "controller.kd=5", "controller.max_iterations=15")
-    from ilctrack.paper import ACTUAL
+    from ilctrack.paper.configs import ACTUAL
 
     check_against_reference(cfg, ACTUAL, 15)
 
 
 def test_the_shipped_config_runs_its_documented_course():
     # configs/ilc_pd.yaml: D-type on the paper's plant; the error grows first, then falls.
-    from ilctrack.load import load_config
+    from ilctrack.config.load import load_config
 
     result = run_experiment(load_config("configs/ilc_pd.yaml"))
     history = np.asarray(result.error_history)
@@ -179,7 +179,7 @@ def test_check_contraction_states_the_pd_laws_operator_and_it_predicts_the_run()
     ],
 )
 def test_bad_gains_are_one_line_naming_the_field(write_config, override, expected):
-    from ilctrack.paper import paper_config
+    from ilctrack.paper.configs import paper_config
 
     data = paper_config("ilc_qp")
     data["controller"] = {"kind": "ilc_pd", "kp": 1.0}
@@ -189,7 +189,7 @@ def test_bad_gains_are_one_line_naming_the_field(write_config, override, expecte
 
 
 def test_a_scalar_gain_on_a_non_square_plant_is_refused(write_config):
-    from ilctrack.paper import paper_config
+    from ilctrack.paper.configs import paper_config
 
     data = paper_config("ilc_qp")
     del data["signals"]

@@ -6,16 +6,16 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from ilctrack.cli import app
+from ilctrack.cli.app import app
 from ilctrack.controllers import REGISTRY
-from ilctrack.controllers.base import Request, Trial, load_state, save_state
-from ilctrack.plant import SimulatedPlant
-from ilctrack.runner import run_experiment
+from ilctrack.core.protocol import Request, Trial, load_state, save_state
+from ilctrack.experiment.plant import SimulatedPlant
+from ilctrack.experiment.runner import run_experiment
 from tests.conftest import build, make_config, make_law
 
 
 def test_every_kind_of_the_schema_is_registered_and_described():
-    from ilctrack.config import ExperimentConfig
+    from ilctrack.config.experiment import ExperimentConfig
 
     schema = ExperimentConfig.model_json_schema()
     kinds = {
@@ -107,7 +107,7 @@ def test_the_model_free_law_never_sees_the_plant():
             return super().run(u)
 
     problem, plant = build(cfg)
-    from ilctrack.build import build_experiment
+    from ilctrack.experiment.build import build_experiment
 
     source = CountingPlant(build_experiment(cfg).plant_model, problem.x0)
     result = run_experiment(cfg, source=source)

@@ -5,7 +5,7 @@ import pytest
 import scipy.linalg
 
 from ilctrack.controllers.ilc_lqr import lqr_gain, lqr_gain_svd
-from ilctrack.runner import run_experiment
+from ilctrack.experiment.runner import run_experiment
 from tests.conftest import build, make_config
 
 

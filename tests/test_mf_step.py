@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from conftest import build, discretize, make_config, make_law, one_update
 
-from ilctrack.build import build_experiment
-from ilctrack.plant import SimulatedPlant
-from ilctrack.runner import run_experiment
-from ilctrack.signals import lift
+from ilctrack.experiment.build import build_experiment
+from ilctrack.experiment.plant import SimulatedPlant
+from ilctrack.experiment.runner import run_experiment
+from ilctrack.core.signals import lift
 
 
 def two_norms(result):
@@ -96,7 +96,7 @@ def test_free_response_modes_give_the_adjoint_under_a_repeating_disturbance(mode
     rng = np.random.default_rng(2)
     u, e = rng.normal(size=(100, 2)), rng.normal(size=(100, 2))
     law = make_law(cfg)
-    from ilctrack.controllers.base import Trial
+    from ilctrack.core.protocol import Trial
 
     state = law.start()[1]
     trial = Trial(u=u, y=plant.run(u), e=e)
@@ -127,7 +127,7 @@ def test_repeats_average_the_noise_and_scale_keeps_the_adjoint():
             plant = SimulatedPlant(
                 experiment.plant_model, experiment.problem.x0, experiment.disturbance, seed
             )
-            from ilctrack.controllers.base import Trial
+            from ilctrack.core.protocol import Trial
 
             law = make_law(cfg)
             state = law.start()[1]
@@ -176,7 +176,7 @@ def test_direction_trial_curvature_is_the_lagged_cauchy_step():
 def test_noise_options_lower_the_model_free_floor():
     # configs/ilc_mf_noisy.yaml (sigma = 1 mm, a constant input disturbance): differential
     # experiments, repeats, scale and direction_trial curvature against plain BB
-    from ilctrack.load import apply_override, load_config, validate
+    from ilctrack.config.load import apply_override, load_config, validate
 
     path = Path(__file__).resolve().parent.parent / "configs" / "ilc_mf_noisy.yaml"
 

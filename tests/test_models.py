@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from ilctrack.models import StateSpace
-from ilctrack.paper import ACTUAL, NOMINAL
-from ilctrack.signals import error_norm, lift, time_reverse, unlift
+from ilctrack.core.models import StateSpace
+from ilctrack.paper.configs import ACTUAL, NOMINAL
+from ilctrack.core.signals import error_norm, lift, time_reverse, unlift
 from tests.conftest import random_plant
 
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from ilctrack.runner import run_experiment
+from ilctrack.experiment.runner import run_experiment
 from tests.conftest import build, discretize, make_config, make_law
 
 

@@ -1,12 +1,12 @@
-"""The condensed MPC backend (ilctrack.qp) against the cvxpy backend, the reference: the
+"""The condensed MPC backend (ilctrack.core.qp) against the cvxpy backend, the reference: the
 same trajectory to 1e-6 with the limits inactive, binding at times, and binding always;
 on the paper's plant and on random plants and weights not in the repository."""
 
 import numpy as np
 import pytest
 
-from ilctrack.qp import CondensedQP, prediction_matrices
-from ilctrack.runner import RunStatus, run_experiment
+from ilctrack.core.qp import CondensedQP, prediction_matrices
+from ilctrack.experiment.runner import RunStatus, run_experiment
 from tests.conftest import build, make_config, make_law, random_plant
 
 

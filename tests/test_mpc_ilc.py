@@ -1,7 +1,7 @@
 """mpc_ilc: MPC with a feedforward learned on the closed loop.
 
 Every figure is derived a second way: the closed loop's lifted map T by impulse trials of
-the real policy on the plant (not by ilctrack.closed_loop), the error of the next trial
+the real policy on the plant (not by ilctrack.core.closed_loop), the error of the next trial
 by the iteration operator applied to the last one, and the floors against plain ILC and
 plain MPC run on the same disturbed plant.
 """
@@ -13,14 +13,14 @@ import pytest
 from typer.testing import CliRunner
 
 import ilctrack
-from ilctrack.build import build_experiment
-from ilctrack.cli import app
-from ilctrack.contraction import check_contraction
+from ilctrack.experiment.build import build_experiment
+from ilctrack.cli.app import app
+from ilctrack.criterion.contraction import check_contraction
 from ilctrack.controllers import mpc_ilc
-from ilctrack.load import validate
-from ilctrack.paper import paper_config
-from ilctrack.plant import SimulatedPlant
-from ilctrack.signals import lift
+from ilctrack.config.load import validate
+from ilctrack.paper.configs import paper_config
+from ilctrack.experiment.plant import SimulatedPlant
+from ilctrack.core.signals import lift
 
 # the noisy, disturbed setup of the README's comparison
 DISTURBED = {
@@ -311,7 +311,7 @@ def readme_compare_command() -> list[str]:
 def test_the_readme_comparison_is_the_tested_setup_and_its_table_is_generated():
     """The README's command sets exactly DISTURBED (seed 1) on every config, and its
     tables are docs/figures/mpc_copes.md's, whose MPC + ILC-NO floor a run reproduces."""
-    from ilctrack.load import load_config
+    from ilctrack.config.load import load_config
 
     args = readme_compare_command()
     configs = [a for a in args if a.endswith(".yaml")]
@@ -337,8 +337,8 @@ def test_the_readme_comparison_is_the_tested_setup_and_its_table_is_generated():
 def test_a_sweep_point_runs_mpc_ilc_with_its_label_and_closed_loop_figures():
     """A sweep runs every law: the row of an mpc_ilc point names its learning law and
     carries eq. 47 of the closed loops (check-contraction's figures)."""
-    from ilctrack.metrics import config_dump
-    from ilctrack.sweep import run_point
+    from ilctrack.results.metrics import config_dump
+    from ilctrack.sweeps.spec import run_point
 
     cfg = config({"kind": "mpc_ilc", "max_iterations": 3, "learning": {"kind": "ilc_mf"}})
     row = run_point(config_dump(cfg))
@@ -359,7 +359,7 @@ def test_the_learned_feedforward_is_kept_and_replays_the_last_trial(tmp_path):
     np.testing.assert_array_equal(y, result.outputs[-1])
     np.testing.assert_array_equal(u, result.inputs[-1])
     assert np.abs(f).max() == result.diagnostics["max_abs_feedforward"][-1]
-    from ilctrack.results import write_run
+    from ilctrack.results.run_folder import write_run
 
     folder = write_run(result, tmp_path)
     with np.load(folder / "trials.npz") as data:

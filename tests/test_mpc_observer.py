@@ -1,5 +1,5 @@
-"""Output-feedback MPC (the steady-state Kalman filter of ilctrack.observers), offset-free
-MPC (mpc_offset_free) and the MPC as a linear closed loop (ilctrack.closed_loop), each held
+"""Output-feedback MPC (the steady-state Kalman filter of ilctrack.core.observers), offset-free
+MPC (mpc_offset_free) and the MPC as a linear closed loop (ilctrack.core.closed_loop), each held
 to an independent derivation: the Riccati equation in closed form and as the limit of the
 time-varying filter, the separation principle on an exact model, the estimation-error
 recursion, zero steady error under constant disturbances and gain mismatch, the step QP
@@ -11,14 +11,14 @@ import pytest
 from typer.testing import CliRunner
 
 import ilctrack
-from ilctrack.build import build_experiment
-from ilctrack.cli import app
-from ilctrack.closed_loop import closed_loop
+from ilctrack.experiment.build import build_experiment
+from ilctrack.cli.app import app
+from ilctrack.core.closed_loop import closed_loop
 from ilctrack.controllers import mpc as mpc_module
 from ilctrack.controllers import mpc_offset_free
-from ilctrack.observers import kalman_gain
-from ilctrack.paper import NOMINAL
-from ilctrack.plant import SimulatedPlant
+from ilctrack.core.observers import kalman_gain
+from ilctrack.paper.configs import NOMINAL
+from ilctrack.experiment.plant import SimulatedPlant
 from tests.conftest import discretize, make_config, random_plant
 
 OFFSET_FREE = "controller.kind=mpc_offset_free"
@@ -488,7 +488,7 @@ runner = CliRunner()
 
 
 def paper_dict(**controller):
-    from ilctrack.paper import paper_config
+    from ilctrack.paper.configs import paper_config
 
     data = paper_config("mpc")
     data["controller"].update(controller)
@@ -709,7 +709,7 @@ def test_full_state_mpc_on_a_plant_of_other_state_count_is_refused_in_one_line(w
     """The MPC without observer measures the plant's state with its nominal model's size:
     validate refuses a plant of another state count in one line (exit 2), as it accepts
     the same config with an observer."""
-    from ilctrack.paper import paper_config
+    from ilctrack.paper.configs import paper_config
 
     data = paper_config("mpc")
     del data["signals"]

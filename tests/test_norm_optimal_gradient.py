@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from conftest import build, discretize, make_config, make_law, one_update, random_plant
 
-from ilctrack.contraction import check_contraction
-from ilctrack.load import validate
-from ilctrack.runner import run_experiment
-from ilctrack.signals import lift
+from ilctrack.criterion.contraction import check_contraction
+from ilctrack.config.load import validate
+from ilctrack.experiment.runner import run_experiment
+from ilctrack.core.signals import lift
 
 
 def config(controller: dict, *overrides, **top):
@@ -100,7 +100,7 @@ def test_gradient_ilc_decreases_the_error_every_trial_below_the_bound():
 
 def test_norm_optimal_by_the_riccati_sweep_equals_the_dense_gain():
     # above the dense size the gain is applied by a Riccati sweep over the trial
-    from ilctrack.runner import run_experiment
+    from ilctrack.experiment.runner import run_experiment
 
     def cfg(representation):
         return make_config(
@@ -121,7 +121,7 @@ def test_norm_optimal_by_the_riccati_sweep_equals_the_dense_gain():
 
 
 def test_constrained_ilc_refuses_above_the_dense_size():
-    from ilctrack.load import ConfigError
+    from ilctrack.config.load import ConfigError
 
     with pytest.raises(ConfigError, match="duration: ilc_constrained builds the lifted G_nominal"):
         make_config(

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from ilctrack.cli import app
-from ilctrack.runner import run_experiment
+from ilctrack.cli.app import app
+from ilctrack.experiment.runner import run_experiment
 from tests.conftest import make_config, velocity_gain_plant
 from tests.test_contraction import triple_integrator
 
@@ -85,7 +85,7 @@ def test_an_inaccurate_solve_is_a_status_not_a_stray_warning(recwarn):
 
 
 def test_one_entry_is_singular(write_config):
-    from ilctrack.paper import paper_config
+    from ilctrack.paper.configs import paper_config
 
     data = paper_config("dc")
     data["x0"] = [0.0]

@@ -1,14 +1,14 @@
-"""The simulated lifted operator (ilctrack.operators.SimulatedLifted) against the dense G of
+"""The simulated lifted operator (ilctrack.core.operators.SimulatedLifted) against the dense G of
 eq. 17, the block simulation against the plain recursion, and the operator path end to end."""
 
 import numpy as np
 import pytest
 
-from ilctrack.build import FULL_HISTORY_BYTES, build_experiment
-from ilctrack.models import SHORT, DiscreteStateSpace, StateSpace, propagate
-from ilctrack.operators import DenseLifted, SimulatedLifted, lifted_operator
-from ilctrack.runner import run_experiment
-from ilctrack.solve import SolverFailure
+from ilctrack.experiment.build import FULL_HISTORY_BYTES, build_experiment
+from ilctrack.core.models import SHORT, DiscreteStateSpace, StateSpace, propagate
+from ilctrack.core.operators import DenseLifted, SimulatedLifted, lifted_operator
+from ilctrack.experiment.runner import run_experiment
+from ilctrack.core.solve import SolverFailure
 from tests.conftest import make_config, random_plant
 
 

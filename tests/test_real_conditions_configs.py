@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from ilctrack.load import load_config
+from ilctrack.config.load import load_config
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from ilctrack.reference import circle_angle, paper_circle
+from ilctrack.core.reference import circle_angle, paper_circle
 
 
 def theta_dot_eq1(t: float) -> float:
@@ -31,7 +31,7 @@ def test_circle_starts_and_ends_at_the_origin_and_passes_the_quarter_points():
 
 
 def test_figure_eight_is_a_lemniscate_at_rest_at_both_ends():
-    from ilctrack.reference import figure_eight
+    from ilctrack.core.reference import figure_eight
 
     ref = figure_eight(200, 0.05, amplitude=(2.0, 1.0), center=(1.0, -1.0))
     x, y = ref[:, 0] - 1.0, ref[:, 1] + 1.0
@@ -43,7 +43,7 @@ def test_figure_eight_is_a_lemniscate_at_rest_at_both_ends():
 
 
 def test_waypoint_path_passes_each_point_at_its_time_with_minimum_jerk_timing():
-    from ilctrack.reference import minimum_jerk, waypoint_path
+    from ilctrack.core.reference import minimum_jerk, waypoint_path
 
     points = np.array([[0.0, 0.0], [1.0, 2.0], [3.0, 2.0]])
     ref = waypoint_path(100, 0.1, points, np.array([0.0, 4.0, 10.0]))
@@ -61,9 +61,9 @@ def test_waypoint_path_passes_each_point_at_its_time_with_minimum_jerk_timing():
 def test_csv_reference_relative_to_the_config_and_resampled(tmp_path):
     import yaml
 
-    from ilctrack.load import load_config
-    from ilctrack.paper import paper_config
-    from ilctrack.reference import paper_circle
+    from ilctrack.config.load import load_config
+    from ilctrack.paper.configs import paper_config
+    from ilctrack.core.reference import paper_circle
 
     exact = paper_circle(100, 0.1)
     rows = ["t,x,y"]
@@ -74,7 +74,7 @@ def test_csv_reference_relative_to_the_config_and_resampled(tmp_path):
     data["reference"] = {"kind": "csv", "path": "refs/circle.csv"}
     config = tmp_path / "c.yaml"
     config.write_text(yaml.safe_dump(data))
-    from ilctrack.build import build_experiment
+    from ilctrack.experiment.build import build_experiment
 
     cfg = load_config(config)
     np.testing.assert_allclose(build_experiment(cfg).problem.reference, exact, rtol=1e-15)
@@ -88,7 +88,7 @@ def test_csv_reference_relative_to_the_config_and_resampled(tmp_path):
     config.write_text(yaml.safe_dump(data))
     import pytest as _pytest
 
-    from ilctrack.load import ConfigError
+    from ilctrack.config.load import ConfigError
 
     with _pytest.raises(ConfigError, match="reference.path: .*1001 samples; expected N = 100"):
         load_config(config)
@@ -99,7 +99,7 @@ def test_csv_reference_relative_to_the_config_and_resampled(tmp_path):
 
 
 def test_a_run_follows_a_figure_eight():
-    from ilctrack.runner import run_experiment
+    from ilctrack.experiment.runner import run_experiment
     from tests.conftest import make_config
 
     cfg = make_config(

@@ -26,11 +26,12 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from ilctrack import provenance, results
-from ilctrack.cli import app
-from ilctrack.load import validate
-from ilctrack.paper import paper_config
-from ilctrack.results import (
+from ilctrack.results import provenance
+from ilctrack.results import run_folder as results
+from ilctrack.cli.app import app
+from ilctrack.config.load import validate
+from ilctrack.paper.configs import paper_config
+from ilctrack.results.run_folder import (
     INCOMPLETE,
     RUN_FILES,
     VOLATILE_KEYS,
@@ -38,7 +39,7 @@ from ilctrack.results import (
     git_commit,
     write_run,
 )
-from ilctrack.runner import run_experiment
+from ilctrack.experiment.runner import run_experiment
 
 SCRIPT = Path(sys.executable).parent / "ilctrack"
 PROGRAMS = {"script": [str(SCRIPT)], "module": [sys.executable, "-m", "ilctrack"]}
@@ -308,7 +309,7 @@ def test_ctrl_c_in_compare_exits_130_and_writes_nothing(tmp_path, monkeypatch):
     def plot_interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("ilctrack.plotting.plot_compare", plot_interrupted)
+    monkeypatch.setattr("ilctrack.plots.runs.plot_compare", plot_interrupted)
     config = config_file(tmp_path, "dc")
     args = ["compare", str(config), "--results-dir", str(tmp_path / "r")]
     result = CliRunner().invoke(app, args)

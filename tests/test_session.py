@@ -11,9 +11,9 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from ilctrack.cli import app
-from ilctrack.load import load_config
-from ilctrack.runner import run_experiment
+from ilctrack.cli.app import app
+from ilctrack.config.load import load_config
+from ilctrack.experiment.runner import run_experiment
 
 ROOT = Path(__file__).resolve().parent.parent
 runner = CliRunner()
@@ -180,8 +180,7 @@ def test_a_step_cut_short_can_be_repeated_and_a_session_resumes_elsewhere(starte
     # a kill after the answer was copied in but before session.json moved on
     import shutil
 
-    from ilctrack import session as sessions
-
+    from ilctrack.sessions import session as sessions
     real = sessions._save_meta
 
     def killed(folder, meta):

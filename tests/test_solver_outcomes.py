@@ -4,9 +4,9 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from ilctrack import solve as solve_module
-from ilctrack.runner import run_experiment
-from ilctrack.solve import SolverFailure, SolveStatus, solve
+from ilctrack.core import solve as solve_module
+from ilctrack.experiment.runner import run_experiment
+from ilctrack.core.solve import SolverFailure, SolveStatus, solve
 from tests.conftest import make_config
 
 
@@ -95,7 +95,7 @@ def test_mpc_given_a_non_finite_state_returns_a_non_finite_input():
 
 
 def test_status_strings_are_cvxpys():
-    from ilctrack.solve import _STATUS
+    from ilctrack.core.solve import _STATUS
 
     assert {
         cp.OPTIMAL,
@@ -137,7 +137,7 @@ def test_mpc_data_cvxpy_refuses_is_a_status():
 
 
 def test_a_run_with_huge_limits_still_writes_its_plots(tmp_path):
-    from ilctrack.results import write_run
+    from ilctrack.results.run_folder import write_run
 
     result = run_experiment(make_config("dc", "input_limits=[-1e308, 1e308]"))
     folder = write_run(result, tmp_path)

@@ -18,11 +18,11 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from ilctrack.cli import app
-from ilctrack.load import ConfigError
-from ilctrack.paper import paper_config
-from ilctrack.sweep import parse_sweep, run_point, tasks, trial_figures
-from ilctrack.sweep_table import read_table
+from ilctrack.cli.app import app
+from ilctrack.config.load import ConfigError
+from ilctrack.paper.configs import paper_config
+from ilctrack.sweeps.spec import parse_sweep, run_point, tasks, trial_figures
+from ilctrack.sweeps.table import read_table
 
 BIN = Path(sys.executable).parent
 VOLATILE = ("wall_time_s",)
@@ -340,7 +340,7 @@ def test_a_point_whose_worker_died_is_a_row_and_a_resume_runs_it_again(tmp_path)
     import dask
     from distributed import LocalCluster
 
-    from ilctrack.sweep_run import run_sweep
+    from ilctrack.sweeps.run import run_sweep
 
     sweep = parse_sweep(_sweep_file(tmp_path, [0.1, 0.12, 0.14, 0.16]).read_text(), "s")
     folder = tmp_path / "sweep"

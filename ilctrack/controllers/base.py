@@ -1,96 +1,22 @@
-"""The seam every controller plugs into: a specification for the registry, and the
-protocol the generic trial loop (:func:`ilctrack.runner.run_experiment`) drives.
+"""The registry's view of a law (:class:`LawSpec`) and what most laws share.
 
-A controller is built once from a :class:`~ilctrack.problem.TrackingProblem` (it sees the
-nominal model, never the plant) and then answers three questions, trial after trial:
-
-* :meth:`Controller.start` - what to run in trial 0, and the initial *state*;
-* :meth:`Controller.requests` - which extra experiments it needs before its next update
-  (model-free ILC's time-reversed trial); the loop runs them through the trial source;
-* optionally ``follow_up(state, trial, measured)`` - experiments that depend on what the
-  first requests measured (the safeguarded model-free step measures G h along the
-  direction h it just measured); they are run and appended to ``measured``;
-* :meth:`Controller.update` - the pure step from (state, last trial, measured requests) to
-  the next plan, the next state and this update's diagnostics.
-
-A plan is an input ``u`` ``(N, ninputs)`` run open loop, or a :class:`Policy` run closed
-loop. The state is plain data (a dict of numbers, arrays and None) so it can be saved and
-restored between trials (:func:`save_state`, :func:`load_state`); whatever the controller
-precomputed (factorisations, gains, cvxpy problems) lives on the object, not in the state.
+The protocol a law implements (plans, trials, requests, updates, state) is
+:mod:`ilctrack.core.protocol`; this module is the part that knows configs.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ilctrack.core.protocol import Controller, Plan, Request, State, Trial, Update
+
 if TYPE_CHECKING:
-    from ilctrack.problem import TrackingProblem
-    from ilctrack.schema import ScoredConfig
-
-State = dict[str, Any]
-
-
-@runtime_checkable
-class Policy(Protocol):
-    """A closed-loop policy: the input at step k from what was measured at step k.
-
-    What is measured is the policy's ``measures`` attribute, read by the trial source:
-    ``"state"`` (the default when it has none; the paper's MPC) is the full state x_k;
-    ``"output"`` is the measured output of x_k, None at k = 0 (output-feedback MPC,
-    :mod:`ilctrack.observers`). The policy never sees the plant."""
-
-    def reset(self) -> None: ...
-
-    def __call__(self, k: int, measurement: np.ndarray | None) -> np.ndarray: ...
-
-
-Plan = np.ndarray | Policy
-
-
-@dataclass(frozen=True)
-class Trial:
-    """One trial as measured: input ``u`` ``(N, ninputs)``, output ``y`` ``(N, noutputs)``,
-    tracking error ``e = r - y``."""
-
-    u: np.ndarray
-    y: np.ndarray
-    e: np.ndarray
-
-
-@dataclass(frozen=True)
-class Request:
-    """An extra experiment a law asks for: run the plan ``u`` and hand back ``y``.
-
-    ``u`` is an input ``(N, ninputs)`` run open loop, or (for a law that learns around a
-    feedback loop, ``mpc_ilc``) a :class:`Policy` run closed loop. ``kind`` names what
-    the experiment is, for a person running it on a machine (``time_reversed_error``,
-    ``zero_input``)."""
-
-    kind: str
-    u: Plan
-
-
-@dataclass(frozen=True)
-class Update:
-    plan: Plan
-    state: State
-    diagnostics: Mapping[str, float] = field(default_factory=dict)
-
-
-class Controller(Protocol):
-    max_trials: int  # trials the loop runs at most (trial 0 included)
-
-    def start(self) -> tuple[Plan, State]: ...
-
-    def requests(self, state: State, trial: Trial) -> tuple[Request, ...]: ...
-
-    def update(self, state: State, trial: Trial, measured: tuple[np.ndarray, ...]) -> Update: ...
-
+    from ilctrack.config.schema import ScoredConfig
+    from ilctrack.core.problem import TrackingProblem
 
 class LearningLaw:
     """What most learning laws share: trial 0 runs the configured initial input (``init``:
@@ -102,7 +28,7 @@ class LearningLaw:
     max_trials: int
 
     def start(self) -> tuple[Plan, State]:
-        from ilctrack.controllers.collocation import initial_input
+        from ilctrack.core.collocation import initial_input
 
         return initial_input(self.problem, self.init), {}
 
@@ -177,22 +103,3 @@ class LawSpec:
         return getattr(params, "iterations", 1)
 
 
-def save_state(path: Path, state: State) -> None:
-    """Write a law's state to ``path`` (npz; None is stored as an empty object-free flag)."""
-    arrays = {}
-    for key, value in state.items():
-        if value is None:
-            arrays[f"none:{key}"] = np.zeros(0)
-        else:
-            arrays[f"value:{key}"] = np.asarray(value, dtype=float)
-    np.savez(path, **arrays)
-
-
-def load_state(path: Path) -> State:
-    """The state :func:`save_state` wrote."""
-    out: State = {}
-    with np.load(path, allow_pickle=False) as data:
-        for name in data.files:
-            tag, key = name.split(":", 1)
-            out[key] = None if tag == "none" else np.array(data[name])
-    return out

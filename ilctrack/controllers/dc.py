@@ -2,7 +2,7 @@
 
     u = argmin sum_k u_k^T u_k  through the waypoints, on the nominal model
 
-See :func:`ilctrack.controllers.collocation.direct_collocation`. Its planned path on the
+See :func:`ilctrack.core.collocation.direct_collocation`. Its planned path on the
 nominal model is kept as the artifact ``planned_y``.
 """
 
@@ -11,9 +11,9 @@ from __future__ import annotations
 from typing import Literal
 
 from ilctrack.controllers.base import LawSpec, StaticController
-from ilctrack.controllers.collocation import direct_collocation
-from ilctrack.problem import TrackingProblem
-from ilctrack.schema import ScoredConfig
+from ilctrack.core.collocation import direct_collocation
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.config.schema import ScoredConfig
 
 
 class DCConfig(ScoredConfig):

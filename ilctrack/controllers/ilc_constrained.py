@@ -35,14 +35,16 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, field_validator
 
-from ilctrack.controllers.base import LawSpec, State, Trial, Update
-from ilctrack.controllers.collocation import initial_input
+from ilctrack.core.protocol import State, Trial, Update
+
+from ilctrack.controllers.base import LawSpec
+from ilctrack.core.collocation import initial_input
 from ilctrack.controllers.ilc_norm_optimal import check_levels, lifted_weights
-from ilctrack.operators import DenseLifted
-from ilctrack.problem import TrackingProblem
-from ilctrack.schema import LearningConfig, Levels, Number, SolverName
-from ilctrack.signals import lift, unlift
-from ilctrack.solve import solve
+from ilctrack.core.operators import DenseLifted
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.config.schema import LearningConfig, Levels, Number, SolverName
+from ilctrack.core.signals import lift, unlift
+from ilctrack.core.solve import solve
 
 
 class ILCConstrainedConfig(LearningConfig):

@@ -22,11 +22,13 @@ import numpy as np
 import scipy.sparse.linalg
 from pydantic import Field
 
-from ilctrack.controllers.base import LawSpec, State, Trial, Update
-from ilctrack.controllers.collocation import initial_input
-from ilctrack.problem import TrackingProblem
-from ilctrack.schema import LearningConfig, Number
-from ilctrack.signals import lift, unlift
+from ilctrack.core.protocol import State, Trial, Update
+
+from ilctrack.controllers.base import LawSpec
+from ilctrack.core.collocation import initial_input
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.config.schema import LearningConfig, Number
+from ilctrack.core.signals import lift, unlift
 
 
 class ILCGradientConfig(LearningConfig):

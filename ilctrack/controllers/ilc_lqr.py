@@ -22,18 +22,20 @@ import numpy as np
 import scipy.linalg
 from pydantic import Field
 
-from ilctrack.controllers.base import LawSpec, LearningLaw, State, Trial, Update
-from ilctrack.numerics import (
+from ilctrack.core.protocol import State, Trial, Update
+
+from ilctrack.controllers.base import LawSpec, LearningLaw
+from ilctrack.core.numerics import (
     INVERSE_NOT_CHECKED,
     check_invertible_lifted,
     check_weight,
     positive_definite,
     weight_matrix,
 )
-from ilctrack.problem import TrackingProblem
-from ilctrack.schema import LearningConfig, Weight
-from ilctrack.signals import lift, unlift
-from ilctrack.solve import SolverFailure, SolveStatus
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.config.schema import LearningConfig, Weight
+from ilctrack.core.signals import lift, unlift
+from ilctrack.core.solve import SolverFailure, SolveStatus
 
 # The gain is a dense (N p)^2 matrix and its SVD keeps about five of them: 4000 rows are
 # 128 MB each, 640 MB in all (and a 4000-row SVD takes minutes here; 2000 rows about 15 s

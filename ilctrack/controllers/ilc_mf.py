@@ -66,11 +66,13 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from ilctrack.controllers.base import LawSpec, Request, State, Trial, Update
-from ilctrack.controllers.collocation import initial_input
-from ilctrack.problem import TrackingProblem
-from ilctrack.schema import Integer, LearningConfig, Number
-from ilctrack.signals import error_norm, time_reverse
+from ilctrack.core.protocol import Request, State, Trial, Update
+
+from ilctrack.controllers.base import LawSpec
+from ilctrack.core.collocation import initial_input
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.config.schema import Integer, LearningConfig, Number
+from ilctrack.core.signals import error_norm, time_reverse
 
 
 class ILCMFConfig(LearningConfig):

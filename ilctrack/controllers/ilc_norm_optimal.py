@@ -30,11 +30,13 @@ import numpy as np
 import scipy.linalg
 from pydantic import Field
 
-from ilctrack.controllers.base import LawSpec, State, Trial, Update
-from ilctrack.controllers.collocation import initial_input
-from ilctrack.problem import TrackingProblem
-from ilctrack.schema import LearningConfig, Levels
-from ilctrack.signals import lift, unlift
+from ilctrack.core.protocol import State, Trial, Update
+
+from ilctrack.controllers.base import LawSpec
+from ilctrack.core.collocation import initial_input
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.config.schema import LearningConfig, Levels
+from ilctrack.core.signals import lift, unlift
 
 
 class ILCNormOptimalConfig(LearningConfig):
@@ -50,7 +52,7 @@ Config = ILCNormOptimalConfig  # the name every law module gives its config mode
 
 def lifted_weights(levels: float | list[float], width: int, N: int) -> np.ndarray:
     """The diagonal ``(N width,)`` of a per-channel weight over every sample, time-major
-    (ilctrack.signals)."""
+    (ilctrack.core.signals)."""
     per_channel = np.broadcast_to(np.asarray(levels, dtype=float), (width,))
     return np.tile(per_channel, N)
 
@@ -88,10 +90,10 @@ def _riccati_gain(model, N: int, q: np.ndarray, r: np.ndarray):
     and K_t come from one backward recursion per run, stopped once P_t is stationary (to
     1e-14): the T samples before the end are time-varying, the rest use the stationary K.
     Each update is then one backward sweep for s_t and one forward simulation, both linear
-    time-invariant outside the last T samples and run by :func:`ilctrack.models.propagate`:
+    time-invariant outside the last T samples and run by :func:`ilctrack.core.models.propagate`:
     O(N n^2) with no Python loop over the trial and nothing of size N^2.
     ``q`` and ``r`` are the lifted weights (constant over the trial)."""
-    from ilctrack.models import propagate
+    from ilctrack.core.models import propagate
 
     A, B, C = model.A, model.B, model.C
     p, m, n = C.shape[0], B.shape[1], A.shape[0]

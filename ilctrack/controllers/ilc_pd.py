@@ -3,7 +3,7 @@
     u_{k+1}[t] = u_k[t] + kp e_k[t] + kd (e_k[t] - e_k[t-1]),   e_k[-1] = 0
 
 where ``e_k[t]`` is the error at time (t+1) dt, the first sample that ``u[t]`` moves (the
-package's signal convention, :mod:`ilctrack.signals`). ``kp`` and ``kd`` are scalars (times
+package's signal convention, :mod:`ilctrack.core.signals`). ``kp`` and ``kd`` are scalars (times
 I, for ninputs = noutputs) or ninputs x noutputs matrices; ``kd: 0`` (the default) is
 P-type ILC. Lifted, du = L e with L block lower bidiagonal: ``kp + kd`` on the diagonal
 and ``-kd`` below it. Its iteration operator I - G_actual L is what ``check-contraction``
@@ -17,9 +17,12 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from ilctrack.controllers.base import LawSpec, LearningLaw, State, Trial, Update
-from ilctrack.problem import TrackingProblem
-from ilctrack.schema import LearningConfig, ScalarOrMatrix, shape
+from ilctrack.core.protocol import State, Trial, Update
+
+from ilctrack.controllers.base import LawSpec, LearningLaw
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.config.schema import LearningConfig, ScalarOrMatrix
+from ilctrack.core.numerics import shape
 
 
 class ILCPDConfig(LearningConfig):

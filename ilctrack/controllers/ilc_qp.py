@@ -5,7 +5,7 @@
 The paper prints b_eq = zeros (eq. 31), which gives du = 0; eq. 45 says the right-hand
 side is e_k. The solution is the minimum-norm du = G_nominal^+ e_k (G_nominal^{-1} e_k when
 square). ``solver: direct`` (the default) applies it from a factorisation of G_nominal made
-once per run (above the dense size, :class:`~ilctrack.operators.SimulatedLifted`: a
+once per run (above the dense size, :class:`~ilctrack.core.operators.SimulatedLifted`: a
 simulation of the inverse system, any N); ``clarabel``, ``osqp`` and ``scs`` solve the QP
 through cvxpy, built once with e_k as a Parameter and re-solved every trial. Diagnostic
 per update: ``constraint_residual``, max |G du - e_k| / max |e_k|, how exactly the update
@@ -19,14 +19,16 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from ilctrack.controllers.base import LawSpec, LearningLaw, State, Trial, Update
-from ilctrack.controllers.collocation import initial_input
-from ilctrack.numerics import INVERSE_NOT_CHECKED, check_invertible_lifted
-from ilctrack.operators import DenseLifted
-from ilctrack.problem import TrackingProblem
-from ilctrack.schema import LearningConfig
-from ilctrack.signals import lift, unlift
-from ilctrack.solve import SolverFailure, SolveStatus, solve
+from ilctrack.core.protocol import State, Trial, Update
+
+from ilctrack.controllers.base import LawSpec, LearningLaw
+from ilctrack.core.collocation import initial_input
+from ilctrack.core.numerics import INVERSE_NOT_CHECKED, check_invertible_lifted
+from ilctrack.core.operators import DenseLifted
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.config.schema import LearningConfig
+from ilctrack.core.signals import lift, unlift
+from ilctrack.core.solve import SolverFailure, SolveStatus, solve
 
 # eps * cond(G) above this: rounding alone changes du by more than 0.1 % of itself.
 MAX_RELATIVE_ROUNDING = 1e-3

@@ -11,7 +11,7 @@ and apply the first input to the plant (eq. 23-24).
 
 Two backends solve the same problem. ``condensed`` (the default) eliminates the states
 once, ``U^T W U - 2 g^T U`` with a constant Hessian ``W``, and solves each step directly
-(:class:`ilctrack.qp.CondensedQP`: the unconstrained minimiser when no bound is active,
+(:class:`ilctrack.core.qp.CondensedQP`: the unconstrained minimiser when no bound is active,
 DAQP's active-set solve, warm, when one is): microseconds a step. ``cvxpy`` (the
 reference) models it once with Parameters (DPP) and re-solves it through cvxpy every step
 (about 1.6 ms). A test holds both to the same trajectory within 1e-6 with the limits
@@ -21,7 +21,7 @@ and `make reproduce-paper` seconds.
 
 Output feedback (``observer:``, condensed backend or cvxpy): the MPC sees only the
 measured outputs, noise included, and acts on the estimate of a steady-state Kalman filter
-on the nominal model (:mod:`ilctrack.observers`; the noise covariances are the config's
+on the nominal model (:mod:`ilctrack.core.observers`; the noise covariances are the config's
 ``process_noise`` and ``measurement_noise``). The default, no observer, is the paper's
 full-state MPC. It cannot remove an offset a disturbance or a gain mismatch causes; that
 is ``mpc_offset_free``.
@@ -36,18 +36,19 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from ilctrack.closed_loop import LinearMPC
-from ilctrack.controllers.base import LawSpec, Policy, StaticController
-from ilctrack.numerics import check_weight, weight_matrix
-from ilctrack.observers import KalmanEstimator, covariance, kalman_gain
-from ilctrack.problem import TrackingProblem
-from ilctrack.qp import CondensedQP
-from ilctrack.schema import Integer, Schema, ScoredConfig, SolverName, Weight
-from ilctrack.solve import solve
+from ilctrack.core.closed_loop import LinearMPC
+from ilctrack.core.protocol import Policy
+from ilctrack.controllers.base import LawSpec, StaticController
+from ilctrack.core.numerics import check_weight, weight_matrix
+from ilctrack.core.observers import KalmanEstimator, covariance, kalman_gain
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.core.qp import CondensedQP
+from ilctrack.config.schema import Integer, Schema, ScoredConfig, SolverName, Weight
+from ilctrack.core.solve import solve
 
 
 class KalmanConfig(Schema):
-    """A steady-state Kalman filter on the model the MPC predicts with (ilctrack.observers):
+    """A steady-state Kalman filter on the model the MPC predicts with (ilctrack.core.observers):
     the MPC then sees only the measured outputs. W and V are tuning knobs: a larger W / V
     trusts the measurements more (a faster, noisier estimate)."""
 
@@ -161,7 +162,7 @@ def kalman(observer: KalmanConfig, model, field: str, W=None) -> np.ndarray:
 
 class CondensedMPC:
     """The policy of eq. 19-24 as :class:`MPC`, on the condensed QP
-    (:class:`ilctrack.qp.CondensedQP`): the reference part of every step's QP is computed
+    (:class:`ilctrack.core.qp.CondensedQP`): the reference part of every step's QP is computed
     once for the whole trial, so a step is one matrix-vector product and a bounds check
     when no limit is active."""
 
@@ -218,7 +219,7 @@ class Observed:
 class Feedforward:
     """``u_k = policy(k, x) + f_k``, clipped to the input limits (``mpc_ilc``'s learned
     feedforward). The policy acts as if it were alone; the closed loop it makes with the
-    feedforward is :func:`ilctrack.closed_loop.closed_loop`."""
+    feedforward is :func:`ilctrack.core.closed_loop.closed_loop`."""
 
     def __init__(self, policy: Policy, f: np.ndarray, limits: tuple[float, float] | None):
         self.policy, self.f, self.limits = policy, np.asarray(f, dtype=float), limits
@@ -234,7 +235,7 @@ class Feedforward:
 class MPCLoop:
     """An MPC built once (its QP, reference terms and estimator): :meth:`policy` gives the
     policy of a trial, with a feedforward when one is given; ``gain`` is the first-move
-    state gain K of the MPC without limits (:meth:`ilctrack.qp.CondensedQP.gains`)."""
+    state gain K of the MPC without limits (:meth:`ilctrack.core.qp.CondensedQP.gains`)."""
 
     def __init__(
         self,
@@ -248,7 +249,7 @@ class MPCLoop:
 
     @cached_property
     def linear(self) -> LinearMPC:
-        """The MPC as a linear controller (:mod:`ilctrack.closed_loop`)."""
+        """The MPC as a linear controller (:mod:`ilctrack.core.closed_loop`)."""
         K, e = self._gain(), self.estimator
         if e is None:
             return LinearMPC(K)

@@ -11,7 +11,7 @@ The feedforward is learned by a learning law chosen in the config (``learning:``
 norm-optimal, model-free, PD, gradient or LQR), exactly as that law learns an input, but
 on the closed-loop system: without active limits, the MPC is a linear controller, so the
 output is ``y = T f + y_0`` with ``T`` the lifted map of the closed loop from ``f`` to
-``y`` (:func:`ilctrack.closed_loop.closed_loop`) and ``y_0`` the trial of plain MPC. The
+``y`` (:func:`ilctrack.core.closed_loop.closed_loop`) and ``y_0`` the trial of plain MPC. The
 law is given ``T`` of the NOMINAL model under the MPC as its model (a model-free law is
 given nothing and measures ``T`` on the plant: its experiments are closed-loop trials with
 the MPC in the loop), so its update ``f_{k+1} = f_k + L e_k`` contracts when
@@ -39,7 +39,7 @@ from typing import Annotated, Any, Literal, Union
 import numpy as np
 from pydantic import Field, SerializationInfo, field_serializer, model_validator
 
-from ilctrack.closed_loop import closed_loop
+from ilctrack.core.closed_loop import closed_loop
 from ilctrack.controllers import (
     ilc_gradient,
     ilc_lqr,
@@ -50,12 +50,13 @@ from ilctrack.controllers import (
     mpc,
     mpc_offset_free,
 )
-from ilctrack.controllers.base import LawSpec, Request, State, Trial, Update
+from ilctrack.core.protocol import Request, State, Trial, Update
+from ilctrack.controllers.base import LawSpec
 from ilctrack.controllers.mpc import MPCLoop
-from ilctrack.filters import robust
-from ilctrack.models import DiscreteStateSpace
-from ilctrack.problem import TrackingProblem
-from ilctrack.schema import LearningConfig
+from ilctrack.core.filters import robust
+from ilctrack.core.models import DiscreteStateSpace
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.config.schema import LearningConfig
 
 LEARNERS = (ilc_qp, ilc_norm_optimal, ilc_mf, ilc_pd, ilc_gradient, ilc_lqr)
 FEEDBACK = (mpc, mpc_offset_free)

@@ -9,14 +9,14 @@ The nominal model is augmented with ``n_d = noutputs`` constant disturbances ``d
 ``disturbance_model: input`` is ``B_d = B``, ``C_d = 0`` (needs as many inputs as
 outputs); ``output`` is ``B_d = 0``, ``C_d = I`` (not detectable on a model with an
 integrator, such as the paper's double integrator). A steady-state Kalman filter on the
-augmented model (:mod:`ilctrack.observers`) estimates ``x`` and ``d`` from the measured
+augmented model (:mod:`ilctrack.core.observers`) estimates ``x`` and ``d`` from the measured
 outputs. At every step the target of each reference sample ``r`` in the horizon solves
 
     [I - A, -B; C, 0] [x_s; u_s] = [B_d d^; r - C_d d^]
 
 (the minimum-norm solution when there are more inputs than outputs), and the QP is the
 paper's with the prediction through the augmented model and the input cost taken from
-the target, ``|u - u_s|_R^2`` (:class:`ilctrack.qp.CondensedQP` with an input target).
+the target, ``|u - u_s|_R^2`` (:class:`ilctrack.core.qp.CondensedQP` with an input target).
 
 What it removes: a constant disturbance at the input or the output, and a constant model
 error (a gain mismatch), on a constant reference. If the closed loop settles, the
@@ -41,12 +41,12 @@ from pydantic import Field
 from ilctrack.controllers.base import LawSpec, StaticController
 from ilctrack.controllers.mpc import CondensedMPC, KalmanConfig, MPCLoop, kalman
 from ilctrack.controllers.mpc import check as check_mpc
-from ilctrack.models import DiscreteStateSpace
-from ilctrack.numerics import weight_matrix
-from ilctrack.observers import KalmanEstimator, covariance
-from ilctrack.problem import TrackingProblem
-from ilctrack.qp import CondensedQP
-from ilctrack.schema import Integer, ScoredConfig, Weight
+from ilctrack.core.models import DiscreteStateSpace
+from ilctrack.core.numerics import weight_matrix
+from ilctrack.core.observers import KalmanEstimator, covariance
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.core.qp import CondensedQP
+from ilctrack.config.schema import Integer, ScoredConfig, Weight
 
 
 class MPCOffsetFreeConfig(ScoredConfig):

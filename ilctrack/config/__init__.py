@@ -1,0 +1,1 @@
+"""Configs: the schema (pydantic), YAML loading, ``--set`` overrides, one-line errors."""

@@ -1,0 +1,168 @@
+"""Linear time-invariant models: zero-order-hold discretisation, simulation, lifted maps.
+
+Shapes follow :mod:`ilctrack.core.signals`. Matrices keep their textbook letters; dimensions
+are ``nstates``, ``ninputs``, ``noutputs``; the sample time is ``dt``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class StateSpace:
+    """Continuous-time ``dx/dt = A x + B u``, ``y = C x`` (paper eq. 5-6)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+
+    def discretize(self, dt: float) -> DiscreteStateSpace:
+        """Exact zero-order-hold discretisation (paper eq. 11-12), by scipy."""
+        import scipy.signal  # a second to import: only where a model is discretised
+
+        ninputs, noutputs = self.B.shape[1], self.C.shape[0]
+        D = np.zeros((noutputs, ninputs))
+        Ad, Bd, Cd, _, _ = scipy.signal.cont2discrete((self.A, self.B, self.C, D), dt, "zoh")
+        return DiscreteStateSpace(A=Ad, B=Bd, C=Cd, dt=dt)
+
+
+@dataclass(frozen=True)
+class DiscreteStateSpace:
+    """Discrete-time ``x_{k+1} = A x_k + B u_k``, ``y_k = C x_k`` (paper eq. 11-12)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    dt: float
+
+    @property
+    def nstates(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def ninputs(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def noutputs(self) -> int:
+        return self.C.shape[0]
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One step of eq. 11: the next state."""
+        return self.A @ x + self.B @ u
+
+    def simulate(self, u: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Run eq. 11-12 from ``x0`` under ``u`` ``(N, ninputs)``.
+
+        Returns the states ``(N + 1, nstates)`` (``x_0 ... x_N``) and the outputs
+        ``(N, noutputs)`` (``y_1 ... y_N``, see :mod:`ilctrack.core.signals`). The recursion
+        runs in blocks (:func:`propagate`), not sample by sample in Python.
+        """
+        x = propagate(self.A, self.B, u, x0)
+        return x, x[1:] @ self.C.T
+
+    def markov_parameters(self, N: int) -> np.ndarray:
+        """``C A^k B`` for ``k = 0 ... N-1``, shape ``(N, noutputs, ninputs)``.
+
+        Past ``SHORT`` samples by doubling: with ``A^k B`` known for ``k < 2^j``,
+        ``A^{2^j} A^k B`` gives the next ``2^j``, so there are log2(N) batched matrix
+        products instead of N.
+        """
+        n, m = self.nstates, self.ninputs
+        if N <= SHORT:  # the plain recursion (and the same rounding as ever)
+            out = np.empty((N, self.noutputs, m))
+            AkB = self.B.copy()
+            for k in range(N):
+                out[k] = self.C @ AkB
+                AkB = self.A @ AkB
+            return out
+        AkB = np.empty((N, n, m))
+        AkB[0] = self.B
+        known, power = 1, self.A.copy()  # power = A^known
+        while known < N:
+            take = min(known, N - known)
+            AkB[known : known + take] = np.matmul(power, AkB[:take])
+            known += take
+            if known < N:
+                power = power @ power
+        return np.matmul(self.C, AkB[:N])
+
+    def lifted(self, N: int) -> np.ndarray:
+        """The lifted input-output matrix ``G`` of paper eq. 17, ``(N p, N m)``.
+
+        Block ``(i, j)`` is ``C A^{i-j} B`` for ``i >= j`` and zero above the diagonal,
+        so that ``lift(y) = G @ lift(u) + d`` (eq. 14).
+        """
+        markov = self.markov_parameters(N)
+        lag = np.arange(N)[:, None] - np.arange(N)[None, :]
+        blocks = markov[np.clip(lag, 0, None)] * (lag >= 0)[:, :, None, None]
+        p, m = self.noutputs, self.ninputs
+        return blocks.transpose(0, 2, 1, 3).reshape(N * p, N * m)
+
+    def free_response(self, x0: np.ndarray, N: int) -> np.ndarray:
+        """``C A^k x0`` for ``k = 1 ... N``, shape ``(N, noutputs)``.
+
+        Lifted, this is ``d`` of eq. 14. The paper's eq. 18 prints ``k = 0 ... N``
+        (N + 1 blocks); ``k = 1 ... N`` is the one that fits Y = [y_1 ... y_N].
+        """
+        x = propagate(self.A, np.zeros((self.nstates, 1)), np.zeros((N, 1)), x0)
+        return x[1:] @ self.C.T
+
+
+# Samples per block of :func:`propagate`: the within-block products cost N L (n + m) n
+# flops, the sequential part N / L small products; 64 balances them for the sizes here.
+BLOCK = 64
+# Up to this many samples, simulation and Markov parameters use the plain recursion: as
+# fast there (the block maps cost about a millisecond to set up), and the paper's N = 100
+# runs keep the rounding they always had.
+SHORT = 256
+
+
+def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np.ndarray:
+    """States ``x_0 ... x_N`` ``(N + 1, nstates)`` of ``x_{k+1} = A x_k + B u_k``.
+
+    In blocks of ``L = BLOCK`` samples: within a block every state is a fixed linear map of
+    the block's first state and inputs, ``x_{bL+j} = A^j x_{bL} + sum_{i<j} A^{j-1-i} B
+    u_{bL+i}`` (one matrix product for all blocks at once); only the block-start states
+    run sequentially, ``x_{(b+1)L} = A^L x_{bL} + T_L u_b``. It is the same recursion
+    (rounding apart; a test holds it to the sample-by-sample loop), about 100x faster than
+    a Python loop over samples for long trials.
+    """
+    u = np.asarray(u, dtype=float)
+    N, m = u.shape
+    n = A.shape[0]
+    x = np.empty((N + 1, n))
+    x[0] = x0
+    if N <= SHORT:  # short: the plain loop is as fast
+        for k in range(N):
+            x[k + 1] = A @ x[k] + B @ u[k]
+        return x
+    L = BLOCK
+    blocks = -(-N // L)
+    padded = np.zeros((blocks * L, m))
+    padded[:N] = u
+    ub = padded.reshape(blocks, L, m)
+    # Apow[j] = A^{j+1}; impulse[j] = A^j B, j = 0 ... L-1
+    Apow = np.empty((L, n, n))
+    Apow[0] = A
+    for j in range(1, L):
+        Apow[j] = A @ Apow[j - 1]
+    impulse = np.empty((L, n, m))
+    impulse[0] = B
+    impulse[1:] = np.matmul(Apow[:-1], B)
+    # T[j, i] = A^{j-i} B for i <= j: state x_{bL+j+1} from inputs u_{bL+i}
+    lag = np.arange(L)[:, None] - np.arange(L)[None, :]
+    T = impulse[np.clip(lag, 0, None)] * (lag >= 0)[:, :, None, None]  # (L, L, n, m)
+    T = T.transpose(0, 2, 1, 3).reshape(L * n, L * m)
+    forced = ub.reshape(blocks, L * m) @ T.T  # (blocks, L n)
+    starts = np.empty((blocks + 1, n))
+    starts[0] = x0
+    AL, last = Apow[-1], forced[:, (L - 1) * n :]
+    for b in range(blocks):
+        starts[b + 1] = AL @ starts[b] + last[b]
+    states = forced.reshape(blocks, L, n) + np.einsum("jkl,bl->bjk", Apow, starts[:-1])
+    x[1:] = states.reshape(blocks * L, n)[:N]
+    return x

@@ -1,0 +1,249 @@
+"""From a validated config to what a run needs: the problem a controller sees, the plant
+it runs on, and the law's specification. Math below, configuration above: everything
+under this module takes arrays and operators, never a config.
+
+:func:`build_experiment` discretises both models once, builds the
+:class:`~ilctrack.core.problem.TrackingProblem`, and runs the law's own check on it (and the
+generic cost check), raising ``ValueError("dotted.field: ...")``. Validation calls it,
+and the run reuses what it built.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ilctrack.config.experiment import (
+    CsvReference,
+    ExperimentConfig,
+    FigureEight,
+    SampledReference,
+    WaypointPath,
+)
+from ilctrack.controllers import REGISTRY
+from ilctrack.controllers.base import LawSpec
+from ilctrack.core.collocation import CollocationPlan, waypoint_steps
+from ilctrack.core.filters import check_filter
+from ilctrack.core.models import DiscreteStateSpace
+from ilctrack.core.numerics import discretize
+from ilctrack.core.operators import MAX_LIFTED, DenseLifted
+from ilctrack.experiment.plant import PlantDisturbance
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.core.reference import figure_eight, paper_circle, read_csv_reference, waypoint_path
+
+# What the trial history of one run may take in memory (inputs and outputs of every trial,
+# kept twice while the result is assembled). Past FULL_HISTORY_BYTES only the first and the
+# last trial's arrays are kept (every trial's error norm still is): at N = 100,000 with 2
+# inputs and 2 outputs, 51 trials would keep 326 MB, the two ends 13 MB. Runs whose two
+# ends alone pass MAX_HISTORY_BYTES are refused before they start.
+FULL_HISTORY_BYTES = 64 * 1024**2
+MAX_HISTORY_BYTES = 2 * 1024**3
+# Direct collocation is one cvxpy problem with N (nstates + ninputs) variables: measured
+# here, 100,000 variables took 290 MB peak and 25 s (about 1.5 kB a variable), so this
+# bound is about 750 MB and a few minutes.
+MAX_COLLOCATION_VARIABLES = 500_000
+
+
+@dataclass(frozen=True)
+class Experiment:
+    config: ExperimentConfig
+    problem: TrackingProblem  # what the controller sees: the nominal model
+    plant_model: DiscreteStateSpace | None  # the actual plant, for the trial source only
+    spec: LawSpec
+    disturbance: PlantDisturbance | None = None  # for the trial source only
+
+    @property
+    def max_trials(self) -> int:
+        return self.spec.max_trials(self.config.controller)
+
+    @property
+    def plant_x0(self) -> np.ndarray:
+        """The plant's initial state (zeros of its own size when x0 is left out)."""
+        return self.config.plant_initial_state()
+
+    def actual_plant(self, what: str) -> DiscreteStateSpace:
+        """The plant's model, or ValueError("plant: ...") for a learning-only config."""
+        if self.plant_model is None:
+            raise ValueError(
+                f"plant: {what} needs the actual plant, and this config has none (a config "
+                "without `plant` is for `ilctrack learn` on a real machine)"
+            )
+        return self.plant_model
+
+    def history_bytes(self, trials: int | None = None) -> int:
+        """Memory of ``trials`` kept trials (default all: u and y of every main trial,
+        twice)."""
+        model = self.problem.nominal
+        per_trial = self.problem.N * (model.ninputs + model.noutputs) * 8
+        return 2 * per_trial * (self.max_trials if trials is None else trials)
+
+    @property
+    def keep_all_trials(self) -> bool:
+        """Whether every trial's u and y are kept, or only the first and the last."""
+        return self.history_bytes() <= FULL_HISTORY_BYTES
+
+    def kept_history_bytes(self) -> int:
+        """Memory of the trials a run keeps (all of them, or the first and the last)."""
+        return self.history_bytes(None if self.keep_all_trials else 2)
+
+
+def sample_reference(cfg: ExperimentConfig) -> np.ndarray:
+    """The reference ``(N, noutputs)`` at t = dt ... N dt (see ilctrack.core.signals)."""
+    ref, N, dt = cfg.reference, cfg.steps, cfg.dt
+    if isinstance(ref, SampledReference):
+        return np.asarray(ref.values, dtype=float)
+    if isinstance(ref, CsvReference):
+        return read_csv_reference(ref.path, N, dt, cfg.nominal.noutputs, ref.resample)
+    if isinstance(ref, FigureEight):
+        return figure_eight(N, dt, amplitude=ref.amplitude, center=ref.center, laps=ref.laps)
+    if isinstance(ref, WaypointPath):
+        times = None if ref.times is None else np.asarray(ref.times)
+        return waypoint_path(N, dt, np.asarray(ref.points), times)
+    return paper_circle(cfg.steps, cfg.dt, radius=ref.radius, center=ref.center, laps=ref.laps)
+
+
+def collocation_plan(cfg: ExperimentConfig, nstates: int) -> CollocationPlan | None:
+    col = cfg.collocation
+    if col is None:
+        return None
+    terminal = np.zeros(nstates) if col.terminal_state is None else np.asarray(col.terminal_state)
+    return CollocationPlan(
+        steps=tuple(waypoint_steps([wp.fraction for wp in col.waypoints], cfg.steps)),
+        positions=tuple(tuple(wp.position) for wp in col.waypoints),
+        terminal_state=terminal.astype(float),
+        solver=col.solver,
+    )
+
+
+def discrete_model(model, dt: float, field: str) -> DiscreteStateSpace:
+    """A config's model at the sample time dt: ZOH of a continuous one (paper eq. 11-12),
+    or a discrete one as given (its own dt must be the config's)."""
+    A, B, C = model.state_space()
+    if model.dt is None:
+        return discretize(A, B, C, dt, field)
+    if abs(model.dt - dt) > 1e-12 * dt:
+        raise ValueError(
+            f"{field}.dt: a discrete-time model sampled at {model.dt:g} s, but the config's "
+            f"dt is {dt:g} s; resample the model or use its dt"
+        )
+    A, B, C = (np.asarray(M, dtype=float) for M in (A, B, C))
+    return DiscreteStateSpace(A=A, B=B, C=C, dt=dt)
+
+
+def _uses_collocation(cfg: ExperimentConfig) -> bool:
+    return cfg.controller.kind == "dc" or getattr(cfg.controller, "init", None) == "dc"
+
+
+def _levels(levels, width: int) -> np.ndarray:
+    return np.broadcast_to(np.asarray(levels, dtype=float), (width,)).copy()
+
+
+def _repeating(rep, cfg: ExperimentConfig, width: int) -> np.ndarray:
+    """The repeating disturbance ``(N, width)`` at the sample times of its signal."""
+    N = cfg.steps
+    if rep.kind == "constant":
+        return np.tile(_levels(rep.value, width), (N, 1))
+    if rep.kind == "sinusoid":
+        # inputs are held from t = k dt, outputs are sampled at t = (k + 1) dt (signals.py)
+        t = cfg.dt * (np.arange(N) + (1 if rep.at == "output" else 0))
+        wave = np.sin(2 * np.pi * rep.frequency_hz * t + rep.phase)
+        return wave[:, None] * _levels(rep.amplitude, width)
+    try:
+        values = np.loadtxt(rep.file, delimiter=",", ndmin=2, dtype=float)
+    except (OSError, ValueError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(f"disturbance.repeating.file: cannot read {rep.file}: {first}") from None
+    if values.shape != (N, width) or not np.all(np.isfinite(values)):
+        raise ValueError(
+            f"disturbance.repeating.file: must hold N x {rep.at}s = {N}x{width} finite "
+            f"numbers, got {values.shape[0]}x{values.shape[1]}"
+        )
+    return values
+
+
+def plant_disturbance(cfg: ExperimentConfig, nstates: int) -> PlantDisturbance | None:
+    """The config's ``disturbance:`` as the arrays the simulated plant applies."""
+    d = cfg.disturbance
+    if d is None:
+        return None
+    m, p, N = cfg.nominal.ninputs, cfg.nominal.noutputs, cfg.steps
+    repeated = {"input": np.zeros((N, m)), "output": np.zeros((N, p))}
+    if d.repeating is not None:
+        width = m if d.repeating.at == "input" else p
+        repeated[d.repeating.at] = _repeating(d.repeating, cfg, width)
+    varying = {"input": np.zeros(m), "output": np.zeros(p)}
+    if d.trial_varying is not None:
+        at = d.trial_varying.at
+        varying[at] = _levels(d.trial_varying.sigma, m if at == "input" else p)
+    noise = d.measurement_noise
+    x0 = d.initial_state
+    return PlantDisturbance(
+        input=repeated["input"],
+        output=repeated["output"],
+        input_sigma=varying["input"],
+        output_sigma=varying["output"],
+        noise_sigma=np.zeros(p) if noise is None else _levels(noise.sigma, p),
+        x0_sigma=np.zeros(nstates) if x0 is None else _levels(x0.sigma, nstates),
+    )
+
+
+def build_experiment(cfg: ExperimentConfig) -> Experiment:
+    """The built experiment of ``cfg`` (made once per config object and kept on it)."""
+    built = cfg._built
+    if isinstance(built, Experiment) and built.config is cfg:
+        return built
+    # Every controller and the plant run on the ZOH discretisation (paper eq. 11-12).
+    plant = None if cfg.plant is None else discrete_model(cfg.plant, cfg.dt, "plant")
+    nominal = discrete_model(cfg.nominal, cfg.dt, "nominal")
+    problem = TrackingProblem(
+        nominal=nominal,
+        reference=sample_reference(cfg),
+        x0=cfg.initial_state(),
+        input_limits=cfg.input_limits,
+        collocation=collocation_plan(cfg, nominal.nstates),
+        representation=cfg.nominal.representation,
+    )
+    m, p, N = nominal.ninputs, nominal.noutputs, problem.N
+    if cfg.nominal.representation == "lifted" and not DenseLifted.fits(N, m, p):
+        raise ValueError(
+            f"nominal.representation: a dense lifted G is (N noutputs) x (N ninputs) = "
+            f"{N * p}x{N * m} for N = {N}; at most {MAX_LIFTED} rows and columns: use "
+            "representation operator (or auto)"
+        )
+    spec = REGISTRY[cfg.controller.kind]
+    spec.check(cfg.controller, problem)
+    measures_state = spec.measures_state is not None and spec.measures_state(cfg.controller)
+    if plant is not None and measures_state and plant.nstates != nominal.nstates:
+        raise ValueError(
+            f"plant: {spec.label_for(cfg.controller)} measures the plant's full state, and "
+            f"the plant has {plant.nstates} states where the nominal model has "
+            f"{nominal.nstates}; give the MPC an observer (output feedback) to run on it"
+        )
+    if problem.collocation is not None and _uses_collocation(cfg):
+        variables = problem.N * (nominal.nstates + nominal.ninputs)
+        if variables > MAX_COLLOCATION_VARIABLES:
+            raise ValueError(
+                f"duration: direct collocation over N = {problem.N} samples has {variables} "
+                f"variables; at most {MAX_COLLOCATION_VARIABLES} (about 750 MB): use "
+                "init: zeros, a shorter trial or a longer dt"
+            )
+    if getattr(cfg.controller, "q_filter", None) is not None:
+        check_filter(cfg.controller.q_filter, cfg.dt, problem.N)
+    experiment = Experiment(
+        config=cfg,
+        problem=problem,
+        plant_model=plant,
+        spec=spec,
+        disturbance=None if plant is None else plant_disturbance(cfg, plant.nstates),
+    )
+    cost = experiment.kept_history_bytes()
+    if cost > MAX_HISTORY_BYTES:
+        raise ValueError(
+            f"duration: {experiment.max_trials} trials of N = {problem.N} samples would keep "
+            f"{cost / 1024**3:.1f} GB of trial history; at most "
+            f"{MAX_HISTORY_BYTES / 1024**3:.0f} GB: shorten duration, lengthen dt or run "
+            "fewer iterations"
+        )
+    cfg._built = experiment
+    return experiment

@@ -1,0 +1,1 @@
+"""The paper's setup as configs, and its figures and Table 1."""

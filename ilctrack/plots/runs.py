@@ -1,0 +1,215 @@
+"""Plots. They draw results and compute nothing (beyond r - y for an error axis).
+
+Every function takes an optional ``ax`` (or ``axes``) to draw into and returns the
+matplotlib Figure. Figures are made without pyplot, so importing or calling this module
+never chooses or changes a backend: a notebook keeps its own, and the command line saves
+with whatever it set.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
+
+from ilctrack.controllers import REGISTRY
+from ilctrack.experiment.runner import RunResult
+
+NORM_NAMES = {"inf": "max |e| (inf-norm)", "2": "||e||_2 (2-norm)", "rms": "rms of e"}
+
+
+def label(kind: str) -> str:
+    spec = REGISTRY.get(kind)
+    return spec.label if spec is not None else kind
+
+
+def _names(result: RunResult, which: str) -> list[str]:
+    """'name [unit]' of each output or input, from the config's `signals` if given."""
+    given = getattr(result.config.signals, which)
+    width = result.reference.shape[1] if which == "outputs" else result.inputs.shape[2]
+    letter = "y" if which == "outputs" else "u"
+    if given is None:
+        return [f"{letter}[{i}]" for i in range(width)]
+    return [f"{s.name} [{s.unit}]" if s.unit else s.name for s in given]
+
+
+def _common_unit(result: RunResult) -> str:
+    given = result.config.signals.outputs
+    units = {s.unit for s in given} if given else set()
+    return f" [{units.pop()}]" if len(units) == 1 and "" not in units else ""
+
+
+def _axes(ax, figsize):
+    if ax is not None:
+        return ax.figure, ax
+    fig = Figure(figsize=figsize)
+    return fig, fig.add_subplot()
+
+
+def _curves(result: RunResult) -> list:
+    outputs = result.outputs
+    curves = [("reference", result.reference, {"color": "k", "ls": "--", "lw": 1.5})]
+    if result.planned_outputs is not None:
+        curves.append(("planned (nominal model)", result.planned_outputs, {"color": "C2"}))
+    if len(outputs):
+        if len(outputs) > 1:
+            curves.append(("trial 0", outputs[0], {"color": "C1", "alpha": 0.7}))
+        curves.append((f"trial {len(outputs) - 1} (actual plant)", outputs[-1], {"color": "C0"}))
+    return curves
+
+
+def plot_path(result: RunResult, ax=None, title: str | None = None) -> Figure:
+    """The planar output path against the reference (``signals.planar``: two outputs that
+    are a position), first and last trial, and the planned nominal path if there is one."""
+    fig, ax = _axes(ax, (5.5, 5))
+    x_name, y_name = _names(result, "outputs")
+    for name, y, style in _curves(result):
+        ax.plot(y[:, 0], y[:, 1], label=name, **style)
+    ax.set_xlabel(x_name)
+    ax.set_ylabel(y_name)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(fontsize=8)
+    kind = result.config.controller.kind
+    ax.set_title(title or f"{label(kind)}: output path vs reference")
+    return fig
+
+
+def plot_outputs(
+    result: RunResult, axes: Sequence | None = None, title: str | None = None
+) -> Figure:
+    """Each output against time, with the reference (first and last trial, planned path)."""
+    p = result.reference.shape[1]
+    if axes is None:
+        fig = Figure(figsize=(7, 2 + 1.5 * p))
+        axes = fig.subplots(p, 1, sharex=True, squeeze=False)[:, 0]
+    fig = axes[0].figure
+    names = _names(result, "outputs")
+    for name, y, style in _curves(result):
+        for i, ax in enumerate(axes):
+            ax.plot(result.t_y, y[:, i], label=name if i == 0 else None, **style)
+    for ax, name in zip(axes, names, strict=True):
+        ax.set_ylabel(name)
+    axes[-1].set_xlabel("t [s]")
+    axes[0].legend(fontsize=8)
+    kind = result.config.controller.kind
+    axes[0].set_title(title or f"{label(kind)}: outputs vs reference")
+    return fig
+
+
+def _no_trials(ax, result: RunResult) -> bool:
+    """Say so on the axes when the run ended before its first trial (a failed solve)."""
+    if len(result.error_history):
+        return False
+    ax.text(
+        0.5,
+        0.5,
+        f"no trial ran ({result.status})",
+        ha="center",
+        va="center",
+        transform=ax.transAxes,
+    )
+    return True
+
+
+def _iteration_axis(ax) -> None:
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlim(left=-0.5)  # trial 0 visible, off the frame
+    ax.set_xlabel("trial (iteration)")
+    ax.grid(True, which="both", alpha=0.3)
+
+
+def plot_error_history(result: RunResult, ax=None, title: str | None = None) -> Figure:
+    """norm(e) per trial on a log axis, with the tolerance."""
+    params = result.config.controller
+    fig, ax = _axes(ax, (6, 4))
+    if not _no_trials(ax, result):
+        errors = np.asarray(result.error_history, dtype=float)
+        ax.semilogy(np.arange(len(errors)), errors, "o-", ms=3, label=label(params.kind))
+        ax.axhline(
+            params.tolerance, color="k", ls=":", lw=1, label=f"tolerance {params.tolerance:g}"
+        )
+        ax.legend(fontsize=8)
+    _iteration_axis(ax)
+    ax.set_ylabel(f"{NORM_NAMES[params.norm]}{_common_unit(result)}")
+    ax.set_title(title or f"{label(params.kind)}: tracking error over trials ({result.status})")
+    return fig
+
+
+def plot_inputs(result: RunResult, ax=None) -> Figure:
+    """The last trial's inputs against time, with the input limits."""
+    fig, ax = _axes(ax, (7, 3.5))
+    if len(result.inputs):
+        for i, name in enumerate(_names(result, "inputs")):
+            ax.step(result.t_u, result.inputs[-1][:, i], where="post", label=name)
+    limits = result.config.input_limits
+    if limits is not None and len(result.inputs):
+        # Limits far outside what the inputs reached would flatten the plot (or overflow it).
+        reach = 10 * max(float(np.nanmax(np.abs(result.inputs[-1]), initial=0.0)), 1.0)
+        for which, limit in zip(("min", "max"), limits, strict=True):
+            if abs(limit) <= reach:
+                ax.axhline(limit, color="k", ls=":", lw=1, label=f"input limit ({which}) {limit:g}")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("input")
+    ax.set_title(f"inputs of the last trial ({len(result.inputs)} trials)")
+    if not _no_trials(ax, result):
+        ax.legend(fontsize=8)
+    return fig
+
+
+def plot_run(result: RunResult) -> dict[str, Figure]:
+    """The figures of one run: ``path`` (x-y when the outputs are planar, else outputs
+    against time), ``error`` and ``inputs``."""
+    planar = result.config.signals.planar
+    return {
+        "path": plot_path(result) if planar else plot_outputs(result),
+        "error": plot_error_history(result),
+        "inputs": plot_inputs(result),
+    }
+
+
+def plot_compare(results: list[RunResult], ax=None, title: str | None = None) -> Figure:
+    """Error vs trial for several runs on one log axis."""
+    fig, ax = _axes(ax, (7, 4.5))
+    for result in results:
+        errors = np.asarray(result.error_history, dtype=float)
+        params = result.config.controller
+        name = REGISTRY[params.kind].label_for(params)
+        (line,) = ax.semilogy(
+            np.arange(len(errors)), errors, "o-", ms=3, label=f"{name} ({result.config.name})"
+        )
+        if result.noise_free_error_history:  # measured under noise: what the plant did, too
+            clean = np.asarray(result.noise_free_error_history, dtype=float)
+            ax.semilogy(
+                np.arange(len(clean)),
+                clean,
+                "--",
+                color=line.get_color(),
+                lw=1,
+                label=f"{name}, noise-free",
+            )
+    for tol in sorted({r.config.controller.tolerance for r in results}):
+        ax.axhline(tol, color="k", ls=":", lw=1, label=f"tolerance {tol:g}")
+    norms = {NORM_NAMES[r.config.controller.norm] for r in results}
+    ax.set_ylabel(norms.pop() if len(norms) == 1 else "tracking error (norms differ)")
+    _iteration_axis(ax)
+    ax.set_title(title or "tracking error over trials")
+    ax.legend(fontsize=8)
+    return fig
+
+
+def save_figure(fig: Figure, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return path
+
+
+# The files of a run folder, by figure name.
+RUN_FIGURE_FILES = {"path": "trajectory.png", "error": "error.png", "inputs": "inputs.png"}
+
+
+def save_run_figures(result: RunResult, folder: Path) -> list[Path]:
+    figures = plot_run(result)
+    return [save_figure(figures[name], folder / file) for name, file in RUN_FIGURE_FILES.items()]

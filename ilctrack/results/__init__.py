@@ -1,0 +1,1 @@
+"""Results: run folders, metrics, provenance, re-run checks, comparison tables."""

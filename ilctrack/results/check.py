@@ -1,0 +1,475 @@
+"""Check a result folder against a re-run of its config (``ilctrack run --check DIR``).
+
+Every key of metrics.json but the timings is compared, and every array of trials.npz;
+numbers within a tolerance, since BLAS and solvers may round differently elsewhere.
+
+A folder is data from anywhere: it is read within bounds (sizes checked before anything
+is built), a file that is not what ilctrack writes is :class:`CorruptResult`, and a
+recorded value that cannot match (a non-finite number in metrics.json, a string where a
+number belongs) is a difference, never a pass.
+"""
+
+from __future__ import annotations
+
+import json
+import lzma
+import math
+import struct
+import zipfile
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.lib import format as npy_format
+
+from ilctrack.results.run_folder import PROVENANCE_KEYS, VOLATILE_KEYS, is_incomplete, metrics, run_arrays
+from ilctrack.experiment.runner import RunResult
+from ilctrack.core.textsafe import printable
+
+# metrics.json holds a few numbers per trial: a megabyte for 10^4 trials.
+MAX_METRICS_BYTES = 32 * 2**20
+# ... nested two levels deep (versions.numpy, error_history[3]).
+MAX_METRICS_DEPTH = 32
+# Bytes of all arrays of trials.npz together, as their .npy headers declare them.
+MAX_TRIALS_BYTES = 512 * 2**20
+# trials.npz holds four arrays (u, y, reference, planned_y).
+MAX_TRIALS_ARRAYS = 64
+_NPY_HEADER_LIMIT = 10_000  # numpy's own bound on a .npy header
+_MAX_DIRECTORY_BYTES = 2**20  # a zip directory entry is 46 bytes and a name
+
+
+class NotAResultFolder(ValueError):
+    """A path that is not a complete run folder; ``str()`` is one line for the user."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(printable(message))
+
+
+class CorruptResult(NotAResultFolder):
+    """A run folder whose metrics.json or trials.npz is not what ilctrack writes:
+    ``corrupt: FILE: why``."""
+
+    def __init__(self, path: Path, why: str) -> None:
+        super().__init__(f"corrupt: {path}: {why}")
+
+
+@dataclass(frozen=True)
+class RecordedRun:
+    """What a run folder recorded: its metrics.json and the arrays of trials.npz."""
+
+    folder: Path
+    metrics: dict[str, Any]
+    arrays: dict[str, np.ndarray]
+
+    @property
+    def config_path(self) -> Path:
+        return self.folder / "config.yaml"
+
+
+def read_run_folder(folder: Path) -> RecordedRun:
+    """Read a complete run folder; raise NotAResultFolder naming what is wrong
+    (CorruptResult for a metrics.json or trials.npz that is not what ilctrack writes)."""
+    if not folder.is_dir():
+        what = "no such folder" if not folder.exists() else "not a folder"
+        raise NotAResultFolder(f"{folder}: {what}")
+    if is_incomplete(folder):
+        raise NotAResultFolder(
+            f"{folder}: an incomplete result folder (being written, or left by a killed run)"
+        )
+    missing = [
+        name
+        for name in ("config.yaml", "metrics.json", "trials.npz")
+        if not (folder / name).is_file()
+    ]
+    if missing:
+        raise NotAResultFolder(f"{folder}: not a result folder (no {', '.join(missing)})")
+    return RecordedRun(
+        folder=folder,
+        metrics=read_metrics(folder / "metrics.json"),
+        arrays=read_trials(folder / "trials.npz"),
+    )
+
+
+def _refuse_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set[str] = set()
+        twice = next(key for key, _ in pairs if key in seen or seen.add(key))
+        raise ValueError(f"the key {twice!r} is given twice")
+    return out
+
+
+def _depth(value: Any) -> int:
+    """How deeply lists and objects nest in ``value`` (without recursion)."""
+    deepest, stack = 0, [(value, 0)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, dict | list):
+            deepest = max(deepest, depth + 1)
+            if deepest > MAX_METRICS_DEPTH:
+                break
+            stack.extend(
+                (v, depth + 1) for v in (item.values() if isinstance(item, dict) else item)
+            )
+    return deepest
+
+
+def read_metrics(path: Path) -> dict[str, Any]:
+    """metrics.json as a dict; CorruptResult if it is too large, not UTF-8, not JSON, not
+    a JSON object, nested too deeply or has a key twice. Its values are not checked
+    here: a wrong one is a difference of :func:`check_run`."""
+    try:
+        with open(path, "rb") as file:
+            raw = file.read(MAX_METRICS_BYTES + 1)
+    except OSError as exc:
+        raise NotAResultFolder(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if len(raw) > MAX_METRICS_BYTES:
+        raise CorruptResult(path, f"more than {MAX_METRICS_BYTES // 2**20} MB")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise CorruptResult(
+            path, f"not UTF-8 text: byte 0x{raw[exc.start]:02x} at offset {exc.start}"
+        ) from None
+    try:
+        data = json.loads(text, object_pairs_hook=_refuse_duplicates)
+    except json.JSONDecodeError as exc:
+        raise CorruptResult(
+            path, f"not JSON: line {exc.lineno}, column {exc.colno}: {exc.msg}"
+        ) from None
+    except RecursionError:
+        raise CorruptResult(path, "not JSON that ilctrack writes: nested too deeply") from None
+    except ValueError as exc:  # a key twice, an integer of more than 4300 digits
+        raise CorruptResult(path, str(exc).splitlines()[0]) from None
+    if not isinstance(data, dict):
+        raise CorruptResult(path, f"not a JSON object but {_kind(data)}")
+    if _depth(data) > MAX_METRICS_DEPTH:
+        raise CorruptResult(path, f"nested more than {MAX_METRICS_DEPTH} levels deep")
+    return data
+
+
+def _check_zip_directory(path: Path) -> None:
+    """Refuse a zip whose central directory is larger than a few arrays need, from its
+    end record, before zipfile builds a Python object per member it lists."""
+    with open(path, "rb") as file:
+        file.seek(0, 2)
+        size = file.tell()
+        file.seek(max(0, size - (22 + 65535)))  # the end record and the longest comment
+        tail = file.read()
+    at = tail.rfind(b"PK\x05\x06")
+    if at < 0 or len(tail) - at < 22:
+        return  # no end record: zipfile says so
+    if at >= 20 and tail[at - 20 : at - 16] == b"PK\x06\x07":
+        # ZIP64 is for more than 65535 members or 4 GB: more than a check reads
+        raise CorruptResult(path, "a ZIP64 archive, larger than trials.npz can be")
+    entries, directory_bytes = struct.unpack("<HL", tail[at + 10 : at + 16])
+    if entries > MAX_TRIALS_ARRAYS or directory_bytes > _MAX_DIRECTORY_BYTES:
+        raise CorruptResult(
+            path,
+            f"a zip of {entries} members ({directory_bytes} bytes of directory); "
+            f"trials.npz holds at most {MAX_TRIALS_ARRAYS} arrays",
+        )
+
+
+def read_trials(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of trials.npz. Each member's .npy header is read first, and the arrays
+    are refused (CorruptResult) when they are not plain numbers (no objects, so no
+    pickles) or declare more than MAX_TRIALS_BYTES together; only then is each read,
+    into an array of its declared size, its CRC checked by reading to its end."""
+    try:
+        _check_zip_directory(path)
+        with zipfile.ZipFile(path) as archive:
+            members = archive.infolist()
+            if len(members) > MAX_TRIALS_ARRAYS:
+                raise CorruptResult(path, f"{len(members)} members; at most {MAX_TRIALS_ARRAYS}")
+            names = [info.filename for info in members]
+            if len(set(names)) != len(names):
+                twice = next(n for n in names if names.count(n) > 1)
+                raise CorruptResult(path, f"member {twice!r} is given twice")
+            headers = {}
+            for info in members:
+                with archive.open(info) as member:
+                    headers[info.filename] = _npy_header(path, info.filename, member)
+            total = sum(nbytes for _, _, _, nbytes in headers.values())
+            if total > MAX_TRIALS_BYTES:
+                raise CorruptResult(
+                    path,
+                    f"its arrays declare {total / 2**20:.0f} MB, more than the "
+                    f"{MAX_TRIALS_BYTES // 2**20} MB a check reads",
+                )
+            arrays = {}
+            for info in members:
+                with archive.open(info) as member:
+                    name = info.filename.removesuffix(".npy")
+                    header = headers[info.filename]
+                    if _npy_header(path, info.filename, member) != header:  # read past it
+                        raise CorruptResult(path, f"{info.filename}: changed while read")
+                    arrays[name] = _read_npy(path, info.filename, member, header)
+    except CorruptResult:
+        raise
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, zlib.error, lzma.LZMAError) as exc:
+        # EOFError above all: click would take it for Ctrl-D and exit as interrupted
+        raise CorruptResult(path, f"not a readable zip archive ({_first_line(exc)})") from None
+    except (ValueError, NotImplementedError, RuntimeError) as exc:
+        # an encrypted member, an unknown compression, a bad .npy header, ...
+        raise CorruptResult(path, _first_line(exc)) from None
+    except MemoryError:
+        raise CorruptResult(path, "its arrays do not fit in memory") from None
+    except OSError as exc:
+        raise NotAResultFolder(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return arrays
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+_NUMERIC_KINDS = "biuf"  # bool, signed and unsigned integers, floats
+
+
+def _npy_header(path: Path, name: str, member: Any) -> tuple[tuple[int, ...], bool, np.dtype, int]:
+    """(shape, fortran_order, dtype, nbytes) of a .npy member, nothing else read."""
+    if not name.endswith(".npy"):
+        raise CorruptResult(path, f"member {name!r} is not an array (.npy)")
+    version = npy_format.read_magic(member)
+    if version == (1, 0):
+        header = npy_format.read_array_header_1_0(member, max_header_size=_NPY_HEADER_LIMIT)
+    elif version in ((2, 0), (3, 0)):
+        header = npy_format.read_array_header_2_0(member, max_header_size=_NPY_HEADER_LIMIT)
+    else:
+        raise CorruptResult(path, f"{name}: .npy version {version} is unknown")
+    shape, fortran_order, dtype = header
+    if dtype.hasobject or dtype.kind not in _NUMERIC_KINDS or dtype.fields is not None:
+        raise CorruptResult(path, f"{name}: holds {dtype} values, not plain numbers")
+    if any(n < 0 for n in shape):
+        raise CorruptResult(path, f"{name}: a negative dimension in shape {shape}")
+    nbytes = math.prod(shape) * dtype.itemsize  # Python integers: no overflow
+    return shape, fortran_order, dtype, nbytes
+
+
+def _read_npy(path: Path, name: str, member: Any, header: tuple) -> np.ndarray:
+    shape, fortran_order, dtype, nbytes = header
+    array = np.empty(shape[::-1] if fortran_order else shape, dtype=dtype)
+    view = memoryview(array.reshape(-1).view(np.uint8)) if nbytes else memoryview(b"")
+    done = 0
+    while done < nbytes:
+        got = member.readinto(view[done : done + 2**24])
+        if not got:
+            raise CorruptResult(path, f"{name}: ends after {done} of {nbytes} bytes")
+        done += got
+    if member.read(1):  # also reads to the member's end, where zipfile checks the CRC
+        raise CorruptResult(path, f"{name}: more bytes than its header declares")
+    return array.T if fortran_order else array
+
+
+def _kind(value: Any) -> str:
+    if isinstance(value, bool):
+        return "a boolean"
+    if value is None:
+        return "null"
+    return {dict: "an object", list: "a list", str: "a string"}.get(type(value), "a number")
+
+
+def validate_tolerances(rtol: float, atol: float) -> None:
+    """Raise ValueError unless both tolerances are finite, non-negative numbers (an
+    infinite one would pass any value, a NaN would fail every one)."""
+    for name, value in (("--rtol", rtol), ("--atol", atol)):
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not (number and math.isfinite(_as_float(value)) and value >= 0):
+            shown = _number_text(value) if number else repr(value)
+            raise ValueError(f"{name} must be finite and non-negative, got {shown}")
+
+
+def _number_text(value: float) -> str:
+    """A number as JSON spells it: NaN, Infinity and -Infinity for the non-finite."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return "NaN" if math.isnan(value) else ("Infinity" if value > 0 else "-Infinity")
+    return repr(value)
+
+
+@dataclass(frozen=True)
+class Difference:
+    """One value that differs: ``key`` is a dotted path into metrics.json
+    (``error_history[1]``, ``versions.numpy``) or ``trials.npz:<array>[index]``."""
+
+    key: str
+    recorded: Any
+    rerun: Any
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class CheckReport:
+    """A re-run against a folder. ``differences`` fail the check; ``provenance`` (other
+    code: commit, versions) is for information."""
+
+    rtol: float
+    atol: float
+    differences: list[Difference]
+    provenance: list[Difference]
+
+    @property
+    def identical(self) -> bool:
+        return not self.differences
+
+
+MISSING = "(missing)"
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _as_float(value: int | float) -> float:
+    try:
+        return float(value)
+    except OverflowError:  # an integer beyond the float range
+        return math.inf if value > 0 else -math.inf
+
+
+def _close(recorded: float, rerun: float, rtol: float, atol: float) -> bool:
+    # the rule of numpy.isclose, relative to the recorded value; both finite
+    return abs(rerun - recorded) <= atol + rtol * abs(recorded)
+
+
+def _number_detail(recorded: float, rerun: float) -> str:
+    if recorded == 0:
+        return f"abs. diff {abs(rerun - recorded):.2e}"
+    return f"rel. diff {abs(rerun - recorded) / abs(recorded):.2e}"
+
+
+def _diff_numbers(
+    key: str, recorded: int | float, rerun: int | float, rtol: float, atol: float
+) -> list[Difference]:
+    a, b = _as_float(recorded), _as_float(rerun)
+    if not math.isfinite(a):
+        # metrics.json is written without NaN or Infinity (null stands for them), so a
+        # recorded one was put there by hand: never a match, whatever the tolerance
+        what = _number_text(a) if isinstance(recorded, float) else "an integer beyond floats"
+        return [Difference(key, recorded, rerun, f"recorded a non-finite number ({what})")]
+    if not math.isfinite(b):
+        return [Difference(key, recorded, rerun, f"the re-run gave {_number_text(b)}")]
+    if isinstance(rerun, int):
+        # a count (iterations, N, seed): the same integer, without tolerance
+        if isinstance(recorded, int) and recorded == rerun:
+            return []
+    elif _close(a, b, rtol, atol):
+        return []
+    return [Difference(key, recorded, rerun, _number_detail(a, b))]
+
+
+def _diff_values(key: str, recorded: Any, rerun: Any, rtol: float, atol: float) -> list:
+    if isinstance(recorded, dict) and isinstance(rerun, dict):
+        out = []
+        for name in [*recorded, *(k for k in rerun if k not in recorded)]:
+            sub = f"{key}.{printable(str(name))}" if key else printable(str(name))
+            if name not in rerun:
+                out.append(Difference(sub, recorded[name], MISSING))
+            elif name not in recorded:
+                out.append(Difference(sub, MISSING, rerun[name]))
+            else:
+                out.extend(_diff_values(sub, recorded[name], rerun[name], rtol, atol))
+        return out
+    if isinstance(recorded, list) and isinstance(rerun, list):
+        if len(recorded) != len(rerun):
+            return [Difference(key, f"{len(recorded)} values", f"{len(rerun)} values", "lengths")]
+        out = []
+        for i, (a, b) in enumerate(zip(recorded, rerun, strict=True)):
+            out.extend(_diff_values(f"{key}[{i}]", a, b, rtol, atol))
+        return out
+    if _is_number(recorded) and _is_number(rerun):
+        return _diff_numbers(key, recorded, rerun, rtol, atol)
+    if type(recorded) is not type(rerun):
+        # True is not 1, "0.5" is not 0.5, [..] is not {..}: a difference, never a match
+        return [
+            Difference(key, recorded, rerun, f"recorded {_kind(recorded)}, re-run {_kind(rerun)}")
+        ]
+    if recorded == rerun:
+        return []
+    return [Difference(key, recorded, rerun)]
+
+
+def _diff_arrays(
+    recorded: dict[str, np.ndarray], rerun: dict[str, np.ndarray], rtol: float, atol: float
+) -> list[Difference]:
+    out = []
+    for name in [*recorded, *(k for k in rerun if k not in recorded)]:
+        key = f"trials.npz:{printable(str(name))}"
+        if name not in rerun or name not in recorded:
+            shown = [f"shape {d[name].shape}" if name in d else MISSING for d in (recorded, rerun)]
+            out.append(Difference(key, *shown))
+            continue
+        a, b = np.asarray(recorded[name]), np.asarray(rerun[name])
+        if a.dtype.kind not in _NUMERIC_KINDS or a.dtype.fields is not None:
+            out.append(Difference(key, f"{a.dtype} values", f"{b.dtype} values", "types"))
+            continue
+        if a.shape != b.shape:
+            out.append(Difference(key, f"shape {a.shape}", f"shape {b.shape}", "shapes"))
+            continue
+        found = _diff_array(key, a.astype(float), b.astype(float), rtol, atol)
+        out.extend(found)
+    return out
+
+
+def _diff_array(
+    key: str, a: np.ndarray, b: np.ndarray, rtol: float, atol: float
+) -> list[Difference]:
+    """Recorded ``a`` against re-run ``b``, elementwise. Finite values match within the
+    tolerance; a non-finite value matches only the same one at the same place. A
+    diverged trial may overflow to inf or NaN, and a re-run of the same code does so at
+    the same samples, so NaN there is a match; a recorded inf or NaN where the re-run is
+    finite (or the other way round) is a difference."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        finite = np.isfinite(a) & np.isfinite(b)
+        close = np.abs(b - a) <= atol + rtol * np.abs(a)
+        same = (a == b) | (np.isnan(a) & np.isnan(b))
+        bad = ~np.where(finite, close, same)
+        if not bad.any():
+            return []
+        gap = np.where(bad, np.nan_to_num(np.abs(b - a), nan=np.inf, posinf=np.inf), -1.0)
+    # a non-finite mismatch has an infinite gap: it is the one shown
+    worst = np.unravel_index(int(np.argmax(gap)), a.shape)
+    where = ",".join(str(int(i)) for i in worst)
+    detail = f"{int(bad.sum())} of {a.size} values differ; the largest gap shown"
+    if not np.isfinite(a[worst]):
+        detail = (
+            f"{int(bad.sum())} of {a.size} values differ; shown: a recorded non-finite "
+            f"number ({_number_text(float(a[worst]))})"
+        )
+    elif not np.isfinite(b[worst]):
+        detail = (
+            f"{int(bad.sum())} of {a.size} values differ; shown: the re-run gave "
+            f"{_number_text(float(b[worst]))}"
+        )
+    return [Difference(f"{key}[{where}]", float(a[worst]), float(b[worst]), detail)]
+
+
+def check_run(
+    recorded: RecordedRun, result: RunResult, *, rtol: float = 1e-9, atol: float = 1e-12
+) -> CheckReport:
+    """Compare a re-run of ``recorded``'s config with what the folder recorded: every key
+    of metrics.json except VOLATILE_KEYS, and every array of trials.npz. Numbers match when
+    ``|rerun - recorded| <= atol + rtol |recorded|`` (BLAS and solvers may round
+    differently on another machine); counts (integers) must be equal, and everything else
+    too, type included. A non-finite number recorded in metrics.json never matches (the
+    file is written without them); in trials.npz it matches only the same one.
+
+    Raises ValueError for a negative or non-finite tolerance (:func:`validate_tolerances`).
+    """
+    validate_tolerances(rtol, atol)
+    rerun = json.loads(json.dumps(metrics(result)))  # the types metrics.json reads back as
+    differences, provenance = [], []
+    for key in [*recorded.metrics, *(k for k in rerun if k not in recorded.metrics)]:
+        if key in VOLATILE_KEYS:
+            continue
+        shown = printable(str(key))
+        if key in recorded.metrics and key in rerun:
+            found = _diff_values(shown, recorded.metrics[key], rerun[key], rtol, atol)
+        else:
+            found = [Difference(shown, recorded.metrics.get(key, MISSING), rerun.get(key, MISSING))]
+        (provenance if key in PROVENANCE_KEYS else differences).extend(found)
+    differences.extend(_diff_arrays(recorded.arrays, run_arrays(result), rtol, atol))
+    return CheckReport(rtol=rtol, atol=atol, differences=differences, provenance=provenance)

@@ -1,0 +1,118 @@
+"""Result folders of runs: metrics.json, the resolved config, every trial, the plots.
+
+Folders are written atomically (:mod:`ilctrack.results.folders`); the metrics are the typed model
+of :mod:`ilctrack.results.metrics`; :mod:`ilctrack.results.check` re-runs a folder and lists every
+difference.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ilctrack.results.folders import INCOMPLETE, PARTIAL_SUFFIX, AtomicFolder, is_incomplete, partial_path
+from ilctrack.results.folders import _now as _now
+from ilctrack.results.metrics import (
+    PROVENANCE_KEYS,
+    VOLATILE_KEYS,
+    config_dump,
+    config_hash,
+    finite_or_none,
+    metrics,
+)
+from ilctrack.results.provenance import git_commit, git_dirty, versions
+from ilctrack.experiment.runner import RunResult
+
+__all__ = [
+    "INCOMPLETE",
+    "PARTIAL_SUFFIX",
+    "PROVENANCE_KEYS",
+    "RUN_FILES",
+    "VOLATILE_KEYS",
+    "AtomicFolder",
+    "config_dump",
+    "config_hash",
+    "finite_or_none",
+    "git_commit",
+    "git_dirty",
+    "is_incomplete",
+    "metrics",
+    "partial_path",
+    "rescue_runs",
+    "run_arrays",
+    "versions",
+    "write_json",
+    "write_run",
+]
+
+# Every file of a complete run folder.
+RUN_FILES = (
+    "config.yaml",
+    "metrics.json",
+    "trials.npz",
+    "trajectory.png",
+    "error.png",
+    "inputs.png",
+)
+
+
+def run_arrays(result: RunResult) -> dict[str, np.ndarray]:
+    """The arrays of trials.npz: ``u`` ``(K, N, ninputs)``, ``y`` ``(K, N, noutputs)``,
+    ``reference`` ``(N, noutputs)``, the time vectors ``t_u`` and ``t_y`` ``(N,)``, and
+    the controller's artifacts by name (collocation: ``planned_y``)."""
+    arrays = {
+        "u": result.inputs,
+        "y": result.outputs,
+        "reference": result.reference,
+        "t_u": result.t_u,
+        "t_y": result.t_y,
+    }
+    arrays.update(result.artifacts)
+    return arrays
+
+
+def write_json(path: Path, data: dict) -> None:
+    """Keys in insertion order and floats as ``repr`` (the shortest text that reads back as
+    the same double), so equal data always gives equal bytes. Strict JSON: no NaN."""
+    path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+
+
+def rescue_runs(results: list[RunResult]) -> Path | None:
+    """When a result folder cannot be written: keep each run's config, metrics and trials
+    (no plots) in a new folder under the system's temporary folder; None if that fails too."""
+    import tempfile
+
+    try:
+        rescue = Path(tempfile.mkdtemp(prefix="ilctrack-rescue-"))
+        for i, result in enumerate(results):
+            target = rescue / f"{i}-{result.config.name}"
+            target.mkdir()
+            (target / "config.yaml").write_text(
+                yaml.safe_dump(config_dump(result.config), sort_keys=False)
+            )
+            np.savez_compressed(target / "trials.npz", **run_arrays(result))
+            write_json(target / "metrics.json", metrics(result))
+    except OSError:
+        return None
+    return rescue
+
+
+def write_run(result: RunResult, results_dir: Path) -> Path:
+    """Write one run's folder under ``results_dir`` and return its path."""
+    from ilctrack.plots.runs import save_run_figures
+
+    now = _now()
+    folder = AtomicFolder(results_dir, result.config.name, now)
+    with folder as tmp:
+        (tmp / "config.yaml").write_text(
+            yaml.safe_dump(config_dump(result.config), sort_keys=False)
+        )
+        # numpy writes the zip members with a fixed date, so equal arrays give equal bytes
+        np.savez_compressed(tmp / "trials.npz", **run_arrays(result))
+        save_run_figures(result, tmp)
+        write_json(tmp / "metrics.json", metrics(result, created=now))
+    assert folder.final is not None
+    return folder.final

@@ -1,0 +1,1 @@
+"""Learning sessions on a real machine: the trial loop cut at every experiment."""

@@ -1,0 +1,1 @@
+"""Sweeps: a base config over axes of dotted keys, run on Dask, into a table."""
