@@ -21,7 +21,7 @@ export OPENBLAS_NUM_THREADS := $(BLAS_THREADS)
 export OMP_NUM_THREADS := $(BLAS_THREADS)
 export MKL_NUM_THREADS := $(BLAS_THREADS)
 
-.PHONY: help venv test lint bench bench-sweep reproduce-paper docs-figures real-conditions-figures mpc-figures clean
+.PHONY: help venv test test-all lint bench bench-sweep reproduce-paper docs-figures real-conditions-figures mpc-figures clean
 
 help: ## list the targets, and the paper's figures each file target makes
 	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z0-9_-]+:.*## / {printf "  %-36s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -31,12 +31,19 @@ help: ## list the targets, and the paper's figures each file target makes
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,sweep]'
 	touch $@
 
 venv: $(STAMP) ## create .venv and install ilctrack with its test tools
 
-test: $(STAMP) ## run the whole test suite
+# Off CI, `make test` leaves out the tests marked slow (under 5 minutes on 2 cores); CI
+# (CI=true, as .ci/run runs) and `make test-all` run every test.
+FAST := $(if $(CI),,-m "not slow")
+
+test: $(STAMP) ## run the test suite (every test on CI; the slow ones only with test-all)
+	$(BIN)/python -m pytest --hypothesis-show-statistics $(FAST)
+
+test-all: $(STAMP) ## run every test, the slow ones included
 	$(BIN)/python -m pytest --hypothesis-show-statistics
 
 lint: $(STAMP) ## ruff: lint and format check

@@ -8,6 +8,7 @@ matplotlib backend)::
     table = ilctrack.compare([cfg, ...])    # Comparison: .rows, .markdown(), .plot()
     report = ilctrack.check_contraction(cfg)  # paper eq. 47
     ilctrack.laws()                         # every registered controller kind
+    session = ilctrack.Session(cfg)         # a machine driven from Python: ask(), tell(y)
 
 Imports are lazy, so that ``import ilctrack`` (and the command line's start) stays cheap.
 """
@@ -28,6 +29,7 @@ if TYPE_CHECKING:
     from ilctrack.experiment.runner import RunResult
 
 __all__ = [
+    "Session",
     "__version__",
     "check_contraction",
     "compare",
@@ -41,6 +43,10 @@ __all__ = [
 def __getattr__(name: str) -> Any:
     # __version__ on first use: importlib.metadata is not free, and the program's start
     # (ilctrack.__main__) imports this package before it can catch a Ctrl-C.
+    if name == "Session":  # a learning session driven from Python: ask, tell
+        from ilctrack.sessions.inprocess import Session
+
+        return Session
     if name == "__version__":
         from importlib import metadata
 
@@ -75,11 +81,20 @@ def load_config(source: Any, *, overrides: list[str] | tuple[str, ...] = ()) -> 
     return validate(data, "config", overrides)
 
 
-def run(config: ExperimentConfig, *, on_trial=None) -> RunResult:
-    """Run one experiment; ``on_trial(k, error_norm)`` is called after every trial."""
+def run(config: ExperimentConfig, *, on_trial=None, source=None) -> RunResult:
+    """Run one experiment; ``on_trial(k, error_norm)`` is called after every trial.
+
+    ``source``: what runs the trials instead of the simulated plant: any object with
+    ``ninputs``, ``noutputs``, ``trials`` (a count it keeps), ``run(u) -> y`` (an input
+    ``(N, ninputs)`` open loop, its output ``(N, noutputs)``) and, for closed-loop laws,
+    ``run_closed_loop(policy, N) -> (u, y)`` (see ilctrack.experiment.sources)."""
     from ilctrack.experiment.runner import run_experiment
 
-    return run_experiment(config, on_trial)
+    return run_experiment(config, on_trial, source=source)
+
+
+def __dir__() -> list[str]:
+    return sorted([*__all__, "Session"])
 
 
 def compare(configs: list[ExperimentConfig], *, on_trial=None) -> Comparison:

@@ -85,12 +85,12 @@ def one_update(law, u, e, plant=None, state=None):
     """One update of ``law`` from input ``u`` and error ``e``: the experiments it requests
     run on ``plant``. Returns the :class:`~ilctrack.controllers.base.Update`."""
     from ilctrack.core.protocol import Trial
+    from ilctrack.experiment.loop import one_update as update_once
 
     if state is None:
         state = law.start()[1]
     trial = Trial(u=u, y=np.full_like(e, np.nan), e=e)
-    measured = tuple(plant.run(r.u) for r in law.requests(state, trial))
-    return law.update(state, trial, measured)
+    return update_once(law, state, trial, None if plant is None else plant.run)
 
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"

@@ -105,9 +105,22 @@ def test_the_filter_lowers_the_noise_floor_on_the_noisy_servo():
     assert plain.status == filtered.status == "max_iterations"
 
 
-def test_scipy_sosfiltfilt_is_what_applies_it():
-    # the filter is scipy's forward-backward pass on Butterworth sections, nothing more
-    Q = QFilter(2.0, 4, 0.02, "odd")
-    x = np.random.default_rng(1).normal(size=(300, 2))
-    sos = scipy.signal.butter(4, 2.0, fs=50.0, output="sos")
-    np.testing.assert_allclose(Q.apply(x), scipy.signal.sosfiltfilt(sos, x, axis=0))
+@pytest.mark.parametrize("order", [1, 2, 3, 4, 5])
+@pytest.mark.parametrize("padding", ["even", "odd", "constant"])
+def test_every_order_pads_the_documented_length_with_the_documented_extension(order, padding):
+    # the trial extended by hand at each end over padlen = 3 (2 sections + 1) samples
+    # (mirrored about the end sample, mirrored through the end value, or repeated), then
+    # filtered forward and backward with nothing more added, is what Q.apply gives
+    Q = QFilter(2.0, order, 0.02, padding)
+    sections = (order + 1) // 2
+    assert Q.padlen == 3 * (2 * sections + 1)
+    x = np.random.default_rng(order).normal(size=(300, 2))
+    L = Q.padlen
+    head, tail = x[1 : L + 1][::-1], x[-L - 1 : -1][::-1]
+    if padding == "odd":
+        head, tail = 2 * x[:1] - head, 2 * x[-1:] - tail
+    elif padding == "constant":
+        head, tail = np.repeat(x[:1], L, 0), np.repeat(x[-1:], L, 0)
+    extended = np.concatenate([head, x, tail])
+    by_hand = scipy.signal.sosfiltfilt(Q.sos, extended, axis=0, padtype=None)[L:-L]
+    np.testing.assert_allclose(Q.apply(x), by_hand, rtol=1e-12, atol=1e-12)

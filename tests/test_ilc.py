@@ -262,7 +262,7 @@ def test_reversed_trial_adjoint_is_exact_for_symmetric_markov_parameters():
     np.testing.assert_allclose(lift(measured_adjoint(law, plant, e)), G_a.T @ lift(e), atol=1e-12)
     assert plant.trials == 1
     # the request says what to run: the time-reversed error
-    (request,) = law.requests(law.start()[1], one_trial(e))
+    (request,) = law.requests(law.start()[1], one_trial(e), {})
     assert request.kind == "time_reversed_error"
     np.testing.assert_array_equal(request.u, e[::-1])
 
@@ -322,13 +322,24 @@ def test_trials_record_inputs_and_outputs_of_every_trial():
         np.testing.assert_allclose(lift(y), G_a @ lift(u) + d, atol=1e-12)
 
 
-def test_riccati_solution_from_scipy_satisfies_the_equation():
-    cfg = make_config("ilc_lqr", "duration=2.0")
-    G = build(cfg)[0].nominal_lifted
+def test_lqr_gain_equals_hewers_policy_iteration():
+    # the iteration-domain LQR (A = I, B = -G, paper eq. 32-36) by Hewer's (Newton-
+    # Kleinman) iteration: from a stabilising K, P solves the Lyapunov equation of A - B K
+    # and K = (R + B^T P B)^-1 B^T P A; apart from scipy's DARE and the law's SVD form
+    from ilctrack.controllers.ilc_lqr import gain
+
+    cfg = make_config("ilc_lqr", "duration=2.0", "controller.Q=10.0", "controller.R=0.1")
+    problem = build(cfg)[0]
+    G = problem.nominal.lifted(problem.N)
     I = np.eye(G.shape[0])
-    P = scipy.linalg.solve_discrete_are(I, -G, 10 * I, 0.1 * I)
-    residual = P - P @ G @ np.linalg.solve(0.1 * I + G.T @ P @ G, G.T @ P) + 10 * I - P
-    np.testing.assert_allclose(
-        residual, 10 * I - P @ G @ np.linalg.solve(0.1 * I + G.T @ P @ G, G.T @ P), atol=1e-12
-    )
-    assert np.abs(P @ G @ np.linalg.solve(0.1 * I + G.T @ P @ G, G.T @ P) - 10 * I).max() < 1e-6
+    A, B, Q, R = I, -G, 10 * I, 0.1 * np.eye(G.shape[1])
+    K = -0.5 * np.linalg.inv(G)  # A - B K = I / 2: stable
+    for _ in range(50):
+        closed = A - B @ K
+        P = scipy.linalg.solve_discrete_lyapunov(closed.T, Q + K.T @ R @ K)
+        K_next = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        if np.abs(K_next - K).max() < 1e-13 * np.abs(K).max():
+            break
+        K = K_next
+    np.testing.assert_allclose(gain(cfg.controller, problem), K_next, rtol=1e-7, atol=1e-9)
+

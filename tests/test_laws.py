@@ -1,6 +1,7 @@
 """The controller protocol and the registry: every law behind one seam, state as data."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,7 +27,31 @@ def test_every_kind_of_the_schema_is_registered_and_described():
     assert set(REGISTRY) <= kinds
     for kind, spec in REGISTRY.items():
         assert spec.kind == kind and spec.config.model_fields["kind"].default == kind
-        assert spec.equation and spec.model_required and spec.plant_access and spec.label
+
+
+@pytest.mark.parametrize("kind", sorted(REGISTRY))
+def test_every_registered_law_runs_with_its_defaults_and_ends_as_it_declares(kind):
+    # a law is its module: with only `kind` set it runs on the paper's setup, a learning
+    # law stops by its rules, a static one runs every planned trial and ends completed
+    import yaml
+
+    from ilctrack import load_config
+
+    data = yaml.safe_load(open("configs/ilc_qp.yaml"))
+    own = Path(f"configs/{kind}.yaml")  # a law without defaults for every field (ilc_pd)
+    data["controller"] = yaml.safe_load(own.read_text())["controller"] if own.exists() else {}
+    data["controller"]["kind"] = kind
+    spec = REGISTRY[kind]
+    if spec.learning:
+        data["controller"]["max_iterations"] = 2
+    result = run_experiment(load_config(data))
+    assert len(result.error_history) == spec.max_trials(load_config(data).controller)
+    if spec.learning:
+        assert result.status in ("converged", "max_iterations", "diverged")
+        assert len(result.diagnostics.get("step_size", [])) <= 2
+    else:
+        assert result.status == "completed"
+    assert spec.label_for(load_config(data).controller)
 
 
 def test_laws_command_lists_every_kind_with_its_parameters():
@@ -42,47 +67,69 @@ def test_laws_command_lists_every_kind_with_its_parameters():
     assert text.exit_code == 0 and "ilc_lqr" in text.output and "dlqr" in text.output
 
 
-def run_by_hand(cfg, stop_after=None, state_file=None):
-    """The generic loop written out: trial, requests, update; optionally the law's state
-    is saved after ``stop_after`` updates and a NEW law object continues from the file."""
+def run_asked(cfg, stop_after=None, folder=None):
+    """The trial loop asked and told by hand on the simulated plant; optionally, after
+    ``stop_after`` trials, the loop is saved to ``folder`` (JSON and npz, as a session
+    saves it) and a NEW law and loop continue from the files, as a new process would."""
+    from ilctrack.experiment.build import build_experiment
+    from ilctrack.experiment.loop import TrialLoop
+    from ilctrack.experiment.runner import law_loop, stop_rules
+
+    experiment = build_experiment(cfg)
+    _, plant = build(cfg)
+    loop = law_loop(experiment, cfg.controller)
+    N = experiment.problem.N
+    while asks := loop.ask():
+        assert all(ask.is_trial for ask in asks) or not any(ask.is_trial for ask in asks)
+        loop.tell({ask.key: plant.run(ask.plan) for ask in asks})
+        if stop_after is not None and asks[0].is_trial and asks[0].trial + 1 == stop_after:
+            meta, arrays = loop.snapshot()
+            (folder / "loop.json").write_text(json.dumps(meta))
+            np.savez(folder / "loop.npz", **arrays)
+            fresh = law_loop(experiment, cfg.controller)  # built again from the config
+            with np.load(folder / "loop.npz", allow_pickle=False) as data:
+                saved = {name: data[name] for name in data.files}
+            loop = TrialLoop.restore(
+                fresh.law,
+                experiment.problem.reference,
+                stop_rules(experiment, cfg.controller),
+                json.loads((folder / "loop.json").read_text()),
+                saved,
+            )
+    assert N == experiment.problem.reference.shape[0]
+    return loop.history.errors, plant.trials, loop.status
+
+
+def test_the_loop_asked_by_hand_equals_the_runner_and_the_errors_are_the_trials():
+    cfg = make_config("ilc_qp", "controller.max_iterations=12")
+    result = run_experiment(cfg)
     problem, plant = build(cfg)
-    law = make_law(cfg)
-    u, state = law.start()
-    errors = []
-    for k in range(law.max_trials):
-        y = plant.run(u)
-        e = problem.reference - y
-        errors.append(np.abs(e).max())
-        if errors[-1] < cfg.controller.tolerance or k == law.max_trials - 1:
-            break
-        trial = Trial(u=u, y=y, e=e)
-        requests = law.requests(state, trial)
-        assert all(isinstance(r, Request) for r in requests)
-        update = law.update(state, trial, tuple(plant.run(r.u) for r in requests))
-        u, state = update.plan, update.state
-        if stop_after is not None and k + 1 == stop_after:
-            save_state(state_file, state)
-            law = make_law(cfg)  # a new process would build it again from the config
-            state = load_state(state_file)
-    return errors, plant.trials
+    # every error of the history is the norm of r - y of the trial it records
+    for u, y, size in zip(result.inputs, result.outputs, result.error_history, strict=True):
+        np.testing.assert_allclose(plant.run(u), y, rtol=1e-12, atol=1e-15)
+        assert size == np.abs(problem.reference - y).max()
+    # ILC-QP on this plant: e_{k+1} = (1 - 0.8) e_k (the paper's Table 1), by the loop too
+    errors, trials, status = run_asked(cfg)
+    assert errors == result.error_history and status == result.status
+    np.testing.assert_allclose(np.diff(np.log(errors)), np.log(0.2), rtol=1e-6)
 
 
 @pytest.mark.parametrize("kind", ["ilc_qp", "ilc_lqr", "ilc_mf"])
-def test_the_loop_by_hand_equals_the_runner(kind):
+def test_the_loop_asked_by_hand_equals_the_runner(kind):
     cfg = make_config(kind, "controller.max_iterations=12")
     result = run_experiment(cfg)
-    errors, trials = run_by_hand(cfg)
+    errors, trials, status = run_asked(cfg)
     np.testing.assert_allclose(errors, result.error_history, rtol=1e-12)
-    assert trials == result.plant_trials
+    assert trials == result.plant_trials and status == result.status
 
 
 @pytest.mark.parametrize("kind", ["ilc_qp", "ilc_mf"])
 def test_a_laws_state_saved_and_restored_continues_the_same_iteration(kind, tmp_path):
     # x0 != 0: model-free ILC keeps the measured free response in its state
     cfg = make_config(kind, "controller.max_iterations=12", "x0=[0.05, 0, -0.05, 0]")
-    straight, trials = run_by_hand(cfg)
-    resumed, resumed_trials = run_by_hand(cfg, stop_after=4, state_file=tmp_path / "s.npz")
-    assert resumed == straight  # bit for bit
+    straight, trials, status = run_asked(cfg)
+    resumed, resumed_trials, resumed_status = run_asked(cfg, stop_after=4, folder=tmp_path)
+    assert resumed == straight and resumed_status == status  # bit for bit
     assert resumed_trials == trials  # the free response is not measured again
 
 

@@ -3,6 +3,8 @@
 from pathlib import Path
 
 import numpy as np
+
+from ilctrack.experiment.loop import one_update as update_once
 import pytest
 from conftest import build, discretize, make_config, make_law, one_update
 
@@ -100,8 +102,8 @@ def test_free_response_modes_give_the_adjoint_under_a_repeating_disturbance(mode
 
     state = law.start()[1]
     trial = Trial(u=u, y=plant.run(u), e=e)
-    requests = law.requests(state, trial)
-    update = law.update(state, trial, tuple(plant.run(r.u) for r in requests))
+    requests = law.requests(state, trial, {})
+    update = update_once(law, state, trial, plant.run)
     np.testing.assert_allclose(lift(update.plan - u), exact_adjoint(cfg, e), atol=1e-10)
     kinds = [r.kind for r in requests]
     assert kinds == (["zero_input"] if mode == "every_update" else []) + ["time_reversed_error"]
@@ -132,9 +134,7 @@ def test_repeats_average_the_noise_and_scale_keeps_the_adjoint():
             law = make_law(cfg)
             state = law.start()[1]
             trial = Trial(u=u, y=plant.run(u), e=e)
-            update = law.update(
-                state, trial, tuple(plant.run(r.u) for r in law.requests(state, trial))
-            )
+            update = update_once(law, state, trial, plant.run)
             spread.append(np.linalg.norm(lift(update.plan - u) - exact))
         errors[repeats] = np.mean(spread)
     # the adjoint's noise: the y_k baseline's (not averaged) plus 1 / repeats of the

@@ -24,16 +24,24 @@ def test_zoh_matches_the_closed_form_of_a_double_integrator():
         np.testing.assert_allclose(d.B, (dt * np.eye(4) + ss.A * dt**2 / 2) @ ss.B, atol=1e-15)
 
 
-def test_zoh_matches_van_loan_block_exponential_for_a_random_plant():
+def test_zoh_equals_the_integrated_ode_for_a_random_plant():
+    # Zero-order hold by its definition: integrate dx/dt = A x + B u over one dt with u
+    # held, from each unit state (columns of A_d) and each unit input (columns of B_d)
+    from scipy.integrate import solve_ivp
+
     rng = np.random.default_rng(1)
     ss = as_ss(random_plant(rng, 5, 2, 3))
     dt = 0.05
-    block = np.zeros((7, 7))
-    block[:5, :5], block[:5, 5:] = ss.A, ss.B
-    E = scipy.linalg.expm(block * dt)
     d = ss.discretize(dt)
-    np.testing.assert_allclose(d.A, E[:5, :5], rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(d.B, E[:5, 5:], rtol=1e-12, atol=1e-14)
+
+    def flow(x0, u):
+        rhs = lambda t, x: ss.A @ x + ss.B @ u  # noqa: E731
+        return solve_ivp(rhs, (0.0, dt), x0, method="DOP853", rtol=1e-13, atol=1e-15).y[:, -1]
+
+    A_d = np.column_stack([flow(np.eye(5)[i], np.zeros(2)) for i in range(5)])
+    B_d = np.column_stack([flow(np.zeros(5), np.eye(2)[j]) for j in range(2)])
+    np.testing.assert_allclose(d.A, A_d, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(d.B, B_d, rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize("n,m,p", [(4, 2, 2), (3, 1, 1), (6, 3, 2), (5, 2, 4)])

@@ -86,8 +86,9 @@ def test_a_session_matches_ilctrack_run_on_the_same_plant(tmp_path, kind, overri
         # the zero-input trial that measures the free response once when x0 != 0
         per_update = 2 if "bb_safeguarded" in "".join(overrides) else 1
         zero = 1 if "x0" in "".join(overrides) else 0
-        # the update after the last measured trial has issued its first request
-        assert len(requests) == per_update * (len(errors) - 1) + 1 + zero
+        # the run's last trial ended it (its stopping rules hold in the session too), so
+        # no request follows it
+        assert len(requests) == per_update * (len(errors) - 1) + zero
     else:
         assert requests == []
 
@@ -224,8 +225,17 @@ def test_issued_inputs_respect_the_limits_clipped_or_refused(tmp_path):
     session = tmp_path / "s"
     issued = cli("learn", "init", config, "--session", session, *limits)
     machine.answer(config, Path(issued["next"]), tmp_path / "m0.csv")
+    # the measured trial is data: kept, and the next input is held back, not issued
+    result = runner.invoke(
+        app, ["learn", "step", str(session), "--measured", str(tmp_path / "m0.csv")]
+    )
+    assert result.exit_code == 0 and "the next input leaves input_limits [-0.5, 0.5]" in result.output
+    assert not (session / "input-001.csv").exists()
+    status = cli("learn", "status", session)
+    assert status["next"] is None and "input_limits" in status["held"]
+    assert len(status["errors"]) == 1 and status["status"] is None
     line = error_line("learn", "step", session, "--measured", tmp_path / "m0.csv")
-    assert "the next input leaves input_limits [-0.5, 0.5]" in line
+    assert "nothing is waiting" in line and "input_limits" in line
     clipped = tmp_path / "c"
     issued = cli("learn", "init", config, "--session", clipped, "--clip", *limits)
     machine.answer(config, Path(issued["next"]), tmp_path / "m1.csv")
@@ -336,3 +346,54 @@ def test_the_bring_your_own_plant_tutorial_runs_as_written(tmp_path):
         hold = (result.t_y > 5.5) & (result.t_y < 6.6)
         error = np.abs(result.reference - result.outputs[-1])[hold].max()
         assert error == pytest.approx(held, abs=1e-4), name
+
+
+def _open_loop_learning_laws() -> list[str]:
+    from ilctrack.controllers import REGISTRY
+
+    return [k for k, s in REGISTRY.items() if s.learning and not s.closed_loop]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robust", [False, True], ids=["plain", "gain-and-q-filter"])
+@pytest.mark.parametrize("kind", _open_loop_learning_laws())
+def test_every_learning_law_runs_the_same_in_a_session_as_in_run(tmp_path, kind, robust):
+    # The one trial loop: q_filter and learning_gain hold in a session exactly as in `run`
+    # (they were dropped by sessions once), for every registered open-loop learning law.
+    data = yaml.safe_load((ROOT / "configs/ilc_qp.yaml").read_text())
+    controller = {"kind": kind, "max_iterations": 3}
+    if robust:
+        controller |= {"learning_gain": 0.5, "q_filter": {"cutoff_hz": 2.0, "order": 2}}
+    data["controller"] = controller
+    config = tmp_path / f"{kind}.yaml"
+    config.write_text(yaml.safe_dump(data))
+    expected = run_experiment(load_config(config))
+    errors = drive(config, tmp_path / "s", len(expected.error_history))
+    np.testing.assert_allclose(errors, expected.error_history, rtol=1e-9)
+    status = cli("learn", "status", tmp_path / "s")
+    assert status["status"] == expected.status.value and status["next"] is None
+    if robust:  # the options changed the iteration (so the comparison above can fail)
+        data["controller"] = {"kind": kind, "max_iterations": 3}
+        plain = run_experiment(load_config(data))
+        assert abs(plain.error_history[1] - expected.error_history[1]) > 1e-6
+
+
+def test_a_session_stops_where_run_stops_and_issues_nothing_after(tmp_path):
+    # max_iterations = 1: one update, so trial 1 is the last; a diverging plant (gain 2.5:
+    # ILC-QP's error grows by 1.5 a trial) stops as `run` does, with no further input
+    config = ROOT / "configs/ilc_qp.yaml"
+    for name, overrides in {
+        "max": ("controller.max_iterations=1",),
+        "diverging": ("plant.A.0.1=2.5", "plant.A.2.3=2.5", "controller.max_iterations=30"),
+    }.items():
+        expected = run_experiment(load_config(config, list(overrides)))
+        session = tmp_path / name
+        errors = drive(config, session, len(expected.error_history), overrides)
+        assert errors == pytest.approx(expected.error_history, rel=1e-9)
+        status = cli("learn", "status", session)
+        assert status["status"] == expected.status.value and status["next"] is None
+        assert expected.status.value in ("max_iterations", "diverged")
+        issued = sorted(p.name for p in session.glob("input-*.csv"))
+        assert len(issued) == len(expected.error_history)
+        line = error_line("learn", "step", session, "--measured", session.parent / "x.csv")
+        assert "nothing is waiting" in line and expected.status.value in line

@@ -41,8 +41,14 @@ def test_every_non_optimal_status_raises_with_its_status(status, expected):
     assert "\n" not in str(failure.value)
 
 
-def test_optimal_passes():
-    solve(FakeProblem(cp.OPTIMAL), "clarabel", "test problem")
+def test_an_optimal_solve_passes_and_leaves_the_solution_in_the_problem():
+    # min |x - c|^2 s.t. sum(x) = 1: x = c + (1 - sum c) / n, a closed form
+    c = np.array([0.3, -1.2, 2.0])
+    x = cp.Variable(3)
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [cp.sum(x) == 1])
+    for backend in ("clarabel", "osqp"):
+        solve(problem, backend, "test problem", precise=True)
+        np.testing.assert_allclose(x.value, c + (1 - c.sum()) / 3, atol=1e-6)
 
 
 def test_a_failed_qp_update_stops_the_run_and_keeps_the_trials_before_it(monkeypatch):

@@ -650,7 +650,7 @@ def validate_cmd(
         "max_trials": experiment.max_trials,
         "history_bytes": experiment.kept_history_bytes(),
         "keeps_every_trial": experiment.keep_all_trials,
-        "not_checked": experiment.spec.validation_note or None,
+        "not_checked": experiment.spec.doc.validation_note or None,
     }
     if as_json:
         _emit_json(report)
@@ -666,8 +666,8 @@ def validate_cmd(
         markup=False,
         soft_wrap=True,
     )
-    if experiment.spec.validation_note:
-        err.print(f"note: {experiment.spec.validation_note}", markup=False, soft_wrap=True)
+    if experiment.spec.doc.validation_note:
+        err.print(f"note: {experiment.spec.doc.validation_note}", markup=False, soft_wrap=True)
 
 
 def _law_parameters(spec) -> list[dict]:
@@ -705,11 +705,11 @@ def laws(as_json: AsJson = False, quiet: Quiet = False) -> None:
         {
             "kind": spec.kind,
             "label": spec.label,
-            "summary": spec.summary,
-            "equation": spec.equation,
+            "summary": spec.doc.summary,
+            "equation": spec.doc.equation,
             "learning": spec.learning,
-            "model_required": spec.model_required,
-            "plant_access": spec.plant_access,
+            "model_required": spec.doc.model_required,
+            "plant_access": spec.doc.plant_access,
             "parameters": _law_parameters(spec),
         }
         for spec in REGISTRY.values()
@@ -883,17 +883,34 @@ def learn_step(
     with _exit_on_interrupt():
         try:
             issued, size, warnings = sessions.step(session, measured, resample=resample)
+            _, meta = sessions.load(session)
         except (sessions.SessionError, OSError) as exc:
             raise fail(str(exc)) from None
     for warning in warnings:
         err.print(warning, markup=False)
     if size is not None and not quiet and not as_json:
-        out.print(
-            f"measured trial {issued.trial - 1 if issued.kind == 'trial' else issued.trial}: "
-            f"error {size:.4g}",
-            markup=False,
-        )
-    _say_next(issued, as_json, quiet, {"error": size})
+        out.print(f"measured trial {len(meta['errors']) - 1}: error {size:.4g}", markup=False)
+    if issued is None:
+        _say_stopped(session, meta, as_json, quiet, {"error": size})
+        return
+    _say_next(issued, as_json, quiet, {"error": size, "status": None})
+
+
+def _say_stopped(folder: Path, meta: dict, as_json: bool, quiet: bool, extra: dict) -> None:
+    """A session that issues nothing more: it stopped (converged, diverged, ...) or holds
+    its next input back at the input limits."""
+    data = {"next": None, "status": meta.get("status"), "message": meta.get("message"),
+            "held": meta.get("held"), **extra}
+    if as_json:
+        _emit_json(data)
+        return
+    if quiet:
+        return
+    if meta.get("held"):
+        out.print(f"held: {printable(meta['held'])}: nothing issued", markup=False)
+    else:
+        why = f": {printable(meta['message'])}" if meta.get("message") else ""
+        out.print(f"session {meta.get('status')}{why}; nothing more to apply", markup=False)
 
 
 @learn_app.command("status")
@@ -908,16 +925,22 @@ def learn_status(
 
     try:
         cfg, meta = sessions.load(session)
-        save_figure(sessions.progress_figure(cfg, meta["errors"]), session / "progress.png")
+        errors = [float(x) for x in meta["errors"]]  # a non-finite one is stored by name
+        save_figure(sessions.progress_figure(cfg, errors), session / "progress.png")
     except (sessions.SessionError, OSError) as exc:
         raise fail(str(exc)) from None
+    pending = meta.get("pending")
     data = {
         "law": meta["law"],
         "errors": meta["errors"],
         "tolerance": cfg.controller.tolerance,
         "norm": cfg.controller.norm,
-        "next": str(session / meta["pending"]["file"]),
-        "next_kind": meta["pending"]["kind"],
+        "status": meta.get("status"),  # converged, diverged, max_iterations; None: learning
+        "converged": meta.get("status") == "converged",
+        "message": meta.get("message") or None,
+        "held": meta.get("held"),
+        "next": None if pending is None else str(session / pending["file"]),
+        "next_kind": None if pending is None else pending["kind"],
         "progress": str(session / "progress.png"),
     }
     if as_json:
@@ -926,10 +949,16 @@ def learn_status(
     if quiet:
         return
     out.print(f"session {printable(str(session))}: {meta['law']} ({cfg.name})", markup=False)
-    for k, size in enumerate(meta["errors"]):
+    for k, size in enumerate(errors):
         flag = " (below tolerance)" if size < cfg.controller.tolerance else ""
         out.print(f"  trial {k}: {cfg.controller.norm}-norm error {size:.4g}{flag}", markup=False)
-    out.print(f"next: {printable(data['next'])} ({data['next_kind']})", markup=False)
+    if data["next"] is not None:
+        out.print(f"next: {printable(data['next'])} ({data['next_kind']})", markup=False)
+    elif data["held"]:
+        out.print(f"held: {printable(data['held'])}: nothing issued", markup=False)
+    else:
+        why = f": {printable(data['message'])}" if data["message"] else ""
+        out.print(f"status: {data['status']}{why}; nothing more to apply", markup=False)
     out.print(f"drawn: {printable(data['progress'])}", markup=False)
 
 

@@ -566,9 +566,9 @@ class ExperimentConfig(_Schema):
                     f"reference.values: must be N x noutputs = {N}x{p}, got {rows}x{cols}"
                 )
         ctrl = self.controller
-        needs_collocation = ctrl.kind == "dc" or getattr(ctrl, "init", None) == "dc"
+        what = ctrl.collocation_use()
+        needs_collocation = what is not None
         if needs_collocation and self.collocation is None:
-            what = "the dc controller" if ctrl.kind == "dc" else f"{ctrl.kind} with init: dc"
             raise ValueError(
                 f"collocation: {what} needs a `collocation:` section (its waypoints, paper "
                 "eq. 25); add one, or use init: zeros"

@@ -58,6 +58,21 @@ class ScoredConfig(Schema):
         "inf", description="Error norm: inf (max |e| over samples and axes), 2 or rms."
     )
 
+    def describe(self) -> str | None:
+        """The label of this configured instance where its kind alone does not say
+        enough ("MPC (output feedback)"); None: the law's label."""
+        return None
+
+    def measures_state(self) -> bool:
+        """Whether its plans are policies that measure the plant's full state (full-state
+        MPC): the plant must then have the nominal model's states."""
+        return False
+
+    def collocation_use(self) -> str | None:
+        """What needs direct collocation (the config's ``collocation:`` section) in this
+        law, said for a person ("ilc_qp with init: dc"); None when nothing does."""
+        return None
+
 
 class QFilterConfig(Schema):
     """A zero-phase Butterworth low-pass on every learned input (ilctrack.core.filters)."""
@@ -95,3 +110,6 @@ class LearningConfig(ScoredConfig):
     learning_gain: Number = Field(
         1.0, gt=0, le=1, description="gamma in u_{k+1} = Q(u_k + gamma du); default 1."
     )
+
+    def collocation_use(self) -> str | None:
+        return f"{self.kind} with init: dc" if self.init == "dc" else None

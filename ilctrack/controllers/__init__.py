@@ -31,3 +31,8 @@ REGISTRY: dict[str, LawSpec] = {
     spec.kind: spec
     for spec in (import_module(f"ilctrack.controllers.{name}").SPEC for name in MODULES)
 }
+
+# mpc_ilc composes: it learns with any registered open-loop learning law.
+import_module("ilctrack.controllers.mpc_ilc").bind_learning_laws(
+    [spec for spec in REGISTRY.values() if spec.learning and not spec.closed_loop]
+)

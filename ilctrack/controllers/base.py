@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ilctrack.config.schema import LearningConfig
 from ilctrack.core.protocol import Controller, Plan, Request, State, Trial, Update
 
 if TYPE_CHECKING:
@@ -32,7 +33,7 @@ class LearningLaw:
 
         return initial_input(self.problem, self.init), {}
 
-    def requests(self, state: State, trial: Trial) -> tuple[Request, ...]:
+    def requests(self, state: State, trial: Trial, measured) -> tuple[Request, ...]:
         return ()
 
 
@@ -47,59 +48,70 @@ class StaticController:
     def start(self) -> tuple[Plan, State]:
         return self._plan, {}
 
-    def requests(self, state: State, trial: Trial) -> tuple[Request, ...]:
+    def requests(self, state: State, trial: Trial, measured) -> tuple[Request, ...]:
         return ()
 
-    def update(self, state: State, trial: Trial, measured: tuple[np.ndarray, ...]) -> Update:
+    def update(self, state: State, trial: Trial, measured) -> Update:
         return Update(self._plan, state)
+
+
+@dataclass(frozen=True)
+class LawDoc:
+    """How a law is described to people: ``ilctrack laws``, Table 1, legends, validate."""
+
+    label: str
+    summary: str
+    equation: str
+    model_required: str  # Table 1's "model required"
+    plant_access: str  # what it needs of the plant
+    validation_note: str = ""  # what validation cannot promise for this law
 
 
 @dataclass(frozen=True)
 class LawSpec:
     """What the registry knows of a controller kind; one per module.
 
-    ``check`` raises ``ValueError("dotted.field: what is wrong")`` when the built problem
-    cannot be run by this law (a singular model, a size it cannot afford); ``build``
-    makes the controller. ``learning_matrix``, for laws with a linear update
-    ``du = L e``, returns L (lifted) so that check-contraction can state the law's own
-    iteration operator ``I - G_actual L``.
+    ``config`` is the law's config model: a :class:`~ilctrack.config.schema.LearningConfig`
+    for a law that learns from trial to trial, any other ``ScoredConfig`` for one that runs
+    the same plan every trial. ``check`` raises ``ValueError("dotted.field: what is wrong")``
+    when the built problem cannot be run by this law (a singular model, a size it cannot
+    afford); ``build`` makes the controller. ``closed_loop``: its plans are policies (MPC and
+    the laws built on it), which a session of measured CSV trials cannot run.
+    ``enforces_limits``: the loop clips its (Q-filtered) plans back into ``input_limits``.
+    ``learning_matrix``, for laws with a linear update ``du = L e``, returns L (lifted) so
+    that check-contraction can state the law's own iteration operator ``I - G_actual L``;
+    ``learns_on(params, problem, plant_model)``, for a law that learns on a system other
+    than the plant (the closed loop under MPC), returns what it learns on. ``artifacts``
+    reads the named arrays a built controller made (after the run).
     """
 
     kind: str
-    label: str
-    summary: str
-    equation: str
-    model_required: str  # Table 1's "model required"
-    plant_access: str  # what it needs of the plant
+    doc: LawDoc
     config: type[ScoredConfig]
     build: Callable[[Any, TrackingProblem], Controller]
     check: Callable[[Any, TrackingProblem], None] = lambda params, problem: None
-    learning: bool = True
-    learning_matrix: Callable[[Any, TrackingProblem], np.ndarray] | None = None
-    artifacts: Callable[[Controller], dict[str, np.ndarray]] = lambda controller: {}
-    validation_note: str = ""  # what validation cannot promise for this law, shown by validate
-    # its plans are closed-loop policies (MPC and the laws built on it): a learning
-    # session from measured CSV trials cannot run them
     closed_loop: bool = False
-    # for a law that learns on a system other than the plant (mpc_ilc: the closed loop
-    # under MPC), ``learns_on(params, problem, plant_model)`` returns what it learns on
-    # (``actual``, the nominal ``problem``, and the inner law's ``spec`` and ``params``),
-    # for check-contraction
+    enforces_limits: bool = False
+    learning_matrix: Callable[[Any, TrackingProblem], np.ndarray] | None = None
     learns_on: Callable[[Any, TrackingProblem, Any], Any] | None = None
-    # the label of one configured instance, where the kind alone does not say enough
-    # ("MPC + ILC-NO", "MPC (output feedback)"); default ``label``
-    describe: Callable[[Any], str] | None = None
-    # a closed-loop law whose policy measures the plant's full state (full-state MPC):
-    # the plant must have the nominal model's states
-    measures_state: Callable[[Any], bool] | None = None
+    artifacts: Callable[[Controller], dict[str, np.ndarray]] = lambda controller: {}
+
+    @property
+    def learning(self) -> bool:
+        """Whether the law learns from trial to trial (declared by its config model)."""
+        return issubclass(self.config, LearningConfig)
+
+    @property
+    def label(self) -> str:
+        return self.doc.label
 
     def label_for(self, params: Any) -> str:
         """The label of this law configured by ``params`` (tables and legends)."""
-        return self.label if self.describe is None else self.describe(params)
+        return params.describe() or self.doc.label
 
     def max_trials(self, params: Any) -> int:
-        if hasattr(params, "max_iterations"):
+        """Trials a run of ``params`` has at most: its updates plus trial 0 for a learning
+        law, its ``iterations`` (MPC) or one trial for a static plan."""
+        if self.learning:
             return params.max_iterations + 1
-        return getattr(params, "iterations", 1)
-
-
+        return params.iterations if "iterations" in type(params).model_fields else 1

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from ilctrack.controllers.base import LawSpec, StaticController
+from ilctrack.controllers.base import LawDoc, LawSpec, StaticController
 from ilctrack.core.collocation import direct_collocation
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.config.schema import ScoredConfig
@@ -20,6 +20,9 @@ class DCConfig(ScoredConfig):
     """Direct collocation alone, run once open loop on the plant (paper eq. 25)."""
 
     kind: Literal["dc"] = "dc"
+
+    def collocation_use(self) -> str:
+        return "the dc controller"
 
 
 Config = DCConfig  # the name every law module gives its config model
@@ -39,13 +42,14 @@ def build(params: Config, problem: TrackingProblem) -> Collocation:
 
 SPEC = LawSpec(
     kind="dc",
-    label="DC",
-    summary="direct collocation through waypoints, run once (paper eq. 25)",
-    equation="u = argmin sum_k |u_k|^2  s.t. nominal dynamics, input limits, waypoints",
-    model_required="nominal model, once",
-    plant_access="one open-loop trial",
+    doc=LawDoc(
+        label="DC",
+        summary="direct collocation through waypoints, run once (paper eq. 25)",
+        equation="u = argmin sum_k |u_k|^2  s.t. nominal dynamics, input limits, waypoints",
+        model_required="nominal model, once",
+        plant_access="one open-loop trial",
+    ),
     config=Config,
     build=build,
-    learning=False,
     artifacts=lambda controller: {"planned_y": controller.planned_outputs},
 )

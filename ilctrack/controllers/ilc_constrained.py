@@ -37,7 +37,7 @@ from pydantic import Field, field_validator
 
 from ilctrack.core.protocol import State, Trial, Update
 
-from ilctrack.controllers.base import LawSpec
+from ilctrack.controllers.base import LawDoc, LawSpec
 from ilctrack.core.collocation import initial_input
 from ilctrack.controllers.ilc_norm_optimal import check_levels, lifted_weights
 from ilctrack.core.operators import DenseLifted
@@ -75,7 +75,6 @@ Config = ILCConstrainedConfig  # the name every law module gives its config mode
 
 
 class ConstrainedLaw:
-    enforces_limits = True  # the runner clips a Q-filtered plan back into input_limits
 
     def __init__(self, problem: TrackingProblem, params: Config) -> None:
         import cvxpy as cp
@@ -127,7 +126,7 @@ class ConstrainedLaw:
             u = np.clip(u, *self.limits)
         return u, {"updates": 0}
 
-    def requests(self, state: State, trial: Trial):
+    def requests(self, state: State, trial: Trial, measured):
         return ()
 
     def update(self, state: State, trial: Trial, measured) -> Update:
@@ -167,14 +166,17 @@ def build(params: Config, problem: TrackingProblem) -> ConstrainedLaw:
 
 SPEC = LawSpec(
     kind="ilc_constrained",
-    label="ILC-C",
-    summary="ILC as a constrained QP per trial: the input change the nominal model says "
+    doc=LawDoc(
+        label="ILC-C",
+        summary="ILC as a constrained QP per trial: the input change the nominal model says "
     "best cancels the error inside the input (rate, output) limits",
-    equation="u_{k+1} = u_k + alpha argmin{||e_k - G du||_Q^2 + ||du||_R^2 + ||u_k + du||_S^2 "
+        equation="u_{k+1} = u_k + alpha argmin{||e_k - G du||_Q^2 + ||du||_R^2 + ||u_k + du||_S^2 "
     ": u_k + du in input_limits, rate and output limits}",
-    model_required="nominal model (G_nominal)",
-    plant_access="one open-loop trial per update",
+        model_required="nominal model (G_nominal)",
+        plant_access="one open-loop trial per update",
+    ),
     config=Config,
     build=build,
     check=check,
+    enforces_limits=True,
 )

@@ -24,7 +24,7 @@ from pydantic import Field
 
 from ilctrack.core.protocol import State, Trial, Update
 
-from ilctrack.controllers.base import LawSpec
+from ilctrack.controllers.base import LawDoc, LawSpec
 from ilctrack.core.collocation import initial_input
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.config.schema import LearningConfig, Number
@@ -77,7 +77,7 @@ class GradientLaw:
     def start(self):
         return initial_input(self.problem, self.init), {}
 
-    def requests(self, state: State, trial: Trial):
+    def requests(self, state: State, trial: Trial, measured):
         return ()
 
     def update(self, state: State, trial: Trial, measured) -> Update:
@@ -111,11 +111,13 @@ def learning_matrix(params: Config, problem: TrackingProblem) -> np.ndarray:
 
 SPEC = LawSpec(
     kind="ilc_gradient",
-    label="ILC-GD",
-    summary="steepest-descent ILC on the nominal model, step a fraction of the largest stable one",
-    equation="u_{k+1} = u_k + beta G_nominal^T e_k,  0 < beta < 2 / sigma_max(G)^2",
-    model_required="nominal model (G_nominal)",
-    plant_access="one open-loop trial per update",
+    doc=LawDoc(
+        label="ILC-GD",
+        summary="steepest-descent ILC on the nominal model, step a fraction of the largest stable one",
+        equation="u_{k+1} = u_k + beta G_nominal^T e_k,  0 < beta < 2 / sigma_max(G)^2",
+        model_required="nominal model (G_nominal)",
+        plant_access="one open-loop trial per update",
+    ),
     config=Config,
     build=build,
     check=check,

@@ -24,7 +24,7 @@ from pydantic import Field
 
 from ilctrack.core.protocol import State, Trial, Update
 
-from ilctrack.controllers.base import LawSpec, LearningLaw
+from ilctrack.controllers.base import LawDoc, LawSpec, LearningLaw
 from ilctrack.core.numerics import (
     INVERSE_NOT_CHECKED,
     check_invertible_lifted,
@@ -180,14 +180,16 @@ def build(params: Config, problem: TrackingProblem) -> LQRLaw:
 
 SPEC = LawSpec(
     kind="ilc_lqr",
-    label="ILC-LQR",
-    summary="LQR gain of the iteration-domain system e_{k+1} = e_k - G_nominal du_k",
-    equation="u_{k+1} = u_k - K e_k,  K = dlqr(I, -G_nominal, Q, R)",
-    model_required="nominal model (G_nominal)",
-    plant_access="one open-loop trial per update",
+    doc=LawDoc(
+        label="ILC-LQR",
+        summary="LQR gain of the iteration-domain system e_{k+1} = e_k - G_nominal du_k",
+        equation="u_{k+1} = u_k - K e_k,  K = dlqr(I, -G_nominal, Q, R)",
+        model_required="nominal model (G_nominal)",
+        plant_access="one open-loop trial per update",
+        validation_note=INVERSE_NOT_CHECKED,
+    ),
     config=Config,
     build=build,
     check=check,
-    validation_note=INVERSE_NOT_CHECKED,
     learning_matrix=lambda params, problem: -gain(params, problem),
 )

@@ -61,6 +61,7 @@ Diagnostics per update: ``step_size`` alpha_k; with ``bb_safeguarded`` also
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Literal
 
 import numpy as np
@@ -68,7 +69,7 @@ from pydantic import Field
 
 from ilctrack.core.protocol import Request, State, Trial, Update
 
-from ilctrack.controllers.base import LawSpec
+from ilctrack.controllers.base import LawDoc, LawSpec
 from ilctrack.core.collocation import initial_input
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.config.schema import Integer, LearningConfig, Number
@@ -182,52 +183,52 @@ class ModelFreeLaw:
         )
 
     def _experiments(self, kind: str, inputs: list[np.ndarray], trial: Trial) -> list[Request]:
+        """Each experiment input v, run ``repeats`` times: keys ``<kind>.<i>.<repeat>``."""
         out = []
-        for v in inputs:
+        for i, v in enumerate(inputs):
             u = self._gain(v) * v
             if self.free_response == "differential":
                 u = trial.u + u
-            out += [Request(kind, u)] * self.repeats
+            out += [Request(kind, u, key=f"{kind}.{i}.{r}") for r in range(self.repeats)]
         return out
 
-    def _responses(self, inputs, measured: list[np.ndarray], baseline) -> list[np.ndarray]:
-        """G v for each experiment input v, from its (repeated) measured outputs."""
+    def _responses(
+        self, kind: str, inputs, measured: Mapping[str, np.ndarray], baseline
+    ) -> list[np.ndarray]:
+        """G v for each experiment input v of ``kind``, from its (repeated) measured outputs."""
         out = []
         for i, v in enumerate(inputs):
-            runs = measured[i * self.repeats : (i + 1) * self.repeats]
+            runs = [measured[f"{kind}.{i}.{r}"] for r in range(self.repeats)]
             y = np.mean(runs, axis=0) if self.repeats > 1 else runs[0]
             if baseline is not None:
                 y = y - baseline  # G u, less the free response d (or less y_k)
             out.append(y / self._gain(v))
         return out
 
-    def requests(self, state: State, trial: Trial) -> tuple[Request, ...]:
-        out = []
-        if self._needs_free(state):
-            out += [Request("zero_input", np.zeros_like(trial.u))] * self.repeats
-        out += self._experiments("time_reversed_error", self._adjoint_inputs(trial.e), trial)
-        return tuple(out)
+    def requests(self, state: State, trial: Trial, measured) -> tuple[Request, ...]:
+        """First the free response (when needed) and the adjoint experiments; then, for
+        ``bb_safeguarded``, the trial along the direction h they measured (G h)."""
+        if not measured:
+            out = []
+            if self._needs_free(state):
+                zero = np.zeros_like(trial.u)
+                out += [Request("zero_input", zero, key=f"zero_input.0.{r}") for r in range(self.repeats)]
+            out += self._experiments("time_reversed_error", self._adjoint_inputs(trial.e), trial)
+            return tuple(out)
+        if self.step == "bb_safeguarded" and "gradient_direction.0.0" not in measured:
+            h = self._measured_adjoint(state, trial, measured)[0]
+            return tuple(self._experiments("gradient_direction", [h], trial))
+        return ()
 
     def _measured_adjoint(self, state: State, trial: Trial, measured):
-        """(h, free, the measurements left over) from the measured requests."""
-        measured = list(measured)
+        """(h, the free response, the baseline responses are taken against)."""
         free = state["free"]
         if self._needs_free(state):
-            runs = measured[: self.repeats]
-            measured = measured[self.repeats :]
-            free = np.mean(runs, axis=0) if self.repeats > 1 else runs[0]
+            free = self._responses("zero_input", [np.zeros(0)], measured, None)[0]
         baseline = trial.y if self.free_response == "differential" else free
         inputs = self._adjoint_inputs(trial.e)
-        responses = self._responses(inputs, measured[: len(inputs) * self.repeats], baseline)
-        rest = measured[len(inputs) * self.repeats :]
-        return self._adjoint(trial.e, responses), free, rest, baseline
-
-    def follow_up(self, state: State, trial: Trial, measured) -> tuple[Request, ...]:
-        """Experiments that need the first ones' results: bb_safeguarded's G h_k."""
-        if self.step != "bb_safeguarded":
-            return ()
-        h = self._measured_adjoint(state, trial, measured)[0]
-        return tuple(self._experiments("gradient_direction", [h], trial))
+        responses = self._responses("time_reversed_error", inputs, measured, baseline)
+        return self._adjoint(trial.e, responses), free, baseline
 
     def _adjoint(self, e: np.ndarray, responses: list[np.ndarray]) -> np.ndarray:
         """G*(e) of eq. 39 from the measured responses G u of the adjoint requests."""
@@ -278,7 +279,7 @@ class ModelFreeLaw:
         return alpha, {"norms_2": norms_2, "norms": norms, "cauchy_prev": cauchy}, diagnostics
 
     def update(self, state: State, trial: Trial, measured: tuple[np.ndarray, ...]) -> Update:
-        h, free, rest, baseline = self._measured_adjoint(state, trial, measured)
+        h, free, baseline = self._measured_adjoint(state, trial, measured)
         u, e = trial.u, trial.e
         bb = self._bb_step(state, u, e, h)
         extra, diagnostics = {}, {}
@@ -287,7 +288,7 @@ class ModelFreeLaw:
         elif self.step == "bb":
             alpha = self.initial_step if bb is None else bb
         else:
-            (g,) = self._responses([h], rest, baseline)
+            (g,) = self._responses("gradient_direction", [h], measured, baseline)
             alpha, extra, diagnostics = self._safeguarded(state, e, h, g, bb)
         new_state = {"free": free, "u_prev": u, "e_prev": e, "h_prev": h, **extra}
         return Update(u + alpha * h, new_state, {"step_size": alpha, **diagnostics})
@@ -308,16 +309,18 @@ def build(params: Config, problem: TrackingProblem) -> ModelFreeLaw:
 
 SPEC = LawSpec(
     kind="ilc_mf",
-    label="ILC-MF",
-    summary="gradient ILC, adjoint measured by a time-reversed trial, Barzilai-Borwein step",
-    equation="u_{k+1} = u_k + alpha_k tau G tau e_k,  alpha_k by Barzilai-Borwein (eq. 43)",
-    model_required="none (plant as a black box)",
-    plant_access="trials only: per update one extra time-reversed trial (adjoint: "
+    doc=LawDoc(
+        label="ILC-MF",
+        summary="gradient ILC, adjoint measured by a time-reversed trial, Barzilai-Borwein step",
+        equation="u_{k+1} = u_k + alpha_k tau G tau e_k,  alpha_k by Barzilai-Borwein (eq. 43)",
+        model_required="none (plant as a black box)",
+        plant_access="trials only: per update one extra time-reversed trial (adjoint: "
     "reversed_trial, exact G^T e only for SISO or decoupled square plants, whose lifted G "
     "is symmetric up to time reversal) or ninputs*noutputs (adjoint: per_channel, needed "
     "by any other square plant); step: bb_safeguarded adds one trial per update; "
     "a zero-input trial when x0 != 0 (free_response: auto), at every update "
     "(every_update) or none (differential); every experiment times `repeats`",
+    ),
     config=Config,
     build=build,
     check=check,

@@ -32,7 +32,7 @@ from pydantic import Field
 
 from ilctrack.core.protocol import State, Trial, Update
 
-from ilctrack.controllers.base import LawSpec
+from ilctrack.controllers.base import LawDoc, LawSpec
 from ilctrack.core.collocation import initial_input
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.config.schema import LearningConfig, Levels
@@ -169,7 +169,7 @@ class NormOptimalLaw:
     def start(self):
         return initial_input(self.problem, self.init), {}
 
-    def requests(self, state: State, trial: Trial):
+    def requests(self, state: State, trial: Trial, measured):
         return ()
 
     def update(self, state: State, trial: Trial, measured) -> Update:
@@ -206,12 +206,14 @@ def learning_matrix(params: Config, problem: TrackingProblem) -> np.ndarray:
 
 SPEC = LawSpec(
     kind="ilc_norm_optimal",
-    label="ILC-NO",
-    summary="norm-optimal ILC (Amann, Owens, Rogers): the input change minimising "
+    doc=LawDoc(
+        label="ILC-NO",
+        summary="norm-optimal ILC (Amann, Owens, Rogers): the input change minimising "
     "||e - G du||_Q^2 + ||du||_R^2 on the nominal model",
-    equation="u_{k+1} = u_k + (G^T Q G + R)^{-1} G^T Q e_k",
-    model_required="nominal model (G_nominal)",
-    plant_access="one open-loop trial per update",
+        equation="u_{k+1} = u_k + (G^T Q G + R)^{-1} G^T Q e_k",
+        model_required="nominal model (G_nominal)",
+        plant_access="one open-loop trial per update",
+    ),
     config=Config,
     build=build,
     check=check,

@@ -19,7 +19,7 @@ from pydantic import Field
 
 from ilctrack.core.protocol import State, Trial, Update
 
-from ilctrack.controllers.base import LawSpec, LearningLaw
+from ilctrack.controllers.base import LawDoc, LawSpec, LearningLaw
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.config.schema import LearningConfig, ScalarOrMatrix
 from ilctrack.core.numerics import shape
@@ -111,11 +111,13 @@ def learning_matrix(params: Config, problem: TrackingProblem) -> np.ndarray:
 
 SPEC = LawSpec(
     kind="ilc_pd",
-    label="ILC-PD",
-    summary="P/PD-type (Arimoto) ILC on the measured error, model-free",
-    equation="u_{k+1}[t] = u_k[t] + kp e_k[t] + kd (e_k[t] - e_k[t-1]),  e_k[-1] = 0",
-    model_required="none (gains tuned by hand)",
-    plant_access="one open-loop trial per update",
+    doc=LawDoc(
+        label="ILC-PD",
+        summary="P/PD-type (Arimoto) ILC on the measured error, model-free",
+        equation="u_{k+1}[t] = u_k[t] + kp e_k[t] + kd (e_k[t] - e_k[t-1]),  e_k[-1] = 0",
+        model_required="none (gains tuned by hand)",
+        plant_access="one open-loop trial per update",
+    ),
     config=Config,
     build=build,
     check=check,

@@ -21,7 +21,7 @@ from pydantic import Field
 
 from ilctrack.core.protocol import State, Trial, Update
 
-from ilctrack.controllers.base import LawSpec, LearningLaw
+from ilctrack.controllers.base import LawDoc, LawSpec, LearningLaw
 from ilctrack.core.collocation import initial_input
 from ilctrack.core.numerics import INVERSE_NOT_CHECKED, check_invertible_lifted
 from ilctrack.core.operators import DenseLifted
@@ -133,13 +133,15 @@ def build(params: Config, problem: TrackingProblem) -> QPLaw:
 
 SPEC = LawSpec(
     kind="ilc_qp",
-    label="ILC-QP",
-    summary="minimum-norm input change that the nominal model says cancels the error",
-    equation="u_{k+1} = u_k + argmin{|du|^2 : G_nominal du = e_k} = u_k + G_nominal^+ e_k",
-    model_required="nominal model (G_nominal)",
-    plant_access="one open-loop trial per update",
+    doc=LawDoc(
+        label="ILC-QP",
+        summary="minimum-norm input change that the nominal model says cancels the error",
+        equation="u_{k+1} = u_k + argmin{|du|^2 : G_nominal du = e_k} = u_k + G_nominal^+ e_k",
+        model_required="nominal model (G_nominal)",
+        plant_access="one open-loop trial per update",
+        validation_note=INVERSE_NOT_CHECKED,
+    ),
     config=Config,
     build=build,
     check=check,
-    validation_note=INVERSE_NOT_CHECKED,
 )

@@ -38,7 +38,7 @@ from pydantic import Field
 
 from ilctrack.core.closed_loop import LinearMPC
 from ilctrack.core.protocol import Policy
-from ilctrack.controllers.base import LawSpec, StaticController
+from ilctrack.controllers.base import LawDoc, LawSpec, StaticController
 from ilctrack.core.numerics import check_weight, weight_matrix
 from ilctrack.core.observers import KalmanEstimator, covariance, kalman_gain
 from ilctrack.core.problem import TrackingProblem
@@ -80,6 +80,13 @@ class MPCConfig(ScoredConfig):
         description="Output feedback: a Kalman filter on the nominal model estimates the "
         "state from the measured outputs; default none, the paper's full-state MPC.",
     )
+
+
+    def describe(self) -> str:
+        return "MPC" if self.observer is None else "MPC (output feedback)"
+
+    def measures_state(self) -> bool:
+        return self.observer is None
 
 
 Config = MPCConfig  # the name every law module gives its config model
@@ -288,17 +295,16 @@ def build(params: Config, problem: TrackingProblem) -> StaticController:
 
 SPEC = LawSpec(
     kind="mpc",
-    label="MPC",
-    summary="receding-horizon MPC on the nominal model (eq. 19-24): full-state feedback, "
+    doc=LawDoc(
+        label="MPC",
+        summary="receding-horizon MPC on the nominal model (eq. 19-24): full-state feedback, "
     "or output feedback through a Kalman filter (observer:)",
-    equation="u_k = first input of argmin sum_j |r - C x|_Q^2 + |u|_R^2 over the horizon",
-    model_required="nominal model, every step",
-    plant_access="closed loop: the measured state (or, with observer, output) at every step",
+        equation="u_k = first input of argmin sum_j |r - C x|_Q^2 + |u|_R^2 over the horizon",
+        model_required="nominal model, every step",
+        plant_access="closed loop: the measured state (or, with observer, output) at every step",
+    ),
     config=Config,
     build=build,
     check=check,
-    learning=False,
     closed_loop=True,
-    describe=lambda params: "MPC" if params.observer is None else "MPC (output feedback)",
-    measures_state=lambda params: params.observer is None,
 )

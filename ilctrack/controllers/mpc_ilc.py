@@ -7,8 +7,8 @@ clipped to ``input_limits``)::
 
     u_k = clip(MPC(k, measurement_k) + f_k)
 
-The feedforward is learned by a learning law chosen in the config (``learning:``: ILC-QP,
-norm-optimal, model-free, PD, gradient or LQR), exactly as that law learns an input, but
+The feedforward is learned by a learning law chosen in the config (``learning:``: any
+registered open-loop learning law), exactly as that law learns an input, but
 on the closed-loop system: without active limits, the MPC is a linear controller, so the
 output is ``y = T f + y_0`` with ``T`` the lifted map of the closed loop from ``f`` to
 ``y`` (:func:`ilctrack.core.closed_loop.closed_loop`) and ``y_0`` the trial of plain MPC. The
@@ -40,27 +40,20 @@ import numpy as np
 from pydantic import Field, SerializationInfo, field_serializer, model_validator
 
 from ilctrack.core.closed_loop import closed_loop
-from ilctrack.controllers import (
-    ilc_gradient,
-    ilc_lqr,
-    ilc_mf,
-    ilc_norm_optimal,
-    ilc_pd,
-    ilc_qp,
-    mpc,
-    mpc_offset_free,
-)
+from ilctrack.controllers import ilc_norm_optimal, mpc, mpc_offset_free
 from ilctrack.core.protocol import Request, State, Trial, Update
-from ilctrack.controllers.base import LawSpec
+from ilctrack.controllers.base import LawDoc, LawSpec
 from ilctrack.controllers.mpc import MPCLoop
 from ilctrack.core.filters import robust
 from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.config.schema import LearningConfig
 
-LEARNERS = (ilc_qp, ilc_norm_optimal, ilc_mf, ilc_pd, ilc_gradient, ilc_lqr)
 FEEDBACK = (mpc, mpc_offset_free)
-LEARNER_SPECS: dict[str, LawSpec] = {module.SPEC.kind: module.SPEC for module in LEARNERS}
+# Every registered open-loop learning law, by kind: the registry binds them
+# (:func:`bind_learning_laws`) once every law module is imported, so a law added later
+# learns inside mpc_ilc with no edit here.
+LEARNER_SPECS: dict[str, LawSpec] = {}
 FEEDBACK_MODULES = {module.SPEC.kind: module for module in FEEDBACK}
 # what the run loop reads: set on the mpc_ilc controller, not in `mpc:` or `learning:`
 LOOP_FIELDS = tuple(LearningConfig.model_fields)
@@ -68,10 +61,6 @@ MPC_LOOP_FIELDS = ("iterations", "tolerance", "norm")
 
 InnerMPC = Annotated[
     Union[tuple(module.Config for module in FEEDBACK)],  # noqa: UP007 - built at run time
-    Field(discriminator="kind"),
-]
-Learner = Annotated[
-    Union[tuple(module.Config for module in LEARNERS)],  # noqa: UP007 - built at run time
     Field(discriminator="kind"),
 ]
 
@@ -88,7 +77,9 @@ class MPCILCConfig(LearningConfig):
         description="The feedback: an mpc or mpc_offset_free section (kind, horizon, Q, R, "
         "observer, ...); its iterations, tolerance and norm are this controller's.",
     )
-    learning: Learner = Field(
+    # Learner: the union of the registered learning laws' configs, resolved when the
+    # registry binds them (bind_learning_laws), once every law module is imported
+    learning: Learner = Field(  # noqa: F821
         default_factory=ilc_norm_optimal.ILCNormOptimalConfig,
         description="The learning law for the feedforward (default ilc_norm_optimal): its "
         "own parameters (kind, solver, Q, R, step, ...); max_iterations, tolerance and the "
@@ -121,7 +112,26 @@ class MPCILCConfig(LearningConfig):
         return section.model_dump(mode=info.mode, exclude=set(LOOP_FIELDS))
 
 
+    def describe(self) -> str:
+        mpc_label = FEEDBACK_MODULES[self.mpc.kind].SPEC.label_for(self.mpc)
+        return f"{mpc_label} + {LEARNER_SPECS[self.learning.kind].label}"
+
+    def measures_state(self) -> bool:
+        return self.mpc.measures_state()
+
+
 Config = MPCILCConfig  # the name every law module gives its config model
+
+
+def bind_learning_laws(specs: list[LawSpec]) -> None:
+    """Let ``learning:`` be any of ``specs`` (the registry's open-loop learning laws)."""
+    LEARNER_SPECS.clear()
+    LEARNER_SPECS.update({spec.kind: spec for spec in specs})
+    section = Annotated[
+        Union[tuple(spec.config for spec in specs)],  # noqa: UP007 - built at run time
+        Field(discriminator="kind"),
+    ]
+    MPCILCConfig.model_rebuild(force=True, _types_namespace={"Learner": section})
 
 
 def learner_params(params: Config) -> Any:
@@ -195,21 +205,16 @@ class MPCILC:
         return Trial(u=state["feedforward"], y=trial.y, e=trial.e)
 
     def _requests(self, requests) -> tuple[Request, ...]:
-        return tuple(Request(r.kind, self.loop.policy(r.u)) for r in requests)
+        return tuple(Request(r.kind, self.loop.policy(r.u), key=r.key) for r in requests)
 
     def start(self):
         f, inner = self.law.start()
         self.feedforward = f
         return self.loop.policy(f), self._state(f, inner)
 
-    def requests(self, state: State, trial: Trial) -> tuple[Request, ...]:
-        return self._requests(self.law.requests(self._inner(state), self._trial(state, trial)))
-
-    def follow_up(self, state: State, trial: Trial, measured) -> tuple[Request, ...]:
-        follow_up = getattr(self.law, "follow_up", None)
-        if follow_up is None:
-            return ()
-        return self._requests(follow_up(self._inner(state), self._trial(state, trial), measured))
+    def requests(self, state: State, trial: Trial, measured) -> tuple[Request, ...]:
+        inner = self.law.requests(self._inner(state), self._trial(state, trial), measured)
+        return self._requests(inner)
 
     def update(self, state: State, trial: Trial, measured) -> Update:
         update = self.law.update(self._inner(state), self._trial(state, trial), measured)
@@ -251,14 +256,16 @@ def learns_on(params: Config, problem: TrackingProblem, plant: DiscreteStateSpac
 
 SPEC = LawSpec(
     kind="mpc_ilc",
-    label="MPC + ILC",
-    summary="MPC in closed loop with a feedforward learned on the closed loop by the "
-    "configured learning law (learning: ilc_qp, ilc_norm_optimal, ilc_mf, ...)",
-    equation="u_k = clip(MPC(k, measurement) + f_k),  f_{j+1} = f_j + L_T e_j on T, the "
+    doc=LawDoc(
+        label="MPC + ILC",
+        summary="MPC in closed loop with a feedforward learned on the closed loop by the "
+        "configured learning law (learning: any registered learning law)",
+        equation="u_k = clip(MPC(k, measurement) + f_k),  f_{j+1} = f_j + L_T e_j on T, the "
     "closed loop from f to y",
-    model_required="nominal model (the MPC's, and the learning law's model of the closed loop)",
-    plant_access="closed-loop trials: one per update, plus the learning law's experiments "
+        model_required="nominal model (the MPC's, and the learning law's model of the closed loop)",
+        plant_access="closed-loop trials: one per update, plus the learning law's experiments "
     "(each a closed-loop trial)",
+    ),
     config=Config,
     build=build,
     check=check,
@@ -266,13 +273,5 @@ SPEC = LawSpec(
     learns_on=learns_on,
     artifacts=lambda controller: (
         {} if controller.feedforward is None else {"feedforward": controller.feedforward}
-    ),
-    measures_state=lambda params: bool(
-        (spec := FEEDBACK_MODULES[params.mpc.kind].SPEC).measures_state
-        and spec.measures_state(params.mpc)
-    ),
-    describe=lambda params: (
-        f"{FEEDBACK_MODULES[params.mpc.kind].SPEC.label_for(params.mpc)} + "
-        f"{LEARNER_SPECS[params.learning.kind].label}"
     ),
 )

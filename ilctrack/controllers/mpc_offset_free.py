@@ -38,7 +38,7 @@ import numpy as np
 import scipy.linalg
 from pydantic import Field
 
-from ilctrack.controllers.base import LawSpec, StaticController
+from ilctrack.controllers.base import LawDoc, LawSpec, StaticController
 from ilctrack.controllers.mpc import CondensedMPC, KalmanConfig, MPCLoop, kalman
 from ilctrack.controllers.mpc import check as check_mpc
 from ilctrack.core.models import DiscreteStateSpace
@@ -176,15 +176,16 @@ def build(params: Config, problem: TrackingProblem) -> StaticController:
 
 SPEC = LawSpec(
     kind="mpc_offset_free",
-    label="Offset-free MPC",
-    summary="MPC on the nominal model augmented with a constant disturbance, a Kalman filter "
+    doc=LawDoc(
+        label="Offset-free MPC",
+        summary="MPC on the nominal model augmented with a constant disturbance, a Kalman filter "
     "and steady-state targets: no steady offset under constant disturbances or gain mismatch",
-    equation="u_k = first input of argmin sum_j |r - C x - C_d d^|_Q^2 + |u - u_s(r, d^)|_R^2",
-    model_required="nominal model and a disturbance model, every step",
-    plant_access="closed loop: the measured output at every step",
+        equation="u_k = first input of argmin sum_j |r - C x - C_d d^|_Q^2 + |u - u_s(r, d^)|_R^2",
+        model_required="nominal model and a disturbance model, every step",
+        plant_access="closed loop: the measured output at every step",
+    ),
     config=Config,
     build=build,
     check=check,
-    learning=False,
     closed_loop=True,
 )

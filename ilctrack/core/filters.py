@@ -10,7 +10,8 @@ zero-phase low-pass: a digital Butterworth low-pass of ``order`` and ``cutoff_hz
 trial (scipy.signal.sosfiltfilt). Running it both ways cancels the phase exactly and
 squares the magnitude: the gain at frequency f is |H(f)|^2, 1 at 0 Hz and 1/2 (-6 dB) at
 ``cutoff_hz``. The ends of the trial are padded before filtering, over
-3 * (2 * number of sections + 1) samples (sosfiltfilt's length): ``padding: even`` (the
+3 * (2 * number of sections + 1) samples for every order (passed to sosfiltfilt, whose own
+default is shorter by 3 for odd orders): ``padding: even`` (the
 default) mirrors the trial about its end sample, so the filtered input has zero slope
 there; ``odd`` mirrors it through the end value (scipy's default: keeps the end value and
 slope); ``constant`` repeats the end sample. Even is the default because the last inputs
@@ -53,7 +54,7 @@ class QFilter:
 
     @property
     def padlen(self) -> int:
-        # sosfiltfilt's default padding length
+        """Samples padded at each end: 3 (2 sections + 1), for every order."""
         return 3 * (2 * len(self.sos) + 1)
 
     def gain(self, frequency_hz: np.ndarray) -> np.ndarray:
@@ -62,12 +63,11 @@ class QFilter:
         return np.abs(h) ** 2
 
     def apply(self, u: np.ndarray) -> np.ndarray:
-        pad = None if self.padding == "constant" else self.padding
-        if pad is None:
-            edge = self.padlen
-            ext = np.concatenate([np.repeat(u[:1], edge, 0), u, np.repeat(u[-1:], edge, 0)])
-            return scipy.signal.sosfiltfilt(self.sos, ext, axis=0, padtype=None)[edge:-edge]
-        return scipy.signal.sosfiltfilt(self.sos, u, axis=0, padtype=pad)
+        # scipy pads each end with `padlen` samples of the chosen extension; the length
+        # is ours (scipy's default is shorter for odd orders), so it is the documented one
+        return scipy.signal.sosfiltfilt(
+            self.sos, u, axis=0, padtype=self.padding, padlen=self.padlen
+        )
 
 
 def check_filter(q_filter, dt: float, N: int) -> None:
@@ -110,8 +110,8 @@ class Robust:
     def start(self):
         return self.law.start()
 
-    def requests(self, state: State, trial: Trial) -> tuple[Request, ...]:
-        return self.law.requests(state, trial)
+    def requests(self, state: State, trial: Trial, measured) -> tuple[Request, ...]:
+        return self.law.requests(state, trial, measured)
 
     def update(self, state: State, trial: Trial, measured) -> Update:
         update = self.law.update(state, trial, measured)

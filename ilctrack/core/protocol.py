@@ -1,23 +1,22 @@
 """The trial protocol: what a law plans, what a trial measured, what the loop hands back.
 
-The generic trial loop (:mod:`ilctrack.experiment.loop`) drives every law through it.
-
-A controller is built once from a :class:`~ilctrack.core.problem.TrackingProblem` (it sees the
+The trial loop (:class:`ilctrack.experiment.loop.TrialLoop`) drives every law through it.
+A law is built once from a :class:`~ilctrack.core.problem.TrackingProblem` (it sees the
 nominal model, never the plant) and then answers three questions, trial after trial:
 
 * :meth:`Controller.start` - what to run in trial 0, and the initial *state*;
-* :meth:`Controller.requests` - which extra experiments it needs before its next update
-  (model-free ILC's time-reversed trial); the loop runs them through the trial source;
-* optionally ``follow_up(state, trial, measured)`` - experiments that depend on what the
-  first requests measured (the safeguarded model-free step measures G h along the
-  direction h it just measured); they are run and appended to ``measured``;
-* :meth:`Controller.update` - the pure step from (state, last trial, measured requests) to
-  the next plan, the next state and this update's diagnostics.
+* :meth:`Controller.requests` - the extra experiments it needs before its next update,
+  given what the ones asked so far measured (model-free ILC's time-reversed trial, then the
+  safeguarded step's trial along the direction it measured): round after round, until it
+  asks for none. Each :class:`Request` has a ``key``; its measurement comes back under it;
+* :meth:`Controller.update` - the pure step from (state, last trial, measurements by key)
+  to the next plan, the next state and this update's diagnostics.
 
 A plan is an input ``u`` ``(N, ninputs)`` run open loop, or a :class:`Policy` run closed
 loop. The state is plain data (a dict of numbers, arrays and None) so it can be saved and
-restored between trials (:func:`save_state`, :func:`load_state`); whatever the controller
+restored between trials (:func:`save_state`, :func:`load_state`); whatever the law
 precomputed (factorisations, gains, cvxpy problems) lives on the object, not in the state.
+A law may also define ``artifacts()``: named arrays it made, read after the run.
 """
 
 from __future__ import annotations
@@ -71,6 +70,18 @@ class Request:
 
     kind: str
     u: Plan
+    key: str | None = None  # unique within an update; default "<kind>.<index in its round>"
+
+
+@dataclass(frozen=True)
+class Measured:
+    """What one experiment measured: the output ``y`` ``(N, noutputs)``; for a closed-loop
+    plan also the input ``u`` ``(N, ninputs)`` the policy applied; and, where the source
+    knows it (a simulation with measurement noise), the noise-free output ``y_true``."""
+
+    y: np.ndarray
+    u: np.ndarray | None = None
+    y_true: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -85,9 +96,11 @@ class Controller(Protocol):
 
     def start(self) -> tuple[Plan, State]: ...
 
-    def requests(self, state: State, trial: Trial) -> tuple[Request, ...]: ...
+    def requests(
+        self, state: State, trial: Trial, measured: Mapping[str, np.ndarray]
+    ) -> tuple[Request, ...]: ...
 
-    def update(self, state: State, trial: Trial, measured: tuple[np.ndarray, ...]) -> Update: ...
+    def update(self, state: State, trial: Trial, measured: Mapping[str, np.ndarray]) -> Update: ...
 
 
 

@@ -132,7 +132,7 @@ def discrete_model(model, dt: float, field: str) -> DiscreteStateSpace:
 
 
 def _uses_collocation(cfg: ExperimentConfig) -> bool:
-    return cfg.controller.kind == "dc" or getattr(cfg.controller, "init", None) == "dc"
+    return cfg.controller.collocation_use() is not None
 
 
 def _levels(levels, width: int) -> np.ndarray:
@@ -213,7 +213,7 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
         )
     spec = REGISTRY[cfg.controller.kind]
     spec.check(cfg.controller, problem)
-    measures_state = spec.measures_state is not None and spec.measures_state(cfg.controller)
+    measures_state = cfg.controller.measures_state()
     if plant is not None and measures_state and plant.nstates != nominal.nstates:
         raise ValueError(
             f"plant: {spec.label_for(cfg.controller)} measures the plant's full state, and "

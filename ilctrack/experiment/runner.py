@@ -1,41 +1,39 @@
-"""Run an experiment: one generic trial loop for every controller, into a frozen
-:class:`RunResult` holding every trial.
+"""Run an experiment: the trial loop (:mod:`ilctrack.experiment.loop`) on a trial source,
+into a frozen :class:`RunResult` holding every trial.
 
-The loop (:func:`run_loop`) is the only code that talks to a trial source: it runs the
-controller's plan, records the trial, runs the experiments the controller requests and
-hands their measurements back to its pure update.
+:func:`law_loop` builds the loop of a config (the law with its Q-filter and learning gain,
+the stopping rules, the limits); ``ilctrack run``, ``ilctrack learn`` and
+:class:`ilctrack.Session` all start from it, so a law option holds in each the same way.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import StrEnum
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ilctrack.experiment.build import Experiment, build_experiment
-from ilctrack.core.protocol import Controller, Policy, Trial
 from ilctrack.core.filters import robust
+from ilctrack.experiment.build import Experiment, build_experiment
+from ilctrack.experiment.loop import RunStatus, StopRules, TrialLoop, drive
 from ilctrack.experiment.plant import SimulatedPlant
-from ilctrack.core.signals import NormKind, error_norm
-from ilctrack.core.solve import SolverFailure
 from ilctrack.experiment.sources import TrialSource
 
 if TYPE_CHECKING:
     from ilctrack.config.experiment import ExperimentConfig
 
-
-class RunStatus(StrEnum):
-    CONVERGED = "converged"  # norm(e) < tolerance
-    MAX_ITERATIONS = "max_iterations"  # a learning law ran every update without converging
-    COMPLETED = "completed"  # a controller that does not learn (dc, mpc) ran its trials
-    DIVERGED = "diverged"  # non-finite error, or past divergence_factor x the first error
-    SOLVER_FAILED = "solver_failed"  # a solve did not end optimal; see solver_status
-
+__all__ = [
+    "OnTrial",
+    "RunResult",
+    "RunStatus",
+    "law_loop",
+    "law_of",
+    "result_of",
+    "run_experiment",
+    "stop_rules",
+]
 
 OnTrial = Callable[[int, float], None]
 
@@ -113,93 +111,84 @@ class RunResult:
         return run_dataframe(self)
 
 
-class _Trials:
-    """Collects trials and decides when to stop."""
-
-    def __init__(
-        self,
-        reference: np.ndarray,
-        norm: NormKind,
-        tolerance: float,
-        divergence_factor: float | None,
-        on_trial: OnTrial | None,
-        growth_window: int = 0,
-        keep_all: bool = True,
-    ):
-        self.reference = reference
-        self.norm, self.tolerance, self.divergence_factor = norm, tolerance, divergence_factor
-        self.growth_window = growth_window
-        self.rising = 0  # consecutive trials whose error rose
-        self.inputs: list[np.ndarray] = []
-        self.outputs: list[np.ndarray] = []
-        self.errors: list[float] = []
-        self.on_trial = on_trial
-        self.bound = math.inf
-        self.noise_free: list[float] = []
-        self.keep_all = keep_all
-
-    def add(
-        self, u: np.ndarray, y: np.ndarray, clean: np.ndarray | None = None
-    ) -> RunStatus | None:
-        """Record a trial (``clean``: its output without measurement noise, when the source
-        knows it); return the final status if the run must stop here."""
-        if clean is not None:
-            self.noise_free.append(error_norm(self.reference - clean, self.norm))
-        if not self.keep_all and len(self.inputs) == 2:  # keep the first and the latest
-            self.inputs.pop()
-            self.outputs.pop()
-        self.inputs.append(u)
-        self.outputs.append(y)
-        size = error_norm(self.reference - y, self.norm)
-        self.errors.append(size)
-        if self.on_trial is not None:
-            self.on_trial(len(self.errors) - 1, size)
-        if not math.isfinite(size) or size > self.bound:
-            return RunStatus.DIVERGED
-        if size < self.tolerance:
-            return RunStatus.CONVERGED
-        self.rising = self.rising + 1 if len(self.errors) > 1 and size > self.errors[-2] else 0
-        if self.growth_window and self.rising >= self.growth_window and size > self.errors[0]:
-            return RunStatus.DIVERGED
-        if len(self.errors) == 1 and self.divergence_factor is not None:
-            self.bound = self.divergence_factor * size
-        return None
+def stop_rules(experiment: Experiment, params) -> StopRules:
+    """The stopping rules of a configured law (its loop settings; none for a static one)."""
+    learns = experiment.spec.learning
+    return StopRules(
+        norm=params.norm,
+        tolerance=params.tolerance,
+        learns=learns,
+        divergence_factor=params.divergence_factor if learns else None,
+        growth_window=params.growth_window if learns else 0,
+    )
 
 
-def _run(source: TrialSource, plan, N: int) -> tuple[np.ndarray, np.ndarray]:
-    if isinstance(plan, Policy):
-        return source.run_closed_loop(plan, N)
-    return plan, source.run(plan)
+def law_of(experiment: Experiment, params):
+    """The law of ``params`` (the config's controller section) built on ``experiment`` (it
+    may raise :class:`~ilctrack.core.solve.SolverFailure`) and, when it learns, wrapped in
+    its Q-filter and learning gain; a law that enforces the input limits
+    (``enforces_limits``) gets its filtered plans clipped back into them."""
+    spec, problem = experiment.spec, experiment.problem
+    law = spec.build(params, problem)
+    if spec.learning:  # Q-filter and learning gain (ilctrack.core.filters)
+        limits = problem.input_limits if spec.enforces_limits else None
+        law = robust(law, params, problem.dt, limits)
+    return law
 
 
-def run_loop(
-    controller: Controller,
-    source: TrialSource,
-    trials: _Trials,
-    diagnostics: dict[str, list[float]],
-) -> RunStatus:
-    """Trial 0 from ``controller.start()``, then update after update until a trial
-    converges, diverges, or ``controller.max_trials`` have run."""
-    N = trials.reference.shape[0]
-    plan, state = controller.start()
-    for k in range(controller.max_trials):
-        u, y = _run(source, plan, N)
-        status = trials.add(u, y, getattr(source, "last_noise_free", None))
-        if status is not None:
-            return status
-        if k == controller.max_trials - 1:
-            break
-        trial = Trial(u=u, y=y, e=trials.reference - y)
-        measured = tuple(_run(source, r.u, N)[1] for r in controller.requests(state, trial))
-        # a law whose experiments depend on the first ones' results (an optional hook)
-        follow_up = getattr(controller, "follow_up", None)
-        if follow_up is not None:
-            measured += tuple(_run(source, r.u, N)[1] for r in follow_up(state, trial, measured))
-        update = controller.update(state, trial, measured)
-        plan, state = update.plan, update.state
-        for name, value in update.diagnostics.items():
-            diagnostics.setdefault(name, []).append(float(value))
-    return RunStatus.MAX_ITERATIONS
+def law_loop(experiment: Experiment, params, *, limit_action: str = "pass") -> TrialLoop:
+    """The trial loop of ``params`` (the config's controller section) on ``experiment``:
+    its law (:func:`law_of`), stopping rules and limits. ``limit_action`` (see
+    :class:`~ilctrack.experiment.loop.TrialLoop`): ``pass`` for a simulation, ``hold`` or
+    ``clip`` where the inputs go to a machine."""
+    problem = experiment.problem
+    return TrialLoop(
+        law_of(experiment, params),
+        problem.reference,
+        stop_rules(experiment, params),
+        max_trials=experiment.spec.max_trials(params),
+        limits=problem.input_limits,
+        limit_action=limit_action,
+        keep_all=experiment.keep_all_trials,
+    )
+
+
+def result_of(
+    cfg: ExperimentConfig,
+    experiment: Experiment,
+    loop: TrialLoop,
+    *,
+    plant_trials: int,
+    wall_time_s: float,
+    noisy: bool = False,
+    artifacts: dict[str, np.ndarray] | None = None,
+) -> RunResult:
+    """The frozen result of a loop that has run (to its end or to where it stands)."""
+    problem, history = experiment.problem, loop.history
+    status = loop.status if loop.status is not None else RunStatus.MAX_ITERATIONS
+    message = loop.message
+    if status == RunStatus.MAX_ITERATIONS and noisy:
+        message = (
+            f"stopped at max_iterations without reaching tolerance {loop.rules.tolerance:g}: "
+            "the measurement noise may keep the measured error above it"
+        )
+    m, p, N = problem.nominal.ninputs, problem.nominal.noutputs, problem.N
+    return RunResult(
+        config=cfg,
+        status=status,
+        reference=problem.reference,
+        inputs=np.array(history.inputs).reshape(-1, N, m),
+        outputs=np.array(history.outputs).reshape(-1, N, p),
+        error_history=list(history.errors),
+        plant_trials=plant_trials,
+        wall_time_s=wall_time_s,
+        message=message,
+        solver_status=loop.solver_status,
+        diagnostics={k: list(v) for k, v in history.diagnostics.items()},
+        artifacts=artifacts or {},
+        noise_free_error_history=list(history.noise_free) if noisy else None,
+        trials_kept=history.kept(),
+    )
 
 
 def run_experiment(
@@ -210,10 +199,13 @@ def run_experiment(
 ) -> RunResult:
     """Run ``cfg`` to the end and return every trial. Never raises for a solver failure
     or a diverging iteration: those are statuses of the result. ``source`` defaults to
-    the simulated actual plant of the config."""
+    the simulated actual plant of the config; any object with the
+    :class:`~ilctrack.experiment.sources.TrialSource` protocol runs the trials instead."""
+    from ilctrack.core.solve import SolverFailure
+
     start = time.perf_counter()
     experiment: Experiment = build_experiment(cfg)
-    problem, params = experiment.problem, cfg.controller
+    params = cfg.controller
     if source is None:
         source = SimulatedPlant(
             experiment.actual_plant("a simulated run"),
@@ -221,71 +213,34 @@ def run_experiment(
             experiment.disturbance,
             seed=cfg.seed,
         )
-    trials = _Trials(
-        problem.reference,
-        params.norm,
-        params.tolerance,
-        getattr(params, "divergence_factor", None),
-        on_trial,
-        growth_window=getattr(params, "growth_window", 0),
-        keep_all=experiment.keep_all_trials,
-    )
-    diagnostics: dict[str, list[float]] = {}
-    artifacts: dict[str, np.ndarray] = {}
-    message, solver_status = "", None
-    built = None
     try:
-        built = controller = experiment.spec.build(params, problem)
-        if experiment.spec.learning:  # Q-filter and learning gain (ilctrack.core.filters)
-            limits = problem.input_limits if getattr(controller, "enforces_limits", False) else None
-            controller = robust(controller, params, problem.dt, limits)
-        status = run_loop(controller, source, trials, diagnostics)
-        if status == RunStatus.MAX_ITERATIONS and not experiment.spec.learning:
-            status = RunStatus.COMPLETED  # nothing iterated: every planned trial ran
-    except SolverFailure as failure:
-        # Nothing from the failed solve is used: the trials so far are kept, and stop here.
-        status, message = RunStatus.SOLVER_FAILED, str(failure)
-        solver_status = failure.status.value
-    if built is not None:  # what the controller made, as it stands after the last trial
-        artifacts = experiment.spec.artifacts(built)
-    if status == RunStatus.DIVERGED:
-        last = trials.errors[-1]
-        if math.isfinite(last) and last <= trials.bound:
-            message = (
-                f"sustained growth: the error rose at each of the last {trials.rising} trials, "
-                f"to {last / trials.errors[0]:.3g} times the first trial's "
-                f"(controller.growth_window = {trials.growth_window})"
-            )
-        elif math.isfinite(last):
-            message = (
-                f"error norm {last:.3g} exceeded the bound {trials.bound:.3g} "
-                f"(divergence_factor x the first trial's error)"
-            )
-        else:
-            message = f"trial {len(trials.errors) - 1}'s error is not a finite number: it blew up"
-    if status == RunStatus.MAX_ITERATIONS and _noisy(source):
-        message = (
-            f"stopped at max_iterations without reaching tolerance {params.tolerance:g}: "
-            "the measurement noise may keep the measured error above it"
+        loop = law_loop(experiment, params)
+    except SolverFailure as failure:  # a law that failed to build: no trial was run
+        loop = None
+        failed = failure
+    if loop is None:
+        return RunResult(
+            config=cfg,
+            status=RunStatus.SOLVER_FAILED,
+            reference=experiment.problem.reference,
+            inputs=np.zeros((0, experiment.problem.N, experiment.problem.nominal.ninputs)),
+            outputs=np.zeros((0, experiment.problem.N, experiment.problem.nominal.noutputs)),
+            error_history=[],
+            plant_trials=0,
+            wall_time_s=time.perf_counter() - start,
+            message=str(failed),
+            solver_status=failed.status.value,
         )
-    m, p, N = problem.nominal.ninputs, problem.nominal.noutputs, problem.N
-    K = len(trials.errors)
-    kept = None if trials.keep_all else (tuple(range(K)) if K <= 2 else (0, K - 1))
-    return RunResult(
-        config=cfg,
-        status=status,
-        reference=problem.reference,
-        inputs=np.array(trials.inputs).reshape(-1, N, m),
-        outputs=np.array(trials.outputs).reshape(-1, N, p),
-        error_history=trials.errors,
+    loop.on_trial = on_trial
+    drive(loop, source)
+    return result_of(
+        cfg,
+        experiment,
+        loop,
         plant_trials=source.trials,
         wall_time_s=time.perf_counter() - start,
-        message=message,
-        solver_status=solver_status,
-        diagnostics=diagnostics,
-        artifacts=artifacts,
-        noise_free_error_history=trials.noise_free if _noisy(source) else None,
-        trials_kept=kept,
+        noisy=_noisy(source),
+        artifacts=experiment.spec.artifacts(loop.law),  # what the law made, after the last trial
     )
 
 

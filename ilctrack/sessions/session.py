@@ -43,15 +43,17 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ilctrack.experiment.build import build_experiment
+from typing import Any
+
 from ilctrack.config.experiment import ExperimentConfig
 from ilctrack.controllers import REGISTRY
-from ilctrack.core.protocol import Trial, load_state, save_state
+from ilctrack.experiment.build import build_experiment
+from ilctrack.experiment.loop import Ask, LoopError, TrialLoop
+from ilctrack.experiment.runner import law_loop, law_of, stop_rules
 from ilctrack.results.metrics import config_dump
-from ilctrack.core.signals import error_norm
 
 SESSION_FILE = "session.json"
-FORMAT = 1
+FORMAT = 2  # 2: the trial loop's snapshot (loop-NNN.npz); 1 kept a law state only
 
 
 class SessionError(ValueError):
@@ -214,7 +216,9 @@ def _resampled(path: Path, data: np.ndarray, t_y: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- the session
 
 
-def _law(cfg: ExperimentConfig):
+def _experiment(cfg: ExperimentConfig):
+    """The built experiment of a session's config, refused when its law cannot learn from
+    measured open-loop trials."""
     experiment = build_experiment(cfg)
     spec = experiment.spec
     if not spec.learning:
@@ -226,29 +230,9 @@ def _law(cfg: ExperimentConfig):
         raise SessionError(
             f"controller.kind: {spec.kind} learns around a feedback loop (its trials are "
             "closed loop, with the MPC in the loop), which a session of measured open-loop "
-            "trials cannot run"
+            "trials cannot run (ilctrack.Session can, in process)"
         )
-    return experiment, spec.build(cfg.controller, experiment.problem)
-
-
-def _limited(cfg: ExperimentConfig, u: np.ndarray, action: str) -> tuple[np.ndarray, str | None]:
-    """Input limits on an issued input: clipped (with a warning) or refused."""
-    limits = cfg.input_limits
-    if limits is None:
-        return u, None
-    low, high = limits
-    worst = float(max(low - u.min(), u.max() - high, 0.0))
-    if worst == 0:
-        return u, None
-    if action == "error":
-        raise SessionError(
-            f"the next input leaves input_limits [{low:g}, {high:g}] by up to {worst:.3g}: "
-            "not issued (start the session with --clip to clip such inputs instead)"
-        )
-    return np.clip(u, low, high), (
-        f"warning: the next input left input_limits [{low:g}, {high:g}] by up to "
-        f"{worst:.3g}; it was clipped"
-    )
+    return experiment
 
 
 def _save_meta(folder: Path, meta: dict) -> None:
@@ -275,138 +259,141 @@ def load(folder: Path) -> tuple[ExperimentConfig, dict]:
     return cfg, meta
 
 
-def init(cfg: ExperimentConfig, folder: Path, *, clip: bool = False) -> tuple[Issued, list[str]]:
+def _save_loop(folder: Path, step: int, loop: TrialLoop) -> tuple[str, dict, bytes]:
+    """The loop where it stands: the name of its arrays file ``loop-<step>.npz`` (one per
+    step, never rewritten), its JSON part (for session.json) and the file's bytes."""
+    loop_meta, arrays = loop.snapshot()
+    name = f"loop-{step:03d}.npz"
+    buffer = io.BytesIO()
+    np.savez(buffer, **{k: np.asarray(v, dtype=float) for k, v in arrays.items()})
+    return name, loop_meta, buffer.getvalue()
+
+
+def _restore_loop(folder: Path, cfg: ExperimentConfig, meta: dict) -> tuple[Any, TrialLoop]:
+    experiment = _experiment(cfg)
+    law = law_of(experiment, cfg.controller)
+    try:
+        with np.load(folder / meta["loop"], allow_pickle=False) as data:
+            arrays = {name: np.array(data[name]) for name in data.files}
+    except (OSError, ValueError, KeyError) as exc:
+        raise SessionError(f"{folder / str(meta.get('loop'))}: cannot read: {exc}") from None
+    rules = stop_rules(experiment, cfg.controller)
+    loop = TrialLoop.restore(law, experiment.problem.reference, rules, meta["loop_state"], arrays)
+    return experiment, loop
+
+
+def _file_for(ask: Ask, meta: dict) -> str:
+    if ask.is_trial:
+        return f"input-{ask.trial:03d}.csv"
+    index = meta.setdefault("request_files", {}).setdefault(str(ask.trial), {})
+    if ask.key not in index:
+        index[ask.key] = len(index)
+    return f"request-{ask.trial:03d}-{index[ask.key]}-{ask.kind}.csv"
+
+
+def _outcome(loop: TrialLoop) -> dict:
+    return {
+        "status": None if loop.status is None else loop.status.value,
+        "message": loop.message,
+        "held": loop.held,
+    }
+
+
+def _issue_next(
+    folder: Path, cfg: ExperimentConfig, loop: TrialLoop, meta: dict, writes: list
+) -> Issued | None:
+    """The next file to apply (added to ``writes``), or None when the loop asks nothing:
+    it stopped (``meta["status"]``) or holds its next input back (``meta["held"]``)."""
+    meta.update(_outcome(loop))
+    asks = loop.ask()
+    if not asks:
+        meta["pending"] = None
+        return None
+    ask = asks[0]
+    name = _file_for(ask, meta)
+    body = _table(cfg.dt * np.arange(cfg.steps), np.asarray(ask.plan), _names(cfg, "inputs"))
+    digest = _digest(body)
+    writes.append((folder / name, f"# ilctrack issued: {name} sha256={digest}\n{body}"))
+    meta["pending"] = {"file": name, "kind": ask.kind, "key": ask.key, "sha256": digest}
+    return Issued(folder / name, ask.kind, ask.trial)
+
+
+def _commit(folder: Path, writes: list, meta: dict) -> None:
+    """Every file of a step, then session.json last: the commit point. A step cut short
+    before it leaves the session where it was, and can be repeated with the same file."""
+    for path, data in writes:
+        _write_atomic(path, data)
+    _save_meta(folder, meta)
+
+
+def init(
+    cfg: ExperimentConfig, folder: Path, *, clip: bool = False
+) -> tuple[Issued, list[str]]:
     """Start a session in the new (or empty) ``folder``: write the first input to apply."""
     if folder.exists() and any(folder.iterdir()):
         raise SessionError(f"{folder}: exists and is not empty; a session starts in a new folder")
+    experiment = _experiment(cfg)
+    loop = law_loop(experiment, cfg.controller, limit_action="clip" if clip else "hold")
+    if loop.held is not None:
+        raise SessionError(
+            f"{loop.held}: not issued (start the session with --clip to clip such inputs "
+            "instead)"
+        )
+    if loop.done:  # the initial input is not finite
+        raise SessionError(f"the first input: {loop.message}")
     folder.mkdir(parents=True, exist_ok=True)
-    _, law = _law(cfg)
-    u, state = law.start()
-    u, warning = _limited(cfg, np.asarray(u, dtype=float), "clip" if clip else "error")
-    _write_atomic(folder / "config.yaml", yaml.safe_dump(config_dump(cfg), sort_keys=False))
-    save_state(folder / "state-000.npz", state)
-    name = "input-000.csv"
-    digest = _issue(folder, name, cfg, u)
-    meta = {
-        "format": FORMAT,
-        "law": cfg.controller.kind,
-        "limit_action": "clip" if clip else "error",
-        "trial": 0,
-        "state": "state-000.npz",
-        "pending": {"file": name, "kind": "trial", "sha256": digest, "request": None},
-        "requests": [],
-        "errors": [],
-    }
-    _save_meta(folder, meta)
-    return Issued(folder / name, "trial", 0), [warning] if warning else []
-
-
-def _issued_input(folder: Path, cfg: ExperimentConfig, name: str) -> np.ndarray:
-    lines = (folder / name).read_text().splitlines()[2:]
-    return np.array([[float(x) for x in line.split(",")[1:]] for line in lines if line])
-
-
-def _npy(array: np.ndarray) -> bytes:
-    buffer = io.BytesIO()
-    np.save(buffer, np.asarray(array, dtype=float), allow_pickle=False)
-    return buffer.getvalue()
-
-
-def _load_npy(path: Path) -> np.ndarray:
-    return np.load(path, allow_pickle=False)
+    meta: dict = {"format": FORMAT, "law": cfg.controller.kind, "step": 0, "notes": []}
+    writes: list = [
+        (folder / "config.yaml", yaml.safe_dump(config_dump(cfg), sort_keys=False)),
+    ]
+    issued = _issue_next(folder, cfg, loop, meta, writes)
+    assert issued is not None
+    name, meta["loop_state"], data = _save_loop(folder, 0, loop)
+    writes.append((folder / name, data))
+    meta["loop"] = name
+    meta["errors"] = meta["loop_state"]["errors"]
+    _commit(folder, writes, meta)
+    return issued, list(loop.warnings)
 
 
 def step(
     folder: Path, measured: Path, *, resample: bool = False
-) -> tuple[Issued, float | None, list[str]]:
+) -> tuple[Issued | None, float | None, list[str]]:
     """Accept the measured answer to the pending file and issue the next one. Returns what
-    to run next, the error norm of the trial just measured (None for a request's answer),
-    and warnings. Nothing is written until the answer is accepted and the next file is
-    computed; ``session.json``, written last, is the commit point, so a step cut short by a
-    kill can be repeated with the same file."""
+    to run next (None when the session stopped or holds its next input back: see
+    ``load(folder)[1]["status"]`` and ``["held"]``), the error norm of the trial just
+    measured (None for a request's answer), and the warnings of this step. The answer
+    goes to the one trial loop (:class:`~ilctrack.experiment.loop.TrialLoop`), whose
+    stopping rules, filters and limits are those of ``ilctrack run``."""
     cfg, meta = load(folder)
-    pending = meta["pending"]
+    pending = meta.get("pending")
+    if pending is None:
+        why = meta.get("held") or (
+            f"the session has ended: {meta.get('status')}"
+            + (f" ({meta['message']})" if meta.get("message") else "")
+        )
+        raise SessionError(f"{folder}: nothing is waiting for a measurement: {why}")
     y = read_measured(measured, cfg, pending["file"], pending["sha256"], resample=resample)
-    trial = int(meta["trial"])
     answer = folder / ("measured-" + pending["file"].split("-", 1)[1])
     copy = _table(cfg.dt * np.arange(1, cfg.steps + 1), y, _names(cfg, "outputs"))
     if answer.exists() and answer.read_text() != copy:  # never overwrite a measured trial
         raise SessionError(f"{answer}: already holds another measurement of {pending['file']}")
-    experiment, law = _law(cfg)
-    problem = experiment.problem
-    state = load_state(folder / meta["state"])
-    writes: list[tuple[Path, str | bytes]] = []  # done in this order once all is computed
-    size = None
-    fresh: dict[int, np.ndarray] = {}  # request inputs made in this step, by index
-    if pending["kind"] == "trial":
-        u = _issued_input(folder, cfg, pending["file"])
-        y_trial = y
-        size = error_norm(problem.reference - y, cfg.controller.norm)
-        requests = law.requests(state, Trial(u=u, y=y, e=problem.reference - y))
-        kinds = [r.kind for r in requests]
-        fresh = {j: r.u for j, r in enumerate(requests)}
-        answered: list[np.ndarray] = []
-        writes.append((folder / f"trial-{trial:03d}-u.npy", _npy(u)))
-        writes.append((folder / f"trial-{trial:03d}-y.npy", _npy(y)))
-        errors = [*meta["errors"], size]
-        followed = False
-    else:
-        u = _load_npy(folder / f"trial-{trial:03d}-u.npy")
-        y_trial = _load_npy(folder / f"trial-{trial:03d}-y.npy")
-        kinds = list(meta["requests"])
-        done_before = int(pending["request"])
-        answered = [_load_npy(folder / f".answer-{trial:03d}-{j}.npy") for j in range(done_before)]
-        answered.append(y)
-        writes.append((folder / f".answer-{trial:03d}-{done_before}.npy", _npy(y)))
-        errors = meta["errors"]
-        followed = bool(meta.get("followed", False))
-    this_trial = Trial(u=u, y=y_trial, e=problem.reference - y_trial)
-    follow_up = getattr(law, "follow_up", None)
-    if len(answered) == len(kinds) and not followed and follow_up is not None:
-        # experiments that depend on what the first ones measured (see controllers.base)
-        followed = True
-        for request in follow_up(state, this_trial, tuple(answered)):
-            fresh[len(kinds)] = request.u
-            kinds.append(request.kind)
-    for j, request_u in fresh.items():
-        writes.append((folder / f".request-{trial:03d}-{j}.npy", _npy(request_u)))
-    done = len(answered)
-    warnings: list[str] = []
-    if done < len(kinds):  # the next extra experiment
-        kind = kinds[done]
-        name = f"request-{trial:03d}-{done}-{kind}.csv"
-        u_next = (
-            fresh[done] if done in fresh else _load_npy(folder / f".request-{trial:03d}-{done}.npy")
-        )
-        pending_next = {"file": name, "kind": kind, "request": done}
-        next_trial, new_state = trial, None
-    else:  # every experiment is in: the update
-        update = law.update(state, this_trial, tuple(answered))
-        u_next, warning = _limited(cfg, np.asarray(update.plan, dtype=float), meta["limit_action"])
-        if warning:
-            warnings.append(warning)
-        next_trial, new_state = trial + 1, update.state
-        kind, name = "trial", f"input-{trial + 1:03d}.csv"
-        pending_next = {"file": name, "kind": "trial", "request": None}
-    # the writes: the answer, the experiments' data, the state, the next file, then the meta
-    _write_atomic(answer, copy)
-    for path, data in writes:
-        _write_atomic(path, data)
-    if new_state is not None:
-        state_name = f"state-{next_trial:03d}.npz"
-        save_state(folder / f".{state_name}.tmp.npz", new_state)
-        os.replace(folder / f".{state_name}.tmp.npz", folder / state_name)
-        meta["state"] = state_name
-    pending_next["sha256"] = _issue(folder, name, cfg, u_next)
-    meta.update(
-        trial=next_trial,
-        requests=kinds if new_state is None else [],
-        errors=errors,
-        followed=followed if new_state is None else False,
-    )
-    meta["pending"] = pending_next
-    _save_meta(folder, meta)
-    return Issued(folder / name, kind, next_trial), size, warnings
+    _, loop = _restore_loop(folder, cfg, meta)
+    before = len(loop.warnings)
+    try:
+        loop.tell({pending["key"]: y})
+    except LoopError as exc:
+        raise SessionError(f"{measured}: {exc}") from None
+    size = loop.history.errors[-1] if pending["kind"] == "trial" else None
+    writes: list = [(answer, copy)]
+    issued = _issue_next(folder, cfg, loop, meta, writes)
+    meta["step"] = int(meta["step"]) + 1
+    name, meta["loop_state"], data = _save_loop(folder, meta["step"], loop)
+    writes.append((folder / name, data))
+    meta["loop"] = name
+    meta["errors"] = meta["loop_state"]["errors"]  # strict JSON: a non-finite one by name
+    _commit(folder, writes, meta)
+    return issued, size, loop.warnings[before:]
 
 
 def progress_figure(cfg: ExperimentConfig, errors: list[float]):
