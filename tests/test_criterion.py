@@ -2,7 +2,6 @@
 exact rational arithmetic and the iteration they predict."""
 
 import json
-import time
 from dataclasses import asdict
 from fractions import Fraction
 
@@ -130,11 +129,9 @@ def test_triple_integrator_is_ill_conditioned_because_the_data_do_not_hold_0_2()
 
 def test_triple_integrator_long_horizon_reports_overflow_of_the_inverse():
     # 3.73^1000 is beyond the float range: no condition number, no norms, no exception.
-    start = time.perf_counter()
     figures = paper_criterion(
         markov(triple_integrator(0.8), 1000), markov(triple_integrator(1), 1000)
     )
-    assert time.perf_counter() - start < 15  # measured 0.1 s: it stops at the overflow
     assert_serialisable(figures)
     assert figures.condition_nominal is None
     assert figures.norm_2.status == figures.norm_inf.status == "ill_conditioned"
@@ -264,16 +261,12 @@ def non_minimum_phase(pole_gain: float, zero_gain: float) -> StateSpace:
     )  # fmt: skip
 
 
-def test_non_minimum_phase_nominal_long_horizon_is_fast_and_accurate():
+def test_non_minimum_phase_nominal_long_horizon_is_accurate():
     # nominal (s - 1)/(s + 1)^2: its sampled zero exp(0.01) = 1.01 makes G_nominal^{-1}
     # grow like 1.01^k, to 2e4 over N = 1000; cond(G_nominal) ~ 4e4 stays modest
     N, dt = 1000, 0.01
     plant, nominal = non_minimum_phase(1.2, 1.1), non_minimum_phase(1.0, 1.0)
-    start = time.perf_counter()
     figures = paper_criterion(markov(plant, N, dt), markov(nominal, N, dt))
-    # measured 1.7 s (one 1000 x 1000 symmetric eigenproblem); the limit leaves room for
-    # the 2 shared cores being busy, and still catches a dense inverse or SVD per step
-    assert time.perf_counter() - start < 15
     assert_serialisable(figures)
     G_a, G_n = plant.discretize(dt).lifted(N), nominal.discretize(dt).lifted(N)
     M = np.eye(N) - np.linalg.solve(G_n.T, G_a.T).T

@@ -364,3 +364,30 @@ def test_the_learned_feedforward_is_kept_and_replays_the_last_trial(tmp_path):
     folder = write_run(result, tmp_path)
     with np.load(folder / "trials.npz") as data:
         np.testing.assert_array_equal(data["feedforward"], f)
+
+
+def test_mpc_ilc_learns_with_any_registered_learning_law_constrained_included():
+    # mpc_ilc composes with the registry: ilc_constrained (never listed in mpc_ilc) learns
+    # the feedforward on the closed loop, its rate limit holding on every learned f
+    import ilctrack
+    from ilctrack.controllers import REGISTRY
+    from ilctrack.controllers.mpc_ilc import LEARNER_SPECS
+
+    assert set(LEARNER_SPECS) == {
+        k for k, s in REGISTRY.items() if s.learning and not s.closed_loop
+    }
+    cfg = ilctrack.load_config(
+        "configs/mpc_ilc.yaml",
+        overrides=[
+            "controller.learning={kind: ilc_constrained, rate_limit: 0.5}",
+            "controller.max_iterations=6",
+        ],
+    )
+    result = ilctrack.run(cfg)
+    plain = ilctrack.run(ilctrack.load_config("configs/mpc.yaml"))
+    assert result.error_history[0] == pytest.approx(plain.error_history[0], rel=1e-12)
+    assert result.error_history[-1] < 0.05 * result.error_history[0]
+    f = result.artifacts["feedforward"]
+    assert np.abs(np.diff(f, axis=0)).max() <= 0.5 + 1e-6
+    label = REGISTRY["mpc_ilc"].label_for(cfg.controller)
+    assert label == f"MPC + {REGISTRY['ilc_constrained'].label}"

@@ -361,7 +361,9 @@ def test_every_learning_law_runs_the_same_in_a_session_as_in_run(tmp_path, kind,
     # The one trial loop: q_filter and learning_gain hold in a session exactly as in `run`
     # (they were dropped by sessions once), for every registered open-loop learning law.
     data = yaml.safe_load((ROOT / "configs/ilc_qp.yaml").read_text())
-    controller = {"kind": kind, "max_iterations": 3}
+    own = ROOT / "configs" / f"{kind}.yaml"  # a law without defaults for every field (ilc_pd)
+    controller = yaml.safe_load(own.read_text())["controller"] if own.exists() else {}
+    controller |= {"kind": kind, "max_iterations": 3}
     if robust:
         controller |= {"learning_gain": 0.5, "q_filter": {"cutoff_hz": 2.0, "order": 2}}
     data["controller"] = controller
@@ -373,8 +375,9 @@ def test_every_learning_law_runs_the_same_in_a_session_as_in_run(tmp_path, kind,
     status = cli("learn", "status", tmp_path / "s")
     assert status["status"] == expected.status.value and status["next"] is None
     if robust:  # the options changed the iteration (so the comparison above can fail)
-        data["controller"] = {"kind": kind, "max_iterations": 3}
-        plain = run_experiment(load_config(data))
+        data["controller"] = {k: v for k, v in controller.items() if k not in ("learning_gain", "q_filter")}
+        config.write_text(yaml.safe_dump(data))
+        plain = run_experiment(load_config(config))
         assert abs(plain.error_history[1] - expected.error_history[1]) > 1e-6
 
 

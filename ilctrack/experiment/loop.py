@@ -294,8 +294,7 @@ class TrialLoop:
             update = self.law.update(self._state, self._trial, dict(self._measured))
         except SolverFailure as failure:
             # nothing from the failed solve is used: the trials so far are kept
-            self.solver_status = failure.status.value
-            self._stop(RunStatus.SOLVER_FAILED, str(failure))
+            self.fail(failure)
             return
         self._k += 1
         self._plan_next(update.plan, update.state, update.diagnostics)
@@ -348,6 +347,11 @@ class TrialLoop:
             return 0.0
         low, high = self.limits
         return float(max(low - u.min(), u.max() - high, 0.0))
+
+    def fail(self, failure: SolverFailure) -> None:
+        """End the run ``solver_failed``: a solve of the law's failed while a plan ran."""
+        self.solver_status = failure.status.value
+        self._stop(RunStatus.SOLVER_FAILED, str(failure))
 
     # ------------------------------------------------------------------ going on
     def release(self, *, action: str, limits: tuple[float, float] | None = None) -> None:
@@ -549,8 +553,15 @@ def run_plan(source, plan: Plan, N: int) -> Measured:
 
 
 def drive(loop: TrialLoop, source) -> TrialLoop:
-    """Run the loop to its end on ``source`` (a trial source): ask, run, tell."""
+    """Run the loop to its end on ``source`` (a trial source): ask, run, tell. A policy
+    whose solve fails during a trial (an MPC step) ends the run ``solver_failed``, with the
+    trials before it kept."""
     N = loop.reference.shape[0]
     while asks := loop.ask():
-        loop.tell({ask.key: run_plan(source, ask.plan, N) for ask in asks})
+        try:
+            measured = {ask.key: run_plan(source, ask.plan, N) for ask in asks}
+        except SolverFailure as failure:
+            loop.fail(failure)
+            break
+        loop.tell(measured)
     return loop

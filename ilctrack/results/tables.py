@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from ilctrack.experiment.runner import RunResult
+if TYPE_CHECKING:
+    from ilctrack.experiment.runner import RunResult
 
 
 def run_dataframe(result: RunResult):

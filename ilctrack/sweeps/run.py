@@ -21,7 +21,6 @@ import contextlib
 import datetime as dt
 import json
 import logging
-import math
 import os
 import tempfile
 from collections import Counter
@@ -40,10 +39,11 @@ from ilctrack.sweeps.spec import (
     PointStore,
     Sweep,
     Task,
-    axis_column,
     axis_values,
+    categorical_axes,
     complete_row,
     failed_row,
+    numeric_axes,
     run_point,
     tasks,
 )
@@ -240,7 +240,7 @@ def write_outputs(rows, folder: Path, sweep: Sweep, *, figures: bool = True) -> 
     _write_text(folder / "summary.md", summary_markdown(rows, sweep))
     written.append(folder / "summary.md")
     if figures:
-        from ilctrack.plots.sweep import plot_convergence_map, plot_criterion_vs_reality
+        from ilctrack.sweeps.plots import plot_convergence_map, plot_criterion_vs_reality
 
         mismatch, groups = numeric_axes(sweep), categorical_axes(sweep)
         for key, fig in (
@@ -252,29 +252,3 @@ def write_outputs(rows, folder: Path, sweep: Sweep, *, figures: bool = True) -> 
             _atomic_write(path, lambda tmp, fig=fig: fig.savefig(tmp, dpi=120, format="png"))
             written.append(path)
     return written
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def numeric_axes(sweep: Sweep) -> list[str]:
-    """The axes a convergence map is drawn over (their table columns): numeric, and not a
-    ``same_as`` copy of an earlier axis (plant.A.2.3 following plant.A.0.1), with at least
-    two values."""
-    keys = []
-    for key in sweep.axes:
-        values = [p[key] for p in sweep.points]
-        if not all(_is_number(v) for v in values) or len(set(values)) < 2:
-            continue  # a constant is no axis to map over
-        if any(all(p[key] == p[other] for p in sweep.points) for other in keys):
-            continue
-        keys.append(key)
-    return [axis_column(k) for k in keys]
-
-
-def categorical_axes(sweep: Sweep) -> list[str]:
-    """Axes that are not numbers (controller.kind, a solver name): one series a value.
-    Their table columns."""
-    keys = [k for k in sweep.axes if not all(_is_number(p[k]) for p in sweep.points)]
-    return [axis_column(k) for k in keys]

@@ -512,3 +512,29 @@ class PointStore:
             if row is not None and row.get("status") not in RETRIED:
                 rows[path.stem] = row
         return rows
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def numeric_axes(sweep: Sweep) -> list[str]:
+    """The axes a convergence map is drawn over (their table columns): numeric, and not a
+    ``same_as`` copy of an earlier axis (plant.A.2.3 following plant.A.0.1), with at least
+    two values."""
+    keys = []
+    for key in sweep.axes:
+        values = [p[key] for p in sweep.points]
+        if not all(_is_number(v) for v in values) or len(set(values)) < 2:
+            continue  # a constant is no axis to map over
+        if any(all(p[key] == p[other] for p in sweep.points) for other in keys):
+            continue
+        keys.append(key)
+    return [axis_column(k) for k in keys]
+
+
+def categorical_axes(sweep: Sweep) -> list[str]:
+    """Axes that are not numbers (controller.kind, a solver name): one series a value.
+    Their table columns."""
+    keys = [k for k in sweep.axes if not all(_is_number(p[k]) for p in sweep.points)]
+    return [axis_column(k) for k in keys]

@@ -138,7 +138,7 @@ def _axis_range(rows: list[dict[str, Any]], key: str) -> str:
 
 
 def summary_markdown(rows: list[dict[str, Any]], sweep: Sweep) -> str:
-    from ilctrack.sweeps.run import numeric_axes
+    from ilctrack.sweeps.spec import numeric_axes
 
     mismatch = numeric_axes(sweep)
     lines = [
