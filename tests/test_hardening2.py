@@ -29,6 +29,7 @@ import yaml
 from typer.testing import CliRunner
 
 from ilctrack.config import load
+from ilctrack.core import files
 from ilctrack.results.check import (
     MISSING,
     CorruptResult,
@@ -304,7 +305,7 @@ CORRUPT = {
         "trials.npz",
         "not a readable zip archive",
     ),
-    "4 GB declared": (_declare_4gb, "trials.npz", "its arrays declare 4096 MB, more than the 512"),
+    "4 GB declared": (_declare_4gb, "trials.npz", "its arrays declare 4 GB, more than the 512 MB"),
     "data shorter than declared": (_short_data, "trials.npz", "u.npy: ends after 80 of 8000"),
     "object array (a pickle)": (
         lambda f: write_zip(f / "trials.npz", {"u.npy": npy_bytes(np.array([{}, 1]))}),
@@ -334,7 +335,7 @@ CORRUPT = {
     "huge metrics.json": (
         lambda f: os.truncate(f / "metrics.json", 40 * 2**20),
         "metrics.json",
-        "more than 32 MB",
+        "too large: 40 MB, at most 32 MB",
     ),
     "not UTF-8": (
         lambda f: (f / "metrics.json").write_bytes(b'{"name": "\xff"}'),
@@ -388,7 +389,7 @@ def test_a_4gb_array_is_refused_before_it_is_built(folder, tmp_path):
     _declare_4gb(folder)
     done = run_program("run", "--check", str(folder), "-q", cwd=tmp_path)
     assert done.returncode == 2, (done.returncode, done.stderr)
-    assert "its arrays declare 4096 MB" in one_line(done.stderr)
+    assert "its arrays declare 4 GB" in one_line(done.stderr)
 
 
 def test_wrong_types_in_a_readable_file_give_a_report(folder, rerun):
@@ -418,11 +419,12 @@ def test_a_device_that_never_ends(device):
         pytest.skip(f"no {device}")
     with pytest.raises(ConfigError) as info:
         read_yaml(device)
-    assert str(info.value).startswith(f"{device}: too large: more than 64 MB")
+    # a device is not a config file: refused before a byte is read (ilctrack.core.files)
+    assert str(info.value).startswith(f"{device}: is a character device, not a config file")
 
 
 def test_a_fifo_nobody_writes_to_does_not_hang(tmp_path, monkeypatch):
-    monkeypatch.setattr(load, "READ_IDLE_TIMEOUT_S", 0.2)
+    monkeypatch.setattr(files, "READ_IDLE_TIMEOUT_S", 0.2)
     fifo = tmp_path / "x.yaml"
     os.mkfifo(fifo)
     with pytest.raises(ConfigError) as info:

@@ -480,6 +480,8 @@ class ExperimentConfig(_Schema):
     )
     seed: Integer = Field(
         0,
+        ge=0,
+        le=2**64 - 1,
         description="Seed of the disturbance's random numbers (recorded; no randomness "
         "in the paper setup).",
     )

@@ -14,11 +14,8 @@ points configs need (``1e-9`` is a number, dates are text) are two resolver line
 from __future__ import annotations
 
 import difflib
-import os
 import re
 import reprlib
-import select
-import stat
 import sys
 import types
 import typing
@@ -32,6 +29,7 @@ from pydantic_core import to_jsonable_python
 
 from ilctrack.experiment.build import build_experiment
 from ilctrack.config.experiment import ExperimentConfig
+from ilctrack.core.files import UnreadableFile, read_text
 from ilctrack.core.textsafe import printable
 
 # Bounds that keep a valid config working (a reference of 10^6 samples of 2 outputs is
@@ -41,8 +39,8 @@ MAX_CONFIG_BYTES = 64 * 2**20
 # expanded: libyaml keeps some 300 bytes per value, and a 300 KB file of aliased rows
 # expands to a 10000 x 10000 matrix.
 MAX_VALUES = 5_000_000
-# A FIFO or a device: wait this long for its next bytes, then give up.
-READ_IDLE_TIMEOUT_S = 10.0
+# A FIFO or standard input is read with the bounds of ilctrack.core.files: each wait for
+# more bytes and the whole read end by a deadline.
 # A file libyaml refuses is parsed again by the pure-Python parser for its fuller
 # message only up to this size (that parser takes some 15 s for a megabyte).
 _REPARSE_LIMIT = 256 * 1024
@@ -268,78 +266,12 @@ def yaml_problem(exc: Exception, text: str) -> str:
 _PARSE_ERRORS = (yaml.YAMLError, ValueError, TypeError, OverflowError, RecursionError)
 
 
-def _megabytes(size: int) -> str:
-    return f"{size / 2**20:.1f} MB".replace(".0 MB", " MB")
-
-
-def _read_bounded(path: Path) -> bytes:
-    """At most MAX_CONFIG_BYTES of ``path``, whatever it is: a file over the bound is
-    refused by its size; a device or a FIFO (whose size says nothing: /dev/zero never
-    ends) by reading one byte more than the bound, each read waiting at most
-    READ_IDLE_TIMEOUT_S, so a FIFO that nothing writes to fails instead of hanging."""
-    info = path.stat()
-    if stat.S_ISDIR(info.st_mode):
-        raise IsADirectoryError
-    too_large = f"too large: {{}}, at most {_megabytes(MAX_CONFIG_BYTES)}"
-    if stat.S_ISREG(info.st_mode):
-        if info.st_size > MAX_CONFIG_BYTES:
-            raise ConfigError(f"{path}: {too_large.format(_megabytes(info.st_size))}")
-        with open(path, "rb") as file:
-            raw = file.read(MAX_CONFIG_BYTES + 1)  # it may have grown since
-    else:
-        raw = _read_stream(path)
-    if len(raw) > MAX_CONFIG_BYTES:
-        more = f"more than {_megabytes(MAX_CONFIG_BYTES)} (and still going?)"
-        raise ConfigError(f"{path}: {too_large.format(more)}")
-    return raw
-
-
-def _read_stream(path: Path) -> bytes:
-    # O_NONBLOCK: opening a FIFO would otherwise wait for a writer, for ever
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
-    chunks: list[bytes] = []
-    size = 0
-    try:
-        while size <= MAX_CONFIG_BYTES:
-            ready, _, _ = select.select([fd], [], [], READ_IDLE_TIMEOUT_S)
-            if not ready:
-                raise ConfigError(
-                    f"{path}: nothing to read for {READ_IDLE_TIMEOUT_S:g} s "
-                    "(a FIFO no program writes to?)"
-                )
-            try:
-                chunk = os.read(fd, min(2**20, MAX_CONFIG_BYTES + 1 - size))
-            except BlockingIOError:
-                continue
-            if not chunk:
-                break
-            chunks.append(chunk)
-            size += len(chunk)
-    finally:
-        os.close(fd)
-    return b"".join(chunks)
-
-
 def read_yaml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     try:
-        raw = _read_bounded(path)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{path}: is a directory, not a config file") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        line = raw.count(b"\n", 0, exc.start) + 1
-        column = exc.start - (raw.rfind(b"\n", 0, exc.start) + 1) + 1
-        raise ConfigError(
-            f"{path}: not UTF-8 text: line {line}, column {column}: "
-            f"byte 0x{raw[exc.start]:02x} ({exc.reason})"
-        ) from None
-    del raw
+        text = read_text(path, limit=MAX_CONFIG_BYTES, what="config file")
+    except UnreadableFile as exc:
+        raise ConfigError(str(exc)) from None
     try:
         data = parse_yaml(text)
     except _TooLarge as exc:
@@ -406,6 +338,18 @@ def apply_override(data: dict[str, Any], override: str) -> None:
             )
 
 
+def kind_tag(model: type[BaseModel]) -> str | None:
+    """The ``kind`` that selects ``model`` in a union: the value of its ``Literal`` (a
+    required ``kind: Literal["tf"]`` has no default to read it from), or None."""
+    field = model.model_fields.get("kind")
+    if field is None:
+        return None
+    values = typing.get_args(field.annotation)
+    if typing.get_origin(field.annotation) is typing.Literal and len(values) == 1:
+        return values[0]
+    return None
+
+
 def _models_at(annotation: Any) -> list[type[BaseModel]]:
     """The pydantic models a value of ``annotation`` can be (through Optional, unions and
     Annotated, not into lists: see :func:`_models_in` for that)."""
@@ -424,7 +368,7 @@ def _field_of(annotation: Any, data: dict, name: str) -> FieldInfo | None:
     ``annotation``; a union's member is chosen by the ``kind`` already in ``data``."""
     models = _models_at(annotation)
     if len(models) > 1:
-        tags = {m.model_fields["kind"].default: m for m in models if "kind" in m.model_fields}
+        tags = {kind_tag(m): m for m in models if kind_tag(m) is not None}
         try:
             models = [tags[data.get("kind")]]
         except (KeyError, TypeError):  # no kind, an unknown one or an unhashable one
@@ -534,7 +478,7 @@ def _walk(loc: tuple) -> _Where:
     plain_union = False
     for part in loc:
         plain_union = False
-        tags = {c.model_fields["kind"].default: c for c in models if "kind" in c.model_fields}
+        tags = {kind_tag(c): c for c in models if kind_tag(c) is not None}
         if len(models) > 1 and isinstance(part, str) and part in tags:
             models = [tags[part]]
         elif isinstance(part, str) and len(models) == 1:
@@ -553,7 +497,7 @@ def _walk(loc: tuple) -> _Where:
 
 
 def _kinds(models: list[type[BaseModel]]) -> str:
-    return ", ".join(repr(c.model_fields["kind"].default) for c in models)
+    return ", ".join(repr(kind_tag(c)) for c in models)
 
 
 def _did_you_mean(word: Any, choices: list[str]) -> str:
@@ -589,7 +533,7 @@ def _describe(error: dict) -> str:
         return f"{where}: must be a mapping {what}, got {_shown(got)}"
     if kind == "union_tag_invalid":
         tag = got.get("kind") if isinstance(got, dict) else got
-        hint = _did_you_mean(tag, [c.model_fields["kind"].default for c in at.models])
+        hint = _did_you_mean(tag, [str(kind_tag(c)) for c in at.models])
         return f"{where}.kind: {_shown(tag)} is not one of {_kinds(at.models)}{hint}"
     if kind == "union_tag_not_found":
         return f"{where}: needs a 'kind', one of {_kinds(at.models)}"

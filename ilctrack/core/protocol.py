@@ -103,10 +103,17 @@ def save_state(path: Path, state: State) -> None:
 
 
 def load_state(path: Path) -> State:
-    """The state :func:`save_state` wrote."""
+    """The state :func:`save_state` wrote, read within MAX_STATE_BYTES (the .npy headers
+    are checked before any array is built); UnreadableFile (a ValueError) otherwise."""
+    from ilctrack.core.files import read_npz
+
     out: State = {}
-    with np.load(path, allow_pickle=False) as data:
-        for name in data.files:
-            tag, key = name.split(":", 1)
-            out[key] = None if tag == "none" else np.array(data[name])
+    data = read_npz(path, limit=MAX_STATE_BYTES, what="state file")
+    for name, value in data.items():
+        tag, key = name.split(":", 1)
+        out[key] = None if tag == "none" else value
     return out
+
+
+# A law's state holds a few trials' arrays: 512 MB is 10^6 samples x 64 signals.
+MAX_STATE_BYTES = 512 * 2**20

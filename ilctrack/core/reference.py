@@ -4,6 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from ilctrack.core.files import UnreadableFile, read_text
+
+# A CSV of samples (a reference, a disturbance) is read whole: at most this many bytes,
+# and this many numbers (a 10^6 x 19 table, 160 MB as floats).
+MAX_CSV_BYTES = 256 * 2**20
+MAX_CSV_VALUES = 20_000_000
+
 
 def circle_angle(t: np.ndarray, duration: float, laps: float = 1.0) -> np.ndarray:
     """theta(t) = 2 pi laps (3 s^2 - 2 s^3), s = t / duration.
@@ -72,34 +79,49 @@ def read_csv_reference(path: str, N: int, dt: float, noutputs: int, resample: bo
     """A reference ``(N, noutputs)`` from a CSV file (header ``t,...``; see
     :class:`ilctrack.config.experiment.CsvReference`); ValueError("reference.path: ...") naming the line."""
     try:
-        lines = open(path, encoding="utf-8-sig").read().splitlines()
-    except OSError as exc:
-        raise ValueError(f"reference.path: cannot read {path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"reference.path: {path} is not UTF-8 text") from None
-    rows = []
+        text = read_text(path, limit=MAX_CSV_BYTES, what="CSV file")
+    except UnreadableFile as exc:
+        raise ValueError(f"reference.path: {exc}") from None
+    lines = text.splitlines()
+    del text
+    # Count first, allocate after: one row of noutputs + 1 numbers per line at most.
+    width = noutputs + 1
+    if len(lines) * width > MAX_CSV_VALUES:
+        raise ValueError(
+            f"reference.path: {path}: {len(lines)} lines of {width} values; at most "
+            f"{MAX_CSV_VALUES} values"
+        )
+    data = np.empty((len(lines), width))
+    rows = 0
+    header_seen = False
     for number, line in enumerate(lines, start=1):
         if not line.strip() or line.startswith("#"):
             continue
         cells = line.split(",")
-        if not rows and cells[0].strip() == "t":
-            if len(cells) != noutputs + 1:
+        if not rows and not header_seen and cells[0].strip() == "t":
+            if len(cells) != width:
                 raise ValueError(
                     f"reference.path: {path}: line {number}: {len(cells) - 1} output columns, "
                     f"the model has {noutputs}"
                 )
-            rows.append(None)  # the header
+            header_seen = True
             continue
+        if len(cells) != width:
+            raise ValueError(
+                f"reference.path: {path}: line {number}: expected t and {noutputs} finite values"
+            )
         try:
             values = [float(c) for c in cells]
         except ValueError:
             raise ValueError(f"reference.path: {path}: line {number}: not a number") from None
-        if len(values) != noutputs + 1 or not np.all(np.isfinite(values)):
+        if not np.all(np.isfinite(values)):
             raise ValueError(
                 f"reference.path: {path}: line {number}: expected t and {noutputs} finite values"
             )
-        rows.append(values)
-    data = np.array([r for r in rows if r is not None])
+        data[rows] = values
+        rows += 1
+    del lines
+    data = data[:rows]
     t_y = dt * np.arange(1, N + 1)
     if resample:
         if len(data) < 2 or np.any(np.diff(data[:, 0]) <= 0):

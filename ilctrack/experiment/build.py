@@ -10,6 +10,8 @@ and the run reuses what it built.
 
 from __future__ import annotations
 
+import io
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,13 +26,15 @@ from ilctrack.config.experiment import (
 from ilctrack.controllers import REGISTRY
 from ilctrack.controllers.base import LawSpec
 from ilctrack.core.collocation import CollocationPlan, waypoint_steps
-from ilctrack.core.filters import check_filter
+from ilctrack.core.files import UnreadableFile, read_text
+from ilctrack.core.filters import QFilter, check_filter
 from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.numerics import discretize
 from ilctrack.core.operators import MAX_LIFTED, DenseLifted
 from ilctrack.experiment.plant import PlantDisturbance
 from ilctrack.core.problem import TrackingProblem
-from ilctrack.core.reference import figure_eight, paper_circle, read_csv_reference, waypoint_path
+from ilctrack.core.solve import SolverFailure
+from ilctrack.core.reference import MAX_CSV_BYTES, figure_eight, paper_circle, read_csv_reference, waypoint_path
 
 # What the trial history of one run may take in memory (inputs and outputs of every trial,
 # kept twice while the result is assembled). Past FULL_HISTORY_BYTES only the first and the
@@ -43,6 +47,10 @@ MAX_HISTORY_BYTES = 2 * 1024**3
 # here, 100,000 variables took 290 MB peak and 25 s (about 1.5 kB a variable), so this
 # bound is about 750 MB and a few minutes.
 MAX_COLLOCATION_VARIABLES = 500_000
+# Q of a constant must be that constant (DC gain 1) to this accuracy, or the filter is
+# refused: a design whose rounding alone moves a constant input by 1e-6 is not the
+# filter the config asks for.
+FILTER_DC_TOLERANCE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -150,8 +158,19 @@ def _repeating(rep, cfg: ExperimentConfig, width: int) -> np.ndarray:
         wave = np.sin(2 * np.pi * rep.frequency_hz * t + rep.phase)
         return wave[:, None] * _levels(rep.amplitude, width)
     try:
-        values = np.loadtxt(rep.file, delimiter=",", ndmin=2, dtype=float)
-    except (OSError, ValueError) as exc:
+        text = read_text(rep.file, limit=MAX_CSV_BYTES, what="CSV file")
+    except UnreadableFile as exc:
+        raise ValueError(f"disturbance.repeating.file: cannot read {exc}") from None
+    # Count first, parse after: the file must have N rows (comments and blank lines aside).
+    rows = sum(1 for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#"))
+    if rows != N:
+        raise ValueError(
+            f"disturbance.repeating.file: must hold N x {rep.at}s = {N}x{width} finite "
+            f"numbers, got {rows} rows"
+        )
+    try:
+        values = np.loadtxt(io.StringIO(text), delimiter=",", ndmin=2, dtype=float)
+    except ValueError as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise ValueError(f"disturbance.repeating.file: cannot read {rep.file}: {first}") from None
     if values.shape != (N, width) or not np.all(np.isfinite(values)):
@@ -188,6 +207,29 @@ def plant_disturbance(cfg: ExperimentConfig, nstates: int) -> PlantDisturbance |
     )
 
 
+def _check_filter_works(q_filter, dt: float, N: int) -> None:
+    """ValueError("controller.q_filter...") unless Q, as designed, passes a constant of N
+    samples as it should: its DC gain is 1 (|H(0)|^2 = 1, ilctrack.core.filters), so Q of
+    ones is ones. A cutoff far below 1 / (N dt) puts the poles at z = 1 within rounding,
+    and the design or the filtering fails (LinAlgError) or gives a wrong number."""
+    Q = QFilter(q_filter.cutoff_hz, q_filter.order, dt, q_filter.padding)
+    try:
+        with np.errstate(all="ignore"):
+            passed = Q.apply(np.ones((N, 1)))
+        worst = float(np.max(np.abs(passed - 1.0)))
+    except (np.linalg.LinAlgError, ValueError, ZeroDivisionError, FloatingPointError) as exc:
+        worst, why = math.inf, str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    else:
+        why = f"it turns a constant 1 into values off by up to {worst:.3g}"
+    if not worst <= FILTER_DC_TOLERANCE:  # NaN fails too
+        raise ValueError(
+            f"controller.q_filter.cutoff_hz: an order-{q_filter.order} filter at "
+            f"{q_filter.cutoff_hz:g} Hz cannot be applied at dt = {dt:g} s ({why}): "
+            f"raise the cutoff (a trial of N = {N} lasts {N * dt:g} s, so 1 / (N dt) = "
+            f"{1 / (N * dt):.3g} Hz) or lower the order"
+        )
+
+
 def build_experiment(cfg: ExperimentConfig) -> Experiment:
     """The built experiment of ``cfg`` (made once per config object and kept on it)."""
     built = cfg._built
@@ -212,7 +254,15 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
             "representation operator (or auto)"
         )
     spec = REGISTRY[cfg.controller.kind]
-    spec.check(cfg.controller, problem)
+    try:
+        spec.check(cfg.controller, problem)
+    except SolverFailure as exc:
+        # the law's check built what the run needs (mpc_ilc: its inner MPC's QP) and a
+        # solve failed: a config this law cannot run, said in one line
+        raise ValueError(
+            f"controller: {spec.label_for(cfg.controller)} cannot be built for this config: "
+            f"{exc}"
+        ) from None
     measures_state = spec.measures_state is not None and spec.measures_state(cfg.controller)
     if plant is not None and measures_state and plant.nstates != nominal.nstates:
         raise ValueError(
@@ -230,6 +280,7 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
             )
     if getattr(cfg.controller, "q_filter", None) is not None:
         check_filter(cfg.controller.q_filter, cfg.dt, problem.N)
+        _check_filter_works(cfg.controller.q_filter, cfg.dt, problem.N)
     experiment = Experiment(
         config=cfg,
         problem=problem,

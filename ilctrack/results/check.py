@@ -12,20 +12,16 @@ number belongs) is a difference, never a pass.
 from __future__ import annotations
 
 import json
-import lzma
 import math
-import struct
-import zipfile
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.lib import format as npy_format
 
 from ilctrack.results.run_folder import PROVENANCE_KEYS, VOLATILE_KEYS, is_incomplete, metrics, run_arrays
 from ilctrack.experiment.runner import RunResult
+from ilctrack.core.files import UnreadableFile, read_bytes, read_npz
 from ilctrack.core.textsafe import printable
 
 # metrics.json holds a few numbers per trial: a megabyte for 10^4 trials.
@@ -36,8 +32,6 @@ MAX_METRICS_DEPTH = 32
 MAX_TRIALS_BYTES = 512 * 2**20
 # trials.npz holds four arrays (u, y, reference, planned_y).
 MAX_TRIALS_ARRAYS = 64
-_NPY_HEADER_LIMIT = 10_000  # numpy's own bound on a .npy header
-_MAX_DIRECTORY_BYTES = 2**20  # a zip directory entry is 46 bytes and a name
 
 
 class NotAResultFolder(ValueError):
@@ -121,12 +115,9 @@ def read_metrics(path: Path) -> dict[str, Any]:
     a JSON object, nested too deeply or has a key twice. Its values are not checked
     here: a wrong one is a difference of :func:`check_run`."""
     try:
-        with open(path, "rb") as file:
-            raw = file.read(MAX_METRICS_BYTES + 1)
-    except OSError as exc:
-        raise NotAResultFolder(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if len(raw) > MAX_METRICS_BYTES:
-        raise CorruptResult(path, f"more than {MAX_METRICS_BYTES // 2**20} MB")
+        raw = read_bytes(path, limit=MAX_METRICS_BYTES, what="metrics file")
+    except UnreadableFile as exc:
+        raise _unreadable(path, exc) from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -150,119 +141,28 @@ def read_metrics(path: Path) -> dict[str, Any]:
     return data
 
 
-def _check_zip_directory(path: Path) -> None:
-    """Refuse a zip whose central directory is larger than a few arrays need, from its
-    end record, before zipfile builds a Python object per member it lists."""
-    with open(path, "rb") as file:
-        file.seek(0, 2)
-        size = file.tell()
-        file.seek(max(0, size - (22 + 65535)))  # the end record and the longest comment
-        tail = file.read()
-    at = tail.rfind(b"PK\x05\x06")
-    if at < 0 or len(tail) - at < 22:
-        return  # no end record: zipfile says so
-    if at >= 20 and tail[at - 20 : at - 16] == b"PK\x06\x07":
-        # ZIP64 is for more than 65535 members or 4 GB: more than a check reads
-        raise CorruptResult(path, "a ZIP64 archive, larger than trials.npz can be")
-    entries, directory_bytes = struct.unpack("<HL", tail[at + 10 : at + 16])
-    if entries > MAX_TRIALS_ARRAYS or directory_bytes > _MAX_DIRECTORY_BYTES:
-        raise CorruptResult(
-            path,
-            f"a zip of {entries} members ({directory_bytes} bytes of directory); "
-            f"trials.npz holds at most {MAX_TRIALS_ARRAYS} arrays",
-        )
-
-
-def read_trials(path: Path) -> dict[str, np.ndarray]:
-    """The arrays of trials.npz. Each member's .npy header is read first, and the arrays
-    are refused (CorruptResult) when they are not plain numbers (no objects, so no
-    pickles) or declare more than MAX_TRIALS_BYTES together; only then is each read,
-    into an array of its declared size, its CRC checked by reading to its end."""
-    try:
-        _check_zip_directory(path)
-        with zipfile.ZipFile(path) as archive:
-            members = archive.infolist()
-            if len(members) > MAX_TRIALS_ARRAYS:
-                raise CorruptResult(path, f"{len(members)} members; at most {MAX_TRIALS_ARRAYS}")
-            names = [info.filename for info in members]
-            if len(set(names)) != len(names):
-                twice = next(n for n in names if names.count(n) > 1)
-                raise CorruptResult(path, f"member {twice!r} is given twice")
-            headers = {}
-            for info in members:
-                with archive.open(info) as member:
-                    headers[info.filename] = _npy_header(path, info.filename, member)
-            total = sum(nbytes for _, _, _, nbytes in headers.values())
-            if total > MAX_TRIALS_BYTES:
-                raise CorruptResult(
-                    path,
-                    f"its arrays declare {total / 2**20:.0f} MB, more than the "
-                    f"{MAX_TRIALS_BYTES // 2**20} MB a check reads",
-                )
-            arrays = {}
-            for info in members:
-                with archive.open(info) as member:
-                    name = info.filename.removesuffix(".npy")
-                    header = headers[info.filename]
-                    if _npy_header(path, info.filename, member) != header:  # read past it
-                        raise CorruptResult(path, f"{info.filename}: changed while read")
-                    arrays[name] = _read_npy(path, info.filename, member, header)
-    except CorruptResult:
-        raise
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, zlib.error, lzma.LZMAError) as exc:
-        # EOFError above all: click would take it for Ctrl-D and exit as interrupted
-        raise CorruptResult(path, f"not a readable zip archive ({_first_line(exc)})") from None
-    except (ValueError, NotImplementedError, RuntimeError) as exc:
-        # an encrypted member, an unknown compression, a bad .npy header, ...
-        raise CorruptResult(path, _first_line(exc)) from None
-    except MemoryError:
-        raise CorruptResult(path, "its arrays do not fit in memory") from None
-    except OSError as exc:
-        raise NotAResultFolder(f"{path}: cannot read: {exc.strerror or exc}") from None
-    return arrays
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
+def _unreadable(path: Path, exc: UnreadableFile) -> NotAResultFolder:
+    """A file the bounded reader refused: a read that failed (NotAResultFolder), or one
+    whose content is not what ilctrack writes (CorruptResult)."""
+    if exc.why.startswith(("cannot read", "no such file")):
+        return NotAResultFolder(str(exc))
+    return CorruptResult(path, exc.why)
 
 
 _NUMERIC_KINDS = "biuf"  # bool, signed and unsigned integers, floats
 
 
-def _npy_header(path: Path, name: str, member: Any) -> tuple[tuple[int, ...], bool, np.dtype, int]:
-    """(shape, fortran_order, dtype, nbytes) of a .npy member, nothing else read."""
-    if not name.endswith(".npy"):
-        raise CorruptResult(path, f"member {name!r} is not an array (.npy)")
-    version = npy_format.read_magic(member)
-    if version == (1, 0):
-        header = npy_format.read_array_header_1_0(member, max_header_size=_NPY_HEADER_LIMIT)
-    elif version in ((2, 0), (3, 0)):
-        header = npy_format.read_array_header_2_0(member, max_header_size=_NPY_HEADER_LIMIT)
-    else:
-        raise CorruptResult(path, f"{name}: .npy version {version} is unknown")
-    shape, fortran_order, dtype = header
-    if dtype.hasobject or dtype.kind not in _NUMERIC_KINDS or dtype.fields is not None:
-        raise CorruptResult(path, f"{name}: holds {dtype} values, not plain numbers")
-    if any(n < 0 for n in shape):
-        raise CorruptResult(path, f"{name}: a negative dimension in shape {shape}")
-    nbytes = math.prod(shape) * dtype.itemsize  # Python integers: no overflow
-    return shape, fortran_order, dtype, nbytes
-
-
-def _read_npy(path: Path, name: str, member: Any, header: tuple) -> np.ndarray:
-    shape, fortran_order, dtype, nbytes = header
-    array = np.empty(shape[::-1] if fortran_order else shape, dtype=dtype)
-    view = memoryview(array.reshape(-1).view(np.uint8)) if nbytes else memoryview(b"")
-    done = 0
-    while done < nbytes:
-        got = member.readinto(view[done : done + 2**24])
-        if not got:
-            raise CorruptResult(path, f"{name}: ends after {done} of {nbytes} bytes")
-        done += got
-    if member.read(1):  # also reads to the member's end, where zipfile checks the CRC
-        raise CorruptResult(path, f"{name}: more bytes than its header declares")
-    return array.T if fortran_order else array
+def read_trials(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of trials.npz, read by :func:`ilctrack.core.files.read_npz`: every
+    member's .npy header first, the arrays refused (CorruptResult) when they are not
+    plain numbers (no objects, so no pickles) or declare more than MAX_TRIALS_BYTES
+    together; only then is each read, its CRC checked."""
+    try:
+        return read_npz(
+            path, limit=MAX_TRIALS_BYTES, max_arrays=MAX_TRIALS_ARRAYS, what="trials file"
+        )
+    except UnreadableFile as exc:
+        raise _unreadable(path, exc) from None
 
 
 def _kind(value: Any) -> str:
