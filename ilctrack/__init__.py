@@ -57,15 +57,23 @@ def load_config(source: Any, *, overrides: list[str] | tuple[str, ...] = ()) -> 
     (a ValueError) with a one-line message naming the field."""
     from pathlib import Path
 
-    from ilctrack.config.load import ConfigError, apply_override, validate
+    from ilctrack.config.load import (
+        ConfigError,
+        apply_override,
+        check_data_size,
+        check_overrides,
+        validate,
+    )
     from ilctrack.config.load import load_config as _load_file
 
+    overrides = check_overrides(overrides)
     if isinstance(source, str | Path):
-        return _load_file(source, list(overrides))
+        return _load_file(source, overrides)
     if not isinstance(source, dict):
         raise TypeError(f"load_config takes a path or a mapping, got {type(source).__name__}")
     import copy
 
+    check_data_size(source, "config")  # before deepcopy, which recurses
     data = copy.deepcopy(source)
     for override in overrides:
         try:
@@ -75,26 +83,43 @@ def load_config(source: Any, *, overrides: list[str] | tuple[str, ...] = ()) -> 
     return validate(data, "config", overrides)
 
 
+def _current(config: Any, source: str = "config") -> ExperimentConfig:
+    """``config`` validated afresh from its fields as they are now (configs hold lists,
+    which a caller can change in place; ``model_copy(update=...)`` skips validation): what
+    runs is what the result's ``config`` says ran. ConfigError or TypeError otherwise."""
+    from ilctrack.config.load import revalidate
+
+    return revalidate(config, source)
+
+
 def run(config: ExperimentConfig, *, on_trial=None) -> RunResult:
-    """Run one experiment; ``on_trial(k, error_norm)`` is called after every trial."""
+    """Run one experiment; ``on_trial(k, error_norm)`` is called after every trial. The
+    config is validated again first (see :func:`_current`), and ``result.config`` is the
+    config that ran."""
     from ilctrack.experiment.runner import run_experiment
 
-    return run_experiment(config, on_trial)
+    return run_experiment(_current(config), on_trial)
 
 
 def compare(configs: list[ExperimentConfig], *, on_trial=None) -> Comparison:
-    """Run several experiments and tabulate them (the paper's Table 1, measured)."""
+    """Run several experiments and tabulate them (the paper's Table 1, measured); each
+    config is validated again first, as by :func:`run`."""
     from ilctrack.results.comparison import compare as _compare
     from ilctrack.experiment.runner import run_experiment
 
-    return _compare(configs, run=lambda cfg: run_experiment(cfg, on_trial))
+    if isinstance(configs, str | bytes) or not isinstance(configs, list | tuple):
+        raise TypeError(f"configs: must be a list of configs, got {type(configs).__name__}")
+    current = [_current(cfg, f"configs[{i}]") for i, cfg in enumerate(configs)]
+    return _compare(current, run=lambda cfg: run_experiment(cfg, on_trial))
 
 
 def check_contraction(config: ExperimentConfig) -> ContractionReport:
-    """Paper eq. 47 for the config's plant and nominal model (and the law's own operator)."""
+    """Paper eq. 47 for the config's plant and nominal model (and the law's own operator),
+    on the config validated again first, as by :func:`run`."""
     from ilctrack.criterion.contraction import check_contraction as _check
     from ilctrack.criterion.contraction import require_invertible_nominal
 
+    config = _current(config)
     require_invertible_nominal(config)
     return _check(config)
 

@@ -265,12 +265,18 @@ def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
     return result
 
 
-def _write_failed(exc: OSError, results_dir: Path, results: list) -> typer.Exit:
+def _first_line_of(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
+
+
+def _write_failed(exc: Exception, results_dir: Path, results: list) -> typer.Exit:
     """A result that could not be written: say why, and where the finished computation
     was kept instead (or how to retry). No folder that looks complete is left."""
     from ilctrack.results.run_folder import rescue_runs
 
-    where = f": {exc.filename}" if exc.filename else ""
+    filename = getattr(exc, "filename", None)
+    where = f": {filename}" if filename else ""
     done = ", ".join(
         f"{r.config.name} {r.status} after {len(r.error_history)} trials" for r in results
     )
@@ -281,7 +287,8 @@ def _write_failed(exc: OSError, results_dir: Path, results: list) -> typer.Exit:
         else "nothing could be kept; retry with --results-dir DIR on a writable disk"
     )
     message = (
-        f"cannot write the result under {results_dir}: {exc.strerror or exc}{where}; "
+        f"cannot write the result under {results_dir}: "
+        f"{getattr(exc, 'strerror', None) or _first_line_of(exc)}{where}; "
         f"the computation finished ({done}): {keep}"
     )
     return fail(message, code=1)
@@ -375,10 +382,17 @@ def run(
         _check_writable(results_dir)
         result = _run_with_progress(cfg, quiet)
         # Ctrl-C while writing: write_run removes its partial folder before this sees it.
+        notes: list[str] = []
         try:
-            folder = write_run(result, results_dir)
+            folder = write_run(result, results_dir, warnings=notes)
         except OSError as exc:
             raise _write_failed(exc, results_dir, [result]) from None
+        except Exception as exc:
+            if _after_interrupt(exc):
+                raise
+            raise _write_failed(exc, results_dir, [result]) from None
+        for note in notes:
+            err.print(note, markup=False)
     try:
         human = err if as_json else out
         if not quiet:
@@ -511,7 +525,13 @@ def compare(
             # The runs go inside the compare folder, so one rename publishes all of them.
             try:
                 with folder as tmp:
-                    runs = [write_run(result, tmp / "runs") for result in comparison.results]
+                    notes: list[str] = []
+                    runs = [
+                        write_run(result, tmp / "runs", warnings=notes)
+                        for result in comparison.results
+                    ]
+                    for note in notes:
+                        err.print(note, markup=False)
                     (tmp / "table.md").write_text(comparison.markdown())
                     save_figure(comparison.plot(), tmp / "error_vs_iteration.png")
                     summary = {"rows": comparison.rows, "runs": [p.name for p in runs]}

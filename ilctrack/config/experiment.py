@@ -10,6 +10,7 @@ dotted field (``plant.B``) and the shapes involved. Each controller's section is
 from __future__ import annotations
 
 import math
+import unicodedata
 from typing import Annotated, Literal, Union
 
 import numpy as np
@@ -356,11 +357,37 @@ class Collocation(_Schema):
     )
 
 
+# Characters a signal name or unit may not hold: it heads a CSV column (issued inputs,
+# measured trials, exported trials), so no separator or quote, and it is printed and
+# plotted as one line of text, so no control, format (bidi) or line-separator character.
+_NOT_IN_NAMES = set(',"\'`')
+
+
+def _plain_text(text: str) -> str:
+    for char in text:
+        category = unicodedata.category(char)
+        if char in _NOT_IN_NAMES or category[0] == "C" or category in ("Zl", "Zp"):
+            raise ValueError(
+                f"may not hold {ascii(char)} (no commas, quotes, control or line-break "
+                "characters: it heads a CSV column)"
+            )
+    if text != text.strip():
+        raise ValueError("may not start or end with a space")
+    return text
+
+
 class Signal(_Schema):
-    """The name and unit of one input or output, for plots and tables."""
+    """The name and unit of one input or output, for plots and tables. Plain text: no
+    commas, quotes or control characters (names head CSV columns); ``$`` is drawn as
+    itself, not as matplotlib mathtext."""
 
     name: str = Field(strict=True, min_length=1, max_length=40, description="Name (x, a_x, ...).")
     unit: str = Field("", strict=True, max_length=20, description="Unit (m, m/s^2, ...).")
+
+    @field_validator("name", "unit")
+    @classmethod
+    def _plain(cls, text: str) -> str:
+        return _plain_text(text)
 
 
 class Signals(_Schema):

@@ -576,9 +576,37 @@ def _from_override(message: str, overrides: typing.Iterable[str]) -> str:
     return ""
 
 
+# How deeply mappings and lists may nest in config data (a MIMO transfer function's
+# coefficients are the deepest a config needs: 6 levels). Checked before pydantic, whose
+# validators recurse: data nested 100,000 deep would end in RecursionError.
+MAX_DEPTH = 64
+
+
+def check_data_size(data: Any, source: str) -> None:
+    """ConfigError unless ``data`` nests at most MAX_DEPTH levels and holds at most
+    MAX_VALUES values (counted without recursion, so a mapping that contains itself
+    stops at the depth bound)."""
+    stack = [(data, 1)]
+    values = 0
+    while stack:
+        item, depth = stack.pop()
+        values += 1
+        if values > MAX_VALUES:
+            raise ConfigError(f"{source}: holds more than {MAX_VALUES} values; at most {MAX_VALUES}")
+        if isinstance(item, dict | list | tuple):
+            if depth > MAX_DEPTH:
+                raise ConfigError(
+                    f"{source}: nested more than {MAX_DEPTH} levels deep (a config nests "
+                    "a few levels: controller.mpc.observer, a matrix's rows)"
+                )
+            children = item.values() if isinstance(item, dict) else item
+            stack.extend((child, depth + 1) for child in children)
+
+
 def validate(
     data: dict[str, Any], source: str, overrides: typing.Iterable[str] = ()
 ) -> ExperimentConfig:
+    check_data_size(data, source)
     try:
         cfg = ExperimentConfig.model_validate(data)
     except ValidationError as exc:
@@ -601,8 +629,49 @@ def validate(
     return cfg
 
 
+def check_overrides(overrides: Any) -> list[str]:
+    """``overrides`` as a list of ``KEY=VALUE`` strings; TypeError for a single string
+    (which would be read character by character) or anything else that is not a list or
+    tuple of strings."""
+    if isinstance(overrides, str | bytes) or not isinstance(overrides, list | tuple):
+        raise TypeError(
+            "overrides: must be a list of 'KEY=VALUE' strings, such as "
+            f"['controller.tolerance=1e-4'], got {_kind_of(overrides)}"
+            + (f" {_shown(overrides)}: put it in a list" if isinstance(overrides, str) else "")
+        )
+    for i, override in enumerate(overrides):
+        if not isinstance(override, str):
+            raise TypeError(
+                f"overrides[{i}]: must be a 'KEY=VALUE' string, got {_kind_of(override)}"
+            )
+    return list(overrides)
+
+
+def revalidate(cfg: Any, source: str = "config") -> ExperimentConfig:
+    """A config validated afresh from ``cfg``'s fields as they are now: a config whose
+    lists were changed in place (``cfg.plant.A[0][1] = 2.5``) or that was copied with
+    ``model_copy(update=...)`` (which pydantic does not validate) runs as it reads, or is
+    refused with a ConfigError. TypeError if ``cfg`` is not an ExperimentConfig."""
+    import warnings
+
+    from pydantic_core import PydanticSerializationError
+
+    if not isinstance(cfg, ExperimentConfig):
+        raise TypeError(f"{source}: must be an ExperimentConfig (ilctrack.load_config), got {_kind_of(cfg)}")
+    try:
+        with warnings.catch_warnings():
+            # a changed value of the wrong type: pydantic warns, and validation says what
+            warnings.simplefilter("ignore")
+            data = cfg.model_dump(mode="json")
+    except (PydanticSerializationError, ValueError, TypeError, RecursionError) as exc:
+        problem = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ConfigError(f"{source}: cannot be read back as data: {problem}") from None
+    return validate(data, source)
+
+
 def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
     """Read, override, validate. Raises ConfigError with a one-line message."""
+    overrides = check_overrides(overrides)
     data = read_yaml(path)
     for override in overrides:
         try:

@@ -26,6 +26,13 @@ def label(kind: str) -> str:
     return spec.label if spec is not None else kind
 
 
+def as_text(text: str) -> str:
+    """A user's text (a signal name or unit) as matplotlib draws it literally: each ``$``
+    escaped, so ``$\\foo$`` is not parsed as mathtext (where it would fail, or render
+    as something else)."""
+    return text.replace("$", r"\$")
+
+
 def _names(result: RunResult, which: str) -> list[str]:
     """'name [unit]' of each output or input, from the config's `signals` if given."""
     given = getattr(result.config.signals, which)
@@ -33,13 +40,13 @@ def _names(result: RunResult, which: str) -> list[str]:
     letter = "y" if which == "outputs" else "u"
     if given is None:
         return [f"{letter}[{i}]" for i in range(width)]
-    return [f"{s.name} [{s.unit}]" if s.unit else s.name for s in given]
+    return [as_text(f"{s.name} [{s.unit}]" if s.unit else s.name) for s in given]
 
 
 def _common_unit(result: RunResult) -> str:
     given = result.config.signals.outputs
     units = {s.unit for s in given} if given else set()
-    return f" [{units.pop()}]" if len(units) == 1 and "" not in units else ""
+    return f" [{as_text(units.pop())}]" if len(units) == 1 and "" not in units else ""
 
 
 def _axes(ax, figsize):

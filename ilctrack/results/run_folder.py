@@ -24,6 +24,7 @@ from ilctrack.results.metrics import (
     metrics,
 )
 from ilctrack.results.provenance import git_commit, git_dirty, versions
+from ilctrack.core.textsafe import printable
 from ilctrack.experiment.runner import RunResult
 
 __all__ = [
@@ -82,27 +83,46 @@ def write_json(path: Path, data: dict) -> None:
 
 def rescue_runs(results: list[RunResult]) -> Path | None:
     """When a result folder cannot be written: keep each run's config, metrics and trials
-    (no plots) in a new folder under the system's temporary folder; None if that fails too."""
+    (no plots) in a new folder under the system's temporary folder; None if that fails too.
+    A file that cannot be made (metrics that do not serialise) does not stop the others."""
     import tempfile
 
     try:
         rescue = Path(tempfile.mkdtemp(prefix="ilctrack-rescue-"))
-        for i, result in enumerate(results):
-            target = rescue / f"{i}-{result.config.name}"
-            target.mkdir()
-            (target / "config.yaml").write_text(
-                yaml.safe_dump(config_dump(result.config), sort_keys=False)
-            )
-            np.savez_compressed(target / "trials.npz", **run_arrays(result))
-            write_json(target / "metrics.json", metrics(result))
     except OSError:
         return None
-    return rescue
+    kept = 0
+    for i, result in enumerate(results):
+        target = rescue / f"{i}-{result.config.name}"
+        writers = (
+            ("config.yaml", lambda path: path.write_text(
+                yaml.safe_dump(config_dump(result.config), sort_keys=False)
+            )),
+            ("trials.npz", lambda path: np.savez_compressed(path, **run_arrays(result))),
+            ("metrics.json", lambda path: write_json(path, metrics(result))),
+        )
+        try:
+            target.mkdir()
+        except OSError:
+            continue
+        for name, write in writers:
+            try:
+                write(target / name)
+                kept += 1
+            except (OSError, ValueError, TypeError):
+                continue
+    return rescue if kept else None
 
 
-def write_run(result: RunResult, results_dir: Path) -> Path:
-    """Write one run's folder under ``results_dir`` and return its path."""
-    from ilctrack.plots.runs import save_run_figures
+def write_run(result: RunResult, results_dir: Path, *, warnings: list[str] | None = None) -> Path:
+    """Write one run's folder under ``results_dir`` and return its path.
+
+    The computed result comes first (config.yaml, trials.npz, metrics.json); the plots
+    last. A plot that cannot be drawn (matplotlib refusing a label, a font missing) does
+    not lose the result: the folder is written without plots and a one-line note is
+    appended to ``warnings``. A write that fails (OSError) fails the whole folder, which
+    is then removed (see :class:`AtomicFolder`)."""
+    from ilctrack.plots.runs import RUN_FIGURE_FILES, save_run_figures
 
     now = _now()
     folder = AtomicFolder(results_dir, result.config.name, now)
@@ -112,7 +132,20 @@ def write_run(result: RunResult, results_dir: Path) -> Path:
         )
         # numpy writes the zip members with a fixed date, so equal arrays give equal bytes
         np.savez_compressed(tmp / "trials.npz", **run_arrays(result))
-        save_run_figures(result, tmp)
         write_json(tmp / "metrics.json", metrics(result, created=now))
+        try:
+            save_run_figures(result, tmp)
+        except OSError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - any plotting failure; the result stands
+            for name in RUN_FIGURE_FILES.values():
+                (tmp / name).unlink(missing_ok=True)
+            why = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            note = (
+                f"warning: the plots could not be drawn ({type(exc).__name__}"
+                f"{': ' + why if why else ''}); the result was written without them"
+            )
+            if warnings is not None:
+                warnings.append(printable(note))
     assert folder.final is not None
     return folder.final
