@@ -160,9 +160,23 @@ class TransferFunction(_Schema):
 
     @model_validator(mode="after")
     def _proper(self) -> TransferFunction:
-        for i, row in enumerate(self._channels()):
-            if len({len(r) for r in self._channels()}) > 1:
-                raise ValueError("num: every row must have ninputs entries")
+        channels = self._channels()
+        if len({len(r) for r in channels}) > 1:
+            raise ValueError("num: every row must have ninputs entries")
+        p, m = len(channels), len(channels[0])
+        if p > MAX_SIGNALS or m > MAX_SIGNALS:
+            raise ValueError(
+                f"num: {p} outputs x {m} inputs; ilctrack takes at most {MAX_SIGNALS} of each"
+            )
+        # Count first, realise after: the realisation stacks one state per pole of every
+        # non-zero channel, and A is nstates x nstates.
+        states = self._realised_states()
+        if states > MAX_STATES:
+            raise ValueError(
+                f"den: the realisation has {states} states (one per pole of every non-zero "
+                f"channel); ilctrack takes at most {MAX_STATES}"
+            )
+        for i, row in enumerate(channels):
             for j, (num, den) in enumerate(row):
                 num = _strip(num)
                 den = _strip(den)
@@ -202,9 +216,19 @@ class TransferFunction(_Schema):
             A_all, B_all, C_all = np.zeros((1, 1)), np.zeros((1, m)), np.zeros((p, 1))
         return A_all.tolist(), B_all.tolist(), C_all.tolist()
 
+    def _realised_states(self) -> int:
+        """States of :meth:`state_space`'s realisation, counted without building it:
+        the degree of den for every channel whose num is not zero (at least one)."""
+        total = 0
+        for row in self._channels():
+            for num, den in row:
+                if _strip(num):
+                    total += max(0, len(_strip(den)) - 1)
+        return max(total, 1)
+
     @property
     def nstates(self) -> int:
-        return len(self.state_space()[0])
+        return self._realised_states()
 
     @property
     def ninputs(self) -> int:

@@ -83,8 +83,8 @@ class Experiment:
         """Memory of ``trials`` kept trials (default all: u and y of every main trial,
         twice)."""
         model = self.problem.nominal
-        per_trial = self.problem.N * (model.ninputs + model.noutputs) * 8
-        return 2 * per_trial * (self.max_trials if trials is None else trials)
+        trials = self.max_trials if trials is None else trials
+        return history_bytes(self.problem.N, model.ninputs, model.noutputs, trials)
 
     @property
     def keep_all_trials(self) -> bool:
@@ -94,6 +94,19 @@ class Experiment:
     def kept_history_bytes(self) -> int:
         """Memory of the trials a run keeps (all of them, or the first and the last)."""
         return self.history_bytes(None if self.keep_all_trials else 2)
+
+
+def history_bytes(N: int, ninputs: int, noutputs: int, trials: int) -> int:
+    """Memory of ``trials`` kept trials of N samples: u and y of each, held twice while
+    the result is assembled."""
+    return 2 * N * (ninputs + noutputs) * 8 * trials
+
+
+def kept_history_bytes(N: int, ninputs: int, noutputs: int, max_trials: int) -> int:
+    """What a run of at most ``max_trials`` trials keeps: every trial while that fits
+    FULL_HISTORY_BYTES, else the first and the last."""
+    every = history_bytes(N, ninputs, noutputs, max_trials)
+    return every if every <= FULL_HISTORY_BYTES else history_bytes(N, ninputs, noutputs, 2)
 
 
 def sample_reference(cfg: ExperimentConfig) -> np.ndarray:
@@ -235,6 +248,29 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
     built = cfg._built
     if isinstance(built, Experiment) and built.config is cfg:
         return built
+    spec = REGISTRY[cfg.controller.kind]
+    # Count first, allocate after: what the run would keep, and what collocation would
+    # solve, follow from the config's sizes alone, so a config past them is refused before
+    # the reference, the models or the law's precomputation take any memory.
+    nstates, ninputs, noutputs = cfg.model_dims()
+    N = cfg.steps
+    max_trials = spec.max_trials(cfg.controller)
+    cost = kept_history_bytes(N, ninputs, noutputs, max_trials)
+    if cost > MAX_HISTORY_BYTES:
+        raise ValueError(
+            f"duration: {max_trials} trials of N = {N} samples would keep "
+            f"{cost / 1024**3:.1f} GB of trial history; at most "
+            f"{MAX_HISTORY_BYTES / 1024**3:.0f} GB: shorten duration, lengthen dt or run "
+            "fewer iterations"
+        )
+    if cfg.collocation is not None and _uses_collocation(cfg):
+        variables = N * (nstates + ninputs)
+        if variables > MAX_COLLOCATION_VARIABLES:
+            raise ValueError(
+                f"duration: direct collocation over N = {N} samples has {variables} "
+                f"variables; at most {MAX_COLLOCATION_VARIABLES} (about 750 MB): use "
+                "init: zeros, a shorter trial or a longer dt"
+            )
     # Every controller and the plant run on the ZOH discretisation (paper eq. 11-12).
     plant = None if cfg.plant is None else discrete_model(cfg.plant, cfg.dt, "plant")
     nominal = discrete_model(cfg.nominal, cfg.dt, "nominal")
@@ -253,7 +289,6 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
             f"{N * p}x{N * m} for N = {N}; at most {MAX_LIFTED} rows and columns: use "
             "representation operator (or auto)"
         )
-    spec = REGISTRY[cfg.controller.kind]
     try:
         spec.check(cfg.controller, problem)
     except SolverFailure as exc:
@@ -270,14 +305,6 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
             f"the plant has {plant.nstates} states where the nominal model has "
             f"{nominal.nstates}; give the MPC an observer (output feedback) to run on it"
         )
-    if problem.collocation is not None and _uses_collocation(cfg):
-        variables = problem.N * (nominal.nstates + nominal.ninputs)
-        if variables > MAX_COLLOCATION_VARIABLES:
-            raise ValueError(
-                f"duration: direct collocation over N = {problem.N} samples has {variables} "
-                f"variables; at most {MAX_COLLOCATION_VARIABLES} (about 750 MB): use "
-                "init: zeros, a shorter trial or a longer dt"
-            )
     if getattr(cfg.controller, "q_filter", None) is not None:
         check_filter(cfg.controller.q_filter, cfg.dt, problem.N)
         _check_filter_works(cfg.controller.q_filter, cfg.dt, problem.N)
@@ -288,13 +315,6 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
         spec=spec,
         disturbance=None if plant is None else plant_disturbance(cfg, plant.nstates),
     )
-    cost = experiment.kept_history_bytes()
-    if cost > MAX_HISTORY_BYTES:
-        raise ValueError(
-            f"duration: {experiment.max_trials} trials of N = {problem.N} samples would keep "
-            f"{cost / 1024**3:.1f} GB of trial history; at most "
-            f"{MAX_HISTORY_BYTES / 1024**3:.0f} GB: shorten duration, lengthen dt or run "
-            "fewer iterations"
-        )
+    assert experiment.kept_history_bytes() == cost  # the count above was this
     cfg._built = experiment
     return experiment
