@@ -411,6 +411,16 @@ def run(
         raise typer.Exit(INTERRUPTED) from None
 
 
+def _plain_printer(console: Console):
+    """print(text) on ``console`` as plain text, every control character of a user's
+    file or folder name written as an escape (ilctrack.core.textsafe)."""
+
+    def say(text: str) -> None:
+        console.print(printable(text), markup=False, soft_wrap=True, highlight=False)
+
+    return say
+
+
 # More differing values than this are counted, not listed.
 MAX_LISTED = 30
 
@@ -444,38 +454,31 @@ def _check_folder(folder: Path, *, rtol: float, atol: float, quiet: bool) -> Non
         cfg = _load(str(recorded.config_path), [])
         result = _run_with_progress(cfg, quiet)
         report = check_run(recorded, result, rtol=rtol, atol=atol)
-    out.print(
+    say = _plain_printer(out)
+    say(
         f"check {folder}: re-ran its config.yaml; compared metrics.json (all keys but "
         f"{', '.join(VOLATILE_KEYS)}) and trials.npz",
-        markup=False,
-        soft_wrap=True,
     )
-    out.print(
+    say(
         f"tolerance: |re-run - recorded| <= atol + rtol |recorded|, "
         f"rtol = {report.rtol:g}, atol = {report.atol:g}",
-        markup=False,
-        soft_wrap=True,
     )
     for d in report.provenance:
-        out.print(
+        say(
             f"info: {d.key}: recorded {shown(d.recorded)}, now {shown(d.rerun)} "
             "(other code; not a failure)",
-            markup=False,
-            soft_wrap=True,
         )
     for d in report.differences[:MAX_LISTED]:
         detail = f" ({d.detail})" if d.detail else ""
-        out.print(
+        say(
             f"DIFFERENT {d.key}: recorded {shown(d.recorded)}, re-run {shown(d.rerun)}{detail}",
-            markup=False,
-            soft_wrap=True,
         )
     if len(report.differences) > MAX_LISTED:
-        out.print(f"... and {len(report.differences) - MAX_LISTED} more", markup=False)
+        say(f"... and {len(report.differences) - MAX_LISTED} more")
     if report.identical:
-        out.print("identical within tolerance", markup=False)
+        say("identical within tolerance")
         raise typer.Exit(0)
-    out.print(f"different: {len(report.differences)} value(s)", markup=False)
+    say(f"different: {len(report.differences)} value(s)")
     raise typer.Exit(1)
 
 
@@ -819,10 +822,17 @@ def export(
     cfg = _load(str(recorded.config_path), [])
     target = out_dir if out_dir is not None else run_dir / "csv"
     arrays = recorded.arrays
+    from ilctrack.experiment.build import build_experiment
+    from ilctrack.results.tables import exported_trials
+
+    try:  # count first, write after
+        trials = exported_trials(cfg, arrays, build_experiment(cfg).max_trials)
+    except ValueError as exc:
+        raise fail(f"corrupt: {run_dir}/{exc}") from None
     try:
         target.mkdir(parents=True, exist_ok=True)
         written = []
-        for k in range(arrays["u"].shape[0]):
+        for k in range(trials):
             path = target / f"trial-{k:03d}.csv"
             tmp = path.with_name(f".{path.name}.tmp")
             tmp.write_text(trial_csv(cfg, arrays, k))

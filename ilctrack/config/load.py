@@ -501,8 +501,10 @@ def _kinds(models: list[type[BaseModel]]) -> str:
 
 
 def _did_you_mean(word: Any, choices: list[str]) -> str:
-    guess = difflib.get_close_matches(str(word), choices, n=1)
-    return f"; did you mean {guess[0]!r}?" if guess else ""
+    """``; did you mean 'x'?`` for the closest of ``choices``, ignoring case, or ``""``."""
+    by_lower = {str(choice).lower(): choice for choice in choices}
+    guess = difflib.get_close_matches(str(word)[:200].lower(), list(by_lower), n=1)
+    return f"; did you mean {by_lower[guess[0]]!r}?" if guess else ""
 
 
 def _describe(error: dict) -> str:
@@ -559,7 +561,11 @@ def _describe(error: dict) -> str:
         )
     if msg.startswith("Value error, "):
         msg = msg[len("Value error, ") :]
-        # Cross-field checks name their own field: "x0: must have ..."
+        # Cross-field checks name their own field: "x0: must have ..."; a section's own
+        # check names a field of that section ("den: ..." of plant is plant.den)
+        field = re.match(r"([A-Za-z_][A-Za-z0-9_]*): ", msg)
+        if where and field and any(field[1] in m.model_fields for m in at.models):
+            return f"{where}.{msg}"
         return f"{where}: {msg}" if where else msg
     # pydantic's "..., got a number with a fractional part": the value itself says it
     msg = msg.split(", got ")[0]

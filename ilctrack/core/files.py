@@ -102,7 +102,8 @@ def read_bytes(
     read by ``deadline_s`` seconds from now (default :data:`DEADLINE_S`). ``what`` names
     the file in messages (``"config file"``, ``"reference CSV"``). Raises
     :class:`UnreadableFile`."""
-    deadline = time.monotonic() + (DEADLINE_S if deadline_s is None else deadline_s)
+    allowed = DEADLINE_S if deadline_s is None else deadline_s
+    deadline = time.monotonic() + allowed
     name = os.fspath(path)
     try:
         # O_NONBLOCK: opening a FIFO would otherwise wait for a writer, for ever
@@ -116,11 +117,11 @@ def read_bytes(
     try:
         info = os.fstat(fd)
         if stat.S_ISREG(info.st_mode):
-            return _read_regular(fd, name, info.st_size, limit, deadline)
+            return _read_regular(fd, name, info.st_size, limit, deadline, allowed)
         if stat.S_ISDIR(info.st_mode):
             raise UnreadableFile(name, f"is a directory, not a {what}")
         if stat.S_ISFIFO(info.st_mode) or _is_stdin(info):
-            return _read_stream(fd, name, limit, deadline)
+            return _read_stream(fd, name, limit, deadline, allowed)
         raise UnreadableFile(
             name, f"is {_kind_of(info.st_mode)}, not a {what} (a regular file or a pipe)"
         )
@@ -134,16 +135,15 @@ def _too_large(name: str, size: str, limit: int) -> UnreadableFile:
     return UnreadableFile(name, f"too large: {size}, at most {megabytes(limit)}")
 
 
-def _past_deadline(name: str, done: int, deadline: float, started: float) -> UnreadableFile:
-    return UnreadableFile(
-        name, f"not read within {max(0.0, deadline - started):.3g} s ({done} bytes came)"
-    )
+def _past_deadline(name: str, done: int, allowed: float) -> UnreadableFile:
+    return UnreadableFile(name, f"not read within {allowed:g} s ({done} bytes came)")
 
 
-def _read_regular(fd: int, name: str, size: int, limit: int, deadline: float) -> bytes:
+def _read_regular(
+    fd: int, name: str, size: int, limit: int, deadline: float, allowed: float
+) -> bytes:
     if size > limit:
         raise _too_large(name, megabytes(size), limit)
-    started = time.monotonic()
     os.set_blocking(fd, True)
     chunks: list[bytes] = []
     done = 0
@@ -156,25 +156,25 @@ def _read_regular(fd: int, name: str, size: int, limit: int, deadline: float) ->
         if done > limit:  # it grew since fstat
             raise _too_large(name, f"more than {megabytes(limit)} (it grew while read)", limit)
         if time.monotonic() > deadline:
-            raise _past_deadline(name, done, deadline, started)
+            raise _past_deadline(name, done, allowed)
 
 
-def _read_stream(fd: int, name: str, limit: int, deadline: float) -> bytes:
-    started = time.monotonic()
+def _read_stream(fd: int, name: str, limit: int, deadline: float, allowed: float) -> bytes:
     os.set_blocking(fd, False)
     chunks: list[bytes] = []
     done = 0
     while True:
         left = deadline - time.monotonic()
         if left <= 0:
-            raise _past_deadline(name, done, deadline, started)
+            raise _past_deadline(name, done, allowed)
         wait = min(READ_IDLE_TIMEOUT_S, left)
         ready, _, _ = select.select([fd], [], [], wait)
         if not ready:
             if wait < READ_IDLE_TIMEOUT_S:
-                raise _past_deadline(name, done, deadline, started)
+                raise _past_deadline(name, done, allowed)
             raise UnreadableFile(
-                name, f"nothing to read for {READ_IDLE_TIMEOUT_S:g} s (a FIFO no program writes to?)"
+                name,
+                f"nothing to read for {READ_IDLE_TIMEOUT_S:g} s (a FIFO no program writes to?)",
             )
         try:
             chunk = os.read(fd, min(_CHUNK, limit + 1 - done))
@@ -295,7 +295,9 @@ def _check_zip_directory(name: str, raw: bytes, max_arrays: int) -> None:
         )
 
 
-def _npy_header(name: str, member_name: str, member: Any) -> tuple[tuple[int, ...], bool, np.dtype, int]:
+def _npy_header(
+    name: str, member_name: str, member: Any
+) -> tuple[tuple[int, ...], bool, np.dtype, int]:
     """(shape, fortran_order, dtype, nbytes) of a .npy member, nothing else read."""
     if not member_name.endswith(".npy"):
         raise UnreadableFile(name, f"member {member_name!r} is not an array (.npy)")

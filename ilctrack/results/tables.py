@@ -49,3 +49,38 @@ def trial_csv(cfg, arrays: dict[str, np.ndarray], k: int) -> str:
     rows = [",".join(header)]
     rows += [",".join(repr(float(v)) for v in row) for row in columns]
     return "\n".join(rows) + "\n"
+
+
+def exported_trials(cfg, arrays: dict[str, np.ndarray], max_trials: int) -> int:
+    """How many trial files ``export`` writes for these arrays (trials.npz), counted before
+    any is written: ValueError("trials.npz: ...") unless ``u`` and ``y`` are
+    ``(K, N, ninputs)`` and ``(K, N, noutputs)`` with the config's sizes and K at most ``max_trials`` (a run of the
+    config never keeps more; a 930-byte file of empty trials could declare 300,000)."""
+    for name in ("u", "y", "reference"):
+        if name not in arrays:
+            raise ValueError(f"trials.npz: has no array {name!r}")
+    u, y = arrays["u"], arrays["y"]
+    N = cfg.steps
+    _, m, p = cfg.model_dims()
+    for name, array, width, what in (("u", u, m, "ninputs"), ("y", y, p, "noutputs")):
+        if array.ndim != 3 or array.shape[1:] != (N, width):
+            raise ValueError(
+                f"trials.npz: {name} has shape {array.shape}; a run of its config.yaml keeps "
+                f"(trials, N = {N}, {what} = {width})"
+            )
+    if arrays["reference"].shape != (N, p):
+        raise ValueError(
+            f"trials.npz: reference has shape {arrays['reference'].shape}; its config.yaml "
+            f"gives (N, noutputs) = ({N}, {p})"
+        )
+    for name in ("t_u", "t_y"):
+        if name in arrays and arrays[name].shape != (N,):
+            raise ValueError(f"trials.npz: {name} has shape {arrays[name].shape}, not ({N},)")
+    if u.shape[0] != y.shape[0]:
+        raise ValueError(f"trials.npz: u holds {u.shape[0]} trials and y {y.shape[0]}")
+    if u.shape[0] > max_trials:
+        raise ValueError(
+            f"trials.npz: holds {u.shape[0]} trials; a run of its config.yaml has at most "
+            f"{max_trials}"
+        )
+    return u.shape[0]
