@@ -265,12 +265,18 @@ def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
     return result
 
 
-def _write_failed(exc: OSError, results_dir: Path, results: list) -> typer.Exit:
+def _first_line_of(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
+
+
+def _write_failed(exc: Exception, results_dir: Path, results: list) -> typer.Exit:
     """A result that could not be written: say why, and where the finished computation
     was kept instead (or how to retry). No folder that looks complete is left."""
     from ilctrack.results.run_folder import rescue_runs
 
-    where = f": {exc.filename}" if exc.filename else ""
+    filename = getattr(exc, "filename", None)
+    where = f": {filename}" if filename else ""
     done = ", ".join(
         f"{r.config.name} {r.status} after {len(r.error_history)} trials" for r in results
     )
@@ -281,7 +287,8 @@ def _write_failed(exc: OSError, results_dir: Path, results: list) -> typer.Exit:
         else "nothing could be kept; retry with --results-dir DIR on a writable disk"
     )
     message = (
-        f"cannot write the result under {results_dir}: {exc.strerror or exc}{where}; "
+        f"cannot write the result under {results_dir}: "
+        f"{getattr(exc, 'strerror', None) or _first_line_of(exc)}{where}; "
         f"the computation finished ({done}): {keep}"
     )
     return fail(message, code=1)
@@ -375,10 +382,17 @@ def run(
         _check_writable(results_dir)
         result = _run_with_progress(cfg, quiet)
         # Ctrl-C while writing: write_run removes its partial folder before this sees it.
+        notes: list[str] = []
         try:
-            folder = write_run(result, results_dir)
+            folder = write_run(result, results_dir, warnings=notes)
         except OSError as exc:
             raise _write_failed(exc, results_dir, [result]) from None
+        except Exception as exc:
+            if _after_interrupt(exc):
+                raise
+            raise _write_failed(exc, results_dir, [result]) from None
+        for note in notes:
+            err.print(note, markup=False)
     try:
         human = err if as_json else out
         if not quiet:
@@ -395,6 +409,16 @@ def run(
         err.print(f"interrupted: the result was written: {folder}", markup=False)
         _REPORTED.append("written")
         raise typer.Exit(INTERRUPTED) from None
+
+
+def _plain_printer(console: Console):
+    """print(text) on ``console`` as plain text, every control character of a user's
+    file or folder name written as an escape (ilctrack.core.textsafe)."""
+
+    def say(text: str) -> None:
+        console.print(printable(text), markup=False, soft_wrap=True, highlight=False)
+
+    return say
 
 
 # More differing values than this are counted, not listed.
@@ -430,38 +454,31 @@ def _check_folder(folder: Path, *, rtol: float, atol: float, quiet: bool) -> Non
         cfg = _load(str(recorded.config_path), [])
         result = _run_with_progress(cfg, quiet)
         report = check_run(recorded, result, rtol=rtol, atol=atol)
-    out.print(
+    say = _plain_printer(out)
+    say(
         f"check {folder}: re-ran its config.yaml; compared metrics.json (all keys but "
         f"{', '.join(VOLATILE_KEYS)}) and trials.npz",
-        markup=False,
-        soft_wrap=True,
     )
-    out.print(
+    say(
         f"tolerance: |re-run - recorded| <= atol + rtol |recorded|, "
         f"rtol = {report.rtol:g}, atol = {report.atol:g}",
-        markup=False,
-        soft_wrap=True,
     )
     for d in report.provenance:
-        out.print(
+        say(
             f"info: {d.key}: recorded {shown(d.recorded)}, now {shown(d.rerun)} "
             "(other code; not a failure)",
-            markup=False,
-            soft_wrap=True,
         )
     for d in report.differences[:MAX_LISTED]:
         detail = f" ({d.detail})" if d.detail else ""
-        out.print(
+        say(
             f"DIFFERENT {d.key}: recorded {shown(d.recorded)}, re-run {shown(d.rerun)}{detail}",
-            markup=False,
-            soft_wrap=True,
         )
     if len(report.differences) > MAX_LISTED:
-        out.print(f"... and {len(report.differences) - MAX_LISTED} more", markup=False)
+        say(f"... and {len(report.differences) - MAX_LISTED} more")
     if report.identical:
-        out.print("identical within tolerance", markup=False)
+        say("identical within tolerance")
         raise typer.Exit(0)
-    out.print(f"different: {len(report.differences)} value(s)", markup=False)
+    say(f"different: {len(report.differences)} value(s)")
     raise typer.Exit(1)
 
 
@@ -511,7 +528,13 @@ def compare(
             # The runs go inside the compare folder, so one rename publishes all of them.
             try:
                 with folder as tmp:
-                    runs = [write_run(result, tmp / "runs") for result in comparison.results]
+                    notes: list[str] = []
+                    runs = [
+                        write_run(result, tmp / "runs", warnings=notes)
+                        for result in comparison.results
+                    ]
+                    for note in notes:
+                        err.print(note, markup=False)
                     (tmp / "table.md").write_text(comparison.markdown())
                     save_figure(comparison.plot(), tmp / "error_vs_iteration.png")
                     summary = {"rows": comparison.rows, "runs": [p.name for p in runs]}
@@ -799,10 +822,17 @@ def export(
     cfg = _load(str(recorded.config_path), [])
     target = out_dir if out_dir is not None else run_dir / "csv"
     arrays = recorded.arrays
+    from ilctrack.experiment.build import build_experiment
+    from ilctrack.results.tables import exported_trials
+
+    try:  # count first, write after
+        trials = exported_trials(cfg, arrays, build_experiment(cfg).max_trials)
+    except ValueError as exc:
+        raise fail(f"corrupt: {run_dir}/{exc}") from None
     try:
         target.mkdir(parents=True, exist_ok=True)
         written = []
-        for k in range(arrays["u"].shape[0]):
+        for k in range(trials):
             path = target / f"trial-{k:03d}.csv"
             tmp = path.with_name(f".{path.name}.tmp")
             tmp.write_text(trial_csv(cfg, arrays, k))

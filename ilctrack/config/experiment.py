@@ -10,6 +10,7 @@ dotted field (``plant.B``) and the shapes involved. Each controller's section is
 from __future__ import annotations
 
 import math
+import unicodedata
 from typing import Annotated, Literal, Union
 
 import numpy as np
@@ -159,9 +160,23 @@ class TransferFunction(_Schema):
 
     @model_validator(mode="after")
     def _proper(self) -> TransferFunction:
-        for i, row in enumerate(self._channels()):
-            if len({len(r) for r in self._channels()}) > 1:
-                raise ValueError("num: every row must have ninputs entries")
+        channels = self._channels()
+        if len({len(r) for r in channels}) > 1:
+            raise ValueError("num: every row must have ninputs entries")
+        p, m = len(channels), len(channels[0])
+        if p > MAX_SIGNALS or m > MAX_SIGNALS:
+            raise ValueError(
+                f"num: {p} outputs x {m} inputs; ilctrack takes at most {MAX_SIGNALS} of each"
+            )
+        # Count first, realise after: the realisation stacks one state per pole of every
+        # non-zero channel, and A is nstates x nstates.
+        states = self._realised_states()
+        if states > MAX_STATES:
+            raise ValueError(
+                f"den: the realisation has {states} states (one per pole of every non-zero "
+                f"channel); ilctrack takes at most {MAX_STATES}"
+            )
+        for i, row in enumerate(channels):
             for j, (num, den) in enumerate(row):
                 num = _strip(num)
                 den = _strip(den)
@@ -201,9 +216,19 @@ class TransferFunction(_Schema):
             A_all, B_all, C_all = np.zeros((1, 1)), np.zeros((1, m)), np.zeros((p, 1))
         return A_all.tolist(), B_all.tolist(), C_all.tolist()
 
+    def _realised_states(self) -> int:
+        """States of :meth:`state_space`'s realisation, counted without building it:
+        the degree of den for every channel whose num is not zero (at least one)."""
+        total = 0
+        for row in self._channels():
+            for num, den in row:
+                if _strip(num):
+                    total += max(0, len(_strip(den)) - 1)
+        return max(total, 1)
+
     @property
     def nstates(self) -> int:
-        return len(self.state_space()[0])
+        return self._realised_states()
 
     @property
     def ninputs(self) -> int:
@@ -356,11 +381,37 @@ class Collocation(_Schema):
     )
 
 
+# Characters a signal name or unit may not hold: it heads a CSV column (issued inputs,
+# measured trials, exported trials), so no separator or quote, and it is printed and
+# plotted as one line of text, so no control, format (bidi) or line-separator character.
+_NOT_IN_NAMES = set(',"\'`')
+
+
+def _plain_text(text: str) -> str:
+    for char in text:
+        category = unicodedata.category(char)
+        if char in _NOT_IN_NAMES or category[0] == "C" or category in ("Zl", "Zp"):
+            raise ValueError(
+                f"may not hold {ascii(char)} (no commas, quotes, control or line-break "
+                "characters: it heads a CSV column)"
+            )
+    if text != text.strip():
+        raise ValueError("may not start or end with a space")
+    return text
+
+
 class Signal(_Schema):
-    """The name and unit of one input or output, for plots and tables."""
+    """The name and unit of one input or output, for plots and tables. Plain text: no
+    commas, quotes or control characters (names head CSV columns); ``$`` is drawn as
+    itself, not as matplotlib mathtext."""
 
     name: str = Field(strict=True, min_length=1, max_length=40, description="Name (x, a_x, ...).")
     unit: str = Field("", strict=True, max_length=20, description="Unit (m, m/s^2, ...).")
+
+    @field_validator("name", "unit")
+    @classmethod
+    def _plain(cls, text: str) -> str:
+        return _plain_text(text)
 
 
 class Signals(_Schema):
@@ -480,6 +531,8 @@ class ExperimentConfig(_Schema):
     )
     seed: Integer = Field(
         0,
+        ge=0,
+        le=2**64 - 1,
         description="Seed of the disturbance's random numbers (recorded; no randomness "
         "in the paper setup).",
     )

@@ -10,6 +10,8 @@ and the run reuses what it built.
 
 from __future__ import annotations
 
+import io
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,13 +26,15 @@ from ilctrack.config.experiment import (
 from ilctrack.controllers import REGISTRY
 from ilctrack.controllers.base import LawSpec
 from ilctrack.core.collocation import CollocationPlan, waypoint_steps
-from ilctrack.core.filters import check_filter
+from ilctrack.core.files import UnreadableFile, read_text
+from ilctrack.core.filters import QFilter, check_filter
 from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.numerics import discretize
 from ilctrack.core.operators import MAX_LIFTED, DenseLifted
 from ilctrack.experiment.plant import PlantDisturbance
 from ilctrack.core.problem import TrackingProblem
-from ilctrack.core.reference import figure_eight, paper_circle, read_csv_reference, waypoint_path
+from ilctrack.core.solve import SolverFailure
+from ilctrack.core.reference import MAX_CSV_BYTES, figure_eight, paper_circle, read_csv_reference, waypoint_path
 
 # What the trial history of one run may take in memory (inputs and outputs of every trial,
 # kept twice while the result is assembled). Past FULL_HISTORY_BYTES only the first and the
@@ -43,6 +47,10 @@ MAX_HISTORY_BYTES = 2 * 1024**3
 # here, 100,000 variables took 290 MB peak and 25 s (about 1.5 kB a variable), so this
 # bound is about 750 MB and a few minutes.
 MAX_COLLOCATION_VARIABLES = 500_000
+# Q of a constant must be that constant (DC gain 1) to this accuracy, or the filter is
+# refused: a design whose rounding alone moves a constant input by 1e-6 is not the
+# filter the config asks for.
+FILTER_DC_TOLERANCE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -75,8 +83,8 @@ class Experiment:
         """Memory of ``trials`` kept trials (default all: u and y of every main trial,
         twice)."""
         model = self.problem.nominal
-        per_trial = self.problem.N * (model.ninputs + model.noutputs) * 8
-        return 2 * per_trial * (self.max_trials if trials is None else trials)
+        trials = self.max_trials if trials is None else trials
+        return history_bytes(self.problem.N, model.ninputs, model.noutputs, trials)
 
     @property
     def keep_all_trials(self) -> bool:
@@ -86,6 +94,19 @@ class Experiment:
     def kept_history_bytes(self) -> int:
         """Memory of the trials a run keeps (all of them, or the first and the last)."""
         return self.history_bytes(None if self.keep_all_trials else 2)
+
+
+def history_bytes(N: int, ninputs: int, noutputs: int, trials: int) -> int:
+    """Memory of ``trials`` kept trials of N samples: u and y of each, held twice while
+    the result is assembled."""
+    return 2 * N * (ninputs + noutputs) * 8 * trials
+
+
+def kept_history_bytes(N: int, ninputs: int, noutputs: int, max_trials: int) -> int:
+    """What a run of at most ``max_trials`` trials keeps: every trial while that fits
+    FULL_HISTORY_BYTES, else the first and the last."""
+    every = history_bytes(N, ninputs, noutputs, max_trials)
+    return every if every <= FULL_HISTORY_BYTES else history_bytes(N, ninputs, noutputs, 2)
 
 
 def sample_reference(cfg: ExperimentConfig) -> np.ndarray:
@@ -150,8 +171,19 @@ def _repeating(rep, cfg: ExperimentConfig, width: int) -> np.ndarray:
         wave = np.sin(2 * np.pi * rep.frequency_hz * t + rep.phase)
         return wave[:, None] * _levels(rep.amplitude, width)
     try:
-        values = np.loadtxt(rep.file, delimiter=",", ndmin=2, dtype=float)
-    except (OSError, ValueError) as exc:
+        text = read_text(rep.file, limit=MAX_CSV_BYTES, what="CSV file")
+    except UnreadableFile as exc:
+        raise ValueError(f"disturbance.repeating.file: cannot read {exc}") from None
+    # Count first, parse after: the file must have N rows (comments and blank lines aside).
+    rows = sum(1 for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#"))
+    if rows != N:
+        raise ValueError(
+            f"disturbance.repeating.file: must hold N x {rep.at}s = {N}x{width} finite "
+            f"numbers, got {rows} rows"
+        )
+    try:
+        values = np.loadtxt(io.StringIO(text), delimiter=",", ndmin=2, dtype=float)
+    except ValueError as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise ValueError(f"disturbance.repeating.file: cannot read {rep.file}: {first}") from None
     if values.shape != (N, width) or not np.all(np.isfinite(values)):
@@ -188,11 +220,57 @@ def plant_disturbance(cfg: ExperimentConfig, nstates: int) -> PlantDisturbance |
     )
 
 
+def _check_filter_works(q_filter, dt: float, N: int) -> None:
+    """ValueError("controller.q_filter...") unless Q, as designed, passes a constant of N
+    samples as it should: its DC gain is 1 (|H(0)|^2 = 1, ilctrack.core.filters), so Q of
+    ones is ones. A cutoff far below 1 / (N dt) puts the poles at z = 1 within rounding,
+    and the design or the filtering fails (LinAlgError) or gives a wrong number."""
+    Q = QFilter(q_filter.cutoff_hz, q_filter.order, dt, q_filter.padding)
+    try:
+        with np.errstate(all="ignore"):
+            passed = Q.apply(np.ones((N, 1)))
+        worst = float(np.max(np.abs(passed - 1.0)))
+    except (np.linalg.LinAlgError, ValueError, ZeroDivisionError, FloatingPointError) as exc:
+        worst, why = math.inf, str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    else:
+        why = f"it turns a constant 1 into values off by up to {worst:.3g}"
+    if not worst <= FILTER_DC_TOLERANCE:  # NaN fails too
+        raise ValueError(
+            f"controller.q_filter.cutoff_hz: an order-{q_filter.order} filter at "
+            f"{q_filter.cutoff_hz:g} Hz cannot be applied at dt = {dt:g} s ({why}): "
+            f"raise the cutoff (a trial of N = {N} lasts {N * dt:g} s, so 1 / (N dt) = "
+            f"{1 / (N * dt):.3g} Hz) or lower the order"
+        )
+
+
 def build_experiment(cfg: ExperimentConfig) -> Experiment:
     """The built experiment of ``cfg`` (made once per config object and kept on it)."""
     built = cfg._built
     if isinstance(built, Experiment) and built.config is cfg:
         return built
+    spec = REGISTRY[cfg.controller.kind]
+    # Count first, allocate after: what the run would keep, and what collocation would
+    # solve, follow from the config's sizes alone, so a config past them is refused before
+    # the reference, the models or the law's precomputation take any memory.
+    nstates, ninputs, noutputs = cfg.model_dims()
+    N = cfg.steps
+    max_trials = spec.max_trials(cfg.controller)
+    cost = kept_history_bytes(N, ninputs, noutputs, max_trials)
+    if cost > MAX_HISTORY_BYTES:
+        raise ValueError(
+            f"duration: {max_trials} trials of N = {N} samples would keep "
+            f"{cost / 1024**3:.1f} GB of trial history; at most "
+            f"{MAX_HISTORY_BYTES / 1024**3:.0f} GB: shorten duration, lengthen dt or run "
+            "fewer iterations"
+        )
+    if cfg.collocation is not None and _uses_collocation(cfg):
+        variables = N * (nstates + ninputs)
+        if variables > MAX_COLLOCATION_VARIABLES:
+            raise ValueError(
+                f"duration: direct collocation over N = {N} samples has {variables} "
+                f"variables; at most {MAX_COLLOCATION_VARIABLES} (about 750 MB): use "
+                "init: zeros, a shorter trial or a longer dt"
+            )
     # Every controller and the plant run on the ZOH discretisation (paper eq. 11-12).
     plant = None if cfg.plant is None else discrete_model(cfg.plant, cfg.dt, "plant")
     nominal = discrete_model(cfg.nominal, cfg.dt, "nominal")
@@ -211,8 +289,15 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
             f"{N * p}x{N * m} for N = {N}; at most {MAX_LIFTED} rows and columns: use "
             "representation operator (or auto)"
         )
-    spec = REGISTRY[cfg.controller.kind]
-    spec.check(cfg.controller, problem)
+    try:
+        spec.check(cfg.controller, problem)
+    except SolverFailure as exc:
+        # the law's check built what the run needs (mpc_ilc: its inner MPC's QP) and a
+        # solve failed: a config this law cannot run, said in one line
+        raise ValueError(
+            f"controller: {spec.label_for(cfg.controller)} cannot be built for this config: "
+            f"{exc}"
+        ) from None
     measures_state = cfg.controller.measures_state()
     if plant is not None and measures_state and plant.nstates != nominal.nstates:
         raise ValueError(
@@ -220,16 +305,9 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
             f"the plant has {plant.nstates} states where the nominal model has "
             f"{nominal.nstates}; give the MPC an observer (output feedback) to run on it"
         )
-    if problem.collocation is not None and _uses_collocation(cfg):
-        variables = problem.N * (nominal.nstates + nominal.ninputs)
-        if variables > MAX_COLLOCATION_VARIABLES:
-            raise ValueError(
-                f"duration: direct collocation over N = {problem.N} samples has {variables} "
-                f"variables; at most {MAX_COLLOCATION_VARIABLES} (about 750 MB): use "
-                "init: zeros, a shorter trial or a longer dt"
-            )
     if getattr(cfg.controller, "q_filter", None) is not None:
         check_filter(cfg.controller.q_filter, cfg.dt, problem.N)
+        _check_filter_works(cfg.controller.q_filter, cfg.dt, problem.N)
     experiment = Experiment(
         config=cfg,
         problem=problem,
@@ -237,13 +315,6 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
         spec=spec,
         disturbance=None if plant is None else plant_disturbance(cfg, plant.nstates),
     )
-    cost = experiment.kept_history_bytes()
-    if cost > MAX_HISTORY_BYTES:
-        raise ValueError(
-            f"duration: {experiment.max_trials} trials of N = {problem.N} samples would keep "
-            f"{cost / 1024**3:.1f} GB of trial history; at most "
-            f"{MAX_HISTORY_BYTES / 1024**3:.0f} GB: shorten duration, lengthen dt or run "
-            "fewer iterations"
-        )
+    assert experiment.kept_history_bytes() == cost  # the count above was this
     cfg._built = experiment
     return experiment
