@@ -38,6 +38,9 @@ class Session:
     ``pass`` (run it as planned: a simulated machine only)."""
 
     def __init__(self, config: ExperimentConfig, *, limit_action: str = "hold") -> None:
+        from ilctrack.config.load import revalidate
+
+        config = revalidate(config, "config")  # what runs is what the result says ran
         self.config = config
         self._start = time.perf_counter()
         self._experiment = build_experiment(config)
