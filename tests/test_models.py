@@ -36,6 +36,37 @@ def test_zoh_matches_van_loan_block_exponential_for_a_random_plant():
     np.testing.assert_allclose(d.B, E[:5, 5:], rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.parametrize("n,m,p,dt", [(4, 2, 2, 0.1), (3, 1, 1, 1e-4), (7, 3, 2, 0.37), (1, 1, 1, 2.0)])
+def test_zoh_is_bit_for_bit_scipy_cont2discrete(n, m, p, dt):
+    # discretize no longer goes through scipy.signal (0.6-0.9 s to import); it must give
+    # the very numbers cont2discrete gave, so that no result of the suite moves.
+    import scipy.signal
+
+    rng = np.random.default_rng(7 * n + m)
+    ss = as_ss(random_plant(rng, n, m, p))
+    D = np.zeros((p, m))
+    Ad, Bd, Cd, _, _ = scipy.signal.cont2discrete((ss.A, ss.B, ss.C, D), dt, "zoh")
+    d = ss.discretize(dt)
+    assert np.array_equal(d.A, Ad) and np.array_equal(d.B, Bd) and np.array_equal(d.C, Cd)
+    assert d.dt == dt
+
+
+def test_loading_configs_and_laws_does_not_import_scipy_signal():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\nfrom ilctrack.config.load import validate\n"
+        "from ilctrack.experiment.build import build_experiment\n"
+        "from ilctrack.paper.configs import paper_config\n"
+        "build_experiment(validate(paper_config('ilc_qp'), 'x'))\n"
+        "assert 'scipy.signal' not in sys.modules, 'scipy.signal imported'\n"
+        "assert 'matplotlib' not in sys.modules, 'matplotlib imported'\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+
+
 @pytest.mark.parametrize("n,m,p", [(4, 2, 2), (3, 1, 1), (6, 3, 2), (5, 2, 4)])
 def test_lifted_operator_equals_simulation(n, m, p):
     rng = np.random.default_rng(n * 100 + m * 10 + p)

@@ -20,13 +20,24 @@ class StateSpace:
     C: np.ndarray
 
     def discretize(self, dt: float) -> DiscreteStateSpace:
-        """Exact zero-order-hold discretisation (paper eq. 11-12), by scipy."""
-        import scipy.signal  # a second to import: only where a model is discretised
+        """Exact zero-order-hold discretisation (paper eq. 11-12).
 
-        ninputs, noutputs = self.B.shape[1], self.C.shape[0]
-        D = np.zeros((noutputs, ninputs))
-        Ad, Bd, Cd, _, _ = scipy.signal.cont2discrete((self.A, self.B, self.C, D), dt, "zoh")
-        return DiscreteStateSpace(A=Ad, B=Bd, C=Cd, dt=dt)
+        ``expm(dt [[A, B], [0, 0]]) = [[A_d, B_d], [0, I]]`` (Van Loan 1978), ``C_d = C``.
+        These are the operations of ``scipy.signal.cont2discrete(..., "zoh")`` one for one,
+        so the numbers are the same bits (a test compares them); scipy.linalg instead of
+        scipy.signal because scipy.signal takes 0.6-0.9 s to import (issue 21).
+        """
+        import scipy.linalg
+
+        nstates, ninputs = self.B.shape
+        block = np.vstack(
+            (
+                np.hstack((self.A, self.B)),
+                np.hstack((np.zeros((ninputs, nstates)), np.zeros((ninputs, ninputs)))),
+            )
+        )
+        top = scipy.linalg.expm(dt * block)[:nstates, :]
+        return DiscreteStateSpace(A=top[:, :nstates], B=top[:, nstates:], C=self.C, dt=dt)
 
 
 @dataclass(frozen=True)
