@@ -36,7 +36,9 @@ def test_zoh_matches_van_loan_block_exponential_for_a_random_plant():
     np.testing.assert_allclose(d.B, E[:5, 5:], rtol=1e-12, atol=1e-14)
 
 
-@pytest.mark.parametrize("n,m,p,dt", [(4, 2, 2, 0.1), (3, 1, 1, 1e-4), (7, 3, 2, 0.37), (1, 1, 1, 2.0)])
+@pytest.mark.parametrize(
+    "n,m,p,dt", [(4, 2, 2, 0.1), (3, 1, 1, 1e-4), (7, 3, 2, 0.37), (1, 1, 1, 2.0)]
+)
 def test_zoh_is_bit_for_bit_scipy_cont2discrete(n, m, p, dt):
     # discretize no longer goes through scipy.signal (0.6-0.9 s to import); it must give
     # the very numbers cont2discrete gave, so that no result of the suite moves.
