@@ -554,6 +554,101 @@ def bench_reproduce_paper() -> dict[str, Any]:
     return {"paper_s": wall, "returncode": proc.returncode, "help_s": help_s}
 
 
+def _child_cpu_s() -> float:
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _write_scale_config(folder: Path, kind: str, N: int) -> Path:
+    import yaml
+
+    data = paper_config("ilc_qp")
+    data.pop("collocation")
+    data["dt"] = 10.0 / N
+    data["nominal"] = {**data["nominal"], "representation": "operator"}
+    data["controller"] = {
+        "kind": kind,
+        "init": "zeros",
+        "max_iterations": 3,
+        "tolerance": 1e-12,
+        "norm": "inf",
+        **LAWS_AT_SCALE.get(kind, {}),
+    }
+    path = folder / f"{kind}_{N}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def bench_commands(repeats: int = 5) -> dict[str, Any]:
+    """Whole processes, as a user waits for them (issue 21): each command ``repeats``
+    times, the commands interleaved (so load changes hit all of them), against
+    ``python -c pass`` (the interpreter's own start). Wall time by perf_counter around
+    the subprocess, CPU time (user + sys) from the children's rusage. For runs, the work
+    itself is ``wall_time_s`` of the run's metrics (``--json``: build and trial loop);
+    the rest of the process is fixed cost (imports, writing the folder, figures)."""
+    import subprocess
+    import tempfile
+
+    python = sys.executable
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        scale = _write_scale_config(folder, "ilc_pd", 100_000)
+        results = str(folder / "results")
+        commands: dict[str, list[str]] = {
+            "python -c pass": [python, "-c", "pass"],
+            "ilctrack validate configs/ilc_qp.yaml": [
+                python, "-m", "ilctrack", "validate", "configs/ilc_qp.yaml", "-q",
+            ],
+            "ilctrack run configs/ilc_qp.yaml": [
+                python, "-m", "ilctrack", "run", "configs/ilc_qp.yaml", "--json",
+                "--results-dir", results,
+            ],
+            "ilctrack compare (the paper's four)": [
+                python, "-m", "ilctrack", "compare", "-q", "--results-dir", results,
+            ],
+            "ilctrack run ilc_pd N=100,000": [
+                python, "-m", "ilctrack", "run", str(scale), "--json", "--results-dir", results,
+            ],
+        }  # fmt: skip
+        samples: dict[str, dict[str, list[float]]] = {
+            name: {"wall_s": [], "cpu_s": [], "work_s": []} for name in commands
+        }
+        returncodes: dict[str, set[int]] = {name: set() for name in commands}
+        for argv in commands.values():  # warm-up: disk caches, .pyc files
+            subprocess.run(argv, capture_output=True, check=False)
+        for _ in range(repeats):
+            for name, argv in commands.items():
+                cpu0, t0 = _child_cpu_s(), time.perf_counter()
+                done = subprocess.run(argv, capture_output=True, text=True, check=False)
+                wall, cpu = time.perf_counter() - t0, _child_cpu_s() - cpu0
+                samples[name]["wall_s"].append(wall)
+                samples[name]["cpu_s"].append(cpu)
+                returncodes[name].add(done.returncode)
+                if "--json" in argv and done.returncode == 0:
+                    document = json.loads(done.stdout)
+                    samples[name]["work_s"].append(document["metrics"]["wall_time_s"])
+    baseline = statistics.median(samples["python -c pass"]["wall_s"])
+    out: dict[str, Any] = {}
+    for name, s in samples.items():
+        row: dict[str, Any] = {
+            "returncodes": sorted(returncodes[name]),
+            "repeats": len(s["wall_s"]),
+            "wall_median_s": statistics.median(s["wall_s"]),
+            "wall_best_s": min(s["wall_s"]),
+            "cpu_median_s": statistics.median(s["cpu_s"]),
+            "over_python_start_s": statistics.median(s["wall_s"]) - baseline,
+            "samples_wall_s": s["wall_s"],
+        }
+        if s["work_s"]:
+            work = statistics.median(s["work_s"])
+            row["work_median_s"] = work
+            row["fixed_cost_s"] = row["wall_median_s"] - work
+        out[name] = row
+    return out
+
+
 def scaling_figure(scaling: dict[str, Any], path: Path) -> None:
     from matplotlib.figure import Figure
 
@@ -585,13 +680,71 @@ def _row(*cells: object) -> str:
     return "| " + " | ".join(str(c) for c in cells) + " |"
 
 
+# The goals of issue 21 for whole commands: name -> (text, bound in s from the row).
+COMMAND_GOALS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
+    "ilctrack validate configs/ilc_qp.yaml": ("<= 0.5 s", lambda row: 0.5),
+    "ilctrack run configs/ilc_qp.yaml": ("<= 1.0 s", lambda row: 1.0),
+    "ilctrack compare (the paper's four)": ("<= 1.5 s", lambda row: 1.5),
+    "ilctrack run ilc_pd N=100,000": (
+        "<= 2 x work + 0.5 s",
+        lambda row: 2 * row["work_median_s"] + 0.5,
+    ),
+}
+
+
+def _command_goal(name: str, row: dict[str, Any]) -> tuple[str, str]:
+    """(the goal, whether the median wall time met it) of a whole command."""
+    if name not in COMMAND_GOALS or row["returncodes"] != [0]:
+        return ("", "" if row["returncodes"] == [0] else f"exit {row['returncodes']}")
+    text, bound = COMMAND_GOALS[name]
+    limit = bound(row)
+    return f"{text} ({limit:.2f} s)", "yes" if row["wall_median_s"] <= limit else "no"
+
+
+def _load_text(load: list[float]) -> str:
+    return ", ".join(f"{x:.2f}" for x in load)
+
+
 def report_markdown(report: dict[str, Any]) -> str:
     """bench.md: the tables of the issue-12 benchmarks, all ratios from this one run."""
-    m = report["machine"]
+    m, load = report["machine"], report["load"]
     lines = [
         "# ilctrack benchmarks",
         "",
+        f"Measured by `make bench` on `{m['node']}` ({m['platform']}, {m['cpu_count']} CPUs, "
+        f"{m['usable_cpus']} usable), {m['timestamp_utc']}, in {report['bench_wall_s']:.0f} s. "
+        f"Load average (1, 5, 15 min) before: {_load_text(load['before'])}; "
+        f"after: {_load_text(load['after'])}. Every ratio below is from this one run; on a "
+        "machine with more runnable processes than CPUs, times stretch (wall more than CPU).",
+        "",
         f"BLAS threads: `{json.dumps(m['thread_env'])}`; pools: `{json.dumps(m['threadpools'])}`",
+        "",
+        "## Whole commands (issue 21: no fixed cost above the work)",
+        "",
+        "Each command run as a process, interleaved with the others and with `python -c pass`; "
+        "`work` is the run's own `wall_time_s` (build and trial loop), the rest is fixed cost.",
+        "",
+        _row("command", "wall median s", "best s", "CPU median s", "work s", "goal", "met"),
+        _row(*["---"] * 7),
+    ]
+    for name, row in report["commands"].items():
+        goal, met = _command_goal(name, row)
+        work = f"{row['work_median_s']:.3f}" if "work_median_s" in row else ""
+        lines.append(
+            _row(
+                name,
+                f"{row['wall_median_s']:.3f}",
+                f"{row['wall_best_s']:.3f}",
+                f"{row['cpu_median_s']:.3f}",
+                work,
+                goal,
+                met,
+            )
+        )
+    lines += [
+        "",
+        f"Load average around these commands: before {_load_text(load['commands_before'])}, "
+        f"after {_load_text(load['commands_after'])}.",
         "",
         "## MPC step (solver + state update + bookkeeping), per backend and horizon",
         "",
@@ -699,7 +852,8 @@ def report_markdown(report: dict[str, Any]) -> str:
         f"`python -m ilctrack.paper.figures` (what make reproduce-paper runs): {rp['paper_s']:.2f} s "
         f"(rc {rp['returncode']}); `ilctrack --help`: {rp['help_s']:.2f} s",
         "",
-        f"load average at the end: {os.getloadavg()}; bench time {report['bench_wall_s']:.0f} s",
+        f"load average at the end: {_load_text(report['load']['after'])}; "
+        f"bench time {report['bench_wall_s']:.0f} s",
         "",
     ]
     return "\n".join(lines)
@@ -766,7 +920,9 @@ def machine() -> dict[str, Any]:
         "implementation": platform.python_implementation(),
         "platform": platform.platform(),
         "machine": platform.machine(),
+        "node": platform.node(),
         "cpu_count": os.cpu_count(),
+        "usable_cpus": len(os.sched_getaffinity(0)),
         # Multithreaded BLAS stalls when the machine is oversubscribed: record the settings.
         "numpy_blas": f"{blas.get('name')} {blas.get('version')}",
         "thread_env": {v: os.environ.get(v) for v in THREAD_VARIABLES},
@@ -848,10 +1004,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--experiment-repeats", type=int, default=3, help="samples per run_experiment"
     )
+    parser.add_argument("--command-repeats", type=int, default=5, help="runs of each whole command")
     args = parser.parse_args(argv)
 
     start = time.perf_counter()
-    report: dict[str, Any] = {"machine": machine(), "seed": SEED}
+    # The load is part of every number here (a shared machine): recorded before and after.
+    load = {"before": list(os.getloadavg())}
+    report: dict[str, Any] = {"machine": machine(), "seed": SEED, "load": load}
+    load["commands_before"] = list(os.getloadavg())
+    report["commands"] = bench_commands(args.command_repeats)
+    load["commands_after"] = list(os.getloadavg())
     report["models"] = bench_models(args.repeats)
     report["mpc_step"] = bench_mpc(args.repeats)
     report["mpc_backends"] = bench_mpc_backends()
@@ -864,6 +1026,7 @@ def main(argv: list[str] | None = None) -> int:
     report["run_experiment"] = bench_experiments(args.experiment_repeats)
     report["reproduce_paper"] = bench_reproduce_paper()
     report["bench_wall_s"] = time.perf_counter() - start
+    load["after"] = list(os.getloadavg())
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")

@@ -295,6 +295,8 @@ def test_ctrl_c_hidden_by_a_failing_clean_up_still_exits_130(tmp_path, monkeypat
         finally:
             raise ValueError("Can't close the ZIP file while there is an open writing handle")
 
+    # trials.npz is stored by default (np.savez), deflated with --compress
+    monkeypatch.setattr(results.np, "savez", savez_interrupted)
     monkeypatch.setattr(results.np, "savez_compressed", savez_interrupted)
     config = config_file(tmp_path, "dc")
     result = CliRunner().invoke(app, ["run", str(config), "--results-dir", str(tmp_path / "r")])

@@ -358,11 +358,22 @@ def run(
     atol: Annotated[
         float, typer.Option("--atol", min=0.0, help="--check: absolute tolerance for numbers.")
     ] = 1e-12,
+    compress: Annotated[
+        bool,
+        typer.Option(
+            "--compress",
+            help="Deflate trials.npz (smaller, slower to write: about 1 s for 100,000-sample "
+            "trials). Default: stored uncompressed. Both read back the same.",
+        ),
+    ] = False,
 ) -> None:
     """Run one experiment and write its result folder (or, with --check, verify one)."""
     if check is not None:
-        if config is not None or set_:
-            raise fail("run --check DIR re-runs DIR/config.yaml as it is: no CONFIG, no --set")
+        if config is not None or set_ or compress:
+            raise fail(
+                "run --check DIR re-runs DIR/config.yaml as it is: no CONFIG, no --set, "
+                "no --compress"
+            )
         _check_folder(check, rtol=rtol, atol=atol, quiet=quiet)
         return
     if config is None:
@@ -376,7 +387,7 @@ def run(
         result = _run_with_progress(cfg, quiet)
         # Ctrl-C while writing: write_run removes its partial folder before this sees it.
         try:
-            folder = write_run(result, results_dir)
+            folder = write_run(result, results_dir, compress=compress)
         except OSError as exc:
             raise _write_failed(exc, results_dir, [result]) from None
     try:

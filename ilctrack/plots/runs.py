@@ -4,6 +4,10 @@ Every function takes an optional ``ax`` (or ``axes``) to draw into and returns t
 matplotlib Figure. Figures are made without pyplot, so importing or calling this module
 never chooses or changes a backend: a notebook keeps its own, and the command line saves
 with whatever it set.
+
+Trials longer than a figure has pixel columns are drawn through their M4 envelope
+(:mod:`ilctrack.plots.decimate`): the same picture from a few thousand of the samples.
+Short trials (the paper's 100 samples) are drawn sample for sample.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from matplotlib.ticker import MaxNLocator
 
 from ilctrack.controllers import REGISTRY
 from ilctrack.experiment.runner import RunResult
+from ilctrack.plots.decimate import envelope, envelope_indices
 
 NORM_NAMES = {"inf": "max |e| (inf-norm)", "2": "||e||_2 (2-norm)", "rms": "rms of e"}
 
@@ -67,7 +72,9 @@ def plot_path(result: RunResult, ax=None, title: str | None = None) -> Figure:
     fig, ax = _axes(ax, (5.5, 5))
     x_name, y_name = _names(result, "outputs")
     for name, y, style in _curves(result):
-        ax.plot(y[:, 0], y[:, 1], label=name, **style)
+        # the path's envelope in time: per column of samples, the extremes of x and of y
+        path = y[envelope_indices(y[:, :2])]
+        ax.plot(path[:, 0], path[:, 1], label=name, **style)
     ax.set_xlabel(x_name)
     ax.set_ylabel(y_name)
     ax.set_aspect("equal", adjustable="datalim")
@@ -89,7 +96,8 @@ def plot_outputs(
     names = _names(result, "outputs")
     for name, y, style in _curves(result):
         for i, ax in enumerate(axes):
-            ax.plot(result.t_y, y[:, i], label=name if i == 0 else None, **style)
+            t, channel = envelope(result.t_y, y[:, i])
+            ax.plot(t, channel, label=name if i == 0 else None, **style)
     for ax, name in zip(axes, names, strict=True):
         ax.set_ylabel(name)
     axes[-1].set_xlabel("t [s]")
@@ -143,7 +151,8 @@ def plot_inputs(result: RunResult, ax=None) -> Figure:
     fig, ax = _axes(ax, (7, 3.5))
     if len(result.inputs):
         for i, name in enumerate(_names(result, "inputs")):
-            ax.step(result.t_u, result.inputs[-1][:, i], where="post", label=name)
+            t, channel = envelope(result.t_u, result.inputs[-1][:, i])
+            ax.step(t, channel, where="post", label=name)
     limits = result.config.input_limits
     if limits is not None and len(result.inputs):
         # Limits far outside what the inputs reached would flatten the plot (or overflow it).
@@ -200,10 +209,35 @@ def plot_compare(results: list[RunResult], ax=None, title: str | None = None) ->
     return fig
 
 
-def save_figure(fig: Figure, path: Path) -> Path:
-    fig.tight_layout()
+def save_figure(fig: Figure, path: Path, *, tight: bool = True) -> Path:
+    """Save as PNG at 120 dpi. ``tight`` fits the margins to the labels (tight_layout: a
+    whole extra draw, about as costly as the save); without it the margins are fixed in
+    inches (:func:`fixed_margins`), enough for the labels ilctrack's own figures carry."""
+    if tight:
+        fig.tight_layout()
+    else:
+        fixed_margins(fig)
     fig.savefig(path, dpi=120)
     return path
+
+
+# Margins in inches: room for a y label and its tick labels on the left, the x label
+# below, the title above (the run figures' labels are at most this wide).
+MARGINS_IN = {"left": 0.9, "right": 0.2, "bottom": 0.55, "top": 0.4, "between": 0.25}
+
+
+def fixed_margins(fig: Figure) -> None:
+    """Place the subplots with :data:`MARGINS_IN`, without drawing (tight_layout draws)."""
+    width, height = fig.get_size_inches()
+    rows = max(1, len(fig.axes))
+    m = MARGINS_IN
+    fig.subplots_adjust(
+        left=m["left"] / width,
+        right=1 - m["right"] / width,
+        bottom=m["bottom"] / height,
+        top=1 - m["top"] / height,
+        hspace=m["between"] * rows / max(height - m["top"] - m["bottom"], 1e-3),
+    )
 
 
 # The files of a run folder, by figure name.
@@ -211,5 +245,10 @@ RUN_FIGURE_FILES = {"path": "trajectory.png", "error": "error.png", "inputs": "i
 
 
 def save_run_figures(result: RunResult, folder: Path) -> list[Path]:
+    """The three figures of a run folder, with fixed margins: a run's figures are a
+    preview; the paper's figures (:mod:`ilctrack.paper.figures`) keep tight margins."""
     figures = plot_run(result)
-    return [save_figure(figures[name], folder / file) for name, file in RUN_FIGURE_FILES.items()]
+    return [
+        save_figure(figures[name], folder / file, tight=False)
+        for name, file in RUN_FIGURE_FILES.items()
+    ]
