@@ -90,10 +90,11 @@ def _riccati_gain(model, N: int, q: np.ndarray, r: np.ndarray):
     and K_t come from one backward recursion per run, stopped once P_t is stationary (to
     1e-14): the T samples before the end are time-varying, the rest use the stationary K.
     Each update is then one backward sweep for s_t and one forward simulation, both linear
-    time-invariant outside the last T samples and run by :func:`ilctrack.core.models.propagate`:
+    time-invariant outside the last T samples and run by :func:`ilctrack.core.models.propagate`,
+    the last T by :class:`ilctrack.core.models.VaryingRecursion` (their gains fixed once):
     O(N n^2) with no Python loop over the trial and nothing of size N^2.
     ``q`` and ``r`` are the lifted weights (constant over the trial)."""
-    from ilctrack.core.models import propagate
+    from ilctrack.core.models import VaryingRecursion, propagate
 
     A, B, C = model.A, model.B, model.C
     p, m, n = C.shape[0], B.shape[1], A.shape[0]
@@ -117,19 +118,28 @@ def _riccati_gain(model, N: int, q: np.ndarray, r: np.ndarray):
     K_ss, H_ss = gains[-1]
     F = A - B @ K_ss
     QDu, QCx = Q @ Du, Q @ Cx
+    # The time-varying end as two fixed recursions (VaryingRecursion, in blocks: no Python
+    # loop over its T samples, 4903 at the paper's plant with dt = 1e-4). Step j of the
+    # backward one is sample t = N-1-j: s_t = (A' - K_t' B') s_{t+1} + (c_t - K_t' b_t);
+    # step i of the forward one is t = N-T+i: x_{t+1} = (A - B K_t) x_t + B k_t.
+    K_tail = np.array([K for K, _ in gains[:T]]).reshape(T, m, n)  # j = 0 ... T-1
+    H_tail = np.array([H_inv for _, H_inv in gains[:T]]).reshape(T, m, m)
+    backward = VaryingRecursion(A.T[None] - np.transpose(K_tail, (0, 2, 1)) @ B.T)
+    forward = VaryingRecursion(A[None] - B @ K_tail[::-1])
+    tail = np.arange(N - 1, N - 1 - T, -1)  # t of backward step j
 
     def apply(e_lifted: np.ndarray) -> np.ndarray:
         e = e_lifted.reshape(N, p)
         b_all, c_all = e @ QDu, e @ QCx  # Du^T Q e_t (N, m), Cx^T Q e_t (N, n)
         s_next = np.empty((N, n))  # s_{t+1} for every t
         k = np.empty((N, m))
-        s = np.zeros(n)
-        for t in range(N - 1, N - 1 - T, -1):  # the time-varying end
-            K, H_inv = gains[N - 1 - t]
-            s_next[t] = s
-            b = b_all[t] + B.T @ s
-            k[t] = H_inv @ b
-            s = c_all[t] + A.T @ s - K.T @ b
+        # the time-varying end, backward: b_t = Du' Q e_t + B' s_{t+1}, k_t = H_t^{-1} b_t
+        b_tail = b_all[tail]
+        forcing = c_all[tail] - np.einsum("jmn,jm->jn", K_tail, b_tail)
+        s_tail = backward.run(forcing, np.zeros(n))  # s_tail[j] = s_{N-j}
+        s_next[tail] = s_tail[:T]
+        k[tail] = np.einsum("jab,jb->ja", H_tail, b_tail + s_tail[:T] @ B)
+        s = s_tail[T]  # s_{N-T}
         head = N - T
         if head > 0:  # stationary: s_t = F' s_{t+1} + (c_t - K' b_t), run backward
             w = (c_all[:head] - b_all[:head] @ K_ss)[::-1]
@@ -142,10 +152,9 @@ def _riccati_gain(model, N: int, q: np.ndarray, r: np.ndarray):
             xs = propagate(F, B, k[:head], x)
             du[:head] = k[:head] - xs[:head] @ K_ss.T
             x = xs[head]
-        for t in range(head, N):
-            K = gains[N - 1 - t][0]
-            du[t] = k[t] - K @ x
-            x = A @ x + B @ du[t]
+        # the time-varying end, forward: du_t = k_t - K_t x_t
+        x_tail = forward.run(k[head:] @ B.T, x)  # x_tail[i] = x_{head+i}
+        du[head:] = k[head:] - np.einsum("imn,in->im", K_tail[::-1], x_tail[:T])
         return du.reshape(-1)
 
     return apply

@@ -126,10 +126,41 @@ class DiscreteStateSpace:
 # Samples per block of :func:`propagate`: the within-block products cost N L (n + m) n
 # flops, the sequential part N / L small products; 64 balances them for the sizes here.
 BLOCK = 64
-# Up to this many samples, simulation and Markov parameters use the plain recursion: as
-# fast there (the block maps cost about a millisecond to set up), and the paper's N = 100
-# runs keep the rounding they always had.
+# Up to this many samples, Markov parameters use the plain recursion, and simulation the
+# whole-trial lifted map of :func:`_short_map` (one matrix-vector product).
 SHORT = 256
+# The lifted map of a short trial is kept (for the few models a run simulates) when its
+# matrix has at most this many entries (2 MB): the paper's plant at N = 100 has 80,000.
+SHORT_MAP_ENTRIES = 2**18
+_SHORT_MAPS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+_SHORT_MAPS_KEPT = 16
+
+
+def _short_map(A: np.ndarray, B: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(Gamma, Phi)`` with ``x_1 ... x_N`` stacked = ``Gamma lift(u) + Phi x_0``: block
+    ``(i, j)`` of Gamma is ``A^{i-j} B`` for ``j <= i`` (paper eq. 14 for the states),
+    block ``i`` of Phi is ``A^{i+1}``. Built once per (A, B, N) and kept: a run simulates
+    the same plant for every trial. None when the matrix would be too large."""
+    n, m = B.shape
+    if (N * n) * (N * m) > SHORT_MAP_ENTRIES:
+        return None
+    key = (A.shape, B.shape, N, A.tobytes(), B.tobytes())
+    found = _SHORT_MAPS.get(key)
+    if found is not None:
+        return found
+    powers = np.empty((N + 1, n, n))  # A^0 ... A^N
+    powers[0] = np.eye(n)
+    for k in range(N):
+        powers[k + 1] = A @ powers[k]
+    impulse = np.matmul(powers[:N], B)  # A^k B, k = 0 ... N-1
+    lag = np.arange(N)[:, None] - np.arange(N)[None, :]
+    Gamma = impulse[np.clip(lag, 0, None)] * (lag >= 0)[:, :, None, None]  # (N, N, n, m)
+    Gamma = np.ascontiguousarray(Gamma.transpose(0, 2, 1, 3).reshape(N * n, N * m))
+    Phi = powers[1:].reshape(N * n, n)
+    if len(_SHORT_MAPS) >= _SHORT_MAPS_KEPT:
+        _SHORT_MAPS.pop(next(iter(_SHORT_MAPS)))  # the oldest
+    _SHORT_MAPS[key] = (Gamma, Phi)
+    return Gamma, Phi
 
 
 def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np.ndarray:
@@ -140,16 +171,23 @@ def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np
     u_{bL+i}`` (one matrix product for all blocks at once); only the block-start states
     run sequentially, ``x_{(b+1)L} = A^L x_{bL} + T_L u_b``. It is the same recursion
     (rounding apart; a test holds it to the sample-by-sample loop), about 100x faster than
-    a Python loop over samples for long trials.
+    a Python loop over samples for long trials. Up to ``SHORT`` samples the whole trial is
+    one block, its map built once per model and kept (:func:`_short_map`): the paper's
+    N = 100 trial in one matrix-vector product instead of 100 Python steps.
     """
     u = np.asarray(u, dtype=float)
     N, m = u.shape
     n = A.shape[0]
     x = np.empty((N + 1, n))
     x[0] = x0
-    if N <= SHORT:  # short: the plain loop is as fast
-        for k in range(N):
-            x[k + 1] = A @ x[k] + B @ u[k]
+    if N <= SHORT:  # short: the whole trial's lifted map, one product (issue 21)
+        maps = _short_map(np.asarray(A, dtype=float), np.asarray(B, dtype=float), N)
+        if maps is None:  # too large to keep: the plain loop
+            for k in range(N):
+                x[k + 1] = A @ x[k] + B @ u[k]
+            return x
+        Gamma, Phi = maps
+        x[1:] = (Gamma @ u.reshape(-1) + Phi @ x[0]).reshape(N, n)
         return x
     L = BLOCK
     blocks = -(-N // L)
@@ -177,3 +215,71 @@ def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np
     states = forced.reshape(blocks, L, n) + np.einsum("jkl,bl->bjk", Apow, starts[:-1])
     x[1:] = states.reshape(blocks * L, n)[:N]
     return x
+
+
+# The per-run memory a VaryingRecursion may keep for its block maps (T L n^2 doubles).
+VARYING_BYTES = 32 * 2**20
+VARYING_BLOCK = 16
+
+
+class VaryingRecursion:
+    """``y_{j+1} = M_j y_j + g_j`` for ``j = 0 ... T-1``: a time-varying linear recursion
+    whose matrices ``M`` ``(T, n, n)`` are fixed once (a Riccati sweep's gains) and whose
+    forcing ``g`` ``(T, n)`` changes from call to call.
+
+    As :func:`propagate` does for a constant ``A``, in blocks of ``L`` steps: within block
+    ``b`` every state is a fixed linear map of the block's first state and forcings,
+    ``y_{bL+i+1} = P_{b,i} y_{bL} + sum_{l<=i} R_{b,i,l} g_{bL+l}`` with
+    ``P_{b,i} = M_{bL+i} ... M_{bL}`` and ``R_{b,i,l} = M_{bL+i} ... M_{bL+l+1}``
+    (``R_{b,i,i} = I``), built here once; a call is one batched product and T / L sequential
+    small ones. The same recursion, rounding apart (a test holds it to the plain loop).
+    When the block maps would take more than ``VARYING_BYTES``, the plain loop runs.
+    """
+
+    def __init__(self, M: np.ndarray, block: int = VARYING_BLOCK) -> None:
+        M = np.asarray(M, dtype=float)
+        self.steps, n, _ = M.shape
+        self.M = M
+        L = min(block, max(1, self.steps))
+        while L > 1 and self.steps * L * n * n * 8 > VARYING_BYTES:
+            L //= 2
+        self.block = L
+        if L == 1:
+            return  # the plain loop
+        blocks = -(-self.steps // L)
+        padded = np.broadcast_to(np.eye(n), (blocks * L, n, n)).copy()
+        padded[: self.steps] = M  # identity steps after the end: nothing read from them
+        Mb = padded.reshape(blocks, L, n, n)
+        P = np.empty((blocks, L, n, n))
+        P[:, 0] = Mb[:, 0]
+        R = np.zeros((blocks, L, L, n, n))
+        R[:, 0, 0] = np.eye(n)
+        for i in range(1, L):
+            P[:, i] = Mb[:, i] @ P[:, i - 1]
+            R[:, i, :i] = Mb[:, i, None] @ R[:, i - 1, :i]
+            R[:, i, i] = np.eye(n)
+        self._P = P  # (blocks, L, n, n)
+        self._R = np.ascontiguousarray(R.transpose(0, 1, 3, 2, 4).reshape(blocks, L * n, L * n))
+        self._blocks = blocks
+
+    def run(self, g: np.ndarray, y0: np.ndarray) -> np.ndarray:
+        """States ``y_0 ... y_T`` ``(T + 1, n)`` under the forcing ``g`` ``(T, n)``."""
+        T, n = self.steps, self.M.shape[1]
+        y = np.empty((T + 1, n))
+        y[0] = y0
+        if self.block == 1:
+            for j in range(T):
+                y[j + 1] = self.M[j] @ y[j] + g[j]
+            return y
+        L, blocks = self.block, self._blocks
+        gb = np.zeros((blocks, L * n))
+        gb.reshape(-1)[: T * n] = np.asarray(g, dtype=float).reshape(-1)
+        forced = np.matmul(self._R, gb[:, :, None])[:, :, 0]  # (blocks, L n)
+        starts = np.empty((blocks + 1, n))
+        starts[0] = y0
+        last_map, last_forced = self._P[:, -1], forced[:, (L - 1) * n :]
+        for b in range(blocks):
+            starts[b + 1] = last_map[b] @ starts[b] + last_forced[b]
+        states = forced.reshape(blocks, L, n) + np.einsum("bikl,bl->bik", self._P, starts[:-1])
+        y[1:] = states.reshape(blocks * L, n)[:T]
+        return y
