@@ -175,9 +175,30 @@ def bench_models(repeats: int) -> dict[str, Any]:
     simulate = {}
     for N in (100, 10_000, 100_000):
         u = rng.standard_normal((N, model.ninputs))
-        timing = measure(lambda u=u: model.simulate(u, x0), repeats)
-        simulate[str(N)] = {"per_sample_s": timing.median_s / N, **asdict(timing)}
+        timings = measure_many(
+            {
+                "simulate": lambda u=u: model.simulate(u, x0),
+                "loop": lambda u=u: _simulate_loop(model, u, x0),
+            },
+            repeats,
+        )
+        timing = timings["simulate"]
+        simulate[str(N)] = {
+            "per_sample_s": timing.median_s / N,
+            **asdict(timing),
+            "loop": asdict(timings["loop"]),
+            "ratio_loop_over_simulate": ratio(timings["loop"], timing),
+        }
     return {"lifted": lifted, "simulate": simulate}
+
+
+def _simulate_loop(model, u: np.ndarray, x0: np.ndarray) -> np.ndarray:
+    """The sample-by-sample recursion in Python: what simulate is compared against."""
+    x = np.empty((len(u) + 1, model.nstates))
+    x[0] = x0
+    for k in range(len(u)):
+        x[k + 1] = model.A @ x[k] + model.B @ u[k]
+    return x[1:] @ model.C.T
 
 
 def bench_mpc(repeats: int) -> dict[str, Any]:
@@ -464,7 +485,7 @@ def _scale_config(kind: str, N: int, representation: str) -> ExperimentConfig:
         "max_iterations": 3,
         "tolerance": 1e-12,
         "norm": "inf",
-        **LAWS_AT_SCALE[kind],
+        **LAWS_AT_SCALE.get(kind, {}),
     }
     return validate(data, f"bench:{kind}:{N}")
 
@@ -502,6 +523,22 @@ def bench_ilc_scaling(sizes=(100, 1000, 10_000, 100_000)) -> dict[str, Any]:
                     "peak_traced_MB": peak / 1e6,
                 }
     return out
+
+
+def bench_norm_optimal_update(N: int = 100_000, repeats: int = 5) -> dict[str, Any]:
+    """One norm-optimal ILC update at N samples on the operator path (the Riccati sweep,
+    its time-varying end in blocks), on the error of a zero-input trial of the paper's
+    plant; its setup (the gains, once per run) apart."""
+    cfg = _scale_config("ilc_norm_optimal", N, "operator")
+    problem, plant = build(cfg)
+    t0 = time.perf_counter()
+    law = make_law(cfg)
+    setup = time.perf_counter() - t0
+    u, state = law.start()
+    y = plant.run(u)
+    trial = Trial(u=u, y=y, e=problem.reference - y)
+    timing = measure(lambda: law.update(state, trial, ()), repeats, min_batch_s=0.0)
+    return {"N": N, "setup_s": setup, **asdict(timing)}
 
 
 def bench_lqr_svd_vs_dare(sizes=(100, 200, 400)) -> dict[str, Any]:
@@ -825,6 +862,23 @@ def report_markdown(report: dict[str, Any]) -> str:
         )
     lines += [
         "",
+        "## Small trials and the norm-optimal sweep (issue 21, item 4)",
+        "",
+        f"`DiscreteStateSpace.simulate`, the paper's N = 100 trial: median "
+        f"{report['models']['simulate']['100']['median_s'] * 1e6:.1f} us, best "
+        f"{report['models']['simulate']['100']['best_s'] * 1e6:.1f} us (goal <= 30 us). "
+        "Against the sample-by-sample Python loop (median / median): "
+        + ", ".join(
+            f"N = {N}: {row['ratio_loop_over_simulate']['median']:.1f}x"
+            for N, row in report["models"]["simulate"].items()
+        )
+        + ".",
+        "",
+        f"Norm-optimal ILC update at N = {report['norm_optimal_update']['N']:,} (operator "
+        f"path): median {report['norm_optimal_update']['median_s'] * 1e3:.1f} ms, best "
+        f"{report['norm_optimal_update']['best_s'] * 1e3:.1f} ms (goal <= 50 ms); its gains, "
+        f"once per run: {report['norm_optimal_update']['setup_s']:.2f} s.",
+        "",
         "## ILC-LQR gain: scipy DARE against one SVD",
         "",
         _row("N", "rows", "DARE s", "SVD s", "DARE/SVD", "max rel diff"),
@@ -972,6 +1026,8 @@ def table(report: dict[str, Any]) -> str:
     add("ILC-QP update (direct)", qp["direct"], "LU made once, then lu_solve")
     add("ILC-QP closed form (solve)", qp["closed_form"])
     add("lqr_gain N=100", report["lqr_gain"])
+    no = report["norm_optimal_update"]
+    add(f"norm-optimal update N={no['N']}", no, f"setup {_fmt(no['setup_s']).strip()} once")
     for kind, t in report["run_experiment"].items():
         add(f"run_experiment {kind}", t, f"{t['status']}, {t['plant_trials']} trials")
 
@@ -1022,6 +1078,7 @@ def main(argv: list[str] | None = None) -> int:
     report["ilc_qp_update"] = bench_ilc_qp(args.repeats)
     report["lqr_gain"] = bench_lqr_gain(args.repeats)
     report["lqr_svd_vs_dare"] = bench_lqr_svd_vs_dare()
+    report["norm_optimal_update"] = bench_norm_optimal_update()
     report["ilc_scaling"] = bench_ilc_scaling()
     report["run_experiment"] = bench_experiments(args.experiment_repeats)
     report["reproduce_paper"] = bench_reproduce_paper()
