@@ -50,6 +50,7 @@ def test_non_finite_samples_are_kept():
     assert {17, 20_001, 49_998} <= set(kept.tolist())
 
 
+@pytest.mark.slow
 def test_run_figures_draw_short_trials_exactly_and_long_ones_by_envelope():
     from ilctrack.config.load import validate
     from ilctrack.experiment.runner import run_experiment

@@ -4,6 +4,7 @@ run --check and export read both."""
 import zipfile
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from ilctrack.cli.app import app
@@ -29,6 +30,7 @@ def _run(config, results, *extra):
     return folder
 
 
+@pytest.mark.slow
 def test_stored_and_deflated_trials_hold_the_same_arrays_and_both_check(tmp_path, write_config):
     config = _config(write_config)
     stored = _run(config, tmp_path / "stored")
