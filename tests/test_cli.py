@@ -138,6 +138,33 @@ def test_compare_writes_table_json_and_plot(tmp_path, write_config):
     assert len(list((folder / "runs").iterdir())) == 2
 
 
+def test_compare_draws_each_runs_figures_only_when_asked(tmp_path, write_config):
+    from ilctrack.results.run_folder import RUN_FILES
+
+    data = paper_config("ilc_qp")
+    data.pop("collocation")
+    data["controller"] = {"kind": "ilc_pd", "init": "zeros", "max_iterations": 2, "kp": 0.3}
+    data["controller"].update(kd=0.0, tolerance=1e-9)
+    pd = write_config(data, "pd.yaml")
+    data["controller"]["kp"] = 0.6
+    pd2 = write_config(data, "pd2.yaml")
+    figures = {name for name in RUN_FILES if name.endswith(".png")}
+    for extra, expected in (((), set()), (("--run-figures",), figures)):
+        results = tmp_path / f"res{len(extra)}"
+        result = invoke("compare", pd, pd2, "-q", "--results-dir", results, *extra)
+        assert result.exit_code == 0, result.output
+        folder = only_folder(results)
+        assert (folder / "error_vs_iteration.png").stat().st_size > 0
+        runs = sorted((folder / "runs").iterdir())
+        assert len(runs) == 2
+        for run in runs:
+            names = {p.name for p in run.iterdir()}
+            assert names & figures == expected
+            assert set(RUN_FILES) - figures <= names  # config, metrics, trials always
+            check = invoke("run", "--check", run, "-q")
+            assert check.exit_code == 0, check.output
+
+
 def test_compare_without_arguments_runs_the_papers_four(tmp_path):
     result = invoke("compare", "--results-dir", tmp_path, "--set", "controller.tolerance=0.05")
     assert result.exit_code == 0, result.output

@@ -485,6 +485,14 @@ def compare(
     set_: Overrides = None,
     quiet: Quiet = False,
     as_json: AsJson = False,
+    run_figures: Annotated[
+        bool,
+        typer.Option(
+            "--run-figures",
+            help="Also draw each run's own figures in runs/ (three per run). Default: the "
+            "comparison's figure only; every run's config, metrics and trials are kept.",
+        ),
+    ] = False,
 ) -> None:
     """Run several experiments and print the paper's Table 1 with measured columns (or
     read the rows of sweep tables: a sweep folder, sweep.parquet or sweep.csv)."""
@@ -522,7 +530,10 @@ def compare(
             # The runs go inside the compare folder, so one rename publishes all of them.
             try:
                 with folder as tmp:
-                    runs = [write_run(result, tmp / "runs") for result in comparison.results]
+                    runs = [
+                        write_run(result, tmp / "runs", figures=run_figures)
+                        for result in comparison.results
+                    ]
                     (tmp / "table.md").write_text(comparison.markdown())
                     save_figure(comparison.plot(), tmp / "error_vs_iteration.png")
                     summary = {"rows": comparison.rows, "runs": [p.name for p in runs]}

@@ -117,11 +117,12 @@ def write_trials(path: Path, result: RunResult, *, compress: bool = False) -> No
     save(path, **run_arrays(result))
 
 
-def write_run(result: RunResult, results_dir: Path, *, compress: bool = False) -> Path:
+def write_run(
+    result: RunResult, results_dir: Path, *, compress: bool = False, figures: bool = True
+) -> Path:
     """Write one run's folder under ``results_dir`` and return its path (``compress``:
-    trials.npz deflated, see :func:`write_trials`)."""
-    from ilctrack.plots.runs import save_run_figures
-
+    trials.npz deflated, see :func:`write_trials`; ``figures=False``: no plots, for the
+    runs inside a compare folder, whose figure is the comparison's)."""
     now = _now()
     folder = AtomicFolder(results_dir, result.config.name, now)
     with folder as tmp:
@@ -129,7 +130,10 @@ def write_run(result: RunResult, results_dir: Path, *, compress: bool = False) -
             yaml.safe_dump(config_dump(result.config), sort_keys=False)
         )
         write_trials(tmp / "trials.npz", result, compress=compress)
-        save_run_figures(result, tmp)
+        if figures:
+            from ilctrack.plots.runs import save_run_figures  # matplotlib: half a second
+
+            save_run_figures(result, tmp)
         write_json(tmp / "metrics.json", metrics(result, created=now))
     assert folder.final is not None
     return folder.final
