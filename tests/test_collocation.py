@@ -83,3 +83,28 @@ def test_limits_too_tight_to_reach_the_waypoints_are_infeasible():
     assert result.status == "solver_failed"
     assert "infeasible" in result.message
     assert result.plant_trials == 0 and result.error_history == []
+
+
+def test_a_problem_solved_again_is_the_first_answer_bit_for_bit(monkeypatch):
+    import ilctrack.core.collocation as collocation
+
+    cfg = make_config("dc", "collocation.waypoints.1.position=[-1.7, 0.3]")  # not the paper's
+    problem, _ = build(cfg)
+    calls = []
+    solve_once = collocation._solve_collocation
+    monkeypatch.setattr(
+        collocation, "_solve_collocation", lambda *a: calls.append(1) or solve_once(*a)
+    )
+    monkeypatch.setattr(collocation, "_SOLVED", {})
+    u1, x1 = direct_collocation(problem, problem.collocation)
+    u1[0, 0] += 1.0  # the caller's copy: the kept answer stays
+    u2, x2 = direct_collocation(problem, problem.collocation)
+    assert len(calls) == 1
+    fresh_u, fresh_x = solve_once(problem, problem.collocation)
+    assert np.array_equal(u2, fresh_u) and np.array_equal(x2, fresh_x)
+    assert np.array_equal(x1, x2) and u1[0, 0] == u2[0, 0] + 1.0
+    # any number of the problem changed: solved anew
+    other = make_config("dc", "collocation.waypoints.1.position=[-1.7, 0.30000000001]")
+    problem_other, _ = build(other)
+    u3, _ = direct_collocation(problem_other, problem_other.collocation)
+    assert len(calls) == 2 and not np.array_equal(u3, u2)

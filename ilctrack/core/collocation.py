@@ -39,7 +39,38 @@ def direct_collocation(
     The paper writes the waypoints as states; they are positions (outputs), and the third
     is (-1, -1), not the (1, -1) printed once in the text. Returns ``u`` ``(N, ninputs)``
     and the planned states ``(N + 1, nstates)``; raises SolverFailure when infeasible.
+
+    The answer depends on nothing but the problem's numbers, so it is kept for the few
+    last problems solved in this process (``compare`` and the paper solve the same one
+    for ILC-QP, ILC-LQR and ILC-MF's trial 0) and handed out as copies: the very arrays
+    the solver returned, bit for bit.
     """
+    key = _problem_key(problem, plan)
+    kept = _SOLVED.get(key)
+    if kept is None:
+        kept = _solve_collocation(problem, plan)
+        if len(_SOLVED) >= _SOLVED_KEPT:
+            _SOLVED.pop(next(iter(_SOLVED)))  # the oldest
+        _SOLVED[key] = kept
+    return kept[0].copy(), kept[1].copy()
+
+
+_SOLVED: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+_SOLVED_KEPT = 8
+
+
+def _problem_key(problem: TrackingProblem, plan: CollocationPlan) -> tuple:
+    """Every number eq. 25 is built from, exactly (array bytes, not rounded)."""
+    model = problem.nominal
+    arrays = (model.A, model.B, model.C, problem.x0, plan.terminal_state)
+    exact = tuple((a.shape, a.dtype.str, np.ascontiguousarray(a).tobytes()) for a in arrays)
+    limits = None if problem.input_limits is None else tuple(map(float, problem.input_limits))
+    return (exact, problem.N, tuple(plan.steps), plan.positions, limits, plan.solver)
+
+
+def _solve_collocation(
+    problem: TrackingProblem, plan: CollocationPlan
+) -> tuple[np.ndarray, np.ndarray]:
     import cvxpy as cp
 
     model, N = problem.nominal, problem.N
