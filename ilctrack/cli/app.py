@@ -365,11 +365,22 @@ def run(
     atol: Annotated[
         float, typer.Option("--atol", min=0.0, help="--check: absolute tolerance for numbers.")
     ] = 1e-12,
+    compress: Annotated[
+        bool,
+        typer.Option(
+            "--compress",
+            help="Deflate trials.npz (smaller, slower to write: about 1 s for 100,000-sample "
+            "trials). Default: stored uncompressed. Both read back the same.",
+        ),
+    ] = False,
 ) -> None:
     """Run one experiment and write its result folder (or, with --check, verify one)."""
     if check is not None:
-        if config is not None or set_:
-            raise fail("run --check DIR re-runs DIR/config.yaml as it is: no CONFIG, no --set")
+        if config is not None or set_ or compress:
+            raise fail(
+                "run --check DIR re-runs DIR/config.yaml as it is: no CONFIG, no --set, "
+                "no --compress"
+            )
         _check_folder(check, rtol=rtol, atol=atol, quiet=quiet)
         return
     if config is None:
@@ -384,7 +395,7 @@ def run(
         # Ctrl-C while writing: write_run removes its partial folder before this sees it.
         notes: list[str] = []
         try:
-            folder = write_run(result, results_dir, warnings=notes)
+            folder = write_run(result, results_dir, compress=compress, warnings=notes)
         except OSError as exc:
             raise _write_failed(exc, results_dir, [result]) from None
         except Exception as exc:
@@ -491,6 +502,14 @@ def compare(
     set_: Overrides = None,
     quiet: Quiet = False,
     as_json: AsJson = False,
+    run_figures: Annotated[
+        bool,
+        typer.Option(
+            "--run-figures",
+            help="Also draw each run's own figures in runs/ (three per run). Default: the "
+            "comparison's figure only; every run's config, metrics and trials are kept.",
+        ),
+    ] = False,
 ) -> None:
     """Run several experiments and print the paper's Table 1 with measured columns (or
     read the rows of sweep tables: a sweep folder, sweep.parquet or sweep.csv)."""
@@ -530,7 +549,7 @@ def compare(
                 with folder as tmp:
                     notes: list[str] = []
                     runs = [
-                        write_run(result, tmp / "runs", warnings=notes)
+                        write_run(result, tmp / "runs", figures=run_figures, warnings=notes)
                         for result in comparison.results
                     ]
                     for note in notes:

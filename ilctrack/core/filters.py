@@ -34,7 +34,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.signal
 
 from ilctrack.core.protocol import Controller, Policy, Request, State, Trial, Update
 
@@ -48,8 +47,13 @@ class QFilter:
     dt: float
     padding: str = "even"
 
+    # scipy.signal is imported inside the methods: it costs 0.6-0.9 s to import, and every
+    # command that loads the law registry imports this module (issue 21).
+
     @property
     def sos(self) -> np.ndarray:
+        import scipy.signal
+
         return scipy.signal.butter(self.order, self.cutoff_hz, fs=1 / self.dt, output="sos")
 
     @property
@@ -59,10 +63,14 @@ class QFilter:
 
     def gain(self, frequency_hz: np.ndarray) -> np.ndarray:
         """The designed gain |H(f)|^2 of the forward-backward filter (zero phase)."""
+        import scipy.signal
+
         _, h = scipy.signal.sosfreqz(self.sos, worN=np.atleast_1d(frequency_hz), fs=1 / self.dt)
         return np.abs(h) ** 2
 
     def apply(self, u: np.ndarray) -> np.ndarray:
+        import scipy.signal  # lazily: scipy.signal brings scipy.stats, a second to import
+
         # scipy pads each end with `padlen` samples of the chosen extension; the length
         # is ours (scipy's default is shorter for odd orders), so it is the documented one
         return scipy.signal.sosfiltfilt(

@@ -13,7 +13,13 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ilctrack.results.folders import INCOMPLETE, PARTIAL_SUFFIX, AtomicFolder, is_incomplete, partial_path
+from ilctrack.results.folders import (
+    INCOMPLETE,
+    PARTIAL_SUFFIX,
+    AtomicFolder,
+    is_incomplete,
+    partial_path,
+)
 from ilctrack.results.folders import _now as _now
 from ilctrack.results.metrics import (
     PROVENANCE_KEYS,
@@ -47,6 +53,7 @@ __all__ = [
     "versions",
     "write_json",
     "write_run",
+    "write_trials",
 ]
 
 # Every file of a complete run folder.
@@ -114,38 +121,57 @@ def rescue_runs(results: list[RunResult]) -> Path | None:
     return rescue if kept else None
 
 
-def write_run(result: RunResult, results_dir: Path, *, warnings: list[str] | None = None) -> Path:
-    """Write one run's folder under ``results_dir`` and return its path.
+def write_trials(path: Path, result: RunResult, *, compress: bool = False) -> None:
+    """trials.npz: stored (the default; as fast as the disk: 0.07 s for 100,000-sample
+    trials where deflate took 1.05 s) or deflated (``compress``, about half the size for
+    smooth signals). Both are zip archives of .npy members and read back the same
+    (``numpy.load``, :func:`ilctrack.results.check.read_trials`). numpy writes the members
+    with a fixed date, so equal arrays give equal bytes either way."""
+    save = np.savez_compressed if compress else np.savez
+    save(path, **run_arrays(result))
+
+
+def write_run(
+    result: RunResult,
+    results_dir: Path,
+    *,
+    compress: bool = False,
+    figures: bool = True,
+    warnings: list[str] | None = None,
+) -> Path:
+    """Write one run's folder under ``results_dir`` and return its path (``compress``:
+    trials.npz deflated, see :func:`write_trials`; ``figures=False``: no plots, for the
+    runs inside a compare folder, whose figure is the comparison's).
 
     The computed result comes first (config.yaml, trials.npz, metrics.json); the plots
     last. A plot that cannot be drawn (matplotlib refusing a label, a font missing) does
     not lose the result: the folder is written without plots and a one-line note is
     appended to ``warnings``. A write that fails (OSError) fails the whole folder, which
     is then removed (see :class:`AtomicFolder`)."""
-    from ilctrack.plots.runs import RUN_FIGURE_FILES, save_run_figures
-
     now = _now()
     folder = AtomicFolder(results_dir, result.config.name, now)
     with folder as tmp:
         (tmp / "config.yaml").write_text(
             yaml.safe_dump(config_dump(result.config), sort_keys=False)
         )
-        # numpy writes the zip members with a fixed date, so equal arrays give equal bytes
-        np.savez_compressed(tmp / "trials.npz", **run_arrays(result))
+        write_trials(tmp / "trials.npz", result, compress=compress)
         write_json(tmp / "metrics.json", metrics(result, created=now))
-        try:
-            save_run_figures(result, tmp)
-        except OSError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - any plotting failure; the result stands
-            for name in RUN_FIGURE_FILES.values():
-                (tmp / name).unlink(missing_ok=True)
-            why = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-            note = (
-                f"warning: the plots could not be drawn ({type(exc).__name__}"
-                f"{': ' + why if why else ''}); the result was written without them"
-            )
-            if warnings is not None:
-                warnings.append(printable(note))
+        if figures:
+            from ilctrack.plots.runs import RUN_FIGURE_FILES, save_run_figures  # matplotlib
+
+            try:
+                save_run_figures(result, tmp)
+            except OSError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - any plotting failure; the result stands
+                for name in RUN_FIGURE_FILES.values():
+                    (tmp / name).unlink(missing_ok=True)
+                why = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                note = (
+                    f"warning: the plots could not be drawn ({type(exc).__name__}"
+                    f"{': ' + why if why else ''}); the result was written without them"
+                )
+                if warnings is not None:
+                    warnings.append(printable(note))
     assert folder.final is not None
     return folder.final
