@@ -6,7 +6,7 @@ matplotlib backend)::
     cfg = ilctrack.load_config("configs/ilc_qp.yaml", overrides=["controller.tolerance=1e-4"])
     result = ilctrack.run(cfg)              # RunResult: every trial, t_u, t_y, .plot()
     table = ilctrack.compare([cfg, ...])    # Comparison: .rows, .markdown(), .plot()
-    report = ilctrack.check_contraction(cfg)  # paper eq. 47
+    report = ilctrack.check_contraction(cfg)  # the law's own verdict; eq. 47 beside it
     ilctrack.laws()                         # every registered controller kind
 
 Imports are lazy, so that ``import ilctrack`` (and the command line's start) stays cheap.
@@ -91,11 +91,11 @@ def compare(configs: list[ExperimentConfig], *, on_trial=None) -> Comparison:
 
 
 def check_contraction(config: ExperimentConfig) -> ContractionReport:
-    """Paper eq. 47 for the config's plant and nominal model (and the law's own operator)."""
+    """The configured law's own contraction verdict, with the paper's eq. 47 beside it."""
     from ilctrack.criterion.contraction import check_contraction as _check
-    from ilctrack.criterion.contraction import require_invertible_nominal
+    from ilctrack.criterion.contraction import require_computable
 
-    require_invertible_nominal(config)
+    require_computable(config)
     return _check(config)
 
 

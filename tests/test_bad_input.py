@@ -3,11 +3,12 @@ problem, and exit code 2, from every command that reads a config; none gives a t
 
 The battery drives the real CLI (typer's CliRunner) on files written into tmp_path; the
 property-based test mutates the paper's configs at random and checks that ``validate``
-and ``check-contraction`` always end in 0, 1 or 2, with one ``error:`` line for a 2.
+and ``check-contraction`` always end in 0 to 4, with one ``error:`` line for a 2.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import tempfile
@@ -589,11 +590,16 @@ def test_require_invertible_nominal_accepts_the_paper_setup():
         require_invertible_nominal(validate(paper_config(kind), "paper"))
 
 
-def test_check_contraction_refuses_a_nominal_it_cannot_invert(tmp_path):
+def test_check_contraction_on_a_nominal_it_cannot_invert_states_eq47s_status(tmp_path):
+    # MPC can use this model and does not learn: its verdict is not_applicable (exit 4),
+    # and eq. 47 beside it says why it has no figure; no refusal, no traceback
     path = write(tmp_path, paper("mpc", plant=UNREACHED, nominal=UNREACHED))
-    assert invoke("validate", path).exit_code == 0  # MPC can use this model
-    result = invoke("check-contraction", path)
-    assert_one_error_line(result, f"error: {path}: ", "nominal.C: C B_d, the nominal model's")
+    assert invoke("validate", path).exit_code == 0
+    result = invoke("check-contraction", path, "--json")
+    assert result.exit_code == 4, result.output
+    report = json.loads(result.stdout)
+    assert report["status"] == "not_applicable"
+    assert report["norm_2"] is None and report["norm_2_status"] == "not_invertible"
 
 
 # ---------------------------------------------------------------------------------------
@@ -604,7 +610,7 @@ def test_check_contraction_refuses_a_nominal_it_cannot_invert(tmp_path):
 EXAMPLES = {
     "run": 0,
     "validate": {0: 0, 1: 0, 2: 0},
-    "check-contraction": {0: 0, 1: 0, 2: 0, 3: 0},
+    "check-contraction": {0: 0, 1: 0, 2: 0, 3: 0, 4: 0},
 }
 MAX_EXAMPLES = 300
 
@@ -760,8 +766,9 @@ def test_mutated_configs_never_crash_validate_or_check_contraction(kind, data):
                 repr(result.exception),
             )
             assert "Traceback" not in result.output
-            # 3: check-contraction could not state the criterion to its accuracy
-            assert result.exit_code in (0, 1, 2, 3), (command, result.output)
+            # 3: check-contraction could not state the criterion to its accuracy;
+            # 4: the configured law has no linear iteration operator
+            assert result.exit_code in (0, 1, 2, 3, 4), (command, result.output)
             if result.exit_code == 3:
                 assert command == "check-contraction" and "cannot be stated" in result.output
             EXAMPLES[command][result.exit_code] += 1

@@ -567,59 +567,81 @@ def check_contraction_cmd(
     set_: Overrides = None,
     quiet: Quiet = False,
 ) -> None:
-    """Paper eq. 47: is ||I - G_actual G_nominal^-1|| < 1? Exit 0 if so (2-norm), 1 if
-    not, 3 if it cannot be computed to a stated accuracy (ill-conditioned), 2 for a bad
+    """Does the configured law contract? Its own iteration operator (e_{k+1} = (I -
+    G_actual L) e_k; ILC-QP: L = G_nominal^-1, the paper's eq. 47), with eq. 47 beside it.
+    Exit 0 if its 2-norm is below 1 (monotonic convergence guaranteed), 1 if not, 3 if it
+    cannot be computed to a stated accuracy, 4 if the law has no linear iteration operator
+    (ilc_mf, ilc_constrained) or does not learn (mpc, dc, mpc_offset_free), 2 for a bad
     config."""
-    from ilctrack.criterion.contraction import GUARANTEES, check_contraction, require_invertible_nominal
+    from ilctrack.criterion.contraction import check_contraction, require_computable
 
     cfg = _load(config, set_, simulated="check-contraction")
     try:
-        require_invertible_nominal(cfg)  # eq. 47 needs G_nominal^{-1}
+        require_computable(cfg)  # eq. 47, where it is the law's own criterion, needs G_nominal^-1
     except ValueError as exc:
         raise fail(f"{config}: {exc}") from None
     report = check_contraction(cfg)
     if as_json:
         _emit_json(report.to_dict())
     elif not quiet:
-        from rich.table import Table
+        _print_contraction(report)
+    raise typer.Exit(report.exit_code)
 
-        title = "||I - G_actual G_nominal^-1||  (paper eq. 47)"
-        if report.system == "closed_loop":
-            title = "||I - T_actual T_nominal^-1||  (eq. 47 on the closed loops under MPC)"
-        table = Table(title=title)
+
+def _print_contraction(report) -> None:
+    """The law's verdict and figures, then the paper's eq. 47 figures beside them."""
+    from rich.table import Table
+
+    from ilctrack.criterion.contraction import GUARANTEES
+
+    closed = report.system == "closed_loop"
+    name = report.law if report.learner is None else f"{report.law} ({report.learner})"
+    if report.law_operator is not None:
+        table = Table(title=f"the {name} law: ||{report.operator}||")
         table.add_column("measure")
         table.add_column("value", justify="right")
         table.add_column("what it guarantees")
-        for key, figure in report.paper.items():
-            table.add_row(key, _figure_text(figure), GUARANTEES[key])
+        for key, figure in report.law_operator.items():
+            table.add_row(key, _figure_text(figure), report.meaning[key])
         out.print(table)
-        for key, figure in report.paper.items():
+        for key, figure in report.law_operator.items():
             if figure.value is None:
                 err.print(f"{key}: {figure.status}: {printable(figure.reason)}", markup=False)
-        if report.law_operator is not None:
-            law = dict(report.law_operator.items())
-            G = "T_actual" if report.system == "closed_loop" else "G_actual"
-            name = report.law if report.learner is None else f"{report.law} ({report.learner})"
-            out.print(
-                f"the {name} law itself, ||I - {G} L||: "
-                f"2-norm {_figure_text(law['norm_2'])}, "
-                f"inf-norm {_figure_text(law['norm_inf'])}, "
-                f"spectral radius {_figure_text(law['spectral_radius'])}"
+    paper = dict(report.paper.items())
+    G = ("T_actual", "T_nominal") if closed else ("G_actual", "G_nominal")
+    out.print(
+        f"the paper's criterion (eq. 47{' on the closed loops' if closed else ''}), "
+        f"||I - {G[0]} {G[1]}^-1||: "
+        + ", ".join(
+            f"{label} {_figure_text(paper[key])}"
+            for key, label in (
+                ("norm_2", "2-norm"),
+                ("norm_inf", "inf-norm"),
+                ("spectral_radius", "spectral radius"),
             )
-        if report.paper.norm_2 is None:
-            verdict = "cannot be stated (the 2-norm is not computable to its accuracy)"
-        else:
-            verdict = "guaranteed" if report.guaranteed else "NOT guaranteed"
-        if report.system == "closed_loop":
-            out.print(
-                "T: the lifted closed loop under the MPC, from the learned feedforward to y "
-                "(T_actual on the plant, T_nominal on the nominal model)",
-                markup=False,
-            )
-            out.print(f"monotonic convergence of ILC-QP on the closed loop: {verdict}")
-        else:
-            out.print(f"monotonic convergence of ILC-QP in the 2-norm: {verdict}")
-    raise typer.Exit(report.exit_code)
+        )
+        + ("" if report.law_operator is not None else f" ({GUARANTEES['norm_2']})"),
+        markup=False,
+        soft_wrap=True,
+    )
+    if closed:
+        out.print(
+            "T: the lifted closed loop under the MPC, from the learned feedforward to y "
+            "(T_actual on the plant, T_nominal on the nominal model)",
+            markup=False,
+        )
+    verdict = report.verdict
+    text = {
+        "guaranteed": "guaranteed",
+        "not_guaranteed": "NOT guaranteed",
+        "not_computable": "cannot be stated",
+        "not_applicable": "not applicable",
+    }[verdict.status]
+    out.print(
+        f"monotonic convergence of {name}: {text} ({printable(verdict.reason)})",
+        markup=False,
+        soft_wrap=True,
+    )
 
 
 @app.command("validate")

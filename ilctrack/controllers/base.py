@@ -76,6 +76,12 @@ class LawSpec:
     check: Callable[[Any, TrackingProblem], None] = lambda params, problem: None
     learning: bool = True
     learning_matrix: Callable[[Any, TrackingProblem], np.ndarray] | None = None
+    # what check-contraction judges when ``learning_matrix`` is None (criterion.contraction):
+    # ``inverts_nominal`` for a law whose L is G_nominal^{-1} (ILC-QP, eq. 45), whose
+    # operator is the paper's eq. 47 itself (computed without the inverse); otherwise
+    # ``no_linear_update`` says why the law has no linear L (model-free, constrained)
+    inverts_nominal: bool = False
+    no_linear_update: str = ""
     artifacts: Callable[[Controller], dict[str, np.ndarray]] = lambda controller: {}
     validation_note: str = ""  # what validation cannot promise for this law, shown by validate
     # its plans are closed-loop policies (MPC and the laws built on it): a learning

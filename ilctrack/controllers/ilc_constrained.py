@@ -177,4 +177,6 @@ SPEC = LawSpec(
     config=Config,
     build=build,
     check=check,
+    no_linear_update="du is the solution of a QP with inequality constraints, a piecewise "
+    "linear map of e_k: no single L, so I - G_actual L does not exist",
 )

@@ -321,4 +321,6 @@ SPEC = LawSpec(
     config=Config,
     build=build,
     check=check,
+    no_linear_update="its step alpha_k (Barzilai-Borwein) is computed from the errors "
+    "themselves, so du is not a fixed linear map L e_k and I - G_actual L does not exist",
 )

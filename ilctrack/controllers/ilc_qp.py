@@ -142,4 +142,5 @@ SPEC = LawSpec(
     build=build,
     check=check,
     validation_note=INVERSE_NOT_CHECKED,
+    inverts_nominal=True,  # L = G_nominal^{-1}: check-contraction judges eq. 47 itself
 )

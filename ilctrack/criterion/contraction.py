@@ -1,10 +1,20 @@
-"""The convergence criterion for model-based ILC (paper section 4.2, eq. 44-47).
+"""The convergence criterion for ILC (paper section 4.2, eq. 44-47), judged for the
+configured law.
 
 With du_k = L e_k the error of the next trial is e_{k+1} = (I - G_actual L) e_k (eq. 44).
 ILC-QP has L = G_nominal^{-1} (eq. 45-46), so the paper's criterion is
-||I - G_actual G_nominal^{-1}|| < 1 (eq. 47). Any other law with a linear update
-(its ``LawSpec.learning_matrix``: ILC-LQR's L = -K, ILC-PD's bidiagonal L) has its own
-operator, reported too when it is the config's controller.
+||I - G_actual G_nominal^{-1}|| < 1 (eq. 47). Every law with a linear update declares its
+L in its own module (``LawSpec.learning_matrix``: ILC-LQR's L = -K, ILC-PD's bidiagonal
+L, norm-optimal's (G^T Q G + R)^{-1} G^T Q, gradient's beta G^T), or that its L is
+G_nominal^{-1} (``LawSpec.inverts_nominal``: ILC-QP). The verdict and the exit code are
+those of the configured law's own operator; eq. 47 is reported beside it as the paper's
+criterion. The loop settings every learning law shares enter the operator too
+(:mod:`ilctrack.core.filters`): with a learning gain gamma, L becomes gamma L; with a
+Q-filter the update is u_{k+1} = Q(u_k + gamma L e_k), so the iteration is on the input,
+u_{k+1} - u_k = Q (I - gamma L G_actual) (u_k - u_{k-1}), and the error converges to a
+floor, not to zero (Bristow, Tharayil and Alleyne 2006, eq. 11). A law without a linear L
+(model-free ILC's Barzilai-Borwein step, the constrained QP) and a controller that does not
+learn (MPC, collocation) get the status ``not_applicable`` with the reason.
 
 ``mpc_ilc`` learns a feedforward on the closed loop under its MPC, so for it both G are
 the lifted closed loops from the feedforward to the output (the actual plant and the
@@ -37,8 +47,23 @@ GUARANTEES = {
     "spectral_radius": "below 1: e -> 0 as trials go on (asymptotic only; it may grow first); "
     "at or above 1: some error grows without bound",
 }
-# Exit codes of check-contraction: the criterion holds, fails, or cannot be stated.
-GUARANTEED, NOT_GUARANTEED, NOT_COMPUTABLE = 0, 1, 3
+# With a Q-filter the law's operator acts on the change of the input (module docstring).
+INPUT_GUARANTEES = {
+    "norm_2": "below 1: ||u_{k+1} - u_k||_2 falls at every trial, by at least this factor: "
+    "the input converges monotonically, the error to a floor set by Q",
+    "norm_inf": "below 1: max |u_{k+1} - u_k| falls at every trial, by at least this factor",
+    "spectral_radius": "below 1: the input converges (asymptotically only); at or above 1: "
+    "some input grows without bound",
+}
+# Exit codes of check-contraction: the configured law's criterion holds, fails, cannot be
+# stated, or does not exist for this law (2 is a bad config).
+GUARANTEED, NOT_GUARANTEED, NOT_COMPUTABLE, NOT_APPLICABLE = 0, 1, 3, 4
+VERDICT_CODES = {
+    "guaranteed": GUARANTEED,
+    "not_guaranteed": NOT_GUARANTEED,
+    "not_computable": NOT_COMPUTABLE,
+    "not_applicable": NOT_APPLICABLE,
+}
 
 
 @dataclass(frozen=True)
@@ -80,32 +105,101 @@ class OperatorNorms:
 
 
 @dataclass(frozen=True)
+class Verdict:
+    """What check-contraction concludes for the configured law, and its exit code.
+
+    ``status``: ``guaranteed`` (the 2-norm of the law's operator is below 1: monotonic
+    convergence), ``not_guaranteed`` (it is 1 or more), ``not_computable`` (it cannot be
+    stated to its accuracy, or the operator could not be formed) or ``not_applicable`` (no
+    linear iteration operator: the law is not linear, or the controller does not learn).
+    """
+
+    status: str
+    reason: str
+
+    @property
+    def exit_code(self) -> int:
+        return VERDICT_CODES[self.status]
+
+
+@dataclass(frozen=True)
 class ContractionReport:
-    paper: OperatorNorms  # I - G_actual G_nominal^{-1}, eq. 47
+    paper: OperatorNorms  # I - G_actual G_nominal^{-1}, eq. 47: the paper's criterion
     law: str  # the controller the law operator belongs to
-    law_operator: OperatorNorms | None  # I - G_actual L for the config's own law, if linear
+    law_operator: OperatorNorms | None  # the configured law's own operator, if it has one
     # what G is: "plant" (eq. 47 as printed), or "closed_loop" (mpc_ilc: G_actual and
     # G_nominal are the lifted closed loops under its MPC, from the feedforward to y)
     system: str = "plant"
     learner: str | None = None  # mpc_ilc: the learning law of its feedforward
+    operator: str = ""  # the law's operator as an equation, e.g. "I - G_actual L"
+    # what the operator maps: "error" (e_{k+1} = M e_k) or, with a Q-filter, "input"
+    # (u_{k+1} - u_k = M (u_k - u_{k-1}))
+    signal: str = "error"
+    not_applicable: str = ""  # why the configured law has no linear iteration operator
+    not_computable: str = ""  # why its operator could not be formed
+
+    @property
+    def verdict(self) -> Verdict:
+        """The configured law's verdict: its own operator's induced 2-norm below 1."""
+        if self.not_applicable:
+            return Verdict("not_applicable", self.not_applicable)
+        if self.law_operator is None:
+            return Verdict("not_computable", self.not_computable)
+        figure = self.law_operator.figures.norm_2
+        if figure.value is None:
+            return Verdict("not_computable", f"{figure.status}: {figure.reason}")
+        what = "the error" if self.signal == "error" else "the change of the input"
+        value, error = figure.value, (figure.accuracy or 0.0) * max(figure.value, 1.0)
+        text = f"||{self.operator}||_2 = {_beside_one(value)}"
+        if abs(value - 1) <= error:
+            return Verdict(
+                "not_computable", f"{text} is within its stated accuracy {error:.1e} of 1"
+            )
+        if value < 1:
+            return Verdict("guaranteed", f"{text} < 1: {what} falls at every trial")
+        return Verdict(
+            "not_guaranteed",
+            f"{text} >= 1: {what} may grow (the spectral radius says whether it converges at all)",
+        )
 
     @property
     def guaranteed(self) -> bool:
+        """The configured law's operator has 2-norm below 1: monotonic convergence."""
+        return self.verdict.status == "guaranteed"
+
+    @property
+    def paper_guaranteed(self) -> bool:
         """Eq. 47 in the induced 2-norm: monotonic convergence of ||e||_2 for ILC-QP."""
         return self.paper.norm_2 is not None and self.paper.norm_2 < 1
 
     @property
     def exit_code(self) -> int:
-        if self.paper.norm_2 is None:
-            return NOT_COMPUTABLE
-        return GUARANTEED if self.guaranteed else NOT_GUARANTEED
+        return self.verdict.exit_code
+
+    @property
+    def meaning(self) -> dict[str, str]:
+        """What each figure of the law's operator guarantees."""
+        return GUARANTEES if self.signal == "error" else INPUT_GUARANTEES
 
     def to_dict(self) -> dict:
-        """Strict-JSON data: a figure that cannot be stated is null, with its status."""
+        """Strict-JSON data: a figure that cannot be stated is null, with its status. The
+        top-level figures are eq. 47's (the paper's criterion, as before); ``status``,
+        ``guaranteed``, ``reason`` and ``exit_code`` are the configured law's verdict."""
+        verdict = self.verdict
         out = {
             **self.paper.to_dict(),
+            "status": verdict.status,
             "guaranteed": self.guaranteed,
-            "computable": self.paper.norm_2 is not None,
+            "computable": verdict.status in ("guaranteed", "not_guaranteed"),
+            "exit_code": verdict.exit_code,
+            "reason": verdict.reason,
+            "operator": self.operator or None,
+            "signal": self.signal,
+            "paper_criterion": {
+                "operator": "I - G_actual G_nominal^-1 (paper eq. 47)",
+                "guaranteed": self.paper_guaranteed,
+                "computable": self.paper.norm_2 is not None,
+            },
             "condition_nominal": self.paper.figures.condition_nominal,
             "method": self.paper.figures.method,
             "law": self.law,
@@ -118,9 +212,21 @@ class ContractionReport:
             out["law_operator"] = {
                 **law.to_dict(),
                 "guaranteed": law.norm_2 is not None and law.norm_2 < 1,
+                "operator": self.operator,
+                "signal": self.signal,
+                "method": law.figures.method,
             }
-        out["meaning"] = GUARANTEES
+        out["meaning"] = self.meaning
         return out
+
+
+def _beside_one(value: float) -> str:
+    """``value`` with 4 significant digits, or as many more as it takes not to read as 1."""
+    for digits in range(4, 18):
+        text = f"{value:.{digits}g}"
+        if (float(text) < 1) == (value < 1) and (float(text) > 1) == (value > 1):
+            return text
+    return repr(value)
 
 
 def iteration_operator(G_actual: np.ndarray, L: np.ndarray) -> np.ndarray:
@@ -152,9 +258,131 @@ def require_invertible_nominal(cfg: ExperimentConfig) -> None:
     finite_markov(experiment.actual_plant("check-contraction"), problem.N, "plant")
 
 
+def needs_nominal_inverse(cfg: ExperimentConfig) -> bool:
+    """Whether the configured law's own verdict needs G_nominal^{-1} (ILC-QP, eq. 47 itself,
+    also as the learning law of mpc_ilc). Check-contraction refuses a nominal model it cannot
+    invert only then; for any other law eq. 47 is reported with its status
+    (``not_square``, ``not_invertible``) beside the law's own verdict."""
+    from ilctrack.controllers import REGISTRY
+
+    params = cfg.controller
+    spec = REGISTRY[params.kind]
+    learning = getattr(params, "learning", None)
+    if spec.learns_on is not None and learning is not None:
+        spec = REGISTRY[learning.kind]
+    return spec.inverts_nominal
+
+
+def require_computable(cfg: ExperimentConfig) -> None:
+    """What check-contraction needs before it starts: ValueError("dotted.field: problem")
+    when the plant's Markov parameters overflow, or when the configured law's own criterion
+    is eq. 47 and G_nominal cannot be inverted (:func:`require_invertible_nominal`)."""
+    if needs_nominal_inverse(cfg):
+        require_invertible_nominal(cfg)
+        return
+    experiment = build_experiment(cfg)
+    finite_markov(experiment.actual_plant("check-contraction"), experiment.problem.N, "plant")
+
+
+def _lifted_q_filter(q_filter, dt: float, N: int, channels: int) -> np.ndarray:
+    """The Q-filter as a lifted ``(N channels, N channels)`` matrix, time-major: the filter
+    is linear (forward-backward Butterworth with linear end padding), so its columns are
+    the responses to unit impulses; it acts on each channel alike."""
+    from ilctrack.core.filters import QFilter
+
+    Q = QFilter(q_filter.cutoff_hz, q_filter.order, dt, q_filter.padding)
+    per_channel = Q.apply(np.eye(N))  # column s: Q applied to the impulse at sample s
+    return np.kron(per_channel, np.eye(channels))
+
+
+def _scaled(model, gain: float):
+    """``model`` with its output scaled by ``gain`` (so its G is gain G)."""
+    from dataclasses import replace
+
+    return replace(model, C=gain * model.C)
+
+
+def _law_operator(spec, params, problem, plant, paper: OperatorNorms, markov) -> dict:
+    """The configured law's iteration operator and its figures (module docstring), as the
+    keyword arguments of :class:`ContractionReport`."""
+    N = problem.N
+    gamma = float(getattr(params, "learning_gain", 1.0))
+    q_filter = getattr(params, "q_filter", None)
+    gain_text = "" if gamma == 1.0 else f"{gamma:g} "
+    if q_filter is None:
+        operator, signal = f"I - {gain_text}G_actual L", "error"
+    else:
+        operator, signal = f"Q (I - {gain_text}L G_actual)", "input"
+    if spec.inverts_nominal:
+        operator = operator.replace("L", "G_nominal^-1")
+    result = {"operator": operator, "signal": signal}
+    if not spec.inverts_nominal and spec.learning_matrix is None:
+        return {**result, "law_operator": None, "operator": ""}
+    if not problem.dense:
+        if spec.inverts_nominal and q_filter is None:
+            # eq. 47 on the simulated operators (norms.operator_criterion): I - gamma G_a G_n^-1
+            actual = SimulatedLifted(_scaled(plant, gamma), N)
+            figures = operator_criterion(actual, SimulatedLifted(problem.nominal, N))
+            return {**result, "law_operator": OperatorNorms(figures)}
+        return {
+            **result,
+            "law_operator": None,
+            "not_computable": f"the law's L is formed as a dense matrix only up to the dense "
+            f"size; this trial (N = {N}) is above it",
+        }
+    markov_actual, markov_nominal = markov
+    if spec.inverts_nominal and q_filter is None:
+        if gamma == 1.0:
+            return {**result, "law_operator": paper}  # eq. 47 itself
+        figures = paper_criterion(gamma * markov_actual, markov_nominal)  # I - gamma G_a G_n^-1
+        return {**result, "law_operator": OperatorNorms(figures)}
+    try:
+        if spec.inverts_nominal:
+            L = _nominal_inverse(paper, markov_nominal)
+        else:
+            L = spec.learning_matrix(params, problem)  # the law the run uses, du = L e
+    except SolverFailure as failure:  # the law's own gain cannot be computed
+        failed = Figure.failed("solver_failed", str(failure))
+        figures = CriterionFigures(failed, failed, failed, None, "the law's L")
+        return {**result, "law_operator": OperatorNorms(figures)}
+    except _NotComputable as reason:
+        return {**result, "law_operator": None, "not_computable": str(reason)}
+    G_actual = plant.lifted(N)
+    with np.errstate(all="ignore"):
+        if q_filter is None:
+            M = iteration_operator(G_actual, gamma * L)
+            block = problem.nominal.noutputs
+        else:
+            Q = _lifted_q_filter(q_filter, problem.dt, N, problem.nominal.ninputs)
+            M = Q @ (np.eye(L.shape[0]) - gamma * L @ G_actual)
+            block = problem.nominal.ninputs
+    return {**result, "law_operator": OperatorNorms(operator_figures(M, block=block))}
+
+
+class _NotComputable(Exception):
+    """The law's operator cannot be formed accurately; the message says why."""
+
+
+def _nominal_inverse(paper: OperatorNorms, markov_nominal: np.ndarray) -> np.ndarray:
+    """G_nominal^{-1} as a dense lifted matrix (from its Markov parameters by block forward
+    substitution), only where eq. 47's figures were computable to their accuracy: the same
+    conditioning bounds the inverse's use here."""
+    from ilctrack.criterion.norms import inverse_markov_parameters, lifted_toeplitz
+
+    if paper.norm_2 is None:
+        raise _NotComputable(
+            "ILC-QP with a Q-filter needs G_nominal^-1, and eq. 47 is not computable to its "
+            f"accuracy ({paper.figures.norm_2.status})"
+        )
+    inverse = inverse_markov_parameters(markov_nominal)
+    if inverse is None:
+        raise _NotComputable("the Markov parameters of G_nominal^-1 overflow")
+    return lifted_toeplitz(inverse)
+
+
 def check_contraction(cfg: ExperimentConfig) -> ContractionReport:
-    """The figures of eq. 47 for ``cfg`` (see :func:`require_invertible_nominal` for what
-    must hold first), and of its law's own operator when the law is linear."""
+    """The verdict of the configured law's own iteration operator, with the figures of
+    eq. 47 beside it (see :func:`require_computable` for what must hold first)."""
     experiment = build_experiment(cfg)
     problem, plant, spec = experiment.problem, experiment.plant_model, experiment.spec
     N = problem.N
@@ -164,35 +392,28 @@ def check_contraction(cfg: ExperimentConfig) -> ContractionReport:
         learned = spec.learns_on(params, problem, plant)
         plant, problem, spec, params = learned.actual, learned.problem, learned.spec, learned.params
         system, learner = "closed_loop", spec.kind
+    context = {"law": cfg.controller.kind, "system": system, "learner": learner}
     if not problem.dense:
-        # long trials: the same figures on the simulated operators (criterion docstring);
-        # a law's own operator needs its dense L and is not stated
+        # long trials: the same figures on the simulated operators (criterion docstring)
         actual = SimulatedLifted(plant, N)
         paper = OperatorNorms(operator_criterion(actual, SimulatedLifted(problem.nominal, N)))
-        return ContractionReport(
-            paper=paper, law=cfg.controller.kind, law_operator=None, system=system, learner=learner
+        markov = None
+    else:
+        with np.errstate(all="ignore"):
+            markov = (plant.markov_parameters(N), problem.nominal.markov_parameters(N))
+        paper = OperatorNorms(paper_criterion(*markov))
+    if not spec.learning:
+        reason = (
+            f"{spec.kind} does not learn: every trial runs the same controller, so there is "
+            "no iteration from trial to trial to contract"
         )
-    with np.errstate(all="ignore"):
-        markov_actual = plant.markov_parameters(N)
-        markov_nominal = problem.nominal.markov_parameters(N)
-    paper = OperatorNorms(paper_criterion(markov_actual, markov_nominal))
-    law_operator = None
-    if spec.learning_matrix is not None:
-        # the law the run uses, du = L e (for ILC-LQR, L = -K of eq. 32)
-        try:
-            L = spec.learning_matrix(params, problem)
-        except SolverFailure as failure:  # the law's own gain cannot be computed
-            failed = Figure.failed("solver_failed", str(failure))
-            figures = CriterionFigures(failed, failed, failed, None, "the law's L")
-        else:
-            with np.errstate(all="ignore"):
-                M = iteration_operator(plant.lifted(N), L)
-            figures = operator_figures(M)
-        law_operator = OperatorNorms(figures)
-    return ContractionReport(
-        paper=paper,
-        law=cfg.controller.kind,
-        law_operator=law_operator,
-        system=system,
-        learner=learner,
-    )
+        return ContractionReport(paper=paper, law_operator=None, not_applicable=reason, **context)
+    if not spec.inverts_nominal and spec.learning_matrix is None:
+        reason = spec.no_linear_update or f"{spec.kind} declares no linear learning matrix L"
+        return ContractionReport(
+            paper=paper, law_operator=None, not_applicable=f"{spec.kind}: {reason}", **context
+        )
+    found = _law_operator(spec, params, problem, plant, paper, markov)
+    if system == "closed_loop":
+        found["operator"] = found["operator"].replace("G_", "T_")
+    return ContractionReport(paper=paper, **found, **context)

@@ -426,7 +426,38 @@ def _paper_norms(
     return fig_2, fig_inf, condition
 
 
-def operator_figures(M: np.ndarray, *, tolerance: float = DEFAULT_TOLERANCE) -> CriterionFigures:
+def lifted_toeplitz(markov: np.ndarray) -> np.ndarray:
+    """The lifted block lower-triangular Toeplitz matrix ``(N p, N m)`` of Markov
+    parameters ``(N, p, m)`` (paper eq. 17, time-major)."""
+    return _lifted(np.asarray(markov, dtype=float))
+
+
+def inverse_markov_parameters(markov: np.ndarray) -> np.ndarray | None:
+    """Markov parameters ``(N, m, p)`` of ``G^{-1}`` for ``G``'s ``(N, p, p)`` (block forward
+    substitution, the module docstring's step 1); None if they overflow."""
+    return _inverse_markov(np.asarray(markov, dtype=float))
+
+
+def _block_lower_triangular(X: np.ndarray, block: int) -> bool:
+    """Whether ``X`` ``(n, n)`` is exactly zero above its ``block x block`` diagonal blocks."""
+    n = X.shape[0]
+    if n % block:
+        return False
+    rows = np.arange(n)[:, None] // block
+    cols = np.arange(n)[None, :] // block
+    return not np.any(X[cols > rows])
+
+
+def _diagonal_blocks(X: np.ndarray, block: int) -> np.ndarray:
+    """The distinct diagonal blocks ``(k, block, block)`` of ``X`` (a Toeplitz one has one)."""
+    n = X.shape[0] // block
+    blocks = X.reshape(n, block, n, block)[np.arange(n), :, np.arange(n), :]
+    return np.unique(blocks, axis=0)
+
+
+def operator_figures(
+    M: np.ndarray, *, block: int = 1, tolerance: float = DEFAULT_TOLERANCE
+) -> CriterionFigures:
     """The three figures of an explicit iteration operator ``M`` ``(n, n)``, e.g. ``I - G_a L``.
 
     ``M`` is taken as exact: the error bounds cover only the rounding of this computation.
@@ -438,7 +469,13 @@ def operator_figures(M: np.ndarray, *, tolerance: float = DEFAULT_TOLERANCE) -> 
     ``I - G_a G_n^{-1}``, one eigenvalue N times over, where eigvals errs by O(1)) this
     exceeds the tolerance and the figure is ``ill_conditioned``; use
     :func:`paper_criterion` there. An exactly lower-triangular ``M`` is read off its
-    diagonal instead (exact). ``condition_nominal`` is None: there is no nominal model.
+    diagonal instead (exact). More generally, when ``M`` is exactly block lower triangular
+    in ``block x block`` blocks (``block`` = noutputs for ``I - G_a L`` with a block
+    lower-triangular L, e.g. P/PD-type ILC: ``M`` is then block lower-triangular
+    Toeplitz), its eigenvalues are those of its diagonal blocks (the determinant of a block
+    triangular matrix is the product of its diagonal blocks' determinants), and the
+    spectral radius is that of the diagonal blocks, each bounded as above: for ILC-PD,
+    ``rho(I - (C B_d)(kp + kd))``. ``condition_nominal`` is None: there is no nominal model.
     """
     M = np.asarray(M, dtype=float)
     method = "dense SVD, row sums and eigenvalues of the explicit operator M"
@@ -472,6 +509,16 @@ def operator_figures(M: np.ndarray, *, tolerance: float = DEFAULT_TOLERANCE) -> 
     if not np.any(np.triu(X, 1)):
         rho = float(np.abs(np.diag(X)).max())
         fig_rho = judged(rho, EPS * rho, "lower triangular: the diagonal", "rho(M)")
+    elif block > 1 and _block_lower_triangular(X, block):
+        try:
+            rho, error = 0.0, 0.0
+            for diagonal in _diagonal_blocks(X, block):
+                # a block moves by no more than M: the same perturbation bound as below
+                rho_i, error_i = _eigen_error(diagonal, u * norm_2)
+                rho, error = max(rho, rho_i), max(error, error_i)
+            fig_rho = judged(rho, error, "block lower triangular: its diagonal blocks", "rho(M)")
+        except np.linalg.LinAlgError as error:
+            fig_rho = Figure.failed("not_converged", f"eigenvalues of M did not converge: {error}")
     else:
         try:
             rho, error = _eigen_error(X, u * norm_2)

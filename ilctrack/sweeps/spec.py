@@ -358,12 +358,12 @@ CRITERION_COLUMNS = ("norm_2", "norm_inf", "spectral_radius")
 def contraction_figures(cfg) -> dict[str, Any]:
     """Eq. 47's figures (``eq47_*``) and the law's own operator's (``law_*``), null with
     a status when they cannot be given."""
-    from ilctrack.criterion.contraction import check_contraction, require_invertible_nominal
+    from ilctrack.criterion.contraction import check_contraction, require_computable
 
     row: dict[str, Any] = {f"{p}_{c}": None for p in ("eq47", "law") for c in CRITERION_COLUMNS}
     row.update(eq47_status=None, eq47_reason="", law_status=None)
     try:
-        require_invertible_nominal(cfg)
+        require_computable(cfg)
     except ValueError as exc:
         row.update(eq47_status="not_applicable", eq47_reason=str(exc))
         return row
