@@ -31,7 +31,7 @@ def test_paper_plant_gives_exactly_the_mismatch_factor():
         (0.8, "converged"),
         (1.5, "converged"),
         (1.99, "max_iterations"),
-        (2.01, "diverged"),  # grows 1 % a trial: sustained growth, seen after 5 trials
+        (2.01, "diverged"),  # grows 1 % a trial: sustained growth, seen after 10 trials
         (2.5, "diverged"),
         (3.0, "diverged"),
     ],

@@ -16,9 +16,9 @@ def test_sustained_growth_is_reported_as_diverged_within_a_few_trials(gain):
     result = run_experiment(make_config("ilc_qp", plant=velocity_gain_plant(gain)))
     history = np.asarray(result.error_history)
     np.testing.assert_allclose(history[1:] / history[:-1], gain - 1, rtol=1e-6)
-    assert result.status == "diverged" and len(history) == 6  # 5 rising trials
-    assert result.message.startswith("sustained growth: the error rose at each of the last 5")
-    assert f"{(gain - 1) ** 5:.3g} times the first" in result.message
+    assert result.status == "diverged" and len(history) == 11  # 10 rising trials
+    assert result.message.startswith("sustained growth: the error rose at each of the last 10")
+    assert f"{(gain - 1) ** 10:.3g} times the first" in result.message
 
 
 def test_growth_window_zero_keeps_the_old_bound_only():

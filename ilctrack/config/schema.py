@@ -84,7 +84,7 @@ class LearningConfig(ScoredConfig):
         1e6, gt=1, description="Diverged when norm(e) > this times the first trial's norm(e)."
     )
     growth_window: Integer = Field(
-        5,
+        10,  # ilctrack.experiment.stopping: measured against P/PD-type ILC's transients
         ge=0,
         description="Diverged when norm(e) rose at each of this many consecutive trials and "
         "stands above the first trial's (sustained growth, seen early); 0: never.",

@@ -8,11 +8,9 @@ hands their measurements back to its pure update.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import StrEnum
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -24,17 +22,10 @@ from ilctrack.experiment.plant import SimulatedPlant
 from ilctrack.core.signals import NormKind, error_norm
 from ilctrack.core.solve import SolverFailure
 from ilctrack.experiment.sources import TrialSource
+from ilctrack.experiment.stopping import RunStatus, stop_status
 
 if TYPE_CHECKING:
     from ilctrack.config.experiment import ExperimentConfig
-
-
-class RunStatus(StrEnum):
-    CONVERGED = "converged"  # norm(e) < tolerance
-    MAX_ITERATIONS = "max_iterations"  # a learning law ran every update without converging
-    COMPLETED = "completed"  # a controller that does not learn (dc, mpc) ran its trials
-    DIVERGED = "diverged"  # non-finite error, or past divergence_factor x the first error
-    SOLVER_FAILED = "solver_failed"  # a solve did not end optimal; see solver_status
 
 
 OnTrial = Callable[[int, float], None]
@@ -129,12 +120,11 @@ class _Trials:
         self.reference = reference
         self.norm, self.tolerance, self.divergence_factor = norm, tolerance, divergence_factor
         self.growth_window = growth_window
-        self.rising = 0  # consecutive trials whose error rose
+        self.message = ""  # why the rule stopped the run, when it did
         self.inputs: list[np.ndarray] = []
         self.outputs: list[np.ndarray] = []
         self.errors: list[float] = []
         self.on_trial = on_trial
-        self.bound = math.inf
         self.noise_free: list[float] = []
         self.keep_all = keep_all
 
@@ -154,16 +144,14 @@ class _Trials:
         self.errors.append(size)
         if self.on_trial is not None:
             self.on_trial(len(self.errors) - 1, size)
-        if not math.isfinite(size) or size > self.bound:
-            return RunStatus.DIVERGED
-        if size < self.tolerance:
-            return RunStatus.CONVERGED
-        self.rising = self.rising + 1 if len(self.errors) > 1 and size > self.errors[-2] else 0
-        if self.growth_window and self.rising >= self.growth_window and size > self.errors[0]:
-            return RunStatus.DIVERGED
-        if len(self.errors) == 1 and self.divergence_factor is not None:
-            self.bound = self.divergence_factor * size
-        return None
+        # the stopping rule (ilctrack.experiment.stopping)
+        status, self.message = stop_status(
+            self.errors,
+            tolerance=self.tolerance,
+            divergence_factor=self.divergence_factor,
+            growth_window=self.growth_window,
+        )
+        return status
 
 
 def _run(source: TrialSource, plan, N: int) -> tuple[np.ndarray, np.ndarray]:
@@ -249,20 +237,7 @@ def run_experiment(
     if built is not None:  # what the controller made, as it stands after the last trial
         artifacts = experiment.spec.artifacts(built)
     if status == RunStatus.DIVERGED:
-        last = trials.errors[-1]
-        if math.isfinite(last) and last <= trials.bound:
-            message = (
-                f"sustained growth: the error rose at each of the last {trials.rising} trials, "
-                f"to {last / trials.errors[0]:.3g} times the first trial's "
-                f"(controller.growth_window = {trials.growth_window})"
-            )
-        elif math.isfinite(last):
-            message = (
-                f"error norm {last:.3g} exceeded the bound {trials.bound:.3g} "
-                f"(divergence_factor x the first trial's error)"
-            )
-        else:
-            message = f"trial {len(trials.errors) - 1}'s error is not a finite number: it blew up"
+        message = trials.message
     if status == RunStatus.MAX_ITERATIONS and _noisy(source):
         message = (
             f"stopped at max_iterations without reaching tolerance {params.tolerance:g}: "
