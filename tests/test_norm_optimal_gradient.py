@@ -149,6 +149,12 @@ def test_the_riccati_sweep_equals_the_dense_gain_with_weights_per_channel():
         q = lifted_weights(list(rng.uniform(0.5, 2, p)), p, problem.N)
         r = lifted_weights(list(rng.uniform(1e-3, 1e-2, m)), m, problem.N)
         e = rng.normal(size=problem.N * p)
-        dense = _dense_gain(problem.G.matrix, q, r)(e)
-        sweep = _riccati_gain(problem.nominal, problem.N, q, r)(e)
-        np.testing.assert_allclose(sweep, dense, rtol=1e-9, atol=1e-9 * np.abs(dense).max())
+        u = rng.normal(size=problem.N * m)
+        for s in (
+            np.zeros(problem.N * m),
+            lifted_weights(list(rng.uniform(0, 0.05, m)), m, problem.N),
+        ):
+            # with the input cost S (and without: the law as before)
+            dense = _dense_gain(problem.G.matrix, q, r, s)(e, u)
+            sweep = _riccati_gain(problem.nominal, problem.N, q, r, s)(e, u)
+            np.testing.assert_allclose(sweep, dense, rtol=1e-9, atol=1e-9 * np.abs(dense).max())

@@ -566,6 +566,15 @@ def check_contraction_cmd(
     as_json: AsJson = False,
     set_: Overrides = None,
     quiet: Quiet = False,
+    plot: Annotated[
+        str | None,
+        typer.Option(
+            "--plot",
+            help="Write the frequency-domain criterion |Q (1 - e^{jw lead} L P)| against "
+            "frequency, with the line at 1, to this image file (laws with a time-invariant L: "
+            "ilc_pd, ilc_fir).",
+        ),
+    ] = None,
 ) -> None:
     """Does the configured law contract? Its own iteration operator (e_{k+1} = (I -
     G_actual L) e_k; ILC-QP: L = G_nominal^-1, the paper's eq. 47), with eq. 47 beside it.
@@ -581,10 +590,25 @@ def check_contraction_cmd(
     except ValueError as exc:
         raise fail(f"{config}: {exc}") from None
     report = check_contraction(cfg)
+    if plot is not None and report.frequency is None:
+        raise fail(
+            f"--plot: {cfg.controller.kind} has no time-invariant learning filter L, so there "
+            "is no frequency-domain criterion to draw (ilc_pd and ilc_fir have one)"
+        )
     if as_json:
         _emit_json(report.to_dict())
     elif not quiet:
         _print_contraction(report)
+    if plot is not None:
+        from ilctrack.plots.contraction import plot_frequency_criterion
+
+        figure = plot_frequency_criterion(report.frequency, title=f"{report.law}: frequency criterion")
+        try:
+            figure.savefig(plot, dpi=120)
+        except (OSError, ValueError) as exc:
+            raise fail(f"--plot: cannot write {plot}: {exc}") from None
+        if not quiet:
+            err.print(f"written: {printable(plot)}", markup=False)
     raise typer.Exit(report.exit_code)
 
 
@@ -629,6 +653,23 @@ def _print_contraction(report) -> None:
             "T: the lifted closed loop under the MPC, from the learned feedforward to y "
             "(T_actual on the plant, T_nominal on the nominal model)",
             markup=False,
+        )
+    if report.frequency is not None:
+        import math
+
+        from ilctrack.criterion.contraction import beside_one
+
+        frequency = report.frequency
+        peak = (
+            f"{beside_one(frequency.peak)} at {frequency.peak_hz:.3g} Hz"
+            if math.isfinite(frequency.peak)
+            else "unbounded (a pole on the unit circle)"
+        )
+        out.print(
+            f"frequency criterion, max over w of {frequency.operator}: {peak} "
+            f"({'below' if frequency.satisfied else 'not below'} 1; {frequency.note})",
+            markup=False,
+            soft_wrap=True,
         )
     verdict = report.verdict
     text = {

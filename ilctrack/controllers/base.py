@@ -82,6 +82,13 @@ class LawSpec:
     # ``no_linear_update`` says why the law has no linear L (model-free, constrained)
     inverts_nominal: bool = False
     no_linear_update: str = ""
+    # for a law whose L is a time-invariant filter, ``learning_filter(params, problem)``
+    # returns its taps ``(ntaps, ninputs, noutputs)`` and lead (du[t] = sum_j taps[j]
+    # e[t + lead - j]): check-contraction then states the frequency-domain criterion
+    learning_filter: Callable[[Any, TrackingProblem], tuple[np.ndarray, int]] | None = None
+    # for a law whose update also feeds back the input, du = L e - F u (norm-optimal ILC
+    # with an input cost), ``input_matrix(params, problem)`` returns F (None when it is 0)
+    input_matrix: Callable[[Any, TrackingProblem], np.ndarray | None] | None = None
     artifacts: Callable[[Controller], dict[str, np.ndarray]] = lambda controller: {}
     validation_note: str = ""  # what validation cannot promise for this law, shown by validate
     # its plans are closed-loop policies (MPC and the laws built on it): a learning

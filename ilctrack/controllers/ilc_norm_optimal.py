@@ -1,7 +1,16 @@
 """``ilc_norm_optimal``: norm-optimal ILC (Amann, Owens and Rogers 1996)::
 
-    du = argmin ||e_k - G du||_Q^2 + ||du||_R^2 = (G^T Q G + R)^{-1} G^T Q e_k
+    du = argmin ||e_k - G du||_Q^2 + ||du||_R^2 + ||u_k + du||_S^2
+       = (G^T Q G + R + S)^{-1} (G^T Q e_k - S u_k)
     u_{k+1} = u_k + du
+
+``S`` (default 0) weights the next input itself, the input cost of Amann, Owens and Rogers
+(IterativeLearningControl2.jl's ``OptimizationILC`` with its rho): with S = 0 the law is
+du = L e_k as below. With S > 0 the fixed point is not e = 0 but, on the nominal model
+(G_actual = G), the input u* = (G^T Q G + S)^{-1} G^T Q (r - y_free) that minimises
+||e||_Q^2 + ||u||_S^2: the input cost trades tracking for smaller inputs, and the
+iteration on the input is u_{k+1} - u* = (I - (G^T Q G + R + S)^{-1} (G^T Q G_actual + S))
+(u_k - u*), which check-contraction judges for this law when S > 0.
 
 on the nominal model G, with Q = diag(q) over every sample (one weight per output) and
 R = diag(r) (one weight per input). Lifted, du = L e_k with L = (G^T Q G + R)^{-1} G^T Q,
@@ -40,11 +49,16 @@ from ilctrack.core.signals import lift, unlift
 
 
 class ILCNormOptimalConfig(LearningConfig):
-    """Norm-optimal ILC: du = (G^T Q G + R)^{-1} G^T Q e_k on the nominal model."""
+    """Norm-optimal ILC: du = (G^T Q G + R + S)^{-1} (G^T Q e_k - S u_k) on the nominal model."""
 
     kind: Literal["ilc_norm_optimal"] = "ilc_norm_optimal"
     Q: Levels = Field(1.0, description="Error weight: one number or one per output (> 0).")
     R: Levels = Field(1e-6, description="Input-change weight: one number or one per input (> 0).")
+    S: Levels = Field(
+        0.0,
+        description="Input weight on ||u_{k+1}||_S^2: one number or one per input (>= 0); "
+        "0 (the default): none, the error converges to 0.",
+    )
 
 
 Config = ILCNormOptimalConfig  # the name every law module gives its config model
@@ -67,24 +81,27 @@ def check_levels(levels, width: int, field: str, what: str, positive: bool = Tru
         raise ValueError(f"{field}: must be {'> 0' if positive else '>= 0'}, got {levels}")
 
 
-def _dense_gain(G: np.ndarray, q: np.ndarray, r: np.ndarray):
-    """(G^T Q G + R) factored once; ``apply(e)`` returns L e. Dense: G is a matrix here
-    (to move to an operator path, solve G^T Q G + R with conjugate gradients)."""
+def _dense_gain(G: np.ndarray, q: np.ndarray, r: np.ndarray, s: np.ndarray):
+    """(G^T Q G + R + S) factored once; ``apply(e, u)`` returns du = H^{-1} (G^T Q e - S u).
+    Dense: G is a matrix here (to move to an operator path, solve with conjugate gradients).
+    ``q``, ``r``, ``s`` are the lifted diagonal weights."""
     H = G.T @ (q[:, None] * G)
-    H[np.diag_indices_from(H)] += r
+    H[np.diag_indices_from(H)] += r + s
     factor = scipy.linalg.cho_factor(H, check_finite=False)
 
-    def apply(e: np.ndarray) -> np.ndarray:
-        return scipy.linalg.cho_solve(factor, G.T @ (q * e), check_finite=False)
+    def apply(e: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return scipy.linalg.cho_solve(factor, G.T @ (q * e) - s * u, check_finite=False)
 
     return apply
 
 
-def _riccati_gain(model, N: int, q: np.ndarray, r: np.ndarray):
-    """``apply(e)`` returns L e by a Riccati sweep over the trial, the state-space form of
+def _riccati_gain(model, N: int, q: np.ndarray, r: np.ndarray, s: np.ndarray):
+    """``apply(e, u)`` returns du by a Riccati sweep over the trial, the state-space form of
     norm-optimal ILC (Amann, Owens and Rogers): du minimises
-    sum_t ||e[t] - y[t]||_Q^2 + ||du[t]||_R^2 with x_{t+1} = A x_t + B du_t, x_0 = 0 and
-    y[t] = C x_{t+1} = C A x_t + C B du_t (the package's signal convention).
+    sum_t ||e[t] - y[t]||_Q^2 + ||du[t]||_R^2 + ||u[t] + du[t]||_S^2 with
+    x_{t+1} = A x_t + B du_t, x_0 = 0 and y[t] = C x_{t+1} = C A x_t + C B du_t (the
+    package's signal convention). The input cost is du'S du + 2 (S u)'du + const: S joins R
+    in the Riccati recursion and -S u[t] the linear term of each stage.
 
     The value function is V_t(x) = x'P_t x - 2 s_t'x + const and du_t = k_t - K_t x_t. P_t
     and K_t come from one backward recursion per run, stopped once P_t is stationary (to
@@ -97,7 +114,8 @@ def _riccati_gain(model, N: int, q: np.ndarray, r: np.ndarray):
 
     A, B, C = model.A, model.B, model.C
     p, m, n = C.shape[0], B.shape[1], A.shape[0]
-    Q, R = np.diag(q[:p]), np.diag(r[:m])
+    Q, R, S = np.diag(q[:p]), np.diag(r[:m]), s[:m]
+    R = R + np.diag(S)
     Cx, Du = C @ A, C @ B
     P = np.zeros((n, n))
     gains: list[tuple[np.ndarray, np.ndarray]] = []  # (K_t, H_t^{-1}) from t = N-1 down
@@ -118,9 +136,10 @@ def _riccati_gain(model, N: int, q: np.ndarray, r: np.ndarray):
     F = A - B @ K_ss
     QDu, QCx = Q @ Du, Q @ Cx
 
-    def apply(e_lifted: np.ndarray) -> np.ndarray:
+    def apply(e_lifted: np.ndarray, u_lifted: np.ndarray) -> np.ndarray:
         e = e_lifted.reshape(N, p)
-        b_all, c_all = e @ QDu, e @ QCx  # Du^T Q e_t (N, m), Cx^T Q e_t (N, n)
+        # Du^T Q e_t - S u_t (N, m), Cx^T Q e_t (N, n)
+        b_all, c_all = e @ QDu - S * u_lifted.reshape(N, m), e @ QCx
         s_next = np.empty((N, n))  # s_{t+1} for every t
         k = np.empty((N, m))
         s = np.zeros(n)
@@ -152,7 +171,7 @@ def _riccati_gain(model, N: int, q: np.ndarray, r: np.ndarray):
 
 
 class NormOptimalLaw:
-    def __init__(self, problem: TrackingProblem, *, Q, R, init: str, max_iterations: int):
+    def __init__(self, problem: TrackingProblem, *, Q, R, S=0.0, init: str, max_iterations: int):
         model, N = problem.nominal, problem.N
         self.problem = problem
         self.G = problem.G
@@ -160,10 +179,11 @@ class NormOptimalLaw:
         self.max_trials = max_iterations + 1
         self.q = lifted_weights(Q, model.noutputs, N)
         self.r = lifted_weights(R, model.ninputs, N)
+        self.s = lifted_weights(S, model.ninputs, N)
         if problem.dense:
-            self._gain = _dense_gain(self.G.matrix, self.q, self.r)
+            self._gain = _dense_gain(self.G.matrix, self.q, self.r, self.s)
         else:
-            self._gain = _riccati_gain(problem.nominal, N, self.q, self.r)
+            self._gain = _riccati_gain(problem.nominal, N, self.q, self.r, self.s)
         self._ninputs = model.ninputs
 
     def start(self):
@@ -174,7 +194,7 @@ class NormOptimalLaw:
 
     def update(self, state: State, trial: Trial, measured) -> Update:
         e = lift(trial.e)
-        du = self._gain(e)
+        du = self._gain(e, lift(trial.u))
         predicted = e - self.G.matvec(du)
         size = float(np.sqrt(e @ (self.q * e)))
         ratio = float(np.sqrt(predicted @ (self.q * predicted))) / max(size, np.finfo(float).tiny)
@@ -185,35 +205,55 @@ def check(params: Config, problem: TrackingProblem) -> None:
     model = problem.nominal
     check_levels(params.Q, model.noutputs, "controller.Q", "output")
     check_levels(params.R, model.ninputs, "controller.R", "input")
+    check_levels(params.S, model.ninputs, "controller.S", "input", positive=False)
     type(problem.G).check_size(problem.N, model.ninputs, model.noutputs, "ilc_norm_optimal")
 
 
 def build(params: Config, problem: TrackingProblem) -> NormOptimalLaw:
     return NormOptimalLaw(
-        problem, Q=params.Q, R=params.R, init=params.init, max_iterations=params.max_iterations
+        problem,
+        Q=params.Q,
+        R=params.R,
+        S=params.S,
+        init=params.init,
+        max_iterations=params.max_iterations,
     )
 
 
-def learning_matrix(params: Config, problem: TrackingProblem) -> np.ndarray:
-    """L = (G^T Q G + R)^{-1} G^T Q, dense."""
+def _hessian(params: Config, problem: TrackingProblem):
     model, N = problem.nominal, problem.N
     G = problem.G.matrix
     q = lifted_weights(params.Q, model.noutputs, N)
     r = lifted_weights(params.R, model.ninputs, N)
-    H = G.T @ (q[:, None] * G) + np.diag(r)
+    s = lifted_weights(params.S, model.ninputs, N)
+    return G, q, s, G.T @ (q[:, None] * G) + np.diag(r + s)
+
+
+def learning_matrix(params: Config, problem: TrackingProblem) -> np.ndarray:
+    """L = (G^T Q G + R + S)^{-1} G^T Q, dense."""
+    G, q, _, H = _hessian(params, problem)
     return np.linalg.solve(H, G.T * q)
+
+
+def input_matrix(params: Config, problem: TrackingProblem) -> np.ndarray | None:
+    """F = (G^T Q G + R + S)^{-1} S of du = L e - F u, dense; None when S = 0."""
+    _, _, s, H = _hessian(params, problem)
+    if not np.any(s):
+        return None
+    return np.linalg.solve(H, np.diag(s))
 
 
 SPEC = LawSpec(
     kind="ilc_norm_optimal",
     label="ILC-NO",
     summary="norm-optimal ILC (Amann, Owens, Rogers): the input change minimising "
-    "||e - G du||_Q^2 + ||du||_R^2 on the nominal model",
-    equation="u_{k+1} = u_k + (G^T Q G + R)^{-1} G^T Q e_k",
+    "||e - G du||_Q^2 + ||du||_R^2 (+ ||u + du||_S^2) on the nominal model",
+    equation="u_{k+1} = u_k + (G^T Q G + R + S)^{-1} (G^T Q e_k - S u_k)",
     model_required="nominal model (G_nominal)",
     plant_access="one open-loop trial per update",
     config=Config,
     build=build,
     check=check,
     learning_matrix=learning_matrix,
+    input_matrix=input_matrix,
 )

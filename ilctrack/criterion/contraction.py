@@ -24,12 +24,14 @@ its learning law's ``I - T_actual L``.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from ilctrack.experiment.build import build_experiment
 from ilctrack.config.experiment import ExperimentConfig
+from ilctrack.criterion.frequency import FrequencyCriterion, frequency_criterion
 from ilctrack.criterion.norms import (
     CriterionFigures,
     Figure,
@@ -137,6 +139,9 @@ class ContractionReport:
     signal: str = "error"
     not_applicable: str = ""  # why the configured law has no linear iteration operator
     not_computable: str = ""  # why its operator could not be formed
+    # for a law whose L is a time-invariant filter: |Q (1 - e^{jw lead} L P)| over frequency
+    # (criterion.frequency), beside the finite-trial verdict, which it does not change
+    frequency: FrequencyCriterion | None = None
 
     @property
     def verdict(self) -> Verdict:
@@ -150,7 +155,7 @@ class ContractionReport:
             return Verdict("not_computable", f"{figure.status}: {figure.reason}")
         what = "the error" if self.signal == "error" else "the change of the input"
         value, error = figure.value, (figure.accuracy or 0.0) * max(figure.value, 1.0)
-        text = f"||{self.operator}||_2 = {_beside_one(value)}"
+        text = f"||{self.operator}||_2 = {beside_one(value)}"
         if abs(value - 1) <= error:
             return Verdict(
                 "not_computable", f"{text} is within its stated accuracy {error:.1e} of 1"
@@ -216,11 +221,13 @@ class ContractionReport:
                 "signal": self.signal,
                 "method": law.figures.method,
             }
+        if self.frequency is not None:
+            out["frequency"] = self.frequency.to_dict()
         out["meaning"] = self.meaning
         return out
 
 
-def _beside_one(value: float) -> str:
+def beside_one(value: float) -> str:
     """``value`` with 4 significant digits, or as many more as it takes not to read as 1."""
     for digits in range(4, 18):
         text = f"{value:.{digits}g}"
@@ -348,14 +355,27 @@ def _law_operator(spec, params, problem, plant, paper: OperatorNorms, markov) ->
     except _NotComputable as reason:
         return {**result, "law_operator": None, "not_computable": str(reason)}
     G_actual = plant.lifted(N)
+    # du = L e - F u: a law that also feeds back its input (norm-optimal with S > 0)
+    F = None if spec.input_matrix is None else spec.input_matrix(params, problem)
     with np.errstate(all="ignore"):
-        if q_filter is None:
+        if q_filter is None and F is None:
             M = iteration_operator(G_actual, gamma * L)
             block = problem.nominal.noutputs
         else:
-            Q = _lifted_q_filter(q_filter, problem.dt, N, problem.nominal.ninputs)
-            M = Q @ (np.eye(L.shape[0]) - gamma * L @ G_actual)
+            # on the input: u_{k+1} - u_k = Q (I - gamma (L G_actual + F)) (u_k - u_{k-1})
+            inner = L @ G_actual if F is None else L @ G_actual + F
+            M = np.eye(L.shape[0]) - gamma * inner
+            if q_filter is not None:
+                M = _lifted_q_filter(q_filter, problem.dt, N, problem.nominal.ninputs) @ M
             block = problem.nominal.ninputs
+    if F is not None:
+        gain = gain_text
+        result = {
+            "operator": f"Q (I - {gain}(L G_actual + F))"
+            if q_filter is not None
+            else f"I - {gain}(L G_actual + F)",
+            "signal": "input",
+        }
     return {**result, "law_operator": OperatorNorms(operator_figures(M, block=block))}
 
 
@@ -416,4 +436,32 @@ def check_contraction(cfg: ExperimentConfig) -> ContractionReport:
     found = _law_operator(spec, params, problem, plant, paper, markov)
     if system == "closed_loop":
         found["operator"] = found["operator"].replace("G_", "T_")
+    if spec.learning_filter is not None:
+        frequency = _frequency(spec, params, problem, plant)
+        if system == "closed_loop":  # the symbol of the closed loop T, not of the plant
+            operator = frequency.operator.replace("P(e^jw)", "T(e^jw)")
+            frequency = dataclasses.replace(frequency, operator=operator)
+        found["frequency"] = frequency
     return ContractionReport(paper=paper, **found, **context)
+
+
+def _frequency(spec, params, problem, plant) -> FrequencyCriterion:
+    """The frequency criterion of a law with a time-invariant L, on the actual plant (or
+    closed loop), with the loop's learning gain and Q-filter."""
+    from ilctrack.core.filters import QFilter
+
+    taps, lead = spec.learning_filter(params, problem)
+    q = getattr(params, "q_filter", None)
+    q_gain = None
+    if q is not None:
+        q_gain = QFilter(q.cutoff_hz, q.order, problem.dt, q.padding).gain
+    return frequency_criterion(
+        plant.A,
+        plant.B,
+        plant.C,
+        problem.dt,
+        taps,
+        lead,
+        learning_gain=float(getattr(params, "learning_gain", 1.0)),
+        q_gain=q_gain,
+    )

@@ -17,11 +17,12 @@ The growth window was 5 and is 10 by default, measured (README, "Every learning 
 stops when ..."): P/PD-type ILC rises for several trials in a row before it learns
 (the bad learning transient of a law whose operator has spectral radius below 1 but a
 2-norm above it; Longman 2000, "Iterative learning control and repetitive control for
-engineering practice", Int. J. Control 73(10)). On the paper's plant with D-type ILC (``configs/ilc_pd.yaml``) at every velocity
-gain of ``configs/sweep_velocity_gain.yaml`` (0.1 ... 2.5, 49 points, up to 1000 updates),
-the longest run of consecutive rises that ends above the first trial's error is 7 trials
-(gain 0.75; 5 at 0.95), and each of those runs converges; a window of 5 called two of them
-diverged. A true divergence of a linear law grows geometrically, at every trial once its
+engineering practice", Int. J. Control 73(10)). On the paper's plant with D-type ILC
+(``configs/ilc_pd.yaml``) at every velocity gain of ``configs/sweep_velocity_gain.yaml``
+(0.1 ... 2.5, 49 points, up to 1000 updates), the longest run of consecutive rises that
+ends above the first trial's error is 7 trials (gain 0.75; 5 at 0.95), and each of those
+runs converges; a window of 5 called both diverged. Every shipped config ends as it did
+with the window of 5. A true divergence of a linear law grows geometrically, at every trial once its
 slowest mode dominates: ILC-QP at velocity gain 2.1 (error x1.1 a trial) is caught after
 10 updates, with the error at 2.6 times the first trial's.
 """
