@@ -230,3 +230,37 @@ def test_norm_optimal_without_input_cost_is_unchanged():
     )
     assert a.error_history == b.error_history
     assert check_contraction(norm_optimal(0.0)).signal == "error"
+
+
+@pytest.mark.slow
+def test_the_readme_oscillator_design():
+    """README, "Will the configured law converge?": the oscillator example, number by number."""
+    t = 0.01 * np.arange(1, 501)
+    reference = 0.5 * (1 - np.cos(2 * np.pi * t / 5))
+
+    def run(controller):
+        data = config_data({**LOOP, **controller}, MISMATCH_OSCILLATOR)
+        data.update(
+            dt=0.01,
+            duration=5.0,
+            reference={"kind": "samples", "values": [[float(v)] for v in reference.round(6)]},
+        )
+        data["controller"].update(max_iterations=100, tolerance=1e-3, norm="inf")
+        for default in ("growth_window", "divergence_factor"):  # the stopping rule as shipped
+            del data["controller"][default]
+        cfg = validate(data, "readme")
+        return check_contraction(cfg), run_experiment(cfg)
+
+    report, result = run({"kind": "ilc_pd", "kp": 0.8})
+    assert round(report.frequency.peak, 2) == 1.62 and round(report.law_operator.norm_2, 2) == 1.60
+    assert result.status == "diverged" and round(min(result.error_history), 3) == 0.017
+    report, result = run({"kind": "ilc_pd", "kp": 0.8, "lead": 22, "q_filter": {"cutoff_hz": 2.0}})
+    assert round(report.frequency.peak, 2) == 0.39 and round(report.law_operator.norm_2, 2) == 0.87
+    assert report.exit_code == 0 and report.signal == "input"
+    assert result.error_history[0] == pytest.approx(1.0, abs=1e-6)
+    assert round(result.error_history[-1], 4) == 0.0024 and len(result.error_history) == 101
+    report, result = run({"kind": "ilc_qp"})
+    assert result.iterations == 5 and round(result.error_history[-1], 5) == 0.00031
+
+
+MISMATCH_OSCILLATOR = dict(plant=oscillator(1.2, 0.39), nominal=oscillator(1.0, 0.3), x0=[0, 0])

@@ -17,7 +17,7 @@ from ilctrack.criterion.contraction import (
     check_contraction,
 )
 from ilctrack.experiment.runner import run_experiment
-from tests.conftest import discretize, make_config, random_plant
+from tests.conftest import discretize, make_config, make_law, one_update, random_plant
 
 N = 40
 DT = 0.05
@@ -83,6 +83,10 @@ LINEAR_LAWS = [
     ({"kind": "ilc_pd", "kp": 5.0}, MISMATCH),  # 2-norm 7.1, spectral radius 0.73
     ({"kind": "ilc_pd", "kp": 50.0}, MISMATCH),  # 2-norm 76, spectral radius 1.7: diverges
     ({"kind": "ilc_pd", "kp": 0.0, "kd": 40.0}, MISMATCH),  # D-type, spectral radius 1.17
+    ({"kind": "ilc_pd", "kp": 0.8, "lead": 3}, MISMATCH),  # non-causal: a general eigensolve
+    ({"kind": "ilc_fir", "taps": [1.0, 0.5, -0.5], "lead": 1}, LAG),
+    ({"kind": "ilc_fir", "taps": [30.0, -10.0], "lead": 2}, MISMATCH),
+    ({"kind": "ilc_norm_optimal", "S": 1e-3}, MISMATCH),  # on the input: floor, not zero
     ({"kind": "mpc_ilc", "mpc": {"kind": "mpc", "horizon": 10}}, MISMATCH),
 ]
 
@@ -103,16 +107,35 @@ def test_the_verdict_is_the_configured_laws_and_the_run_agrees(case):
     assert law is not None and law.norm_2 is not None
     assert report.guaranteed == (law.norm_2 < 1)
     assert report.exit_code == (GUARANTEED if law.norm_2 < 1 else NOT_GUARANTEED)
-    e = np.asarray(run_experiment(cfg).error_history)
+    result = run_experiment(cfg)
+    e = np.asarray(result.error_history)
+    if report.signal == "input":
+        # the change of the input is what contracts (an input cost or a Q-filter)
+        u = result.inputs.reshape(len(e), -1)
+        e = np.linalg.norm(np.diff(u, axis=0), axis=1)
     if report.guaranteed:
         # monotone: ||e_{k+1}||_2 <= ||M||_2 ||e_k||_2 at every trial
         assert np.all(e[1:] <= law.norm_2 * e[:-1] * (1 + 1e-7) + 1e-12), e
-    elif law.spectral_radius > 1:
+    elif law.spectral_radius is not None and law.spectral_radius > 1:
         # a diverging design: the error grows, and exit code 1 says so
         assert e[-1] > 10 * e[0]
     else:
-        # 2-norm above 1, spectral radius below it: the error grows first
-        assert np.any(e[1:] > e[:-1])
+        # 2-norm 1 or more: some error does not fall. The operator, rebuilt here column by
+        # column from the law's own update and the simulated plant (not from its declared
+        # L), has that 2-norm: its top singular vector, as e_k, gives ||e_{k+1}|| >= ||e_k||
+        assert report.signal == "error"
+        law_object = make_law(cfg)
+        G_a = discretize(cfg.plant, cfg.dt).lifted(cfg.steps)
+        n = G_a.shape[0]
+        columns = []
+        for column in np.eye(n):
+            error = column.reshape(cfg.steps, -1)
+            du = one_update(law_object, np.zeros((cfg.steps, G_a.shape[1] // cfg.steps)), error)
+            columns.append(column - G_a @ du.plan.ravel())
+        M = np.column_stack(columns)
+        assert np.linalg.norm(M, 2) == pytest.approx(law.norm_2, rel=1e-9)
+        worst = np.linalg.svd(M)[2][0]
+        assert np.linalg.norm(M @ worst) >= 1 - 1e-12
 
 
 def test_a_diverging_pd_design_gets_a_non_zero_exit_code(write_config):
