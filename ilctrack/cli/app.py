@@ -602,7 +602,9 @@ def check_contraction_cmd(
     if plot is not None:
         from ilctrack.plots.contraction import plot_frequency_criterion
 
-        figure = plot_frequency_criterion(report.frequency, title=f"{report.law}: frequency criterion")
+        figure = plot_frequency_criterion(
+            report.frequency, title=f"{report.law}: frequency criterion"
+        )
         try:
             figure.savefig(plot, dpi=120)
         except (OSError, ValueError) as exc:
