@@ -24,7 +24,7 @@ LAYERS = {
     "criterion": {"core", "config", "controllers", "experiment"},
     "experiment": {"core", "config", "controllers"},
     "results": {"core", "config", "controllers", "experiment", "criterion"},
-    "plots": {"core", "config", "controllers", "experiment", "results"},
+    "plots": {"core", "config", "controllers", "experiment", "criterion", "results"},
     "sweeps": {"core", "config", "controllers", "experiment", "criterion", "results", "plots"},
     "sessions": {"core", "config", "controllers", "experiment", "results", "plots"},
     "paper": {"core", "config", "controllers", "experiment", "criterion", "results", "plots"},

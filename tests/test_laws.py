@@ -184,3 +184,41 @@ def test_mpc_policy_sees_the_measured_state_not_the_plant():
     np.testing.assert_allclose(seen[0], 0)
     result = run_experiment(cfg)
     np.testing.assert_allclose(u, result.inputs[0], atol=1e-9)
+
+
+def test_a_law_added_after_the_others_works_everywhere_with_no_edit_elsewhere(tmp_path):
+    # ilc_fir was added as one module and one registry line: it is listed by `laws`, runs,
+    # learns inside mpc_ilc, runs in a learning session, sweeps and has a verdict
+    import ilctrack
+    from ilctrack.controllers.mpc_ilc import LEARNER_SPECS
+    from ilctrack.sessions.inprocess import Session
+    from ilctrack.sweeps.spec import load_sweep
+
+    laws = json.loads(CliRunner().invoke(app, ["laws", "--json"]).stdout)
+    assert "ilc_fir" in {law["kind"] for law in laws} and "ilc_fir" in LEARNER_SPECS
+    cfg = ilctrack.load_config("configs/ilc_fir.yaml")
+    result = run_experiment(cfg)
+    assert result.status == "converged"
+    inner = ilctrack.load_config(
+        "configs/mpc_ilc.yaml",
+        overrides=[
+            "controller.learning={kind: ilc_fir, taps: [2.0], lead: 0}",
+            "controller.max_iterations=4",
+        ],
+    )
+    closed = run_experiment(inner)
+    assert closed.error_history[-1] < closed.error_history[0]
+    session = Session(cfg)
+    _, plant = build(cfg)
+    while not session.done:
+        session.tell(plant.run(session.ask().plan))
+    np.testing.assert_allclose(session.errors, result.error_history, rtol=1e-9)
+    report = ilctrack.check_contraction(cfg)
+    assert report is not None
+    sweep_file = tmp_path / "s.yaml"
+    sweep_file.write_text(
+        f"base: {Path('configs/ilc_fir.yaml').resolve()}\n"
+        "axes:\n  controller.lead: [1, 2]\n"
+    )
+    sweep = load_sweep(sweep_file)
+    assert len(sweep.points) == 2

@@ -120,7 +120,7 @@ def test_the_contraction_figure_is_the_iteration_that_runs(learning, gain, horiz
     result = ilctrack.run(cfg)
     experiment = build_experiment(cfg)
     learned = mpc_ilc.learns_on(cfg.controller, experiment.problem, experiment.plant_model)
-    L = learned.spec.learning_matrix(learned.params, learned.problem)
+    L = learned.spec.operator.learning_matrix(learned.params, learned.problem)
     M = np.eye(len(T_actual)) - T_actual @ L
     errors = [lift(result.reference - y) for y in result.outputs]
     for before, after in zip(errors, errors[1:], strict=False):

@@ -19,6 +19,7 @@ if TYPE_CHECKING:
     from ilctrack.config.schema import ScoredConfig
     from ilctrack.core.problem import TrackingProblem
 
+
 class LearningLaw:
     """What most learning laws share: trial 0 runs the configured initial input (``init``:
     collocation or zeros), no extra experiments are requested, and the state starts empty.
@@ -68,6 +69,31 @@ class LawDoc:
 
 
 @dataclass(frozen=True)
+class IterationOperator:
+    """How a law's update depends on the trial, for check-contraction (its own iteration
+    operator ``I - G_actual L``, ``du = L e - F u``).
+
+    ``learning_matrix(params, problem)`` returns L (lifted); ``inverts_nominal``: L is
+    G_nominal^{-1} (ILC-QP, eq. 45), so the operator is the paper's eq. 47 itself, computed
+    without the inverse; ``learning_filter(params, problem)``, for an L that is a
+    time-invariant filter, returns its taps ``(ntaps, ninputs, noutputs)`` and lead
+    (``du[t] = sum_j taps[j] e[t + lead - j]``), for the frequency-domain criterion;
+    ``input_matrix(params, problem)`` returns F where the update also feeds back the input
+    (norm-optimal ILC with an input cost; None when it is 0). A law with none of these
+    says why in ``none_because`` (model-free, constrained: no single L)."""
+
+    learning_matrix: Callable[[Any, TrackingProblem], np.ndarray] | None = None
+    inverts_nominal: bool = False
+    learning_filter: Callable[[Any, TrackingProblem], tuple[np.ndarray, int]] | None = None
+    input_matrix: Callable[[Any, TrackingProblem], np.ndarray | None] | None = None
+    none_because: str = ""
+
+    @property
+    def linear(self) -> bool:
+        return self.inverts_nominal or self.learning_matrix is not None
+
+
+@dataclass(frozen=True)
 class LawSpec:
     """What the registry knows of a controller kind; one per module.
 
@@ -78,7 +104,7 @@ class LawSpec:
     afford); ``build`` makes the controller. ``closed_loop``: its plans are policies (MPC and
     the laws built on it), which a session of measured CSV trials cannot run.
     ``enforces_limits``: the loop clips its (Q-filtered) plans back into ``input_limits``.
-    ``learning_matrix``, for laws with a linear update ``du = L e``, returns L (lifted) so
+    ``operator`` says how its update depends on the trial (:class:`IterationOperator`), so
     that check-contraction can state the law's own iteration operator ``I - G_actual L``;
     ``learns_on(params, problem, plant_model)``, for a law that learns on a system other
     than the plant (the closed loop under MPC), returns what it learns on. ``artifacts``
@@ -92,7 +118,7 @@ class LawSpec:
     check: Callable[[Any, TrackingProblem], None] = lambda params, problem: None
     closed_loop: bool = False
     enforces_limits: bool = False
-    learning_matrix: Callable[[Any, TrackingProblem], np.ndarray] | None = None
+    operator: IterationOperator = IterationOperator()
     learns_on: Callable[[Any, TrackingProblem, Any], Any] | None = None
     artifacts: Callable[[Controller], dict[str, np.ndarray]] = lambda controller: {}
 

@@ -37,7 +37,7 @@ from pydantic import Field, field_validator
 
 from ilctrack.core.protocol import State, Trial, Update
 
-from ilctrack.controllers.base import LawDoc, LawSpec
+from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec
 from ilctrack.core.collocation import initial_input
 from ilctrack.controllers.ilc_norm_optimal import check_levels, lifted_weights
 from ilctrack.core.operators import DenseLifted
@@ -75,7 +75,6 @@ Config = ILCConstrainedConfig  # the name every law module gives its config mode
 
 
 class ConstrainedLaw:
-
     def __init__(self, problem: TrackingProblem, params: Config) -> None:
         import cvxpy as cp
 
@@ -169,9 +168,9 @@ SPEC = LawSpec(
     doc=LawDoc(
         label="ILC-C",
         summary="ILC as a constrained QP per trial: the input change the nominal model says "
-    "best cancels the error inside the input (rate, output) limits",
+        "best cancels the error inside the input (rate, output) limits",
         equation="u_{k+1} = u_k + alpha argmin{||e_k - G du||_Q^2 + ||du||_R^2 + ||u_k + du||_S^2 "
-    ": u_k + du in input_limits, rate and output limits}",
+        ": u_k + du in input_limits, rate and output limits}",
         model_required="nominal model (G_nominal)",
         plant_access="one open-loop trial per update",
     ),
@@ -179,4 +178,8 @@ SPEC = LawSpec(
     build=build,
     check=check,
     enforces_limits=True,
+    operator=IterationOperator(
+        none_because="du is the solution of a QP with inequality constraints, a piecewise "
+        "linear map of e_k: no single L, so I - G_actual L does not exist",
+    ),
 )

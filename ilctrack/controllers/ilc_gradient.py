@@ -24,7 +24,7 @@ from pydantic import Field
 
 from ilctrack.core.protocol import State, Trial, Update
 
-from ilctrack.controllers.base import LawDoc, LawSpec
+from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec
 from ilctrack.core.collocation import initial_input
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.config.schema import LearningConfig, Number
@@ -121,5 +121,7 @@ SPEC = LawSpec(
     config=Config,
     build=build,
     check=check,
-    learning_matrix=learning_matrix,
+    operator=IterationOperator(
+        learning_matrix=learning_matrix,
+    ),
 )

@@ -24,7 +24,7 @@ from pydantic import Field
 
 from ilctrack.core.protocol import State, Trial, Update
 
-from ilctrack.controllers.base import LawDoc, LawSpec, LearningLaw
+from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec, LearningLaw
 from ilctrack.core.numerics import (
     INVERSE_NOT_CHECKED,
     check_invertible_lifted,
@@ -191,5 +191,7 @@ SPEC = LawSpec(
     config=Config,
     build=build,
     check=check,
-    learning_matrix=lambda params, problem: -gain(params, problem),
+    operator=IterationOperator(
+        learning_matrix=lambda params, problem: -gain(params, problem),
+    ),
 )

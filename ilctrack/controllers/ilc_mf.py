@@ -69,7 +69,7 @@ from pydantic import Field
 
 from ilctrack.core.protocol import Request, State, Trial, Update
 
-from ilctrack.controllers.base import LawDoc, LawSpec
+from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec
 from ilctrack.core.collocation import initial_input
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.config.schema import Integer, LearningConfig, Number
@@ -212,7 +212,10 @@ class ModelFreeLaw:
             out = []
             if self._needs_free(state):
                 zero = np.zeros_like(trial.u)
-                out += [Request("zero_input", zero, key=f"zero_input.0.{r}") for r in range(self.repeats)]
+                out += [
+                    Request("zero_input", zero, key=f"zero_input.0.{r}")
+                    for r in range(self.repeats)
+                ]
             out += self._experiments("time_reversed_error", self._adjoint_inputs(trial.e), trial)
             return tuple(out)
         if self.step == "bb_safeguarded" and "gradient_direction.0.0" not in measured:
@@ -315,13 +318,17 @@ SPEC = LawSpec(
         equation="u_{k+1} = u_k + alpha_k tau G tau e_k,  alpha_k by Barzilai-Borwein (eq. 43)",
         model_required="none (plant as a black box)",
         plant_access="trials only: per update one extra time-reversed trial (adjoint: "
-    "reversed_trial, exact G^T e only for SISO or decoupled square plants, whose lifted G "
-    "is symmetric up to time reversal) or ninputs*noutputs (adjoint: per_channel, needed "
-    "by any other square plant); step: bb_safeguarded adds one trial per update; "
-    "a zero-input trial when x0 != 0 (free_response: auto), at every update "
-    "(every_update) or none (differential); every experiment times `repeats`",
+        "reversed_trial, exact G^T e only for SISO or decoupled square plants, whose lifted G "
+        "is symmetric up to time reversal) or ninputs*noutputs (adjoint: per_channel, needed "
+        "by any other square plant); step: bb_safeguarded adds one trial per update; "
+        "a zero-input trial when x0 != 0 (free_response: auto), at every update "
+        "(every_update) or none (differential); every experiment times `repeats`",
     ),
     config=Config,
     build=build,
     check=check,
+    operator=IterationOperator(
+        none_because="its step alpha_k (Barzilai-Borwein) is computed from the errors "
+        "themselves, so du is not a fixed linear map L e_k and I - G_actual L does not exist",
+    ),
 )

@@ -21,7 +21,7 @@ from pydantic import Field
 
 from ilctrack.core.protocol import State, Trial, Update
 
-from ilctrack.controllers.base import LawDoc, LawSpec, LearningLaw
+from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec, LearningLaw
 from ilctrack.core.collocation import initial_input
 from ilctrack.core.numerics import INVERSE_NOT_CHECKED, check_invertible_lifted
 from ilctrack.core.operators import DenseLifted
@@ -144,4 +144,7 @@ SPEC = LawSpec(
     config=Config,
     build=build,
     check=check,
+    operator=IterationOperator(
+        inverts_nominal=True,
+    ),
 )

@@ -81,7 +81,6 @@ class MPCConfig(ScoredConfig):
         "state from the measured outputs; default none, the paper's full-state MPC.",
     )
 
-
     def describe(self) -> str:
         return "MPC" if self.observer is None else "MPC (output feedback)"
 
@@ -298,7 +297,7 @@ SPEC = LawSpec(
     doc=LawDoc(
         label="MPC",
         summary="receding-horizon MPC on the nominal model (eq. 19-24): full-state feedback, "
-    "or output feedback through a Kalman filter (observer:)",
+        "or output feedback through a Kalman filter (observer:)",
         equation="u_k = first input of argmin sum_j |r - C x|_Q^2 + |u|_R^2 over the horizon",
         model_required="nominal model, every step",
         plant_access="closed loop: the measured state (or, with observer, output) at every step",

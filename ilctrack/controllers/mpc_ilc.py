@@ -111,7 +111,6 @@ class MPCILCConfig(LearningConfig):
     def _learning_own(self, section, info: SerializationInfo):
         return section.model_dump(mode=info.mode, exclude=set(LOOP_FIELDS))
 
-
     def describe(self) -> str:
         mpc_label = FEEDBACK_MODULES[self.mpc.kind].SPEC.label_for(self.mpc)
         return f"{mpc_label} + {LEARNER_SPECS[self.learning.kind].label}"
@@ -261,10 +260,10 @@ SPEC = LawSpec(
         summary="MPC in closed loop with a feedforward learned on the closed loop by the "
         "configured learning law (learning: any registered learning law)",
         equation="u_k = clip(MPC(k, measurement) + f_k),  f_{j+1} = f_j + L_T e_j on T, the "
-    "closed loop from f to y",
+        "closed loop from f to y",
         model_required="nominal model (the MPC's, and the learning law's model of the closed loop)",
         plant_access="closed-loop trials: one per update, plus the learning law's experiments "
-    "(each a closed-loop trial)",
+        "(each a closed-loop trial)",
     ),
     config=Config,
     build=build,

@@ -179,7 +179,7 @@ SPEC = LawSpec(
     doc=LawDoc(
         label="Offset-free MPC",
         summary="MPC on the nominal model augmented with a constant disturbance, a Kalman filter "
-    "and steady-state targets: no steady offset under constant disturbances or gain mismatch",
+        "and steady-state targets: no steady offset under constant disturbances or gain mismatch",
         equation="u_k = first input of argmin sum_j |r - C x - C_d d^|_Q^2 + |u - u_s(r, d^)|_R^2",
         model_required="nominal model and a disturbance model, every step",
         plant_access="closed loop: the measured output at every step",

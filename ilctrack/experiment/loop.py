@@ -35,7 +35,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -52,14 +51,7 @@ from ilctrack.core.protocol import (
 )
 from ilctrack.core.signals import NormKind, error_norm
 from ilctrack.core.solve import SolverFailure
-
-
-class RunStatus(StrEnum):
-    CONVERGED = "converged"  # norm(e) < tolerance
-    MAX_ITERATIONS = "max_iterations"  # a learning law ran every update without converging
-    COMPLETED = "completed"  # a controller that does not learn (dc, mpc) ran its trials
-    DIVERGED = "diverged"  # non-finite error, or past divergence_factor x the first error
-    SOLVER_FAILED = "solver_failed"  # a solve did not end optimal; see solver_status
+from ilctrack.experiment.stopping import RunStatus, stop_status
 
 
 TRIAL = "trial"  # the key and kind of a learning trial (requests have their own)
@@ -67,11 +59,12 @@ TRIAL = "trial"  # the key and kind of a learning trial (requests have their own
 
 @dataclass(frozen=True)
 class StopRules:
-    """When a run ends. A law that ``learns`` stops when ``norm(e) < tolerance``
-    (converged), when the error is not finite or exceeds ``divergence_factor`` times the
-    first trial's, or when it rose at each of ``growth_window`` consecutive trials and
-    stands above the first trial's (diverged). A controller that does not learn runs
-    every planned trial and ends ``completed``: its error is reported, never judged."""
+    """When a run ends (the rule is :func:`~ilctrack.experiment.stopping.stop_status`). A
+    law that ``learns`` stops when ``norm(e) < tolerance`` (converged), when the error is
+    not finite or exceeds ``divergence_factor`` times the first trial's, or when it rose at
+    each of ``growth_window`` consecutive trials and stands above the first trial's
+    (diverged). A controller that does not learn runs every planned trial and ends
+    ``completed``: its error is reported, never judged."""
 
     norm: NormKind
     tolerance: float
@@ -163,8 +156,6 @@ class TrialLoop:
         self.on_trial: Callable[[int, float], None] | None = None  # (trial, error norm)
         # where the loop stands
         self._k = 0
-        self._rising = 0
-        self._bound = math.inf
         self._trial: Trial | None = None
         self._measured: dict[str, np.ndarray] = {}
         self._pending: dict[str, Ask] = {}
@@ -249,33 +240,19 @@ class TrialLoop:
             self._stop(status)
 
     def _judge(self, size: float) -> RunStatus | None:
-        """The stopping rules on the trial just recorded (its error norm ``size``)."""
-        errors, rules = self.history.errors, self.rules
-        if not math.isfinite(size):
-            self.message = f"trial {len(errors) - 1}'s error is not a finite number: it blew up"
-            return RunStatus.DIVERGED
-        if not rules.learns:
-            return None
-        if size > self._bound:
-            self.message = (
-                f"error norm {size:.3g} exceeded the bound {self._bound:.3g} "
-                f"(divergence_factor x the first trial's error)"
-            )
-            return RunStatus.DIVERGED
-        if size < rules.tolerance:
-            return RunStatus.CONVERGED
-        self._rising = self._rising + 1 if len(errors) > 1 and size > errors[-2] else 0
-        window = rules.growth_window
-        if window and self._rising >= window and size > errors[0]:
-            self.message = (
-                f"sustained growth: the error rose at each of the last {self._rising} trials, "
-                f"to {size / errors[0]:.3g} times the first trial's "
-                f"(controller.growth_window = {window})"
-            )
-            return RunStatus.DIVERGED
-        if len(errors) == 1 and rules.divergence_factor is not None:
-            self._bound = rules.divergence_factor * size
-        return None
+        """The stopping rule (:func:`~ilctrack.experiment.stopping.stop_status`) on the
+        error norms so far, the trial just recorded (``size``) last."""
+        rules = self.rules
+        status, message = stop_status(
+            self.history.errors,
+            tolerance=rules.tolerance,
+            divergence_factor=rules.divergence_factor,
+            growth_window=rules.growth_window,
+            learns=rules.learns,
+        )
+        if status is not None:
+            self.message = message
+        return status
 
     def _stop(self, status: RunStatus, message: str | None = None) -> None:
         self.status = status
@@ -393,7 +370,6 @@ class TrialLoop:
             raise LoopError("the run cannot go on: the last trial is not finite")
         self.max_trials = self._k + 1 + extra_trials
         self.status, self.message = None, ""
-        self._rising = 0
         self._next_round()
 
     # ------------------------------------------------------------------ saving
@@ -438,8 +414,6 @@ class TrialLoop:
             "held_has_state": self._held_update is not None and self._held_update[1] is not None,
             "limits": None if self.limits is None else list(self.limits),
             "limit_action": self.limit_action,
-            "rising": self._rising,
-            "bound": None if math.isinf(self._bound) else self._bound,
             "errors": _json_numbers(self.history.errors),
             "noise_free": _json_numbers(self.history.noise_free),
             "diagnostics": {k: _json_numbers(v) for k, v in self.history.diagnostics.items()},
@@ -481,11 +455,10 @@ class TrialLoop:
         loop.on_trial = None
         loop.held = meta["held"]
         loop._k = int(meta["k"])
-        loop._rising = int(meta["rising"])
-        loop._bound = math.inf if meta["bound"] is None else float(meta["bound"])
         loop._state = _state_from(arrays, "state", "none")
         loop._measured = {
-            name.split(":", 1)[1]: np.array(a) for name, a in arrays.items()
+            name.split(":", 1)[1]: np.array(a)
+            for name, a in arrays.items()
             if name.startswith("measured:")
         }
         loop._trial = None
@@ -494,12 +467,16 @@ class TrialLoop:
             loop._trial = Trial(u=u, y=y, e=reference - y)
             loop.history.inputs, loop.history.outputs = [u], [y]
         loop._pending = {
-            item["key"]: Ask(item["key"], item["kind"], loop._k, np.array(arrays[f"plan:{item['key']}"]))
+            item["key"]: Ask(
+                item["key"], item["kind"], loop._k, np.array(arrays[f"plan:{item['key']}"])
+            )
             for item in meta["pending"]
         }
         loop._held_update = None
         if loop.held is not None:
-            state = _state_from(arrays, "held_state", "held_none") if meta["held_has_state"] else None
+            state = (
+                _state_from(arrays, "held_state", "held_none") if meta["held_has_state"] else None
+            )
             loop._held_update = (
                 np.array(arrays["held:plan"]),
                 state,

@@ -17,9 +17,10 @@ import numpy as np
 
 from ilctrack.core.filters import robust
 from ilctrack.experiment.build import Experiment, build_experiment
-from ilctrack.experiment.loop import RunStatus, StopRules, TrialLoop, drive
+from ilctrack.experiment.loop import StopRules, TrialLoop, drive
 from ilctrack.experiment.plant import SimulatedPlant
 from ilctrack.experiment.sources import TrialSource
+from ilctrack.experiment.stopping import RunStatus
 
 if TYPE_CHECKING:
     from ilctrack.config.experiment import ExperimentConfig
