@@ -125,8 +125,12 @@ class _Trials:
         on_trial: OnTrial | None,
         growth_window: int = 0,
         keep_all: bool = True,
+        learning: bool = True,
     ):
         self.reference = reference
+        # a controller that does not learn (mpc, dc) runs every planned trial: an error
+        # below tolerance is reported (metrics' on_target), it does not stop the run
+        self.learning = learning
         self.norm, self.tolerance, self.divergence_factor = norm, tolerance, divergence_factor
         self.growth_window = growth_window
         self.rising = 0  # consecutive trials whose error rose
@@ -156,7 +160,7 @@ class _Trials:
             self.on_trial(len(self.errors) - 1, size)
         if not math.isfinite(size) or size > self.bound:
             return RunStatus.DIVERGED
-        if size < self.tolerance:
+        if size < self.tolerance and self.learning:
             return RunStatus.CONVERGED
         self.rising = self.rising + 1 if len(self.errors) > 1 and size > self.errors[-2] else 0
         if self.growth_window and self.rising >= self.growth_window and size > self.errors[0]:
@@ -229,6 +233,7 @@ def run_experiment(
         on_trial,
         growth_window=getattr(params, "growth_window", 0),
         keep_all=experiment.keep_all_trials,
+        learning=experiment.spec.learning,
     )
     diagnostics: dict[str, list[float]] = {}
     artifacts: dict[str, np.ndarray] = {}

@@ -87,6 +87,9 @@ class Metrics(BaseModel):
     controller: str
     status: RunStatus
     converged: bool
+    # the last trial's error is below tolerance (whether or not the law learns: mpc and dc
+    # end `completed` after every planned trial, never `converged`)
+    on_target: bool
     iterations: int | None
     error_history: list[float | None]
     final_error: float | None
@@ -138,6 +141,7 @@ class Metrics(BaseModel):
             controller=params.kind,
             status=result.status,
             converged=result.converged,
+            on_target=bool(math.isfinite(final) and final < params.tolerance),
             iterations=result.iterations,
             error_history=[finite_or_none(e) for e in result.error_history],
             final_error=finite_or_none(final),
