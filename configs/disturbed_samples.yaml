@@ -1,7 +1,7 @@
 # yaml-language-server: $schema=../docs/config.schema.json
 # A repeating input disturbance given sample by sample (configs/disturbance_samples.csv,
-# N = 100 rows x 2 inputs; the path is relative to the working directory: run from the
-# repository root).
+# N = 100 rows x 2 inputs; the path is relative to this config file, from any working
+# directory).
 name: disturbed_samples
 dt: 0.1                 # s
 duration: 10.0          # s, N = duration / dt = 100 steps

@@ -181,6 +181,7 @@ def test_a_step_cut_short_can_be_repeated_and_a_session_resumes_elsewhere(starte
     import shutil
 
     from ilctrack.sessions import session as sessions
+
     real = sessions._save_meta
 
     def killed(folder, meta):
@@ -288,6 +289,31 @@ def test_the_tutorial_runs_as_written(tmp_path):
         )
         assert done.returncode == 0, (command, done.stdout, done.stderr)
     assert (tmp_path / "session" / "progress.png").is_file()
+    # the files the text shows are the files the commands wrote, line for line up to "..."
+    shown = {
+        "# ilctrack issued:": tmp_path / "session" / "input-000.csv",
+        "# ilctrack answers:": tmp_path / "trial-000.csv",
+    }
+    blocks = re.findall(r"```\n(# ilctrack .*?)```", text, re.S)
+    assert len(blocks) == len(shown)
+    for block in blocks:
+        (path,) = [p for start, p in shown.items() if block.startswith(start)]
+        lines = [line for line in block.splitlines() if line != "..."]
+        lines = [line for line in lines if not line.endswith(",...")]
+        written = path.read_text().splitlines()
+        assert written[: len(lines)] == lines, path.name
+    # the errors the text quotes, as `learn status` measured them
+    status = subprocess.run(
+        ["bash", "-c", "ilctrack learn status session --json"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    quoted = re.search(r"falls by 0.2 per trial \(([^)]*)\)", text).group(1)
+    measured = json.loads(status.stdout)["errors"]
+    np.testing.assert_allclose(measured, [float(v) for v in quoted.split(", ")], rtol=1e-9)
 
 
 def test_the_bring_your_own_plant_tutorial_runs_as_written(tmp_path):

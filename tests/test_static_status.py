@@ -36,7 +36,9 @@ def test_static_controllers_end_completed_after_every_planned_trial(tmp_path, na
     data = static_config(name, tolerance)
     config = tmp_path / f"{name}.yaml"
     config.write_text(yaml.safe_dump(data))
-    result = runner.invoke(app, ["run", str(config), "--results-dir", str(tmp_path / "r"), "--json"])
+    result = runner.invoke(
+        app, ["run", str(config), "--results-dir", str(tmp_path / "r"), "--json"]
+    )
     assert result.exit_code == 0, result.output
     metrics = json.loads(result.stdout)["metrics"]
     planned = data["controller"].get("iterations", 1)
@@ -56,7 +58,9 @@ def test_learning_laws_still_converge_and_report_on_target(tmp_path):
     data["controller"]["init"] = "zeros"
     config = tmp_path / "ilc.yaml"
     config.write_text(yaml.safe_dump(data))
-    result = runner.invoke(app, ["run", str(config), "--results-dir", str(tmp_path / "r"), "--json"])
+    result = runner.invoke(
+        app, ["run", str(config), "--results-dir", str(tmp_path / "r"), "--json"]
+    )
     assert result.exit_code == 0, result.output
     metrics = json.loads(result.stdout)["metrics"]
     assert metrics["status"] == "converged" and metrics["on_target"] is True

@@ -386,7 +386,7 @@ class RepeatingDisturbance(_Schema):
     constant: ``value``; sinusoid: ``amplitude sin(2 pi frequency_hz t + phase)`` at the
     sample times of the signal it is added to (t_u for inputs, t_y for outputs, see
     :mod:`ilctrack.core.signals`); samples: an N x channels CSV file (no header, comma
-    separated; a path relative to the working directory)."""
+    separated; a relative path is relative to the config file, as for ``reference.path``)."""
 
     at: Literal["input", "output"] = Field("output", description="Where it enters.")
     kind: Literal["constant", "sinusoid", "samples"] = Field(description="Its shape.")
@@ -394,7 +394,11 @@ class RepeatingDisturbance(_Schema):
     amplitude: Levels = Field(0.0, description="sinusoid: amplitude (one or one per channel).")
     frequency_hz: Number = Field(0.0, ge=0, description="sinusoid: frequency in Hz.")
     phase: Number = Field(0.0, description="sinusoid: phase in rad.")
-    file: str | None = Field(None, description="samples: the CSV file, N rows x channels.")
+    file: str | None = Field(
+        None,
+        description="samples: the CSV file, N rows x channels; a relative path is relative "
+        "to the config file.",
+    )
 
     @model_validator(mode="after")
     def _has_its_data(self) -> RepeatingDisturbance:

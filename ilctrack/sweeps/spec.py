@@ -37,7 +37,14 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from ilctrack.config.load import ConfigError, apply_override, parse_yaml, read_yaml, yaml_problem
+from ilctrack.config.load import (
+    ConfigError,
+    anchor_paths,
+    apply_override,
+    parse_yaml,
+    read_yaml,
+    yaml_problem,
+)
 
 # Row statuses beyond a run's own (RunStatus): the point never ran to a result.
 INVALID = "invalid_config"  # the resolved config fails validation (on the client)
@@ -228,6 +235,7 @@ def parse_sweep(text: str, source: str, *, base_dir: Path | None = None) -> Swee
         base = read_yaml(base_path)
     except ConfigError as exc:
         raise ConfigError(f"{source}: base: {exc}") from None
+    anchor_paths(base, base_path.parent)  # its files are relative to the base config's folder
     kinds = {key: _parse_axis(key, value, spec.axes) for key, value in spec.axes.items()}
     free = [key for key, (kind, _) in kinds.items() if kind != "same_as"]
     try:
