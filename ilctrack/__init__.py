@@ -57,7 +57,7 @@ def load_config(source: Any, *, overrides: list[str] | tuple[str, ...] = ()) -> 
     (a ValueError) with a one-line message naming the field."""
     from pathlib import Path
 
-    from ilctrack.config.load import ConfigError, apply_override, validate
+    from ilctrack.config.load import ConfigError, apply_overrides, validate
     from ilctrack.config.load import load_config as _load_file
 
     if isinstance(source, str | Path):
@@ -67,11 +67,10 @@ def load_config(source: Any, *, overrides: list[str] | tuple[str, ...] = ()) -> 
     import copy
 
     data = copy.deepcopy(source)
-    for override in overrides:
-        try:
-            apply_override(data, override)
-        except ConfigError as exc:
-            raise ConfigError(f"config: {exc}") from None
+    try:
+        apply_overrides(data, overrides)
+    except ConfigError as exc:
+        raise ConfigError(f"config: {exc}") from None
     return validate(data, "config", overrides)
 
 
@@ -82,12 +81,20 @@ def run(config: ExperimentConfig, *, on_trial=None) -> RunResult:
     return run_experiment(config, on_trial)
 
 
-def compare(configs: list[ExperimentConfig], *, on_trial=None) -> Comparison:
-    """Run several experiments and tabulate them (the paper's Table 1, measured)."""
+def compare(
+    configs: list[ExperimentConfig], *, on_trial=None, paper: bool | None = None
+) -> Comparison:
+    """Run several experiments and tabulate them (the paper's Table 1, measured). The
+    paper's own columns are added when ``paper`` is True, or (None) when every config is
+    the paper's setup (``ilctrack.paper.configs.is_paper_setup``)."""
     from ilctrack.results.comparison import compare as _compare
     from ilctrack.experiment.runner import run_experiment
 
-    return _compare(configs, run=lambda cfg: run_experiment(cfg, on_trial))
+    if paper is None:
+        from ilctrack.paper.configs import is_paper_setup
+
+        paper = all(is_paper_setup(cfg) for cfg in configs)
+    return _compare(configs, run=lambda cfg: run_experiment(cfg, on_trial), paper=paper)
 
 
 def check_contraction(config: ExperimentConfig) -> ContractionReport:

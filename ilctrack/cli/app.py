@@ -150,10 +150,13 @@ def _load(
     plant, which a learning-only config (no ``plant``) cannot."""
     from ilctrack.config.load import ConfigError, load_config
 
+    notes: list[str] = []
     try:
-        cfg = load_config(path, overrides or [])
+        cfg = load_config(path, overrides or [], notes=notes)
     except ConfigError as exc:
         raise fail(str(exc)) from None
+    for note in notes:  # what a change of controller.kind dropped
+        err.print(f"note: {printable(note)}", markup=False)
     if simulated is not None and cfg.plant is None:
         raise fail(
             f"{path}: plant: {simulated} simulates the actual plant, and this config has none "
@@ -306,6 +309,26 @@ def _limit_warning(result) -> str | None:
     )
 
 
+def _iterations_text(result) -> str:
+    """What the run did, in updates: the count that reached tolerance, or why there is none."""
+    from ilctrack.experiment.runner import RunStatus
+
+    trials = len(result.error_history)
+    updates = max(trials - 1, 0)
+
+    def count(n: int, word: str) -> str:
+        return f"{n} {word}{'' if n == 1 else 's'}"
+
+    return {
+        RunStatus.CONVERGED: f"{result.iterations} (updates to reach tolerance)",
+        RunStatus.MAX_ITERATIONS: f"none: still above tolerance after "
+        f"{count(updates, 'update')} (max_iterations)",
+        RunStatus.COMPLETED: f"none: does not learn ({count(trials, 'planned trial')} ran)",
+        RunStatus.DIVERGED: f"none: diverged after {count(updates, 'update')}",
+        RunStatus.SOLVER_FAILED: f"none: a solve failed after {count(updates, 'update')}",
+    }.get(result.status, str(result.status))
+
+
 def _summary(result) -> Table:
     from rich.table import Table
 
@@ -321,7 +344,7 @@ def _summary(result) -> Table:
     rows = [
         ("controller", params.kind if label == params.kind else f"{params.kind} ({label})"),
         ("status", result.status),
-        ("iterations", "-" if result.iterations is None else str(result.iterations)),
+        ("iterations", _iterations_text(result)),
         (f"final error ({params.norm}-norm)", f"{final} (tolerance {params.tolerance:g})"),
         ("plant trials", str(result.plant_trials)),
         ("wall time", f"{result.wall_time_s:.2f} s"),
@@ -474,22 +497,41 @@ def compare(
     set_: Overrides = None,
     quiet: Quiet = False,
     as_json: AsJson = False,
+    paper: Annotated[
+        bool,
+        typer.Option(
+            "--paper",
+            help="Show what the paper's Table 1 says beside each law (shown without it only "
+            "when every config is the paper's setup: its plant, model, reference, limits).",
+        ),
+    ] = False,
+    against: Annotated[
+        str,
+        typer.Option(
+            "--against",
+            help="x axis of error_vs_iteration.png: 'trial' (each law's trials) or "
+            "'plant-trial' (trials on the plant, a model-free law's experiments included).",
+        ),
+    ] = "trial",
 ) -> None:
     """Run several experiments and print the paper's Table 1 with measured columns (or
     read the rows of sweep tables: a sweep folder, sweep.parquet or sweep.csv)."""
     from ilctrack.results.comparison import compare as compare_runs
     from ilctrack.results.comparison import input_text, sweep_table_rows
-    from ilctrack.config.load import ConfigError, apply_override, validate
-    from ilctrack.paper.configs import COMPARED, paper_config
+    from ilctrack.config.load import ConfigError, apply_overrides, validate
+    from ilctrack.paper.configs import COMPARED, is_paper_setup, paper_config
     from ilctrack.plots.runs import save_figure
     from ilctrack.results.run_folder import AtomicFolder, write_json, write_run
     from ilctrack.sweeps.table import is_sweep_table
 
+    if against not in ("trial", "plant-trial"):
+        raise fail(f"--against: must be 'trial' or 'plant-trial', got {printable(against)!r}")
     tables = [path for path in configs or [] if is_sweep_table(path)]
     if tables and (len(tables) < len(configs) or set_):
         raise fail("compare: give configs or sweep tables, not both (and no --set on a table)")
     if tables:  # nothing to run: the rows were measured by the sweep
-        summary = {"rows": [row for path in tables for row in sweep_table_rows(path)]}
+        rows = [row for path in tables for row in sweep_table_rows(path, paper=paper)]
+        summary = {"rows": rows}
     elif configs:
         cfgs = [_load(path, set_, simulated="compare") for path in configs]
     else:
@@ -497,8 +539,8 @@ def compare(
         for kind in COMPARED:
             data = paper_config(kind)
             try:
-                for override in set_ or []:
-                    apply_override(data, override)
+                for note in apply_overrides(data, set_ or []):
+                    err.print(f"note: paper setup ({kind}): {printable(note)}", markup=False)
                 cfgs.append(validate(data, f"paper setup ({kind})"))
             except ConfigError as exc:
                 raise fail(str(exc)) from None
@@ -506,14 +548,18 @@ def compare(
     if not tables:
         _check_writable(results_dir)
         with _exit_on_interrupt():
-            comparison = compare_runs(cfgs, run=lambda cfg: _run_with_progress(cfg, quiet))
+            paper = paper or all(is_paper_setup(cfg) for cfg in cfgs)
+            comparison = compare_runs(
+                cfgs, run=lambda cfg: _run_with_progress(cfg, quiet), paper=paper
+            )
             folder = AtomicFolder(results_dir, "compare")
             # The runs go inside the compare folder, so one rename publishes all of them.
             try:
                 with folder as tmp:
                     runs = [write_run(result, tmp / "runs") for result in comparison.results]
                     (tmp / "table.md").write_text(comparison.markdown())
-                    save_figure(comparison.plot(), tmp / "error_vs_iteration.png")
+                    figure = comparison.plot(against=against.replace("-", "_"))
+                    save_figure(figure, tmp / "error_vs_iteration.png")
                     summary = {"rows": comparison.rows, "runs": [p.name for p in runs]}
                     write_json(tmp / "compare.json", summary)
             except OSError as exc:
@@ -526,27 +572,17 @@ def compare(
     from rich.table import Table
 
     table = Table(title="Table 1, measured")
-    for column in (
-        "controller",
-        "model required",
-        "paper",
-        "measured",
-        "final error",
-        "plant trials",
-        "max |u| (violation)",
-    ):
+    columns = ["controller", "model required", "paper", "measured", "final error"]
+    columns += ["plant trials", "max |u| (violation)"]
+    if not paper:  # the paper's column describes the paper's setup only
+        columns.remove("paper")
+    for column in columns:
         table.add_column(column, overflow="fold")
     for row in summary["rows"]:
         final = "n/a" if row["final_error"] is None else f"{row['final_error']:.3g}"
-        table.add_row(
-            row["controller"],
-            row["model_required"],
-            row["paper_convergence"],
-            row["convergence"],
-            final,
-            str(row["plant_trials"]),
-            input_text(row),
-        )
+        cells = [row["controller"], row["model_required"], row.get("paper_convergence", "")]
+        cells += [row["convergence"], final, str(row["plant_trials"]), input_text(row)]
+        table.add_row(*(cells if paper else cells[:2] + cells[3:]))
     human = err if as_json else out
     if not quiet:
         human.print(table)
@@ -633,12 +669,15 @@ def validate_cmd(
     from ilctrack.experiment.build import build_experiment
     from ilctrack.config.load import ConfigError, load_config
 
+    notes: list[str] = []
     try:
-        cfg = load_config(config, set_ or [])
+        cfg = load_config(config, set_ or [], notes=notes)
     except ConfigError as exc:
         if as_json:
             _emit_json({"valid": False, "error": str(exc)})
         raise fail(str(exc)) from None
+    for note in notes:  # what a change of controller.kind dropped
+        err.print(f"note: {printable(note)}", markup=False)
     experiment = build_experiment(cfg)
     report = {
         "valid": True,

@@ -406,6 +406,55 @@ def apply_override(data: dict[str, Any], override: str) -> None:
             )
 
 
+def switch_controller_kind(data: dict[str, Any], kind: Any) -> list[str]:
+    """Make ``data``'s controller a ``kind`` controller: its fields that law has are kept
+    (tolerance, norm, init, max_iterations, ...), the others dropped (ilc_qp's ``solver``
+    means nothing to mpc). Returns the dropped field names. A kind that is not registered
+    is left for validation to refuse, and nothing is dropped.
+
+    The one rule for a change of law, shared by ``--set controller.kind=...``
+    (:func:`apply_overrides`) and a sweep's ``controller.kind`` axis."""
+    from ilctrack.controllers import REGISTRY
+
+    if not isinstance(kind, str) or kind not in REGISTRY:
+        return []
+    controller = data.get("controller")
+    controller = dict(controller) if isinstance(controller, dict) else {}
+    fields = REGISTRY[kind].config.model_fields
+    dropped = [key for key in controller if key not in fields and key != "kind"]
+    data["controller"] = {k: v for k, v in controller.items() if k in fields}
+    data["controller"]["kind"] = kind
+    return dropped
+
+
+def apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> list[str]:
+    """Apply ``--set`` overrides in order (:func:`apply_override`), a ``controller.kind``
+    override first, as a change of law (:func:`switch_controller_kind`): so
+    ``--set controller.kind=mpc --set controller.horizon=30`` works in either order.
+    Returns one note per change of law that dropped fields, for the caller to show."""
+    overrides = list(overrides)
+    notes = []
+    for override in overrides:
+        key, sep, raw = override.partition("=")
+        if sep and key.strip() == "controller.kind":
+            try:
+                kind = parse_yaml(raw)
+            except (_TooLarge, *_PARSE_ERRORS):
+                continue  # apply_override below says what is wrong with it
+            old = (data.get("controller") or {}).get("kind") if isinstance(
+                data.get("controller"), dict
+            ) else None
+            dropped = switch_controller_kind(data, kind)
+            if dropped:
+                notes.append(
+                    f"--set {override}: dropped the {old or 'previous'} controller's fields "
+                    f"that {kind} does not have: {', '.join(dropped)}"
+                )
+    for override in overrides:
+        apply_override(data, override)
+    return notes
+
+
 def _models_at(annotation: Any) -> list[type[BaseModel]]:
     """The pydantic models a value of ``annotation`` can be (through Optional, unions and
     Annotated, not into lists: see :func:`_models_in` for that)."""
@@ -657,14 +706,22 @@ def validate(
     return cfg
 
 
-def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
-    """Read, override, validate. Raises ConfigError with a one-line message."""
+def load_config(
+    path: str | Path,
+    overrides: list[str] | tuple[str, ...] = (),
+    *,
+    notes: list[str] | None = None,
+) -> ExperimentConfig:
+    """Read, override (:func:`apply_overrides`), validate. Raises ConfigError with a
+    one-line message. ``notes``, when given, receives what the overrides changed beyond
+    the keys they name (the fields a change of ``controller.kind`` dropped)."""
     data = read_yaml(path)
-    for override in overrides:
-        try:
-            apply_override(data, override)
-        except ConfigError as exc:
-            raise ConfigError(f"{path}: {exc}") from None
+    try:
+        changed = apply_overrides(data, overrides)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    if notes is not None:
+        notes.extend(changed)
     anchor_paths(data, Path(path).parent)
     return validate(data, str(path), overrides)
 

@@ -67,6 +67,9 @@ class RunResult:
     # sources only: a source exposing ``last_noise_free``); None otherwise
     noise_free_error_history: list[float] | None = None
     trials_kept: tuple[int, ...] | None = None
+    # plant trials run up to and including trial k (requested experiments count): k + 1
+    # for a law that asks for none, 2 k + 1 for model-free ILC's one experiment an update
+    plant_trials_at: list[int] = field(default_factory=list)
 
     @property
     def converged(self) -> bool:
@@ -140,6 +143,7 @@ class _Trials:
         self.on_trial = on_trial
         self.bound = math.inf
         self.noise_free: list[float] = []
+        self.plant_trials_at: list[int] = []  # source.trials after each trial (run_loop)
         self.keep_all = keep_all
 
     def add(
@@ -188,6 +192,7 @@ def run_loop(
     plan, state = controller.start()
     for k in range(controller.max_trials):
         u, y = _run(source, plan, N)
+        trials.plant_trials_at.append(source.trials)
         status = trials.add(u, y, getattr(source, "last_noise_free", None))
         if status is not None:
             return status
@@ -291,6 +296,7 @@ def run_experiment(
         artifacts=artifacts,
         noise_free_error_history=trials.noise_free if _noisy(source) else None,
         trials_kept=kept,
+        plant_trials_at=trials.plant_trials_at,
     )
 
 

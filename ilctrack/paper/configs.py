@@ -61,3 +61,31 @@ def paper_config(kind: str) -> dict[str, Any]:
             "controller": controller,
         }
     )
+
+
+# The keys that make an experiment the paper's (what is controlled and how it is judged);
+# the controller's own parameters and the names of the signals may differ.
+SETUP_KEYS = (
+    "dt",
+    "duration",
+    "plant",
+    "nominal",
+    "x0",
+    "reference",
+    "input_limits",
+    "disturbance",
+)
+
+
+def is_paper_setup(cfg) -> bool:
+    """True when a validated config is one of the paper's controllers (``CONTROLLERS``) on
+    the paper's experiment: the same plant, model, initial state, reference, time grid,
+    input limits and no disturbance. Only then do the paper's Table 1 columns describe it."""
+    from ilctrack.config.load import validate
+
+    kind = cfg.controller.kind
+    if kind not in CONTROLLERS:
+        return False
+    paper = validate(paper_config(kind), f"paper setup ({kind})").model_dump(mode="json")
+    mine = cfg.model_dump(mode="json")
+    return all(mine[key] == paper[key] for key in SETUP_KEYS)

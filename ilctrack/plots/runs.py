@@ -36,10 +36,40 @@ def _names(result: RunResult, which: str) -> list[str]:
     return [f"{s.name} [{s.unit}]" if s.unit else s.name for s in given]
 
 
-def _common_unit(result: RunResult) -> str:
-    given = result.config.signals.outputs
-    units = {s.unit for s in given} if given else set()
+def _units(result: RunResult, which: str) -> set[str]:
+    given = getattr(result.config.signals, which)
+    return {s.unit for s in given} if given else {""}
+
+
+def _common_unit(result: RunResult, which: str = "outputs") -> str:
+    """`` [unit]`` when every output (or input) has the same unit in ``signals``, else ''."""
+    units = _units(result, which)
     return f" [{units.pop()}]" if len(units) == 1 and "" not in units else ""
+
+
+def _shared_unit(results: list[RunResult]) -> str:
+    """`` [unit]`` of the outputs when every run has one and the same, else ''."""
+    units = {_common_unit(r) for r in results}
+    return units.pop() if len(units) == 1 else ""
+
+
+# What the x axis of an error plot counts: the run's trials, or the trials on the plant
+# (a model-free law runs extra experiments between its trials).
+AGAINST = ("trial", "plant_trial")
+
+
+def _trial_axis(result: RunResult, against: str) -> np.ndarray:
+    """The x value of each trial: its index, or the plant trials run up to it."""
+    if against not in AGAINST:
+        raise ValueError(f"against must be one of {AGAINST}, got {against!r}")
+    if against == "plant_trial" and result.plant_trials_at:
+        return np.asarray(result.plant_trials_at, dtype=float)
+    return np.arange(len(result.error_history), dtype=float)
+
+
+def _runs_extra_experiments(result: RunResult) -> bool:
+    at = result.plant_trials_at
+    return bool(at) and at != list(range(1, len(at) + 1))
 
 
 def _axes(ax, figsize):
@@ -114,25 +144,47 @@ def _no_trials(ax, result: RunResult) -> bool:
     return True
 
 
-def _iteration_axis(ax) -> None:
+def _iteration_axis(ax, against: str = "trial") -> None:
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_xlim(left=-0.5)  # trial 0 visible, off the frame
-    ax.set_xlabel("trial (iteration)")
+    if against == "plant_trial":
+        ax.set_xlim(left=0.5)  # the first trial is plant trial 1
+        ax.set_xlabel("trials on the plant (requested experiments included)")
+    else:
+        ax.set_xlim(left=-0.5)  # trial 0 visible, off the frame
+        ax.set_xlabel("trial (iteration)")
     ax.grid(True, which="both", alpha=0.3)
 
 
-def plot_error_history(result: RunResult, ax=None, title: str | None = None) -> Figure:
-    """norm(e) per trial on a log axis, with the tolerance."""
+def _plant_trial_axis(ax, result: RunResult) -> None:
+    """A second x axis, on top, counting trials on the plant (plant_trials_at)."""
+    k = np.arange(len(result.plant_trials_at), dtype=float)
+    at = np.asarray(result.plant_trials_at, dtype=float)
+    top = ax.secondary_xaxis(
+        "top", functions=(lambda x: np.interp(x, k, at), lambda x: np.interp(x, at, k))
+    )
+    top.xaxis.set_major_locator(MaxNLocator(integer=True))
+    top.set_xlabel("trials on the plant (requested experiments included)")
+
+
+def plot_error_history(
+    result: RunResult, ax=None, title: str | None = None, against: str = "trial"
+) -> Figure:
+    """norm(e) per trial on a log axis, with the tolerance. ``against``: ``"trial"`` (the
+    run's trials, with a second axis counting plant trials when the law runs extra
+    experiments) or ``"plant_trial"`` (the trials on the plant)."""
     params = result.config.controller
     fig, ax = _axes(ax, (6, 4))
+    x = _trial_axis(result, against)
     if not _no_trials(ax, result):
         errors = np.asarray(result.error_history, dtype=float)
-        ax.semilogy(np.arange(len(errors)), errors, "o-", ms=3, label=label(params.kind))
+        ax.semilogy(x, errors, "o-", ms=3, label=label(params.kind))
         ax.axhline(
             params.tolerance, color="k", ls=":", lw=1, label=f"tolerance {params.tolerance:g}"
         )
         ax.legend(fontsize=8)
-    _iteration_axis(ax)
+        if against == "trial" and _runs_extra_experiments(result):
+            _plant_trial_axis(ax, result)
+    _iteration_axis(ax, against)
     ax.set_ylabel(f"{NORM_NAMES[params.norm]}{_common_unit(result)}")
     ax.set_title(title or f"{label(params.kind)}: tracking error over trials ({result.status})")
     return fig
@@ -152,7 +204,7 @@ def plot_inputs(result: RunResult, ax=None) -> Figure:
             if abs(limit) <= reach:
                 ax.axhline(limit, color="k", ls=":", lw=1, label=f"input limit ({which}) {limit:g}")
     ax.set_xlabel("t [s]")
-    ax.set_ylabel("input")
+    ax.set_ylabel(f"input{_common_unit(result, 'inputs')}")
     ax.set_title(f"inputs of the last trial ({len(result.inputs)} trials)")
     if not _no_trials(ax, result):
         ax.legend(fontsize=8)
@@ -170,20 +222,22 @@ def plot_run(result: RunResult) -> dict[str, Figure]:
     }
 
 
-def plot_compare(results: list[RunResult], ax=None, title: str | None = None) -> Figure:
-    """Error vs trial for several runs on one log axis."""
+def plot_compare(
+    results: list[RunResult], ax=None, title: str | None = None, against: str = "trial"
+) -> Figure:
+    """Error vs trial for several runs on one log axis; ``against="plant_trial"`` draws
+    them against the trials on the plant (a model-free law's experiments included)."""
     fig, ax = _axes(ax, (7, 4.5))
     for result in results:
         errors = np.asarray(result.error_history, dtype=float)
+        x = _trial_axis(result, against)
         params = result.config.controller
         name = REGISTRY[params.kind].label_for(params)
-        (line,) = ax.semilogy(
-            np.arange(len(errors)), errors, "o-", ms=3, label=f"{name} ({result.config.name})"
-        )
+        (line,) = ax.semilogy(x, errors, "o-", ms=3, label=f"{name} ({result.config.name})")
         if result.noise_free_error_history:  # measured under noise: what the plant did, too
             clean = np.asarray(result.noise_free_error_history, dtype=float)
             ax.semilogy(
-                np.arange(len(clean)),
+                x[: len(clean)],
                 clean,
                 "--",
                 color=line.get_color(),
@@ -193,8 +247,9 @@ def plot_compare(results: list[RunResult], ax=None, title: str | None = None) ->
     for tol in sorted({r.config.controller.tolerance for r in results}):
         ax.axhline(tol, color="k", ls=":", lw=1, label=f"tolerance {tol:g}")
     norms = {NORM_NAMES[r.config.controller.norm] for r in results}
-    ax.set_ylabel(norms.pop() if len(norms) == 1 else "tracking error (norms differ)")
-    _iteration_axis(ax)
+    unit = _shared_unit(results)
+    ax.set_ylabel(norms.pop() + unit if len(norms) == 1 else "tracking error (norms differ)")
+    _iteration_axis(ax, against)
     ax.set_title(title or "tracking error over trials")
     ax.legend(fontsize=8)
     return fig

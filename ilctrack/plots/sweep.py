@@ -32,7 +32,7 @@ def _axes(ax, figsize):
     return fig, fig.add_subplot()
 
 
-def _group_name(row: dict[str, Any], groups: list[str]) -> str:
+def _group_name(row: dict[str, Any], groups: list[str], labels: dict[str, str]) -> str:
     if not groups:
         return str(row.get("label") or label(str(row.get("controller"))))
     parts = []
@@ -42,14 +42,14 @@ def _group_name(row: dict[str, Any], groups: list[str]) -> str:
             parts.append(str(row.get("label") or label(str(value["kind"]))))
             continue
         is_kind = key in ("controller.kind", "axis:controller.kind")
-        parts.append(label(str(value)) if is_kind else f"{key}={value}")
+        parts.append(label(str(value)) if is_kind else f"{labels.get(key, key)}={value}")
     return ", ".join(parts)
 
 
-def _grouped(rows, groups) -> dict[str, list[dict[str, Any]]]:
+def _grouped(rows, groups, labels) -> dict[str, list[dict[str, Any]]]:
     out: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for row in rows:
-        out[_group_name(row, groups)].append(row)
+        out[_group_name(row, groups, labels)].append(row)
     return out
 
 
@@ -68,15 +68,21 @@ def crossings(x: np.ndarray, norm_2: np.ndarray) -> list[float]:
 
 
 def plot_convergence_map(
-    rows: list[dict[str, Any]], mismatch: list[str], groups: list[str], ax=None
+    rows: list[dict[str, Any]],
+    mismatch: list[str],
+    groups: list[str],
+    ax=None,
+    labels: dict[str, str] | None = None,
 ) -> Figure:
     """Observed iterations (the trial index at which the error fell below the tolerance)
     over one mismatch axis, a line a group (a law), runs that did not converge marked
     above the plot; dashed lines where the law's criterion 2-norm crosses 1. With two
     mismatch axes, a scatter over both, coloured by iterations, with the contour of the
-    2-norm at 1."""
+    2-norm at 1. ``labels``: an axis column's name on the figure (its ``label:``), else
+    the column itself."""
+    labels = labels or {}
     if len(mismatch) >= 2:
-        return _map_2d(rows, mismatch[:2], groups, ax)
+        return _map_2d(rows, mismatch[:2], groups, ax, labels)
     fig, ax = _axes(ax, (7, 4.5))
     if not mismatch:
         ax.text(0.5, 0.5, "no numeric axis to map over", ha="center", transform=ax.transAxes)
@@ -84,7 +90,7 @@ def plot_convergence_map(
     key = mismatch[0]
     iterations = [_number(r.get("iterations")) for r in rows]
     top = max([i for i in iterations if i is not None] + [1]) * 1.08 + 1
-    for i, (name, group) in enumerate(_grouped(rows, groups).items()):
+    for i, (name, group) in enumerate(_grouped(rows, groups, labels).items()):
         color = f"C{i % 10}"
         group = sorted(group, key=lambda r: _nan(_number(r.get(key))))
         x = np.array([_number(r.get(key)) for r in group], dtype=float)
@@ -103,7 +109,7 @@ def plot_convergence_map(
             )
     ax.axhline(top, color="0.6", lw=0.5)
     ax.text(ax.get_xlim()[0], top, " x: did not converge", va="bottom", fontsize=8, color="0.3")
-    ax.set_xlabel(key)
+    ax.set_xlabel(labels.get(key, key))
     ax.set_ylabel("iterations to converge")
     ax.set_ylim(0, top * 1.08)
     ax.set_title("Convergence map: observed iterations vs. mismatch")
@@ -111,8 +117,8 @@ def plot_convergence_map(
     return fig
 
 
-def _map_2d(rows, keys, groups, ax) -> Figure:
-    named = _grouped(rows, groups)
+def _map_2d(rows, keys, groups, ax, labels) -> Figure:
+    named = _grouped(rows, groups, labels)
     if ax is not None:
         fig, axes = ax.figure, [ax] * len(named)
     else:
@@ -135,8 +141,8 @@ def _map_2d(rows, keys, groups, ax) -> Figure:
                 ax.plot([], [], "k-", label="criterion 2-norm = 1")
             except (RuntimeError, ValueError):  # points on a line: no triangulation
                 pass
-        ax.set_xlabel(keys[0])
-        ax.set_ylabel(keys[1])
+        ax.set_xlabel(labels.get(keys[0], keys[0]))
+        ax.set_ylabel(labels.get(keys[1], keys[1]))
         ax.set_title(name)
         ax.legend(fontsize=8)
     return fig

@@ -26,12 +26,21 @@ def convergence_text(result: RunResult) -> str:
     }.get(result.status, "no convergence")
 
 
-def table_rows(results: list[RunResult]) -> list[dict]:
+def _paper_cells(kind: str | None, paper: bool) -> dict:
+    """The paper's Table 1 cells of a row: only when the rows are the paper's setup."""
+    if not paper:
+        return {}
+    paper_model, paper_speed = PAPER_TABLE.get(kind, ("", ""))
+    return {"paper_model_required": paper_model, "paper_convergence": paper_speed}
+
+
+def table_rows(results: list[RunResult], *, paper: bool = True) -> list[dict]:
+    """One row a run. ``paper``: add what the paper's Table 1 says for the law
+    (``paper_model_required``, ``paper_convergence``): for the paper's setup only."""
     rows = []
     for result in results:
         kind = result.config.controller.kind
         spec = REGISTRY[kind]
-        paper_model, paper_speed = PAPER_TABLE.get(kind, ("", ""))
         final = result.error_history[-1] if result.error_history else None
         metrics = Metrics.of(result)
         rows.append(
@@ -40,8 +49,7 @@ def table_rows(results: list[RunResult]) -> list[dict]:
                 "controller": spec.label_for(result.config.controller),
                 "kind": kind,
                 "model_required": spec.model_required,
-                "paper_model_required": paper_model,
-                "paper_convergence": paper_speed,
+                **_paper_cells(kind, paper),
                 "convergence": convergence_text(result),
                 "status": result.status.value,
                 "iterations": result.iterations,
@@ -72,13 +80,16 @@ def input_text(row: dict) -> str:
 
 
 def table_markdown(rows: list[dict]) -> str:
+    """The rows as a markdown table; the paper's columns when the rows have them."""
     noisy = any(row.get("noise_free_final_error") is not None for row in rows)
+    paper = any("paper_convergence" in row for row in rows)
     header = (
-        "| Controller | Model required | Paper: model | Paper: convergence "
-        "| Measured: convergence | Final error "
+        "| Controller | Model required "
+        + ("| Paper: model | Paper: convergence " if paper else "")
+        + "| Measured: convergence | Final error "
         + ("| Final error, noise-free " if noisy else "")
         + "| Trials on the plant | Max \\|u\\| (limit violation) |\n"
-        + "|---" * (9 if noisy else 8)
+        + "|---" * (6 + 2 * paper + noisy)
         + "|\n"
     )
     lines = []
@@ -86,9 +97,15 @@ def table_markdown(rows: list[dict]) -> str:
         final = "n/a" if row["final_error"] is None else f"{row['final_error']:.3g}"
         clean = row.get("noise_free_final_error")
         clean_cell = ("n/a" if clean is None else f"{clean:.3g}") if noisy else None
+        paper_cells = (
+            f"| {row.get('paper_model_required', '')} | {row.get('paper_convergence', '')} "
+            if paper
+            else ""
+        )
         lines.append(
-            f"| {row['controller']} | {row['model_required']} | {row['paper_model_required']} "
-            f"| {row['paper_convergence']} | {row['convergence']} "
+            f"| {row['controller']} | {row['model_required']} "
+            + paper_cells
+            + f"| {row['convergence']} "
             f"| {final} ({row['norm']}-norm) "
             + ("" if clean_cell is None else f"| {clean_cell} ")
             + f"| {row['plant_trials']} | {input_text(row)} |"
@@ -107,17 +124,19 @@ class Comparison:
     def markdown(self) -> str:
         return table_markdown(self.rows)
 
-    def plot(self):
+    def plot(self, against: str = "trial"):
+        """Error against trial (``against="plant_trial"``: against trials on the plant)."""
         from ilctrack.plots.runs import plot_compare
 
-        return plot_compare(self.results)
+        return plot_compare(self.results, against=against)
 
 
-def compare(configs, *, run=run_experiment) -> Comparison:
+def compare(configs, *, run=run_experiment, paper: bool = False) -> Comparison:
     """Run every config (validated :class:`~ilctrack.config.experiment.ExperimentConfig`) and
-    tabulate them."""
+    tabulate them; ``paper`` adds the paper's Table 1 columns (for the paper's setup:
+    ``ilctrack.paper.configs.is_paper_setup`` decides)."""
     results = [run(cfg) for cfg in configs]
-    return Comparison(results=results, rows=table_rows(results))
+    return Comparison(results=results, rows=table_rows(results, paper=paper))
 
 
 def _sweep_convergence(row: dict) -> str:
@@ -138,7 +157,7 @@ def _float_or_none(value) -> float | None:
     return None if value in (None, "") else finite_or_none(float(value))
 
 
-def sweep_table_rows(path) -> list[dict]:
+def sweep_table_rows(path, *, paper: bool = False) -> list[dict]:
     """The rows of a sweep's table (``sweep.parquet`` or ``sweep.csv``, or a sweep folder)
     as Table-1 rows (the keys of :func:`table_rows`), one a point, named by its axis
     values."""
@@ -149,7 +168,6 @@ def sweep_table_rows(path) -> list[dict]:
     for row in read_table(path):
         kind = row.get("controller")
         spec = REGISTRY.get(kind)
-        paper_model, paper_speed = PAPER_TABLE.get(kind, ("", ""))
         axes = {k: v for k, v in row.items() if k not in COLUMNS and k != "key"}
         point = ", ".join(f"{k}={v}" for k, v in axes.items())
         rows.append(
@@ -158,8 +176,7 @@ def sweep_table_rows(path) -> list[dict]:
                 "controller": row.get("label") or (spec.label if spec is not None else str(kind)),
                 "kind": kind,
                 "model_required": spec.model_required if spec is not None else "",
-                "paper_model_required": paper_model,
-                "paper_convergence": paper_speed,
+                **_paper_cells(kind, paper),
                 "convergence": _sweep_convergence(row),
                 "status": row.get("status"),
                 "iterations": _int_or_none(row.get("iterations")),

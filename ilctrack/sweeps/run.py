@@ -244,7 +244,7 @@ def write_outputs(rows, folder: Path, sweep: Sweep, *, figures: bool = True) -> 
 
         mismatch, groups = numeric_axes(sweep), categorical_axes(sweep)
         for key, fig in (
-            ("map", plot_convergence_map(rows, mismatch, groups)),
+            ("map", plot_convergence_map(rows, mismatch, groups, labels=sweep.column_labels())),
             ("criterion", plot_criterion_vs_reality(rows)),
         ):
             path = folder / FIGURE_FILES[key]

@@ -30,7 +30,7 @@ import math
 import os
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -43,6 +43,7 @@ from ilctrack.config.load import (
     apply_override,
     parse_yaml,
     read_yaml,
+    switch_controller_kind,
     yaml_problem,
 )
 
@@ -72,10 +73,11 @@ class SweepFile(_Schema):
 
     base: str = Field(description="The base experiment config (YAML).")
     axes: dict[str, Any] = Field(
-        description="Dotted key (as --set) -> values: a list, {linspace: [a, b, n]}, "
-        "{logspace: [a, b, n]} (10^a .. 10^b), {range: [start, stop]} (integers), "
-        "{same_as: KEY}; for random draws {uniform: [a, b]}, {loguniform: [a, b]}, "
-        "{normal: [mean, std]}, {choice: [...]}."
+        description="Dotted key (as --set) -> values: a list, {values: [...]}, "
+        "{linspace: [a, b, n]}, {logspace: [a, b, n]} (10^a .. 10^b), {range: [start, stop]} "
+        "(integers), {same_as: KEY}; for random draws {uniform: [a, b]}, "
+        "{loguniform: [a, b]}, {normal: [mean, std]}, {choice: [...]}. A mapping may add "
+        "label: TEXT (e.g. velocity gain), the axis's name in summary.md and the figures."
     )
     random: RandomDraws = Field(default_factory=RandomDraws, description="Grid or draws.")
     name: str | None = Field(None, description="Names the sweep folder (default: file stem).")
@@ -90,7 +92,7 @@ class SweepFile(_Schema):
         return axes
 
 
-GRID = ("linspace", "logspace", "range", "same_as")
+GRID = ("values", "linspace", "logspace", "range", "same_as")
 DRAWN = ("uniform", "loguniform", "normal", "choice", "same_as")
 
 
@@ -117,6 +119,11 @@ def _parse_axis(key: str, spec: Any, axes: dict[str, Any]) -> tuple[str, Any]:
     """``(kind, argument)`` of one axis; ValueError("KEY: ...") when it is malformed."""
     if not key or "" in key.split(".") or "=" in key:
         raise ValueError(f"{key!r}: not a dotted key such as plant.A.0.1")
+    if isinstance(spec, dict) and "label" in spec:
+        axis_label(key, spec)  # a label that is not a text is the file's error
+        spec = {k: v for k, v in spec.items() if k != "label"}
+        if not spec:
+            raise ValueError(f"{key}: a label names values: {{values: [...], label: TEXT}}")
     if isinstance(spec, list):
         if not spec:
             raise ValueError(f"{key}: an empty list of values")
@@ -127,7 +134,10 @@ def _parse_axis(key: str, spec: Any, axes: dict[str, Any]) -> tuple[str, Any]:
             f", got {spec!r}"
         )
     ((kind, value),) = spec.items()
-    if kind in ("linspace", "logspace"):
+    if kind == "values":
+        if not isinstance(value, list) or not value:
+            raise ValueError(f"{key}: values must be a non-empty list, got {value!r}")
+    elif kind in ("linspace", "logspace"):
         start, stop, count = _pair(key, kind, value, 3)
         if not float(count).is_integer() or count < 1:
             raise ValueError(f"{key}: {kind} count must be a whole number >= 1, got {count!r}")
@@ -154,6 +164,16 @@ def _parse_axis(key: str, spec: Any, axes: dict[str, Any]) -> tuple[str, Any]:
     else:
         raise ValueError(f"{key}: unknown axis kind {kind!r}; one of {', '.join(GRID + DRAWN)}")
     return kind, value
+
+
+def axis_label(key: str, spec: Any) -> str | None:
+    """The ``label:`` of an axis mapping (None without one); ValueError when not a text."""
+    if not isinstance(spec, dict) or "label" not in spec:
+        return None
+    text = spec["label"]
+    if not isinstance(text, str) or not text.strip() or len(text) > 200:
+        raise ValueError(f"{key}: label must be a short non-empty text, got {text!r}")
+    return text.strip()
 
 
 def _grid_values(key: str, kind: str, value: Any) -> list:
@@ -195,6 +215,11 @@ class Sweep:
     axes: tuple[str, ...]  # every axis key, in the file's order
     points: tuple[dict[str, Any], ...]  # axis key -> value (same_as filled in)
     text: str  # the sweep file as given (copied into the sweep folder)
+    labels: dict[str, str] = field(default_factory=dict)  # axis key -> its label:, if given
+
+    def column_labels(self) -> dict[str, str]:
+        """Table column of an axis (:func:`axis_column`) -> its label, for axes with one."""
+        return {axis_column(key): text for key, text in self.labels.items()}
 
 
 def _fail(source: str, exc: ValidationError) -> ConfigError:
@@ -262,7 +287,9 @@ def parse_sweep(text: str, source: str, *, base_dir: Path | None = None) -> Swee
         except ConfigError as exc:
             raise ConfigError(f"{source}: axes: {str(exc).removeprefix('--set ')}") from None
     name = spec.name or Path(source).stem
-    return Sweep(name, base_path, base, tuple(spec.axes), tuple(points), text)
+    labels = {key: axis_label(key, value) for key, value in spec.axes.items()}
+    labels = {key: text for key, text in labels.items() if text is not None}
+    return Sweep(name, base_path, base, tuple(spec.axes), tuple(points), text, labels)
 
 
 def load_sweep(path: str | Path) -> Sweep:
@@ -288,15 +315,9 @@ def resolve_point(base: dict[str, Any], point: dict[str, Any]) -> dict[str, Any]
     A ``controller.kind`` axis is applied first, and the base controller's fields the new
     law does not have are dropped (ilc_qp's ``solver`` means nothing to mpc); the fields
     the laws share (tolerance, norm, init, max_iterations, ...) are kept."""
-    from ilctrack.controllers import REGISTRY
-
     data = copy.deepcopy(base)
-    kind = point.get("controller.kind")
-    if kind is not None and kind in REGISTRY:
-        controller = dict(data.get("controller") or {})
-        fields = REGISTRY[kind].config.model_fields
-        data["controller"] = {k: v for k, v in controller.items() if k in fields}
-        data["controller"]["kind"] = kind
+    if "controller.kind" in point:
+        switch_controller_kind(data, point["controller.kind"])
     for key, value in point.items():
         apply_override(data, override_text(key, value))
     return data

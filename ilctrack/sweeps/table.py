@@ -141,11 +141,16 @@ def summary_markdown(rows: list[dict[str, Any]], sweep: Sweep) -> str:
     from ilctrack.sweeps.run import numeric_axes
 
     mismatch = numeric_axes(sweep)
+    labels = sweep.column_labels()
+
+    def named(column: str) -> str:  # an axis by its label:, with its key
+        return f"{labels[column]} (`{column}`)" if column in labels else f"`{column}`"
+
+    over = [f"{sweep.labels[a]} (`{a}`)" if a in sweep.labels else f"`{a}`" for a in sweep.axes]
     lines = [
         f"# Sweep {sweep.name}",
         "",
-        f"Base config: `{sweep.base_path}`; {len(rows)} points over "
-        f"{', '.join(f'`{a}`' for a in sweep.axes)}.",
+        f"Base config: `{sweep.base_path}`; {len(rows)} points over {', '.join(over)}.",
         "",
         "## Outcomes",
         "",
@@ -166,12 +171,13 @@ def summary_markdown(rows: list[dict[str, Any]], sweep: Sweep) -> str:
                 continue  # a controller that does not learn (MPC): nothing to converge
             ok = [r for r in law_rows if r["status"] == CONVERGED]
             for key in mismatch:
-                lines.append(f"- {law}: `{key}` {_axis_range(ok, key)}")
+                lines.append(f"- {law}: {named(key)} {_axis_range(ok, key)}")
             guaranteed = [r for r in law_rows if _below_one(criterion_of(r)[0])]
             if any(criterion_of(r)[2] for r in law_rows):
                 for key in mismatch:
                     lines.append(
-                        f"- {law}: criterion 2-norm < 1 for `{key}` {_axis_range(guaranteed, key)}"
+                        f"- {law}: criterion 2-norm < 1 for {named(key)} "
+                        f"{_axis_range(guaranteed, key)}"
                     )
     found = surprises(rows)
     lines += [
@@ -186,7 +192,8 @@ def summary_markdown(rows: list[dict[str, Any]], sweep: Sweep) -> str:
     for what, found_rows in found.items():
         for row in found_rows[:10]:
             values = ", ".join(
-                [str(row.get("controller"))] + [f"{k}={row.get(k)}" for k in mismatch]
+                [str(row.get("controller"))]
+                + [f"{labels.get(k, k)}={row.get(k)}" for k in mismatch]
             )
             norm_2, radius, _ = criterion_of(row)
             lines.append(
