@@ -52,6 +52,7 @@ def _metrics(config: Path, results: Path) -> dict:
     return json.loads(result.stdout)
 
 
+@pytest.mark.slow
 def test_samples_file_is_relative_to_the_config_not_the_working_directory(layout, tmp_path):
     assert not (Path.cwd() / "dist.csv").exists()
     validated = runner.invoke(app, ["validate", str(layout / "samples.yaml")])

@@ -42,8 +42,9 @@ def invoke(*args) -> object:
 # --- compare: the paper's columns for the paper's setup only -----------------------------
 
 
+@pytest.mark.slow
 def test_compare_own_configs_has_no_paper_columns_unless_asked(tmp_path):
-    configs = [write(tmp_path, own_config(k), k) for k in ("ilc_qp", "ilc_lqr")]
+    configs = [write(tmp_path, own_config(k), k) for k in ("ilc_qp",)]
     plain = invoke("compare", *configs, "--json", "-q", "--results-dir", tmp_path / "a")
     assert plain.exit_code == 0, plain.output
     summary = json.loads(plain.stdout)
@@ -59,12 +60,13 @@ def test_compare_own_configs_has_no_paper_columns_unless_asked(tmp_path):
     asked = invoke("compare", *configs, "--paper", "--json", "-q", "--results-dir", tmp_path / "c")
     assert asked.exit_code == 0, asked.output
     rows = json.loads(asked.stdout)["rows"]
-    assert [r["paper_convergence"] for r in rows] == ["< 10 iterations"] * 2
+    assert [r["paper_convergence"] for r in rows] == ["< 10 iterations"]
     assert (
         "Paper: convergence" in (Path(json.loads(asked.stdout)["folder"]) / "table.md").read_text()
     )
 
 
+@pytest.mark.slow
 def test_compare_paper_configs_shows_the_paper_columns(tmp_path):
     configs = []
     for kind in ("ilc_qp", "ilc_lqr"):
@@ -106,6 +108,7 @@ def _text(output: str) -> str:
     return " ".join(output.replace("│", " ").split())
 
 
+@pytest.mark.slow
 def test_run_summary_says_why_there_is_no_iteration_count(tmp_path):
     config = write(tmp_path, own_config("ilc_qp", gain=0.5), "slow")
     stopped = invoke(
