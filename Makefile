@@ -21,7 +21,7 @@ export OPENBLAS_NUM_THREADS := $(BLAS_THREADS)
 export OMP_NUM_THREADS := $(BLAS_THREADS)
 export MKL_NUM_THREADS := $(BLAS_THREADS)
 
-.PHONY: help venv test lint bench bench-sweep reproduce-paper docs-figures real-conditions-figures mpc-figures clean
+.PHONY: help venv test lint bench bench-sweep reproduce-paper docs-figures real-conditions-figures mpc-figures reproducibility clean
 
 help: ## list the targets, and the paper's figures each file target makes
 	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z0-9_-]+:.*## / {printf "  %-36s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -94,6 +94,9 @@ real-conditions-figures: $(STAMP) ## the figures and numbers of the README's "le
 
 mpc-figures: $(STAMP) ## the tables and figures of the README's "MPC that copes with mismatch"
 	$(BIN)/python docs/figures/mpc_copes.py
+
+reproducibility: $(STAMP) ## how the model-free counts move with BLAS threads and 1-ulp changes (docs/figures/reproducibility.md)
+	$(BIN)/python docs/figures/reproducibility.py
 
 docs-figures: reproduce-paper ## copy the paper figures into docs/figures/ for the README
 	mkdir -p docs/figures

@@ -6,7 +6,7 @@
 # Run: ilctrack sweep configs/sweep_velocity_gain.yaml   (see README, "Sweeps")
 base: configs/ilc_qp.yaml
 axes:
-  plant.A.0.1: {linspace: [0.1, 2.5, 49]}     # velocity gain of the x axis
+  plant.A.0.1: {linspace: [0.1, 2.5, 49], label: velocity gain}   # of the x axis
   plant.A.2.3: {same_as: plant.A.0.1}          # and of the y axis
   controller:                                  # whole controllers, each with its own fields
     - {kind: ilc_qp, init: dc, max_iterations: 200, tolerance: 0.01, norm: inf}
