@@ -24,7 +24,8 @@ def test_the_default_step_is_the_papers_plain_bb():
 def test_safeguarded_bb_removes_the_spikes_and_beats_the_fixed_step():
     # The paper's setup. Plain BB: ||e||_2 rises to 2.06 x its first value and max|e| to
     # 2.72 x (5 trials above it); safeguarded: ||e||_2 never above, max|e| at most 1.113 x
-    # (see the next test for why some rise is unavoidable), 394 plant trials (measured).
+    # (see the next test for why some rise is unavoidable); 394 plant trials on one machine,
+    # 394 to 655 over BLAS threads and 1-ulp changes (docs/figures/reproducibility.md).
     plain = run_experiment(make_config("ilc_mf"))
     safe = run_experiment(
         make_config("ilc_mf", "controller.step=bb_safeguarded", "controller.max_iterations=300")

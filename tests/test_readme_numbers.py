@@ -76,4 +76,4 @@ def test_safeguarded_and_sweep_counts_in_the_readme_are_the_measured_ranges():
     ]
     low, high = min(converged), max(converged)
     text = f"{low} to {high}" if low != high else str(low)
-    assert f"yet it converged at {text} of them" in README
+    assert f"yet it converged at {text} of them" in " ".join(README.split())

@@ -155,12 +155,24 @@ def _iteration_axis(ax, against: str = "trial") -> None:
     ax.grid(True, which="both", alpha=0.3)
 
 
+def _extended(x, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    """np.interp, continued past both ends along the end segments (slope 1 for a single
+    point), so an axis made with it is monotone beyond the data too."""
+    x = np.asarray(x, dtype=float)
+    if len(xp) < 2:
+        return fp[0] + (x - xp[0])
+    inside = np.interp(x, xp, fp)
+    low = fp[0] + (x - xp[0]) * (fp[1] - fp[0]) / (xp[1] - xp[0])
+    high = fp[-1] + (x - xp[-1]) * (fp[-1] - fp[-2]) / (xp[-1] - xp[-2])
+    return np.where(x < xp[0], low, np.where(x > xp[-1], high, inside))
+
+
 def _plant_trial_axis(ax, result: RunResult) -> None:
     """A second x axis, on top, counting trials on the plant (plant_trials_at)."""
     k = np.arange(len(result.plant_trials_at), dtype=float)
     at = np.asarray(result.plant_trials_at, dtype=float)
     top = ax.secondary_xaxis(
-        "top", functions=(lambda x: np.interp(x, k, at), lambda x: np.interp(x, at, k))
+        "top", functions=(lambda x: _extended(x, k, at), lambda x: _extended(x, at, k))
     )
     top.xaxis.set_major_locator(MaxNLocator(integer=True))
     top.set_xlabel("trials on the plant (requested experiments included)")
