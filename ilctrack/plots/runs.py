@@ -36,15 +36,16 @@ def _names(result: RunResult, which: str) -> list[str]:
     return [f"{s.name} [{s.unit}]" if s.unit else s.name for s in given]
 
 
-def _units(result: RunResult, which: str) -> set[str]:
-    given = getattr(result.config.signals, which)
-    return {s.unit for s in given} if given else {""}
+def signal_unit(signals, which: str = "outputs") -> str:
+    """`` [unit]`` when every output (or input) of a config's ``signals`` has the same
+    unit, else '' (no units given, or several)."""
+    given = getattr(signals, which)
+    units = {s.unit for s in given} if given else {""}
+    return f" [{units.pop()}]" if len(units) == 1 and "" not in units else ""
 
 
 def _common_unit(result: RunResult, which: str = "outputs") -> str:
-    """`` [unit]`` when every output (or input) has the same unit in ``signals``, else ''."""
-    units = _units(result, which)
-    return f" [{units.pop()}]" if len(units) == 1 and "" not in units else ""
+    return signal_unit(result.config.signals, which)
 
 
 def _shared_unit(results: list[RunResult]) -> str:

@@ -414,7 +414,7 @@ def progress_figure(cfg: ExperimentConfig, errors: list[float]):
     from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
-    from ilctrack.plots.runs import NORM_NAMES
+    from ilctrack.plots.runs import NORM_NAMES, signal_unit
 
     fig = Figure(figsize=(6, 4))
     ax = fig.add_subplot()
@@ -430,7 +430,7 @@ def progress_figure(cfg: ExperimentConfig, errors: list[float]):
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlim(left=-0.5)
     ax.set_xlabel("measured trial")
-    ax.set_ylabel(NORM_NAMES[cfg.controller.norm])
+    ax.set_ylabel(NORM_NAMES[cfg.controller.norm] + signal_unit(cfg.signals))
     ax.set_title(f"learning session: {cfg.name}")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
