@@ -150,3 +150,13 @@ def test_sweep_cli_writes_the_label_into_its_summary(tmp_path):
     assert "velocity gain (`plant.A.0.1`)" in summary
     # |1 - g| = 0.5 for both gains: both converge, at the same iteration
     assert json.loads(result.stdout)["statuses"] == {"converged": 2}
+    # compare on the sweep folder names each row by the axis's label
+    compared = runner.invoke(app, ["compare", str(folder), "--json"])
+    assert compared.exit_code == 0, compared.output
+    names = sorted(row["name"] for row in json.loads(compared.stdout)["rows"])
+    assert names == [
+        "own_ilc_qp (velocity gain=0.5, plant.A.2.3=0.5)",
+        "own_ilc_qp (velocity gain=1.5, plant.A.2.3=1.5)",
+    ]
+    iterations = {row["iterations"] for row in json.loads(compared.stdout)["rows"]}
+    assert len(iterations) == 1

@@ -162,14 +162,15 @@ def sweep_table_rows(path, *, paper: bool = False) -> list[dict]:
     as Table-1 rows (the keys of :func:`table_rows`), one a point, named by its axis
     values."""
     from ilctrack.sweeps.spec import COLUMNS
-    from ilctrack.sweeps.table import read_table
+    from ilctrack.sweeps.table import axis_labels, read_table
 
+    labels = axis_labels(path)  # an axis's label: names it, where the sweep file gave one
     rows = []
     for row in read_table(path):
         kind = row.get("controller")
         spec = REGISTRY.get(kind)
         axes = {k: v for k, v in row.items() if k not in COLUMNS and k != "key"}
-        point = ", ".join(f"{k}={v}" for k, v in axes.items())
+        point = ", ".join(f"{labels.get(k, k)}={v}" for k, v in axes.items())
         rows.append(
             {
                 "name": f"{row.get('name')} ({point})" if point else str(row.get("name")),

@@ -83,6 +83,23 @@ def read_table(path: Path) -> list[dict[str, Any]]:
         return [{k: (v if v != "" else None) for k, v in r.items()} for r in csv.DictReader(f)]
 
 
+def axis_labels(path: str | Path) -> dict[str, str]:
+    """Table column -> ``label:`` of the axes of the sweep a table belongs to, read from
+    the sweep folder's ``sweep.yaml`` (beside the table); {} when there is none or it
+    cannot be read (the table's rows stand without labels)."""
+    from ilctrack.config.load import parse_yaml
+    from ilctrack.sweeps.spec import axis_column, axis_label
+
+    path = Path(path)
+    sweep_file = (path if path.is_dir() else path.parent) / "sweep.yaml"
+    try:
+        axes = parse_yaml(sweep_file.read_text(encoding="utf-8-sig")).get("axes") or {}
+        labels = {axis_column(key): axis_label(key, spec) for key, spec in axes.items()}
+    except Exception:  # noqa: BLE001 - no sweep file, or not one this version can read
+        return {}
+    return {column: text for column, text in labels.items() if text is not None}
+
+
 def is_sweep_table(path: str | Path) -> bool:
     path = Path(path)
     if path.is_dir():
