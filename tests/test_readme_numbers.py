@@ -26,7 +26,9 @@ def table1_rows() -> dict[str, list[str]]:
 
 
 def measured_range(run: str, figure: str) -> tuple[int, int]:
-    values = [case[figure] for threads in MEASURED.values() for case in threads["runs"][run].values()]
+    values = [
+        case[figure] for threads in MEASURED.values() for case in threads["runs"][run].values()
+    ]
     return min(values), max(values)
 
 

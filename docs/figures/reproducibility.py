@@ -4,7 +4,8 @@ configs as shipped and with the plant's velocity gain moved by one ulp (0.8 to t
 float above and below, on either axis). Written to docs/figures/reproducibility.json and
 .md; the README and docs/paper-notes.md quote the ranges.
 
-    .venv/bin/python docs/figures/reproducibility.py    # from the repository root (make reproducibility)
+    .venv/bin/python docs/figures/reproducibility.py   # from the repository root
+    make reproducibility                                # the same
 
 It takes about 10 minutes on two shared cores; ``--markdown`` rewrites the .md from the .json.
 
@@ -136,7 +137,10 @@ def markdown(measured: dict) -> str:
         reference = measured[str(THREADS[0])]["runs"][name]["as shipped"]["error_history"]
         worst = max(
             max(
-                (abs(a - b) / max(abs(a), 1e-300) for a, b in zip(r["error_history"], reference)),
+                (
+                    abs(a - b) / max(abs(a), 1e-300)
+                    for a, b in zip(r["error_history"], reference, strict=True)
+                ),
                 default=0.0,
             )
             if len(r["error_history"]) == len(reference)
@@ -191,9 +195,9 @@ def main() -> None:
             cwd=ROOT,
         )
         measured[str(threads)] = json.loads(done.stdout)
-    from ilctrack.results.provenance import provenance
-
     from importlib.metadata import version
+
+    from ilctrack.results.provenance import provenance
 
     solvers = {name: version(name) for name in ("clarabel", "osqp", "daqp")}
     data = {"provenance": provenance(), "solvers": solvers, "measured": measured}

@@ -441,9 +441,8 @@ def apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> li
                 kind = parse_yaml(raw)
             except (_TooLarge, *_PARSE_ERRORS):
                 continue  # apply_override below says what is wrong with it
-            old = (data.get("controller") or {}).get("kind") if isinstance(
-                data.get("controller"), dict
-            ) else None
+            controller = data.get("controller")
+            old = controller.get("kind") if isinstance(controller, dict) else None
             dropped = switch_controller_kind(data, kind)
             if dropped:
                 notes.append(
