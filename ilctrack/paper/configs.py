@@ -81,11 +81,12 @@ def is_paper_setup(cfg) -> bool:
     """True when a validated config is one of the paper's controllers (``CONTROLLERS``) on
     the paper's experiment: the same plant, model, initial state, reference, time grid,
     input limits and no disturbance. Only then do the paper's Table 1 columns describe it."""
-    from ilctrack.config.load import validate
+    from ilctrack.config.experiment import ExperimentConfig
 
     kind = cfg.controller.kind
     if kind not in CONTROLLERS:
         return False
-    paper = validate(paper_config(kind), f"paper setup ({kind})").model_dump(mode="json")
+    # the schema only (defaults filled in, as in cfg); no numerical checks are needed
+    paper = ExperimentConfig.model_validate(paper_config(kind)).model_dump(mode="json")
     mine = cfg.model_dump(mode="json")
     return all(mine[key] == paper[key] for key in SETUP_KEYS)
