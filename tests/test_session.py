@@ -262,6 +262,7 @@ def test_export_writes_every_trial_with_its_times(tmp_path):
     assert header == "t_u,a_x,a_y,t_y,x,y,x_ref,y_ref"
 
 
+@pytest.mark.slow
 def test_the_tutorial_runs_as_written(tmp_path):
     # every command of docs/learn-on-your-machine.md, in order, in a fresh folder
     import re
