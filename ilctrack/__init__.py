@@ -65,7 +65,7 @@ def load_config(source: Any, *, overrides: list[str] | tuple[str, ...] = ()) -> 
 
     from ilctrack.config.load import (
         ConfigError,
-        apply_override,
+        apply_overrides,
         check_data_size,
         check_overrides,
         validate,
@@ -81,11 +81,10 @@ def load_config(source: Any, *, overrides: list[str] | tuple[str, ...] = ()) -> 
 
     check_data_size(source, "config")  # before deepcopy, which recurses
     data = copy.deepcopy(source)
-    for override in overrides:
-        try:
-            apply_override(data, override)
-        except ConfigError as exc:
-            raise ConfigError(f"config: {exc}") from None
+    try:
+        apply_overrides(data, overrides)
+    except ConfigError as exc:
+        raise ConfigError(f"config: {exc}") from None
     return validate(data, "config", overrides)
 
 
@@ -116,16 +115,24 @@ def __dir__() -> list[str]:
     return sorted([*__all__, "Session"])
 
 
-def compare(configs: list[ExperimentConfig], *, on_trial=None) -> Comparison:
+def compare(
+    configs: list[ExperimentConfig], *, on_trial=None, paper: bool | None = None
+) -> Comparison:
     """Run several experiments and tabulate them (the paper's Table 1, measured); each
-    config is validated again first, as by :func:`run`."""
+    config is validated again first, as by :func:`run`. The paper's own columns are added
+    when ``paper`` is True, or (None) when every config is the paper's setup
+    (``ilctrack.paper.configs.is_paper_setup``)."""
     from ilctrack.results.comparison import compare as _compare
     from ilctrack.experiment.runner import run_experiment
 
     if isinstance(configs, str | bytes) or not isinstance(configs, list | tuple):
         raise TypeError(f"configs: must be a list of configs, got {type(configs).__name__}")
     current = [_current(cfg, f"configs[{i}]") for i, cfg in enumerate(configs)]
-    return _compare(current, run=lambda cfg: run_experiment(cfg, on_trial))
+    if paper is None:
+        from ilctrack.paper.configs import is_paper_setup
+
+        paper = all(is_paper_setup(cfg) for cfg in current)
+    return _compare(current, run=lambda cfg: run_experiment(cfg, on_trial), paper=paper)
 
 
 def check_contraction(config: ExperimentConfig) -> ContractionReport:

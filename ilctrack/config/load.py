@@ -348,6 +348,52 @@ def kind_tag(model: type[BaseModel]) -> str | None:
     if typing.get_origin(field.annotation) is typing.Literal and len(values) == 1:
         return values[0]
     return None
+def switch_controller_kind(data: dict[str, Any], kind: Any) -> list[str]:
+    """Make ``data``'s controller a ``kind`` controller: its fields that law has are kept
+    (tolerance, norm, init, max_iterations, ...), the others dropped (ilc_qp's ``solver``
+    means nothing to mpc). Returns the dropped field names. A kind that is not registered
+    is left for validation to refuse, and nothing is dropped.
+
+    The one rule for a change of law, shared by ``--set controller.kind=...``
+    (:func:`apply_overrides`) and a sweep's ``controller.kind`` axis."""
+    from ilctrack.controllers import REGISTRY
+
+    if not isinstance(kind, str) or kind not in REGISTRY:
+        return []
+    controller = data.get("controller")
+    controller = dict(controller) if isinstance(controller, dict) else {}
+    fields = REGISTRY[kind].config.model_fields
+    dropped = [key for key in controller if key not in fields and key != "kind"]
+    data["controller"] = {k: v for k, v in controller.items() if k in fields}
+    data["controller"]["kind"] = kind
+    return dropped
+
+
+def apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> list[str]:
+    """Apply ``--set`` overrides in order (:func:`apply_override`), a ``controller.kind``
+    override first, as a change of law (:func:`switch_controller_kind`): so
+    ``--set controller.kind=mpc --set controller.horizon=30`` works in either order.
+    Returns one note per change of law that dropped fields, for the caller to show."""
+    overrides = list(overrides)
+    notes = []
+    for override in overrides:
+        key, sep, raw = override.partition("=")
+        if sep and key.strip() == "controller.kind":
+            try:
+                kind = parse_yaml(raw)
+            except (_TooLarge, *_PARSE_ERRORS):
+                continue  # apply_override below says what is wrong with it
+            controller = data.get("controller")
+            old = controller.get("kind") if isinstance(controller, dict) else None
+            dropped = switch_controller_kind(data, kind)
+            if dropped:
+                notes.append(
+                    f"--set {override}: dropped the {old or 'previous'} controller's fields "
+                    f"that {kind} does not have: {', '.join(dropped)}"
+                )
+    for override in overrides:
+        apply_override(data, override)
+    return notes
 
 
 def _models_at(annotation: Any) -> list[type[BaseModel]]:
@@ -675,23 +721,33 @@ def revalidate(cfg: Any, source: str = "config") -> ExperimentConfig:
     return validate(data, source)
 
 
-def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
-    """Read, override, validate. Raises ConfigError with a one-line message."""
+def load_config(
+    path: str | Path,
+    overrides: list[str] | tuple[str, ...] = (),
+    *,
+    notes: list[str] | None = None,
+) -> ExperimentConfig:
+    """Read, override (:func:`apply_overrides`), validate. Raises ConfigError with a
+    one-line message. ``notes``, when given, receives what the overrides changed beyond
+    the keys they name (the fields a change of ``controller.kind`` dropped)."""
     overrides = check_overrides(overrides)
     data = read_yaml(path)
-    for override in overrides:
-        try:
-            apply_override(data, override)
-        except ConfigError as exc:
-            raise ConfigError(f"{path}: {exc}") from None
-    _anchor_paths(data, Path(path).parent)
+    try:
+        changed = apply_overrides(data, overrides)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    if notes is not None:
+        notes.extend(changed)
+    anchor_paths(data, Path(path).parent)
     return validate(data, str(path), overrides)
 
 
-def _anchor_paths(data: dict[str, Any], base: Path) -> None:
+def anchor_paths(data: dict[str, Any], base: Path) -> None:
     """Files a config names (``reference.path``, ``disturbance.repeating.file``) are relative
     to the config's folder; made absolute here, so the resolved config (config.yaml of a
-    result) still finds them."""
+    result) still finds them. The one place this rule lives: every reader of a config file
+    (``load_config``, a sweep's ``base``) calls it. A mapping given to the Python API has
+    no file, and its relative paths are the working directory's."""
     for section, inner, key in (("reference", None, "path"), ("disturbance", "repeating", "file")):
         node = data.get(section)
         if inner is not None and isinstance(node, dict):

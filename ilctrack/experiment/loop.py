@@ -107,6 +107,7 @@ class History:
     outputs: list[np.ndarray] = field(default_factory=list)
     errors: list[float] = field(default_factory=list)
     noise_free: list[float] = field(default_factory=list)
+    plant_trials_at: list[int] = field(default_factory=list)  # experiments run, after each trial
     diagnostics: dict[str, list[float]] = field(default_factory=dict)
 
     def kept(self) -> tuple[int, ...] | None:
@@ -229,6 +230,7 @@ class TrialLoop:
         history.outputs.append(y)
         size = error_norm(self.reference - y, self.rules.norm)
         history.errors.append(size)
+        history.plant_trials_at.append(self.told)
         if self.on_trial is not None:
             self.on_trial(len(history.errors) - 1, size)
         self._trial = Trial(u=u, y=y, e=self.reference - y)
@@ -416,6 +418,7 @@ class TrialLoop:
             "limit_action": self.limit_action,
             "errors": _json_numbers(self.history.errors),
             "noise_free": _json_numbers(self.history.noise_free),
+            "plant_trials_at": list(self.history.plant_trials_at),
             "diagnostics": {k: _json_numbers(v) for k, v in self.history.diagnostics.items()},
             "pending": pending,
             "warnings": list(self.warnings),
@@ -444,6 +447,7 @@ class TrialLoop:
         loop.history = History(keep_all=False)
         loop.history.errors = [float(x) for x in meta["errors"]]
         loop.history.noise_free = [float(x) for x in meta["noise_free"]]
+        loop.history.plant_trials_at = [int(x) for x in meta.get("plant_trials_at", [])]
         loop.history.diagnostics = {
             str(k): [float(x) for x in v] for k, v in meta["diagnostics"].items()
         }

@@ -66,6 +66,9 @@ class RunResult:
     # sources only: a source exposing ``last_noise_free``); None otherwise
     noise_free_error_history: list[float] | None = None
     trials_kept: tuple[int, ...] | None = None
+    # plant trials run up to and including trial k (requested experiments count): k + 1
+    # for a law that asks for none, 2 k + 1 for model-free ILC's one experiment an update
+    plant_trials_at: list[int] = field(default_factory=list)
 
     @property
     def converged(self) -> bool:
@@ -189,6 +192,7 @@ def result_of(
         artifacts=artifacts or {},
         noise_free_error_history=list(history.noise_free) if noisy else None,
         trials_kept=history.kept(),
+        plant_trials_at=list(history.plant_trials_at),
     )
 
 

@@ -10,8 +10,8 @@ far (``errors[k]``, the configured norm of trial k's error). A learning law stop
   trials and stands above the first trial's (0 switches this off);
 
 and otherwise runs on (``max_iterations`` is the loop's). A controller that does not learn
-(``learns=False``: MPC, collocation) has no growth rule and no bound: only a non-finite
-error stops it as ``diverged``.
+(``learns=False``: MPC, collocation) has no tolerance, growth rule or bound: it runs every
+planned trial (and ends ``completed``); only a non-finite error stops it as ``diverged``.
 
 The growth window was 5 and is 10 by default, measured (README, "Every learning law
 stops when ..."): P/PD-type ILC rises for several trials in a row before it learns
@@ -80,9 +80,11 @@ def stop_status(
                 f"error norm {latest:.3g} exceeded the bound {bound:.3g} "
                 f"(divergence_factor x the first trial's error)"
             )
+    if not learns:  # a static plan runs every planned trial: its error is not judged
+        return None, ""
     if latest < tolerance:
         return RunStatus.CONVERGED, ""
-    if learns and growth_window and latest > first:
+    if growth_window and latest > first:
         rising = rises_at_end(errors)
         if rising >= growth_window:
             return RunStatus.DIVERGED, (

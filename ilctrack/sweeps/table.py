@@ -83,6 +83,23 @@ def read_table(path: Path) -> list[dict[str, Any]]:
         return [{k: (v if v != "" else None) for k, v in r.items()} for r in csv.DictReader(f)]
 
 
+def axis_labels(path: str | Path) -> dict[str, str]:
+    """Table column -> ``label:`` of the axes of the sweep a table belongs to, read from
+    the sweep folder's ``sweep.yaml`` (beside the table); {} when there is none or it
+    cannot be read (the table's rows stand without labels)."""
+    from ilctrack.config.load import parse_yaml
+    from ilctrack.sweeps.spec import axis_column, axis_label
+
+    path = Path(path)
+    sweep_file = (path if path.is_dir() else path.parent) / "sweep.yaml"
+    try:
+        axes = parse_yaml(sweep_file.read_text(encoding="utf-8-sig")).get("axes") or {}
+        labels = {axis_column(key): axis_label(key, spec) for key, spec in axes.items()}
+    except Exception:  # noqa: BLE001 - no sweep file, or not one this version can read
+        return {}
+    return {column: text for column, text in labels.items() if text is not None}
+
+
 def is_sweep_table(path: str | Path) -> bool:
     path = Path(path)
     if path.is_dir():
@@ -141,11 +158,16 @@ def summary_markdown(rows: list[dict[str, Any]], sweep: Sweep) -> str:
     from ilctrack.sweeps.spec import numeric_axes
 
     mismatch = numeric_axes(sweep)
+    labels = sweep.column_labels()
+
+    def named(column: str) -> str:  # an axis by its label:, with its key
+        return f"{labels[column]} (`{column}`)" if column in labels else f"`{column}`"
+
+    over = [f"{sweep.labels[a]} (`{a}`)" if a in sweep.labels else f"`{a}`" for a in sweep.axes]
     lines = [
         f"# Sweep {sweep.name}",
         "",
-        f"Base config: `{sweep.base_path}`; {len(rows)} points over "
-        f"{', '.join(f'`{a}`' for a in sweep.axes)}.",
+        f"Base config: `{sweep.base_path}`; {len(rows)} points over {', '.join(over)}.",
         "",
         "## Outcomes",
         "",
@@ -166,12 +188,13 @@ def summary_markdown(rows: list[dict[str, Any]], sweep: Sweep) -> str:
                 continue  # a controller that does not learn (MPC): nothing to converge
             ok = [r for r in law_rows if r["status"] == CONVERGED]
             for key in mismatch:
-                lines.append(f"- {law}: `{key}` {_axis_range(ok, key)}")
+                lines.append(f"- {law}: {named(key)} {_axis_range(ok, key)}")
             guaranteed = [r for r in law_rows if _below_one(criterion_of(r)[0])]
             if any(criterion_of(r)[2] for r in law_rows):
                 for key in mismatch:
                     lines.append(
-                        f"- {law}: criterion 2-norm < 1 for `{key}` {_axis_range(guaranteed, key)}"
+                        f"- {law}: criterion 2-norm < 1 for {named(key)} "
+                        f"{_axis_range(guaranteed, key)}"
                     )
     found = surprises(rows)
     lines += [
@@ -186,7 +209,8 @@ def summary_markdown(rows: list[dict[str, Any]], sweep: Sweep) -> str:
     for what, found_rows in found.items():
         for row in found_rows[:10]:
             values = ", ".join(
-                [str(row.get("controller"))] + [f"{k}={row.get(k)}" for k in mismatch]
+                [str(row.get("controller"))]
+                + [f"{labels.get(k, k)}={row.get(k)}" for k in mismatch]
             )
             norm_2, radius, _ = criterion_of(row)
             lines.append(
