@@ -13,9 +13,15 @@ box, so does u_k + alpha du. Trial 0 is the law's initial input clipped to the b
 collocation plan is inside it already; a clipped ``init`` may break the rate limit in
 trial 0 only). With ``q_filter`` the filtered input is clipped back into the box too.
 
-The problem is built once in cvxpy with e_k, u_k and y_k as Parameters (DPP) and
-re-solved, warm-started, every trial; a failed solve (an empty constraint set reports
-``infeasible``) stops the run with status ``solver_failed`` and that solver status.
+``solver`` picks how the QP is solved (:mod:`ilctrack.core.constrained_qp`): ``daqp``
+forms the dense Hessian once and solves each trial by DAQP's active set, warm-started;
+``sparse`` keeps the nominal states as variables (a banded problem, memory and time linear
+in N) and calls Clarabel directly; ``auto`` (the default) takes ``daqp`` up to
+``DENSE_MAX_INPUTS`` lifted inputs and ``sparse`` above (the crossover measured in
+``benchmarks/bench.py``, ``constrained_ilc``). ``clarabel | osqp | scs`` are the reference:
+one cvxpy problem built once with e_k, u_k and y_k as Parameters (DPP) and re-solved,
+warm-started, every trial. A failed solve (an empty constraint set reports ``infeasible``)
+stops the run with status ``solver_failed`` and that solver status.
 
 Fixed point: du = 0 is optimal at u* exactly when u* satisfies the variational
 inequality  (S u* - G^T Q e(u*))^T (v - u*) >= 0  for every feasible v, with
@@ -42,9 +48,16 @@ from ilctrack.core.collocation import initial_input
 from ilctrack.controllers.ilc_norm_optimal import check_levels, lifted_weights
 from ilctrack.core.operators import DenseLifted
 from ilctrack.core.problem import TrackingProblem
-from ilctrack.config.schema import LearningConfig, Levels, Number, SolverName
+from ilctrack.config.schema import LearningConfig, Levels, Number
+from ilctrack.core.constrained_qp import (
+    DENSE_MAX_INPUTS,
+    MAX_SPARSE_VARIABLES,
+    DenseConstrainedQP,
+    SparseConstrainedQP,
+    formulation,
+)
 from ilctrack.core.signals import lift, unlift
-from ilctrack.core.solve import solve
+from ilctrack.core.solve import SolverFailure, solve
 
 
 class ILCConstrainedConfig(LearningConfig):
@@ -61,7 +74,14 @@ class ILCConstrainedConfig(LearningConfig):
     output_limits: tuple[Number, Number] | None = Field(
         None, description="[min, max] on the predicted output y_k + G du, every output."
     )
-    solver: SolverName = Field("clarabel", description="cvxpy solver backend.")
+    solver: Literal["auto", "daqp", "sparse", "clarabel", "osqp", "scs"] = Field(
+        "auto",
+        description="daqp: the dense QP by DAQP's active set (N ninputs <= 4000); sparse: "
+        "the states kept as variables, a banded QP by Clarabel called directly (any N up to "
+        f"{MAX_SPARSE_VARIABLES} variables N (nstates + ninputs)); auto: daqp up to "
+        f"N ninputs = {DENSE_MAX_INPUTS}, sparse above (the measured crossover); "
+        "clarabel | osqp | scs: the reference, one cvxpy problem (N ninputs <= 4000).",
+    )
 
     @field_validator("output_limits")
     @classmethod
@@ -78,23 +98,47 @@ class ConstrainedLaw:
     enforces_limits = True  # the runner clips a Q-filtered plan back into input_limits
 
     def __init__(self, problem: TrackingProblem, params: Config) -> None:
-        import cvxpy as cp
-
         model, N = problem.nominal, problem.N
         m, p = model.ninputs, model.noutputs
         self.problem = problem
         self.G = problem.G
         self.init = params.init
         self.alpha = params.alpha
-        self.solver = params.solver
+        self.solver = formulation(params.solver, N, m, p)
         self.limits = problem.input_limits
         self.max_trials = params.max_iterations + 1
         self._ninputs = m
-        G = self.G.matrix  # cvxpy takes the matrix; the problem is compiled once
         q = np.sqrt(lifted_weights(params.Q, p, N))
         r = np.sqrt(lifted_weights(params.R, m, N))
         s = np.sqrt(lifted_weights(params.S, m, N))
         self._q = q
+        limits = {
+            "N": N,
+            "input_limits": self.limits,
+            "rate_limit": params.rate_limit,
+            "output_limits": params.output_limits,
+        }
+        self._direct = None  # the QP without cvxpy (ilctrack.core.constrained_qp)
+        if self.solver == "daqp":
+            G = self.G.matrix if problem.dense else model.lifted(N)
+            try:
+                self._direct = DenseConstrainedQP(G, q, r, s, **limits)
+            except SolverFailure:  # G^T Q G + R + S singular (R = S = 0, G of low rank)
+                if params.solver != "auto":
+                    raise
+                self.solver = "sparse"  # the interior point copes with a singular Hessian
+        if self.solver == "sparse":
+            self._direct = SparseConstrainedQP(model, q, r, s, **limits)
+        elif self._direct is None:
+            self._build_cvxpy(params, q, r, s)
+
+    def _build_cvxpy(self, params: Config, q, r, s) -> None:
+        """The reference: one cvxpy problem with Parameters e, u, y (DPP), compiled once."""
+        import cvxpy as cp
+
+        problem = self.problem
+        N, m, p = problem.N, problem.nominal.ninputs, problem.nominal.noutputs
+        G = self.G.matrix if problem.dense else problem.nominal.lifted(N)
         self._e = cp.Parameter(N * p, name="e")
         self._u = cp.Parameter(N * m, name="u")
         self._y = cp.Parameter(N * p, name="y")
@@ -130,14 +174,19 @@ class ConstrainedLaw:
     def requests(self, state: State, trial: Trial):
         return ()
 
+    def _solve(self, e: np.ndarray, u: np.ndarray, y: np.ndarray, count: int) -> np.ndarray:
+        """du of the QP for the lifted error, input and output of the last trial."""
+        what = f"ILC-constrained update {count}"
+        if self._direct is not None:
+            return self._direct.solve(e, u, y, what)
+        self._e.value, self._u.value, self._y.value = e, u, y
+        solve(self._qp, self.solver, what)
+        return np.asarray(self._du.value)
+
     def update(self, state: State, trial: Trial, measured) -> Update:
         count = int(state["updates"]) + 1
         e = lift(trial.e)
-        self._e.value = e
-        self._u.value = lift(trial.u)
-        self._y.value = lift(trial.y)
-        solve(self._qp, self.solver, f"ILC-constrained update {count}")
-        du = self.alpha * np.asarray(self._du.value)
+        du = self.alpha * self._solve(e, lift(trial.u), lift(trial.y), count)
         u = trial.u + unlift(du, self._ninputs)
         if self.limits is not None:  # the solver meets the box to its tolerance; make it exact
             u = np.clip(u, *self.limits)
@@ -152,8 +201,18 @@ def check(params: Config, problem: TrackingProblem) -> None:
     check_levels(params.Q, model.noutputs, "controller.Q", "output")
     check_levels(params.R, model.ninputs, "controller.R", "input", positive=False)
     check_levels(params.S, model.ninputs, "controller.S", "input", positive=False)
-    # one dense QP per update: refused above the dense size (no sparse formulation yet)
-    DenseLifted.check_dense(problem.N, model.ninputs, model.noutputs, "ilc_constrained")
+    N, m, p = problem.N, model.ninputs, model.noutputs
+    solver = formulation(params.solver, N, m, p)
+    if solver == "sparse":  # the states kept: memory linear in N
+        variables = N * (model.nstates + m)
+        if variables > MAX_SPARSE_VARIABLES:
+            raise ValueError(
+                f"duration: ilc_constrained with solver sparse has N (nstates + ninputs) = "
+                f"{variables} variables for N = {N}; at most {MAX_SPARSE_VARIABLES}: shorten "
+                "duration or lengthen dt"
+            )
+    else:  # daqp and cvxpy hold the dense lifted G and the dense Hessian
+        DenseLifted.check_dense(N, m, p, f"ilc_constrained with solver {solver}")
     if problem.input_limits is None and params.rate_limit is None and params.output_limits is None:
         raise ValueError(
             "controller.kind: ilc_constrained needs a constraint: set input_limits, "

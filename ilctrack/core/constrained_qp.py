@@ -1,0 +1,289 @@
+"""The QP of constrained ILC, solved without cvxpy: dense through DAQP, or with the states
+kept (sparse, banded) through Clarabel called directly.
+
+On the nominal model ``x_{t+1} = A x_t + B u_t``, ``y_t = C x_{t+1}`` (the timing of
+:mod:`ilctrack.core.signals`), with lifted ``e``, ``u``, ``y`` of the last trial, every
+update solves
+
+    min_du  ||e - G du||_Q^2 + ||du||_R^2 + ||u + du||_S^2
+    s.t.    lo <= u + du <= hi                                  (input_limits)
+            |(u + du)[t+1] - (u + du)[t]| <= rate                (rate_limit, per input)
+            y_lo <= y + G du <= y_hi                             (output_limits)
+
+with diagonal ``Q = diag(q^2)``, ``R = diag(r^2)``, ``S = diag(s^2)`` (``q``, ``r``, ``s``
+lifted, time-major). Halved and without its constant, the cost is ``1/2 du^T H du + f^T du``,
+
+    H = G^T Q G + R + S,   f = -G^T Q e + S u,
+
+and only ``f`` and the bounds move between trials. Two formulations of the same problem:
+
+* :class:`DenseConstrainedQP`: ``H`` is formed and factored once (DAQP, a dual active-set
+  solver: exact once its active set is right, and warm-started by the working set of the
+  previous trial); the box on ``u + du`` is DAQP's simple bounds, the rate and output
+  limits general rows ``D`` and ``G``. Memory and setup O((N m)^2) and O((N m)^3).
+* :class:`SparseConstrainedQP`: the states stay variables, ``z = [du_0, x_1, du_1, x_2,
+  ...]`` with ``x`` the predicted state change: the dynamics are ``N nstates`` equality rows
+  ``x_{t+1} - A x_t - B du_t = 0`` (x_0 = 0), the cost is block diagonal
+  (``C^T Q_t C`` on ``x_{t+1}``, ``R_t + S_t`` on ``du_t``) and every constraint touches
+  one or two neighbouring samples, so the KKT matrix is banded and the interior-point
+  solver's sparse LDL^T costs O(N (nstates + ninputs)^3) a Newton step: Clarabel
+  (``tol_* = 1e-10``, as cvxpy's Clarabel in :mod:`ilctrack.core.solve`), set up once and
+  updated with the new ``f`` and bounds each trial.
+
+Both return ``du`` ``(N m,)`` and raise :class:`~ilctrack.core.solve.SolverFailure` with the
+shared status set. The cvxpy problem of ``ilctrack.controllers.ilc_constrained`` is their
+reference (tests hold them to 1e-6 on random plants, limits and weights).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from ilctrack.core.models import DiscreteStateSpace
+from ilctrack.core.qp import _DAQP_STATUS
+from ilctrack.core.solve import SolverFailure, SolveStatus
+
+# solver "auto": DAQP while N ninputs is at most this, the sparse formulation above. Measured
+# on this machine (benchmarks/bench.py, constrained_ilc; the paper's plant, box + rate +
+# output limits): see the crossover there.
+DENSE_MAX_INPUTS = 2000
+# The sparse formulation's size limit, N (nstates + ninputs) variables: PLACEHOLDER
+MAX_SPARSE_VARIABLES = 1_000_000
+# the solvers that call no cvxpy
+DIRECT = ("daqp", "sparse")
+
+
+def formulation(solver: str, N: int, ninputs: int, noutputs: int) -> str:
+    """The solver ``auto`` stands for (``daqp`` up to ``DENSE_MAX_INPUTS`` lifted inputs
+    and while the dense G fits, ``sparse`` above); any other name is returned as it is."""
+    if solver != "auto":
+        return solver
+    dense = N * ninputs <= DENSE_MAX_INPUTS and N * max(ninputs, noutputs) <= 4000
+    return "daqp" if dense else "sparse"
+
+
+# DAQP's "no bound" (daqp/include/constants.h: DAQP_INF)
+_DAQP_INF = 1e30
+
+# Clarabel's SolverStatus names onto the shared set (clarabel/src/solver/core/solver.rs)
+_CLARABEL_STATUS = {
+    "Solved": SolveStatus.OPTIMAL,
+    "AlmostSolved": SolveStatus.INACCURATE,
+    "PrimalInfeasible": SolveStatus.INFEASIBLE,
+    "AlmostPrimalInfeasible": SolveStatus.INFEASIBLE,
+    "DualInfeasible": SolveStatus.UNBOUNDED,
+    "AlmostDualInfeasible": SolveStatus.UNBOUNDED,
+    "MaxIterations": SolveStatus.INACCURATE,
+    "MaxTime": SolveStatus.INACCURATE,
+    "NumericalError": SolveStatus.ERROR,
+    "InsufficientProgress": SolveStatus.INACCURATE,
+}
+
+# Clarabel as cvxpy's Clarabel is run in ilctrack.core.solve (_OPTIONS): tight tolerances
+_CLARABEL_SETTINGS = {
+    "tol_gap_abs": 1e-10,
+    "tol_gap_rel": 1e-10,
+    "tol_feas": 1e-10,
+    "tol_ktratio": 1e-8,
+    "max_iter": 200,
+    "verbose": False,
+    "presolve_enable": False,  # keeps every row, so that b can be updated in place
+}
+
+
+class _Limits:
+    """The constraint data shared by both formulations (``N`` samples, ``m`` inputs)."""
+
+    def __init__(self, N, m, input_limits, rate_limit, output_limits) -> None:
+        self.N, self.m = N, m
+        self.input_limits = None if input_limits is None else tuple(map(float, input_limits))
+        self.rate_limit = None if rate_limit is None or N < 2 else float(rate_limit)
+        self.output_limits = None if output_limits is None else tuple(map(float, output_limits))
+
+    def rate_of(self, u: np.ndarray) -> np.ndarray:
+        """``D u``: ``u[t+1] - u[t]`` for every input, lifted (time-major: entry t m + i)."""
+        return u[self.m :] - u[: -self.m]
+
+    def rate_matrix(self) -> sp.csr_matrix:
+        """``D`` ``(m (N-1), N m)`` of :meth:`rate_of`."""
+        n = self.N * self.m
+        return sp.eye(n - self.m, n, k=self.m, format="csr") - sp.eye(n - self.m, n, format="csr")
+
+
+class DenseConstrainedQP(_Limits):
+    """The QP with ``H`` dense, through DAQP (see the module docstring).
+
+    ``G`` ``(N p, N m)`` is the nominal lifted matrix; ``q``, ``r``, ``s`` are the square
+    roots of the lifted diagonal weights, ``(N p,)``, ``(N m,)``, ``(N m,)``.
+
+    DAQP is handed the problem as a least-distance problem: with ``H = L L^T`` (LAPACK's
+    Cholesky, once) and ``v = L^T du``, the cost is ``1/2 |v|^2 + (L^{-1} f)^T v`` and every
+    constraint row ``k^T du`` becomes ``(L^{-1} k)^T v``. DAQP works on ``L^{-1}`` of its
+    Hessian internally, and computes ``A L^{-T}`` with plain loops (34 s for the 4000 rows
+    of N = 1000 with rate and output limits, measured); given ``H = I`` it skips that, and
+    the product here is one BLAS triangular solve (about a second there).
+    """
+
+    def __init__(self, G, q, r, s, *, N, input_limits, rate_limit, output_limits) -> None:
+        import daqp
+        import scipy.linalg
+
+        m = G.shape[1] // N
+        super().__init__(N, m, input_limits, rate_limit, output_limits)
+        self._q2, self._s2 = q * q, s * s
+        QG = self._q2[:, None] * G
+        H = G.T @ QG
+        H[np.diag_indices_from(H)] += r * r + self._s2
+        try:
+            L = scipy.linalg.cholesky(H, lower=True, check_finite=False)
+        except (np.linalg.LinAlgError, ValueError) as exc:  # singular G with R = S = 0
+            detail = f"the Hessian G^T Q G + R + S cannot be factored: {str(exc).splitlines()[0]}"
+            raise SolverFailure("ILC-constrained QP", SolveStatus.ERROR, detail) from exc
+        self._L = L
+        self._GtQ = QG.T  # f = -G^T Q e + S u
+        # the constraint rows K du, as L^{-1} K^T (column j: row j of K L^{-T})
+        rows = []
+        if self.input_limits is not None:
+            rows.append(np.eye(N * m))
+        if self.rate_limit is not None:
+            rows.append(self.rate_matrix().toarray())
+        if self.output_limits is not None:
+            rows.append(G)
+        if rows:
+            K = np.vstack(rows)
+            M = scipy.linalg.solve_triangular(L, K.T, lower=True, check_finite=False).T
+        else:
+            M = np.zeros((0, N * m))
+        size = M.shape[0]
+        self._model = daqp.Model()
+        # DAQP keeps pointers to its data: keep them alive on self
+        self._H, self._M = np.eye(N * m), np.ascontiguousarray(M)
+        self._upper, self._lower = np.full(size, _DAQP_INF), np.full(size, -_DAQP_INF)
+        flag, _ = self._model.setup(self._H, np.zeros(N * m), self._M, self._upper, self._lower)
+        if flag < 0:
+            raise SolverFailure(
+                "ILC-constrained QP", _DAQP_STATUS.get(flag, SolveStatus.ERROR), f"DAQP {flag}"
+            )
+        # feasibility to 1e-10 (DAQP's default 1e-6 would let bounds be overstepped by it);
+        # enough iterations to add and drop every constraint a few times
+        self._model.settings = {"primal_tol": 1e-10, "iter_limit": max(1000, 10 * size)}
+
+    def solve(self, e, u, y, what: str) -> np.ndarray:
+        """``du`` ``(N m,)`` for the lifted error, input and output of the last trial."""
+        import scipy.linalg
+
+        f = self._s2 * u - self._GtQ @ e
+        upper, lower = [], []
+        if self.input_limits is not None:
+            upper.append(self.input_limits[1] - u)
+            lower.append(self.input_limits[0] - u)
+        if self.rate_limit is not None:
+            rate = self.rate_of(u)
+            upper.append(self.rate_limit - rate)
+            lower.append(-self.rate_limit - rate)
+        if self.output_limits is not None:
+            upper.append(self.output_limits[1] - y)
+            lower.append(self.output_limits[0] - y)
+        f_v = scipy.linalg.solve_triangular(self._L, f, lower=True, check_finite=False)
+        if upper:
+            self._model.update(f=f_v, bupper=np.concatenate(upper), blower=np.concatenate(lower))
+        else:
+            self._model.update(f=f_v)
+        v, _, flag, _ = self._model.solve()
+        if flag <= 0:
+            raise SolverFailure(what, _DAQP_STATUS.get(flag, SolveStatus.ERROR), f"DAQP {flag}")
+        # du = L^{-T} v
+        return scipy.linalg.solve_triangular(
+            self._L, np.asarray(v), lower=True, trans="T", check_finite=False
+        )
+
+
+class SparseConstrainedQP(_Limits):
+    """The QP with the states kept, through Clarabel (see the module docstring).
+
+    ``model`` the nominal discrete model, ``N`` samples; ``q``, ``r``, ``s`` as for
+    :class:`DenseConstrainedQP`. Variables ``z`` ``(N (m + n),)``: sample ``t`` holds
+    ``du_t`` then ``x_{t+1}``."""
+
+    def __init__(
+        self, model: DiscreteStateSpace, q, r, s, *, N, input_limits, rate_limit, output_limits
+    ) -> None:
+        import clarabel
+
+        n, m, p = model.nstates, model.ninputs, model.noutputs
+        super().__init__(N, m, input_limits, rate_limit, output_limits)
+        self.model = model
+        w = m + n
+        self._w, self._n, self._p = w, n, p
+        self._q2, self._s2 = q * q, s * s
+        # column indices of du_t and x_{t+1} in z
+        t = np.arange(N)
+        self._du_cols = (t[:, None] * w + np.arange(m)).reshape(-1)
+        self._x_cols = (t[:, None] * w + m + np.arange(n)).reshape(-1)
+        # cost: R + S on du_t, C^T Q_t C on x_{t+1} (upper triangle, as Clarabel takes P)
+        Qt = self._q2.reshape(N, p)
+        CtQC = np.einsum("ki,tk,kj->tij", model.C, Qt, model.C)
+        P_blocks = np.zeros((N, w, w))
+        P_blocks[:, :m, :m][:, np.arange(m), np.arange(m)] = (r * r + self._s2).reshape(N, m)
+        P_blocks[:, m:, m:] = CtQC
+        P = sp.block_diag(list(P_blocks), format="csc")
+        self._P = sp.triu(P, format="csc")
+        # f on x_{t+1}: -C^T Q_t e_t
+        self._CtQ = (Qt[:, :, None] * model.C[None]).transpose(0, 2, 1)  # (N, n, p)
+        # the dynamics x_{t+1} - A x_t - B du_t = 0, one block row per sample
+        I_n = sp.identity(n, format="csr")
+        row_t = sp.hstack([-sp.csr_matrix(model.B), I_n], format="csr")  # [du_t, x_{t+1}]
+        dyn = sp.block_diag([row_t] * N, format="csr")
+        if N > 1:  # -A x_t sits in the block of sample t-1 (columns m .. m+n of it)
+            shift = sp.kron(sp.eye(N, N, k=-1), sp.hstack([sp.csr_matrix((n, m)), -model.A]))
+            dyn = dyn + shift
+        blocks, cones = [dyn], [clarabel.ZeroConeT(N * n)]
+        select_du = sp.csr_matrix(
+            (np.ones(N * m), (np.arange(N * m), self._du_cols)), shape=(N * m, N * w)
+        )
+        if self.input_limits is not None:
+            blocks += [select_du, -select_du]
+        if self.rate_limit is not None:
+            D = self.rate_matrix() @ select_du
+            blocks += [D, -D]
+        if self.output_limits is not None:
+            Cx = sp.kron(sp.identity(N), sp.hstack([sp.csr_matrix((p, m)), model.C]))
+            blocks += [Cx, -Cx]
+        inequalities = sum(b.shape[0] for b in blocks[1:])
+        if inequalities:
+            cones.append(clarabel.NonnegativeConeT(inequalities))
+        self._A = sp.vstack(blocks, format="csc")
+        self._b = np.zeros(self._A.shape[0])
+        settings = clarabel.DefaultSettings()
+        for key, value in _CLARABEL_SETTINGS.items():
+            setattr(settings, key, value)
+        self._cones, self._settings = cones, settings
+        self._solver = clarabel.DefaultSolver(
+            self._P, np.zeros(N * w), self._A, self._b, cones, settings
+        )
+
+    def _cost_and_bounds(self, e, u, y) -> tuple[np.ndarray, np.ndarray]:
+        N, m = self.N, self.m
+        c = np.zeros(N * self._w)
+        c[self._du_cols] = self._s2 * u
+        c[self._x_cols] = -np.einsum("tnp,tp->tn", self._CtQ, e.reshape(N, self._p)).reshape(-1)
+        b = [np.zeros(N * self._n)]
+        if self.input_limits is not None:
+            b += [self.input_limits[1] - u, u - self.input_limits[0]]
+        if self.rate_limit is not None:
+            rate = self.rate_of(u)
+            b += [self.rate_limit - rate, self.rate_limit + rate]
+        if self.output_limits is not None:
+            b += [self.output_limits[1] - y, y - self.output_limits[0]]
+        return c, np.concatenate(b)
+
+    def solve(self, e, u, y, what: str) -> np.ndarray:
+        """``du`` ``(N m,)`` for the lifted error, input and output of the last trial."""
+        c, b = self._cost_and_bounds(e, u, y)
+        self._solver.update(q=c, b=b)
+        solution = self._solver.solve()
+        status = _CLARABEL_STATUS.get(str(solution.status), SolveStatus.ERROR)
+        if status is not SolveStatus.OPTIMAL:
+            raise SolverFailure(what, status, f"Clarabel {solution.status}")
+        return np.asarray(solution.x)[self._du_cols]
