@@ -100,7 +100,8 @@ def test_an_empty_constraint_set_is_a_clear_status():
 def test_the_problem_is_parametrised_once():
     from conftest import make_law
 
-    law = make_law(shipped("constrained_rate"))
+    # the cvxpy reference path (solver clarabel | osqp | scs)
+    law = make_law(shipped("constrained_rate", "controller.solver=clarabel"))
     assert law._qp.is_dcp(dpp=True)
     assert {p.name() for p in law._qp.parameters()} == {"e", "u", "y"}
 

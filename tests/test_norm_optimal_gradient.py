@@ -120,14 +120,18 @@ def test_norm_optimal_by_the_riccati_sweep_equals_the_dense_gain():
     np.testing.assert_allclose(operator.inputs, dense.inputs, rtol=1e-7, atol=1e-10)
 
 
-def test_constrained_ilc_refuses_above_the_dense_size():
+def test_constrained_ilc_above_the_dense_size_takes_the_sparse_path():
+    # N = 10,000: solver auto keeps the states as variables (tests/test_constrained_qp.py);
+    # the dense solvers are refused there
     from ilctrack.config.load import ConfigError
 
-    with pytest.raises(ConfigError, match="duration: ilc_constrained builds the lifted G_nominal"):
+    cfg = make_config("ilc_qp", "dt=0.001", controller={"kind": "ilc_constrained", "init": "zeros"})
+    assert cfg.controller.solver == "auto"
+    with pytest.raises(ConfigError, match="duration: ilc_constrained with solver daqp builds"):
         make_config(
             "ilc_qp",
             "dt=0.001",
-            controller={"kind": "ilc_constrained", "init": "zeros"},
+            controller={"kind": "ilc_constrained", "init": "zeros", "solver": "daqp"},
         )
 
 

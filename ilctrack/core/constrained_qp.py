@@ -1,5 +1,5 @@
 """The QP of constrained ILC, solved without cvxpy: dense through DAQP, or with the states
-kept (sparse, banded) through Clarabel called directly.
+kept (sparse, banded) through PIQP.
 
 On the nominal model ``x_{t+1} = A x_t + B u_t``, ``y_t = C x_{t+1}`` (the timing of
 :mod:`ilctrack.core.signals`), with lifted ``e``, ``u``, ``y`` of the last trial, every
@@ -17,18 +17,16 @@ lifted, time-major). Halved and without its constant, the cost is ``1/2 du^T H d
 
 and only ``f`` and the bounds move between trials. Two formulations of the same problem:
 
-* :class:`DenseConstrainedQP`: ``H`` is formed and factored once (DAQP, a dual active-set
-  solver: exact once its active set is right, and warm-started by the working set of the
-  previous trial); the box on ``u + du`` is DAQP's simple bounds, the rate and output
-  limits general rows ``D`` and ``G``. Memory and setup O((N m)^2) and O((N m)^3).
+* :class:`DenseConstrainedQP`: ``H`` is formed and factored once and the problem handed to
+  DAQP (a dual active-set solver: exact once its active set is right, and warm-started by
+  the working set of the previous trial). Memory O((N m)^2), setup O((N m)^3).
 * :class:`SparseConstrainedQP`: the states stay variables, ``z = [du_0, x_1, du_1, x_2,
   ...]`` with ``x`` the predicted state change: the dynamics are ``N nstates`` equality rows
   ``x_{t+1} - A x_t - B du_t = 0`` (x_0 = 0), the cost is block diagonal
   (``C^T Q_t C`` on ``x_{t+1}``, ``R_t + S_t`` on ``du_t``) and every constraint touches
-  one or two neighbouring samples, so the KKT matrix is banded and the interior-point
-  solver's sparse LDL^T costs O(N (nstates + ninputs)^3) a Newton step: Clarabel
-  (``tol_* = 1e-10``, as cvxpy's Clarabel in :mod:`ilctrack.core.solve`), set up once and
-  updated with the new ``f`` and bounds each trial.
+  one or two neighbouring samples, so the KKT matrix is banded and a Newton step of the
+  interior point (PIQP, sparse LDL^T) costs O(N (nstates + ninputs)^3). Memory and time
+  linear in N. Set up once, updated with the new ``f`` and bounds each trial.
 
 Both return ``du`` ``(N m,)`` and raise :class:`~ilctrack.core.solve.SolverFailure` with the
 shared status set. The cvxpy problem of ``ilctrack.controllers.ilc_constrained`` is their
@@ -66,29 +64,25 @@ def formulation(solver: str, N: int, ninputs: int, noutputs: int) -> str:
 # DAQP's "no bound" (daqp/include/constants.h: DAQP_INF)
 _DAQP_INF = 1e30
 
-# Clarabel's SolverStatus names onto the shared set (clarabel/src/solver/core/solver.rs)
-_CLARABEL_STATUS = {
-    "Solved": SolveStatus.OPTIMAL,
-    "AlmostSolved": SolveStatus.INACCURATE,
-    "PrimalInfeasible": SolveStatus.INFEASIBLE,
-    "AlmostPrimalInfeasible": SolveStatus.INFEASIBLE,
-    "DualInfeasible": SolveStatus.UNBOUNDED,
-    "AlmostDualInfeasible": SolveStatus.UNBOUNDED,
-    "MaxIterations": SolveStatus.INACCURATE,
-    "MaxTime": SolveStatus.INACCURATE,
-    "NumericalError": SolveStatus.ERROR,
-    "InsufficientProgress": SolveStatus.INACCURATE,
+# PIQP's status names onto the shared set (piqp/include/piqp/typedefs.hpp)
+_PIQP_STATUS = {
+    "PIQP_SOLVED": SolveStatus.OPTIMAL,
+    "PIQP_MAX_ITER_REACHED": SolveStatus.INACCURATE,
+    "PIQP_PRIMAL_INFEASIBLE": SolveStatus.INFEASIBLE,
+    "PIQP_DUAL_INFEASIBLE": SolveStatus.UNBOUNDED,
+    "PIQP_NUMERICS": SolveStatus.ERROR,
+    "PIQP_UNSOLVED": SolveStatus.ERROR,
+    "PIQP_INVALID_SETTINGS": SolveStatus.ERROR,
 }
 
-# Clarabel as cvxpy's Clarabel is run in ilctrack.core.solve (_OPTIONS): tight tolerances
-_CLARABEL_SETTINGS = {
-    "tol_gap_abs": 1e-10,
-    "tol_gap_rel": 1e-10,
-    "tol_feas": 1e-10,
-    "tol_ktratio": 1e-8,
-    "max_iter": 200,
+# Tight tolerances, as cvxpy's solvers are run in ilctrack.core.solve
+_PIQP_SETTINGS = {
+    "eps_abs": 1e-10,
+    "eps_rel": 1e-10,
+    "eps_duality_gap_abs": 1e-10,
+    "eps_duality_gap_rel": 1e-10,
+    "max_iter": 250,
     "verbose": False,
-    "presolve_enable": False,  # keeps every row, so that b can be updated in place
 }
 
 
@@ -200,90 +194,91 @@ class DenseConstrainedQP(_Limits):
 
 
 class SparseConstrainedQP(_Limits):
-    """The QP with the states kept, through Clarabel (see the module docstring).
+    """The QP with the states kept, through PIQP's sparse interior point (see the module
+    docstring).
 
-    ``model`` the nominal discrete model, ``N`` samples; ``q``, ``r``, ``s`` as for
-    :class:`DenseConstrainedQP`. Variables ``z`` ``(N (m + n),)``: sample ``t`` holds
-    ``du_t`` then ``x_{t+1}``."""
+    ``model`` is the nominal discrete model over ``N`` samples; ``q``, ``r``, ``s`` as for
+    :class:`DenseConstrainedQP`. The variables ``z`` ``(N (m + n),)`` hold, for sample
+    ``t``, ``du_t`` then ``x_{t+1}``; PIQP takes the box on ``u + du`` as bounds on ``z``
+    and the rate and output limits as two-sided rows ``h_l <= G_c z <= h_u``, so no row is
+    doubled."""
 
     def __init__(
         self, model: DiscreteStateSpace, q, r, s, *, N, input_limits, rate_limit, output_limits
     ) -> None:
-        import clarabel
+        import piqp
 
         n, m, p = model.nstates, model.ninputs, model.noutputs
         super().__init__(N, m, input_limits, rate_limit, output_limits)
-        self.model = model
         w = m + n
         self._w, self._n, self._p = w, n, p
         self._q2, self._s2 = q * q, s * s
-        # column indices of du_t and x_{t+1} in z
-        t = np.arange(N)
+        t = np.arange(N)  # the columns of du_t and of x_{t+1} in z
         self._du_cols = (t[:, None] * w + np.arange(m)).reshape(-1)
         self._x_cols = (t[:, None] * w + m + np.arange(n)).reshape(-1)
-        # cost: R + S on du_t, C^T Q_t C on x_{t+1} (upper triangle, as Clarabel takes P)
+        # the cost: R_t + S_t on du_t, C^T Q_t C on x_{t+1}, one (w, w) block per sample
         Qt = self._q2.reshape(N, p)
-        CtQC = np.einsum("ki,tk,kj->tij", model.C, Qt, model.C)
         P_blocks = np.zeros((N, w, w))
-        P_blocks[:, :m, :m][:, np.arange(m), np.arange(m)] = (r * r + self._s2).reshape(N, m)
-        P_blocks[:, m:, m:] = CtQC
-        P = sp.block_diag(list(P_blocks), format="csc")
-        self._P = sp.triu(P, format="csc")
-        # f on x_{t+1}: -C^T Q_t e_t
-        self._CtQ = (Qt[:, :, None] * model.C[None]).transpose(0, 2, 1)  # (N, n, p)
-        # the dynamics x_{t+1} - A x_t - B du_t = 0, one block row per sample
-        I_n = sp.identity(n, format="csr")
-        row_t = sp.hstack([-sp.csr_matrix(model.B), I_n], format="csr")  # [du_t, x_{t+1}]
-        dyn = sp.block_diag([row_t] * N, format="csr")
-        if N > 1:  # -A x_t sits in the block of sample t-1 (columns m .. m+n of it)
-            shift = sp.kron(sp.eye(N, N, k=-1), sp.hstack([sp.csr_matrix((n, m)), -model.A]))
-            dyn = dyn + shift
-        blocks, cones = [dyn], [clarabel.ZeroConeT(N * n)]
-        select_du = sp.csr_matrix(
-            (np.ones(N * m), (np.arange(N * m), self._du_cols)), shape=(N * m, N * w)
-        )
-        if self.input_limits is not None:
-            blocks += [select_du, -select_du]
+        P_blocks[:, np.arange(m), np.arange(m)] = (r * r + self._s2).reshape(N, m)
+        P_blocks[:, m:, m:] = np.einsum("ki,tk,kj->tij", model.C, Qt, model.C)
+        self._P = sp.block_diag(list(P_blocks), format="csc")
+        self._CtQ = Qt[:, None, :] * model.C.T[None]  # (N, n, p): f on x_{t+1} is -C^T Q_t e_t
+        # the dynamics x_{t+1} - A x_t - B du_t = 0 (x_0 = 0), one block row per sample
+        row_t = sp.hstack([-sp.csr_matrix(model.B), sp.identity(n)])  # on [du_t, x_{t+1}]
+        dynamics = sp.block_diag([row_t] * N, format="csr")
+        if N > 1:  # -A x_t sits in the columns of x_t, in the block of sample t - 1
+            previous = sp.hstack([sp.csr_matrix((n, m)), -sp.csr_matrix(model.A)])
+            dynamics = dynamics + sp.kron(sp.eye(N, N, k=-1), previous)
+        rows = []
         if self.rate_limit is not None:
-            D = self.rate_matrix() @ select_du
-            blocks += [D, -D]
-        if self.output_limits is not None:
-            Cx = sp.kron(sp.identity(N), sp.hstack([sp.csr_matrix((p, m)), model.C]))
-            blocks += [Cx, -Cx]
-        inequalities = sum(b.shape[0] for b in blocks[1:])
-        if inequalities:
-            cones.append(clarabel.NonnegativeConeT(inequalities))
-        self._A = sp.vstack(blocks, format="csc")
-        self._b = np.zeros(self._A.shape[0])
-        settings = clarabel.DefaultSettings()
-        for key, value in _CLARABEL_SETTINGS.items():
+            select_du = sp.csr_matrix(
+                (np.ones(N * m), (np.arange(N * m), self._du_cols)), shape=(N * m, N * w)
+            )
+            rows.append(self.rate_matrix() @ select_du)
+        if self.output_limits is not None:  # y_t = C x_{t+1}
+            rows.append(sp.kron(sp.identity(N), sp.hstack([sp.csr_matrix((p, m)), model.C])))
+        G_c = sp.vstack(rows, format="csc") if rows else None
+        self._solver = piqp.SparseSolver()
+        settings = self._solver.settings
+        for key, value in _PIQP_SETTINGS.items():
             setattr(settings, key, value)
-        self._cones, self._settings = cones, settings
-        self._solver = clarabel.DefaultSolver(
-            self._P, np.zeros(N * w), self._A, self._b, cones, settings
+        self._piqp = piqp
+        c, h_l, h_u, x_l, x_u = self._data(np.zeros(N * p), np.zeros(N * m), np.zeros(N * p))
+        self._solver.setup(
+            self._P, c, dynamics.tocsc(), np.zeros(N * n), G_c, h_l, h_u, x_l, x_u
         )
 
-    def _cost_and_bounds(self, e, u, y) -> tuple[np.ndarray, np.ndarray]:
+    def _data(self, e, u, y):
+        """The cost vector and the bounds of the trial with lifted ``e``, ``u``, ``y``."""
         N, m = self.N, self.m
         c = np.zeros(N * self._w)
         c[self._du_cols] = self._s2 * u
         c[self._x_cols] = -np.einsum("tnp,tp->tn", self._CtQ, e.reshape(N, self._p)).reshape(-1)
-        b = [np.zeros(N * self._n)]
+        x_l, x_u = np.full(c.size, -np.inf), np.full(c.size, np.inf)
         if self.input_limits is not None:
-            b += [self.input_limits[1] - u, u - self.input_limits[0]]
+            x_l[self._du_cols] = self.input_limits[0] - u
+            x_u[self._du_cols] = self.input_limits[1] - u
+        low, high = [], []
         if self.rate_limit is not None:
             rate = self.rate_of(u)
-            b += [self.rate_limit - rate, self.rate_limit + rate]
+            low.append(-self.rate_limit - rate)
+            high.append(self.rate_limit - rate)
         if self.output_limits is not None:
-            b += [self.output_limits[1] - y, y - self.output_limits[0]]
-        return c, np.concatenate(b)
+            low.append(self.output_limits[0] - y)
+            high.append(self.output_limits[1] - y)
+        h_l = np.concatenate(low) if low else None
+        h_u = np.concatenate(high) if high else None
+        return c, h_l, h_u, x_l, x_u
 
     def solve(self, e, u, y, what: str) -> np.ndarray:
         """``du`` ``(N m,)`` for the lifted error, input and output of the last trial."""
-        c, b = self._cost_and_bounds(e, u, y)
-        self._solver.update(q=c, b=b)
-        solution = self._solver.solve()
-        status = _CLARABEL_STATUS.get(str(solution.status), SolveStatus.ERROR)
+        c, h_l, h_u, x_l, x_u = self._data(e, u, y)
+        if h_l is None:
+            self._solver.update(c=c, x_l=x_l, x_u=x_u)
+        else:
+            self._solver.update(c=c, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u)
+        flag = self._solver.solve()
+        status = _PIQP_STATUS.get(flag.name, SolveStatus.ERROR)
         if status is not SolveStatus.OPTIMAL:
-            raise SolverFailure(what, status, f"Clarabel {solution.status}")
-        return np.asarray(solution.x)[self._du_cols]
+            raise SolverFailure(what, status, f"PIQP {flag.name}")
+        return np.asarray(self._solver.result.x)[self._du_cols]
