@@ -504,6 +504,152 @@ def bench_ilc_scaling(sizes=(100, 1000, 10_000, 100_000)) -> dict[str, Any]:
     return out
 
 
+# --------------------------------------------------------------------------- issue 21
+
+
+# The laws whose work depends on how G_nominal is held (ilc_mf and ilc_pd never touch G;
+# ilc_lqr's gain is dense whatever the representation), with the paper's parameters.
+REPRESENTATION_LAWS = {
+    "ilc_qp": {"solver": "direct"},
+    "ilc_norm_optimal": {"Q": 1.0, "R": 1e-4},
+    "ilc_gradient": {},
+}
+
+
+def _law_on(kind: str, N: int, representation: str):
+    """(law, its start state, a trial) for ``kind`` on the paper's model at N samples, G
+    held as ``representation``; the law's build (G, factorisations, sigma_max) is timed by
+    the caller."""
+    data = paper_config("ilc_qp")
+    data.pop("collocation")
+    data["dt"] = 10.0 / N
+    data["nominal"] = {**data["nominal"], "representation": representation}
+    data["controller"] = {"kind": kind, "init": "zeros", **REPRESENTATION_LAWS[kind]}
+    cfg = validate(data, f"bench:{kind}:{N}:{representation}")
+    problem, plant = build(cfg)
+    u = np.zeros((N, problem.nominal.ninputs))
+    y = plant.run(u)
+    return cfg, problem, Trial(u=u, y=y, e=problem.reference - y)
+
+
+def bench_representation(sizes=(50, 100, 200, 300, 500, 1000, 2000), repeats: int = 3):
+    """Per law family, the setup (the law built on a fresh problem: G formed or not,
+    factorised, sigma_max) and one update, with G dense (``lifted``) and simulated
+    (``operator``), interleaved; and a run's worth, setup + 10 updates. The rule of
+    ``representation: auto`` (ilctrack.core.operators.AUTO_DENSE_ROWS) comes from here."""
+    import dataclasses
+
+    from ilctrack.core.operators import DenseLifted
+
+    out: dict[str, Any] = {}
+    for kind in REPRESENTATION_LAWS:
+        for N in sizes:
+            if not DenseLifted.fits(N, 2, 2):
+                continue
+            built, fns = {}, {}
+            for representation in ("lifted", "operator"):
+                cfg, problem, trial = _law_on(kind, N, representation)
+                spec = REGISTRY[kind]
+
+                def setup(cfg=cfg, problem=problem, spec=spec):
+                    fresh = dataclasses.replace(problem)  # no cached G
+                    return spec.build(cfg.controller, fresh)
+
+                law = setup()
+                state = law.start()[1]
+                built[representation] = (law, state, trial)
+                fns[f"setup {representation}"] = setup
+                fns[f"update {representation}"] = (
+                    lambda law=law, state=state, trial=trial: law.update(state, trial, ())
+                )
+            timings = measure_many(fns, repeats, min_batch_s=0.02)
+            plans = {r: law.update(s, t, ()).plan for r, (law, s, t) in built.items()}
+            row: dict[str, Any] = {"kind": kind, "N": N}
+            for representation in ("lifted", "operator"):
+                setup_s = timings[f"setup {representation}"].median_s
+                update_s = timings[f"update {representation}"].median_s
+                row[representation] = {
+                    "setup_s": setup_s,
+                    "update_s": update_s,
+                    "run_10_updates_s": setup_s + 10 * update_s,
+                }
+            row["faster"] = min(
+                ("lifted", "operator"), key=lambda r: row[r]["run_10_updates_s"]
+            )
+            scale = max(float(np.abs(plans["lifted"]).max()), 1e-300)
+            row["max_rel_diff_plan"] = float(
+                np.abs(plans["lifted"] - plans["operator"]).max() / scale
+            )
+            out[f"{kind} N={N}"] = row
+    return out
+
+
+def _constrained_config(name: str, N: int, solver: str, iterations: int) -> ExperimentConfig:
+    from ilctrack.config.load import load_config
+
+    data = load_config(Path("configs") / f"{name}.yaml").model_dump(mode="json")
+    data.pop("collocation")
+    data["dt"] = 10.0 / N
+    data["controller"].update(init="zeros", solver=solver, max_iterations=iterations)
+    return validate(data, f"bench:{name}:{N}:{solver}")
+
+
+def bench_constrained(repeats: int = 3) -> dict[str, Any]:
+    """Constrained ILC (configs/constrained_rate.yaml: box, rate and output limits; and
+    configs/constrained.yaml: the box, R = S = 0) without collocation, at N = 100, 1000,
+    10,000: one update (the QP on trial 3 of a run, limits active) by each solver, set up
+    once and interleaved, with the setup time and the largest |du| difference to the first
+    solver; and whole 10-update runs of daqp against sparse, the crossover behind
+    ``solver: auto`` (ilctrack.core.constrained_qp.DENSE_MAX_INPUTS)."""
+    from ilctrack.core.constrained_qp import DENSE_MAX_INPUTS
+
+    solvers_at = {100: ("clarabel", "daqp", "sparse"), 1000: ("daqp", "sparse"), 10_000: ("sparse",)}
+    out: dict[str, Any] = {"dense_max_inputs": DENSE_MAX_INPUTS, "update": {}, "runs": {}}
+    for name in ("constrained_rate", "constrained"):
+        for N, solvers in solvers_at.items():
+            # a trial with the limits active: the third of a sparse run
+            result = run_experiment(_constrained_config(name, N, "sparse", 3))
+            k = min(3, len(result.error_history) - 1)
+            u, y = result.inputs[k], result.outputs[k]
+            trial = Trial(u=u, y=y, e=result.reference - y)
+            laws, setup_s = {}, {}
+            for solver in solvers:
+                cfg = _constrained_config(name, N, solver, 3)
+                t0 = time.perf_counter()
+                law = make_law(cfg)
+                setup_s[solver] = time.perf_counter() - t0
+                laws[solver] = (law, law.start()[1])
+            timings = measure_many(
+                {s: (lambda l=l, st=st: l.update(st, trial, ())) for s, (l, st) in laws.items()},
+                repeats,
+                min_batch_s=0.0,
+            )
+            plans = {s: l.update(st, trial, ()).plan for s, (l, st) in laws.items()}
+            first = solvers[0]
+            out["update"][f"{name} N={N}"] = {
+                s: {
+                    "setup_s": setup_s[s],
+                    "update_median_s": timings[s].median_s,
+                    "update_best_s": timings[s].best_s,
+                    f"max_abs_diff_to_{first}": float(np.abs(plans[s] - plans[first]).max()),
+                }
+                for s in solvers
+            }
+        for N in (100, 200, 300, 500):
+            row = {}
+            for solver in ("daqp", "sparse"):
+                cfg = _constrained_config(name, N, solver, 10)
+                t0 = time.perf_counter()
+                result = run_experiment(cfg)
+                row[solver] = {
+                    "run_s": time.perf_counter() - t0,
+                    "status": result.status.value,
+                    "final_error": result.error_history[-1],
+                }
+            out["runs"][f"{name} N={N}"] = row
+    return out
+
+
 def bench_lqr_svd_vs_dare(sizes=(100, 200, 400)) -> dict[str, Any]:
     from ilctrack.controllers.ilc_lqr import lqr_gain_svd
 

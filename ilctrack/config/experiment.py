@@ -242,7 +242,10 @@ class _Held(_Schema):
     representation: Literal["auto", "lifted", "operator"] = Field(
         "auto",
         description="How G_nominal is held: lifted (the dense matrix, up to 4000 rows or "
-        "columns), operator (simulations, any N), auto (dense while it fits).",
+        "columns), operator (simulations, any N), auto (whichever is faster for what the "
+        "law does with G, by the crossover measured in benchmarks/bench.py: dense up to "
+        "N max(ninputs, noutputs) = 400 rows for ilc_qp's G^-1 e, 600 for ilc_norm_optimal, "
+        "1000 for ilc_gradient, simulated above; dense while it fits for the rest).",
     )
 
 

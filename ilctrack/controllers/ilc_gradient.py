@@ -66,7 +66,7 @@ class GradientLaw:
         self, problem: TrackingProblem, *, beta_fraction: float, init: str, max_iterations: int
     ):
         self.problem = problem
-        self.G = problem.G
+        self.G = problem.lifted_for("adjoint")  # dense or simulated: the measured crossover
         self.init = init
         self.max_trials = max_iterations + 1
         sigma = largest_singular_value(self.G)

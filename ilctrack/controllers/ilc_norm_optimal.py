@@ -155,12 +155,12 @@ class NormOptimalLaw:
     def __init__(self, problem: TrackingProblem, *, Q, R, init: str, max_iterations: int):
         model, N = problem.nominal, problem.N
         self.problem = problem
-        self.G = problem.G
+        self.G = problem.lifted_for("normal")  # dense or simulated: the measured crossover
         self.init = init
         self.max_trials = max_iterations + 1
         self.q = lifted_weights(Q, model.noutputs, N)
         self.r = lifted_weights(R, model.ninputs, N)
-        if problem.dense:
+        if problem.dense_for("normal"):
             self._gain = _dense_gain(self.G.matrix, self.q, self.r)
         else:
             self._gain = _riccati_gain(problem.nominal, N, self.q, self.r)

@@ -24,7 +24,7 @@ from ilctrack.core.protocol import State, Trial, Update
 from ilctrack.controllers.base import LawSpec, LearningLaw
 from ilctrack.core.collocation import initial_input
 from ilctrack.core.numerics import INVERSE_NOT_CHECKED, check_invertible_lifted
-from ilctrack.core.operators import DenseLifted
+from ilctrack.core.operators import DenseLifted, SimulatedLifted
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.config.schema import LearningConfig
 from ilctrack.core.signals import lift, unlift
@@ -51,7 +51,14 @@ Config = ILCQPConfig  # the name every law module gives its config model
 class QPLaw(LearningLaw):
     def __init__(self, problem: TrackingProblem, *, init: str, max_iterations: int, solver: str):
         self.problem = problem
-        self.G = problem.G
+        self.G = problem.lifted_for("solve")  # dense or simulated: the measured crossover
+        if isinstance(self.G, SimulatedLifted) and problem.representation == "auto":
+            # auto never trades a dense G that fits for an inverse system that blows up (a
+            # zero outside the unit circle): that one stays dense, refused or not by its
+            # own conditioning as before
+            growth = problem.N * np.log(max(self.G.inverse_growth, 1.0))
+            if not growth < np.log(1e8) and problem.dense:
+                self.G = problem.G
         self.init = init
         self.solver = solver
         self.max_trials = max_iterations + 1
@@ -60,7 +67,7 @@ class QPLaw(LearningLaw):
             import cvxpy as cp
 
             # cvxpy needs the matrix (check keeps it within the dense size)
-            G = self.G.matrix if problem.dense else problem.nominal.lifted(problem.N)
+            G = self.G.matrix if problem.dense_for("solve") else problem.nominal.lifted(problem.N)
             self._error = cp.Parameter(G.shape[0])
             self._du = cp.Variable(G.shape[1])
             self._qp = cp.Problem(
@@ -117,7 +124,7 @@ def check(params: Config, problem: TrackingProblem) -> None:
     m, p, N = model.ninputs, model.noutputs, problem.N
     if params.solver != "direct":
         DenseLifted.check_dense(N, m, p, f"ilc_qp with solver {params.solver}")
-    if not problem.dense and m != p:
+    if not problem.dense_for("solve") and m != p:
         raise ValueError(
             f"controller.kind: ilc_qp on the simulated G (N = {N}, above the dense size) "
             f"inverts G_nominal by its inverse system, which needs ninputs = noutputs, got "

@@ -45,7 +45,7 @@ from ilctrack.core.solve import SolverFailure, SolveStatus
 # solver "auto": DAQP while N ninputs is at most this, the sparse formulation above. Measured
 # on this machine (benchmarks/bench.py, constrained_ilc; the paper's plant, box + rate +
 # output limits): see the crossover there.
-DENSE_MAX_INPUTS = 2000
+DENSE_MAX_INPUTS = 600
 # The sparse formulation's size limit, N (nstates + ninputs) variables: PLACEHOLDER
 MAX_SPARSE_VARIABLES = 1_000_000
 # the solvers that call no cvxpy
@@ -81,7 +81,7 @@ _PIQP_SETTINGS = {
     "eps_rel": 1e-10,
     "eps_duality_gap_abs": 1e-10,
     "eps_duality_gap_rel": 1e-10,
-    "max_iter": 250,
+    "max_iter": 1000,  # a singular cost (R = S = 0) took up to 274 (N = 200, measured)
     "verbose": False,
 }
 
@@ -242,7 +242,7 @@ class SparseConstrainedQP(_Limits):
         settings = self._solver.settings
         for key, value in _PIQP_SETTINGS.items():
             setattr(settings, key, value)
-        self._piqp = piqp
+        self.iterations: list[int] = []  # PIQP's iterations per solve
         c, h_l, h_u, x_l, x_u = self._data(np.zeros(N * p), np.zeros(N * m), np.zeros(N * p))
         self._solver.setup(
             self._P, c, dynamics.tocsc(), np.zeros(N * n), G_c, h_l, h_u, x_l, x_u
@@ -278,6 +278,7 @@ class SparseConstrainedQP(_Limits):
         else:
             self._solver.update(c=c, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u)
         flag = self._solver.solve()
+        self.iterations.append(int(self._solver.result.info.iter))
         status = _PIQP_STATUS.get(flag.name, SolveStatus.ERROR)
         if status is not SolveStatus.OPTIMAL:
             raise SolverFailure(what, status, f"PIQP {flag.name}")

@@ -13,8 +13,8 @@ following scipy's ``LinearOperator`` conventions. Two implementations sit behind
   simulation of the inverse system (it needs ``D = C B_d`` invertible), and
   ``normal_solve`` conjugate gradients on these. Memory O(N (n + m + p)).
 
-:func:`lifted_operator` picks one: dense while it fits (``representation: auto``), or as
-the config's ``nominal.representation`` says. Whatever fits both agrees to rounding (a
+:func:`lifted_operator` picks one: as the config's ``nominal.representation`` says, or for
+``auto`` by what the law does with G, dense up to a measured size (``AUTO_DENSE_ROWS``). Whatever fits both agrees to rounding (a
 test holds them to 1e-9 relative).
 
 The seam for laws that minimise ``q |e - G du|^2 + r |du|^2`` (norm-optimal ILC) or step
@@ -247,13 +247,45 @@ class SimulatedLifted:
         return x
 
 
+# representation: auto, by what a law does with G: the dense G while N max(ninputs,
+# noutputs) is at most this many rows, the simulated one above. Measured on this 2-core
+# machine (benchmarks/bench.py, `representation`: the law built on a fresh problem plus 10
+# updates, dense against simulated, interleaved, the paper's plant: rows = 2 N):
+#   solve   (G^{-1} e, ilc_qp): LU once, O(N^3), and lu_solve, O(N^2), against the inverse
+#           system, O(N); at N = 200 dense 50 ms against 75 ms, at N = 250 67 ms against
+#           19 ms (above 256 samples the simulation runs in blocks, models.SHORT);
+#   normal  ((G^T Q G + R)^{-1} G^T Q e, ilc_norm_optimal): the dense Cholesky, O(N^3)
+#           once, against the Riccati sweep, O(N) an update; N = 300: 83 against 111 ms,
+#           N = 400: 181 against 150 ms;
+#   adjoint (G u, G^T v and sigma_max by ARPACK, ilc_gradient): dense products, O(N^2),
+#           against simulations, O(N), ARPACK's dozens of them once; N = 500: 73 against
+#           88 ms, N = 600: 116 against 102 ms;
+#   default (the contraction criterion; ilc_lqr and ilc_constrained, which need the matrix
+#           anyway; mpc_ilc's closed loop, whose learning law then chooses for itself):
+#           dense while it fits, as before.
+# The paper's N = 100 (200 rows) stays dense for every use: its numbers are bit for bit.
+AUTO_DENSE_ROWS = {"solve": 400, "normal": 600, "adjoint": 1000, "default": MAX_LIFTED}
+
+
+def prefers_dense(representation: str, N: int, ninputs: int, noutputs: int, use: str = "default") -> bool:
+    """Whether G is held dense for ``use`` (a key of ``AUTO_DENSE_ROWS``): always for
+    ``lifted``, never for ``operator``; for ``auto`` while it fits and N max(ninputs,
+    noutputs) is within ``AUTO_DENSE_ROWS[use]``. A ``solve`` on a non-square G stays
+    dense while it fits (the inverse system needs ninputs = noutputs)."""
+    if representation != "auto":
+        return representation == "lifted"
+    if not DenseLifted.fits(N, ninputs, noutputs):
+        return False
+    if use == "solve" and ninputs != noutputs:
+        return True
+    return N * max(ninputs, noutputs) <= AUTO_DENSE_ROWS[use]
+
+
 def lifted_operator(
-    model: DiscreteStateSpace, N: int, representation: str = "auto"
+    model: DiscreteStateSpace, N: int, representation: str = "auto", use: str = "default"
 ) -> DenseLifted | SimulatedLifted:
-    """G_nominal of eq. 17: dense when ``representation`` is ``lifted``, or ``auto`` and it
-    fits (``MAX_LIFTED``); simulated otherwise."""
-    if representation == "lifted" or (
-        representation == "auto" and DenseLifted.fits(N, model.ninputs, model.noutputs)
-    ):
+    """G_nominal of eq. 17: dense when :func:`prefers_dense` says so for ``use``;
+    simulated otherwise."""
+    if prefers_dense(representation, N, model.ninputs, model.noutputs, use):
         return DenseLifted(model, N)
     return SimulatedLifted(model, N)

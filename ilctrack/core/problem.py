@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ilctrack.core.models import DiscreteStateSpace
-from ilctrack.core.operators import DenseLifted, SimulatedLifted, lifted_operator
+from ilctrack.core.operators import DenseLifted, SimulatedLifted, lifted_operator, prefers_dense
 
 if TYPE_CHECKING:
     from ilctrack.core.collocation import CollocationPlan
@@ -54,10 +54,22 @@ class TrackingProblem:
     @property
     def dense(self) -> bool:
         """Whether ``G`` is (or will be) the dense matrix."""
-        return self.representation == "lifted" or (
-            self.representation == "auto"
-            and DenseLifted.fits(self.N, self.nominal.ninputs, self.nominal.noutputs)
-        )
+        return self.dense_for("default")
+
+    def dense_for(self, use: str) -> bool:
+        """Whether G is held dense for ``use`` (see ilctrack.core.operators.AUTO_DENSE_ROWS)."""
+        model = self.nominal
+        return prefers_dense(self.representation, self.N, model.ninputs, model.noutputs, use)
+
+    def lifted_for(self, use: str) -> DenseLifted | SimulatedLifted:
+        """G_nominal as held for ``use``: ``G`` itself when the choice is the same, else the
+        other representation (built once per use)."""
+        if self.dense_for(use) == self.dense:
+            return self.G
+        cache = self.__dict__.setdefault("_operators", {})
+        if use not in cache:
+            cache[use] = lifted_operator(self.nominal, self.N, self.representation, use)
+        return cache[use]
 
     @property
     def nominal_lifted(self) -> np.ndarray:
