@@ -13,6 +13,12 @@ What is measured, all on the paper's setup (``ilctrack.paper.configs``, N = 100 
    their time ratios and the largest differences between the ``du``.
 4. ``lqr_gain``   -- building the ILC-LQR gain ``lqr_gain(G_nominal, Q, R)`` for N = 100.
 5. ``run_experiment`` -- the wall time of ``run_experiment`` for each paper config.
+6. ``representation`` -- per law family that uses G (ilc_qp's solve, norm-optimal,
+   gradient), the law's setup and one update with G dense and simulated, N = 50 ... 2000:
+   the crossover behind ``nominal.representation: auto`` (``operators.AUTO_DENSE_ROWS``).
+7. ``constrained_ilc`` -- constrained ILC's QP by cvxpy (the reference), DAQP and the
+   sparse PIQP path at N = 100, 1000, 10,000, and whole runs of daqp against sparse: the
+   rule behind ``solver: auto`` (``constrained_qp.DENSE_MAX_INPUTS``).
 
 How it is timed, and how to read it. The machine is shared and noisy, so every number is a
 repeated measurement with ``time.perf_counter`` (see ``measure_many``). A function is first
@@ -559,8 +565,8 @@ def bench_representation(sizes=(50, 100, 200, 300, 500, 1000, 2000), repeats: in
                 state = law.start()[1]
                 built[representation] = (law, state, trial)
                 fns[f"setup {representation}"] = setup
-                fns[f"update {representation}"] = (
-                    lambda law=law, state=state, trial=trial: law.update(state, trial, ())
+                fns[f"update {representation}"] = lambda law=law, state=state, trial=trial: (
+                    law.update(state, trial, ())
                 )
             timings = measure_many(fns, repeats, min_batch_s=0.02)
             plans = {r: law.update(s, t, ()).plan for r, (law, s, t) in built.items()}
@@ -573,9 +579,7 @@ def bench_representation(sizes=(50, 100, 200, 300, 500, 1000, 2000), repeats: in
                     "update_s": update_s,
                     "run_10_updates_s": setup_s + 10 * update_s,
                 }
-            row["faster"] = min(
-                ("lifted", "operator"), key=lambda r: row[r]["run_10_updates_s"]
-            )
+            row["faster"] = min(("lifted", "operator"), key=lambda r: row[r]["run_10_updates_s"])
             scale = max(float(np.abs(plans["lifted"]).max()), 1e-300)
             row["max_rel_diff_plan"] = float(
                 np.abs(plans["lifted"] - plans["operator"]).max() / scale
@@ -603,7 +607,11 @@ def bench_constrained(repeats: int = 3) -> dict[str, Any]:
     ``solver: auto`` (ilctrack.core.constrained_qp.DENSE_MAX_INPUTS)."""
     from ilctrack.core.constrained_qp import DENSE_MAX_INPUTS
 
-    solvers_at = {100: ("clarabel", "daqp", "sparse"), 1000: ("daqp", "sparse"), 10_000: ("sparse",)}
+    solvers_at = {
+        100: ("clarabel", "daqp", "sparse"),
+        1000: ("daqp", "sparse"),
+        10_000: ("sparse",),
+    }
     out: dict[str, Any] = {"dense_max_inputs": DENSE_MAX_INPUTS, "update": {}, "runs": {}}
     for name in ("constrained_rate", "constrained"):
         for N, solvers in solvers_at.items():
@@ -620,21 +628,31 @@ def bench_constrained(repeats: int = 3) -> dict[str, Any]:
                 setup_s[solver] = time.perf_counter() - t0
                 laws[solver] = (law, law.start()[1])
             timings = measure_many(
-                {s: (lambda l=l, st=st: l.update(st, trial, ())) for s, (l, st) in laws.items()},
+                {
+                    s: (lambda l=l, st=st, trial=trial: l.update(st, trial, ()))
+                    for s, (l, st) in laws.items()
+                },
                 repeats,
                 min_batch_s=0.0,
             )
             plans = {s: l.update(st, trial, ()).plan for s, (l, st) in laws.items()}
             first = solvers[0]
+            G = laws[first][0].G
             out["update"][f"{name} N={N}"] = {
                 s: {
                     "setup_s": setup_s[s],
                     "update_median_s": timings[s].median_s,
                     "update_best_s": timings[s].best_s,
-                    f"max_abs_diff_to_{first}": float(np.abs(plans[s] - plans[first]).max()),
+                    f"max_abs_diff_u_to_{first}": float(np.abs(plans[s] - plans[first]).max()),
+                    # where du is ill-determined (R = S = 0, cond(G) large) the predicted
+                    # output is still determined: compare G u_next too
+                    f"max_abs_diff_Gu_to_{first}": float(
+                        np.abs(G.matvec(lift(plans[s] - plans[first]))).max()
+                    ),
                 }
                 for s in solvers
             }
+            out["update"][f"{name} N={N}"]["load_average"] = os.getloadavg()
         for N in (100, 200, 300, 500):
             row = {}
             for solver in ("daqp", "sparse"):
@@ -834,6 +852,86 @@ def report_markdown(report: dict[str, Any]) -> str:
                 f"{r['max_rel_diff']:.1e}",
             )
         )
+    lines += [
+        "",
+        "## representation: auto, per use of G: a law's setup and 10 updates, dense vs simulated",
+        "",
+        _row(
+            "law",
+            "N",
+            "dense setup ms",
+            "dense update ms",
+            "simulated setup ms",
+            "simulated update ms",
+            "faster",
+            "max rel diff",
+        ),
+        _row(*["---"] * 8),
+    ]
+    for r in report["representation"].values():
+        d, o = r["lifted"], r["operator"]
+        lines.append(
+            _row(
+                r["kind"],
+                r["N"],
+                f"{d['setup_s'] * 1e3:.2f}",
+                f"{d['update_s'] * 1e3:.3f}",
+                f"{o['setup_s'] * 1e3:.2f}",
+                f"{o['update_s'] * 1e3:.3f}",
+                r["faster"],
+                f"{r['max_rel_diff_plan']:.1e}",
+            )
+        )
+    con = report["constrained_ilc"]
+    lines += [
+        "",
+        "## Constrained ILC: one update (limits active) per solver",
+        "",
+        _row(
+            "case",
+            "solver",
+            "setup s",
+            "update median ms",
+            "update best ms",
+            "max diff u",
+            "max diff G u",
+        ),
+        _row(*["---"] * 7),
+    ]
+    for case, row in con["update"].items():
+        for solver, v in row.items():
+            if solver == "load_average":
+                continue
+            diffs = [v[k] for k in v if k.startswith("max_abs_diff")]
+            lines.append(
+                _row(
+                    case,
+                    solver,
+                    f"{v['setup_s']:.3f}",
+                    f"{v['update_median_s'] * 1e3:.2f}",
+                    f"{v['update_best_s'] * 1e3:.2f}",
+                    f"{diffs[0]:.1e}",
+                    f"{diffs[1]:.1e}",
+                )
+            )
+    lines += [
+        "",
+        f"Whole 10-update runs, daqp against sparse (solver auto's rule: "
+        f"`{json.dumps(con['dense_max_inputs'])}` lifted inputs):",
+        "",
+        _row("case", "daqp s", "sparse s", "daqp status", "sparse status"),
+        _row(*["---"] * 5),
+    ]
+    for case, row in con["runs"].items():
+        lines.append(
+            _row(
+                case,
+                f"{row['daqp']['run_s']:.3f}",
+                f"{row['sparse']['run_s']:.3f}",
+                row["daqp"]["status"],
+                row["sparse"]["status"],
+            )
+        )
     qp, rp = report["ilc_qp_update"], report["reproduce_paper"]
     lines += [
         "",
@@ -1007,6 +1105,8 @@ def main(argv: list[str] | None = None) -> int:
     report["lqr_gain"] = bench_lqr_gain(args.repeats)
     report["lqr_svd_vs_dare"] = bench_lqr_svd_vs_dare()
     report["ilc_scaling"] = bench_ilc_scaling()
+    report["representation"] = bench_representation()
+    report["constrained_ilc"] = bench_constrained()
     report["run_experiment"] = bench_experiments(args.experiment_repeats)
     report["reproduce_paper"] = bench_reproduce_paper()
     report["bench_wall_s"] = time.perf_counter() - start

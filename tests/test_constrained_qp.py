@@ -21,9 +21,7 @@ def random_case(seed: int, n: int, m: int, p: int, N: int, *, rate=True, outputs
     rng = np.random.default_rng(seed)
     A = rng.normal(size=(n, n))
     A *= 0.95 / max(np.abs(np.linalg.eigvals(A)))
-    model = DiscreteStateSpace(
-        A=A, B=rng.normal(size=(n, m)), C=rng.normal(size=(p, n)), dt=0.05
-    )
+    model = DiscreteStateSpace(A=A, B=rng.normal(size=(n, m)), C=rng.normal(size=(p, n)), dt=0.05)
     limit = float(rng.uniform(0.5, 1.5))
     problem = TrackingProblem(
         nominal=model,
@@ -208,10 +206,11 @@ def test_piqp_and_daqp_statuses_map_onto_the_shared_set():
 
 
 def test_auto_takes_daqp_while_small_and_sparse_above():
-    limit = constrained_qp.DENSE_MAX_INPUTS
-    assert constrained_qp.formulation("auto", limit // 2, 2, 2) == "daqp"
-    assert constrained_qp.formulation("auto", limit // 2 + 1, 2, 2) == "sparse"
-    assert constrained_qp.formulation("auto", limit, 1, 10) == "sparse"  # G would not fit
+    for rows, general in (("box", False), ("general", True)):
+        limit = constrained_qp.DENSE_MAX_INPUTS[rows]
+        assert constrained_qp.formulation("auto", limit // 2, 2, 2, general) == "daqp"
+        assert constrained_qp.formulation("auto", limit // 2 + 1, 2, 2, general) == "sparse"
+    assert constrained_qp.formulation("auto", 900, 1, 10, False) == "sparse"  # G: 9000 rows
     assert constrained_qp.formulation("clarabel", 10**6, 2, 2) == "clarabel"
 
 

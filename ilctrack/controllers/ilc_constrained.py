@@ -79,7 +79,9 @@ class ILCConstrainedConfig(LearningConfig):
         description="daqp: the dense QP by DAQP's active set (N ninputs <= 4000); sparse: "
         "the states kept as variables, a banded QP by Clarabel called directly (any N up to "
         f"{MAX_SPARSE_VARIABLES} variables N (nstates + ninputs)); auto: daqp up to "
-        f"N ninputs = {DENSE_MAX_INPUTS}, sparse above (the measured crossover); "
+        f"N ninputs = {DENSE_MAX_INPUTS['box']} with only input_limits, "
+        f"{DENSE_MAX_INPUTS['general']} with rate or output limits, sparse above (the "
+        "crossover measured in benchmarks/bench.py); "
         "clarabel | osqp | scs: the reference, one cvxpy problem (N ninputs <= 4000).",
     )
 
@@ -104,7 +106,7 @@ class ConstrainedLaw:
         self.G = problem.G
         self.init = params.init
         self.alpha = params.alpha
-        self.solver = formulation(params.solver, N, m, p)
+        self.solver = formulation(params.solver, N, m, p, _general_rows(params))
         self.limits = problem.input_limits
         self.max_trials = params.max_iterations + 1
         self._ninputs = m
@@ -196,13 +198,18 @@ class ConstrainedLaw:
         )
 
 
+def _general_rows(params: Config) -> bool:
+    """Whether the QP has rows beyond the box (rate or output limits)."""
+    return params.rate_limit is not None or params.output_limits is not None
+
+
 def check(params: Config, problem: TrackingProblem) -> None:
     model = problem.nominal
     check_levels(params.Q, model.noutputs, "controller.Q", "output")
     check_levels(params.R, model.ninputs, "controller.R", "input", positive=False)
     check_levels(params.S, model.ninputs, "controller.S", "input", positive=False)
     N, m, p = problem.N, model.ninputs, model.noutputs
-    solver = formulation(params.solver, N, m, p)
+    solver = formulation(params.solver, N, m, p, _general_rows(params))
     if solver == "sparse":  # the states kept: memory linear in N
         variables = N * (model.nstates + m)
         if variables > MAX_SPARSE_VARIABLES:

@@ -39,25 +39,33 @@ import numpy as np
 import scipy.sparse as sp
 
 from ilctrack.core.models import DiscreteStateSpace
+from ilctrack.core.operators import MAX_LIFTED
 from ilctrack.core.qp import _DAQP_STATUS
 from ilctrack.core.solve import SolverFailure, SolveStatus
 
 # solver "auto": DAQP while N ninputs is at most this, the sparse formulation above. Measured
-# on this machine (benchmarks/bench.py, constrained_ilc; the paper's plant, box + rate +
-# output limits): see the crossover there.
-DENSE_MAX_INPUTS = 600
-# The sparse formulation's size limit, N (nstates + ninputs) variables: PLACEHOLDER
+# on this 2-core machine (benchmarks/bench.py, constrained_ilc "runs": whole 10-update runs
+# of the shipped configs at N = 100 ... 500, daqp against sparse). With only the box
+# (configs/constrained.yaml, R = S = 0: a singular cost, which slows the interior point)
+# DAQP wins to N = 500 (1.7 s against 3.4 s); with rate or output limits, general rows whose
+# active set DAQP builds one row at a time (configs/constrained_rate.yaml), they are even at
+# N = 200 (0.59 s, 0.56 s) and the sparse path wins from N = 300 (0.80 s against 1.28 s).
+DENSE_MAX_INPUTS = {"box": 1000, "general": 400}
+# The sparse formulation's size limit, N (nstates + ninputs) variables. Measured: N = 100,000
+# on the paper's plant (600,000 variables, rate and output limits) took 0.93 GB peak for the
+# whole run and 27 s for one update; this bound is about 1.5 GB.
 MAX_SPARSE_VARIABLES = 1_000_000
-# the solvers that call no cvxpy
-DIRECT = ("daqp", "sparse")
 
 
-def formulation(solver: str, N: int, ninputs: int, noutputs: int) -> str:
-    """The solver ``auto`` stands for (``daqp`` up to ``DENSE_MAX_INPUTS`` lifted inputs
-    and while the dense G fits, ``sparse`` above); any other name is returned as it is."""
+def formulation(solver: str, N: int, ninputs: int, noutputs: int, general_rows: bool = True) -> str:
+    """The solver ``auto`` stands for: ``daqp`` while N ninputs is within
+    ``DENSE_MAX_INPUTS`` (``general`` when there are rate or output limits, ``box`` when
+    there are only input limits) and the dense G fits, ``sparse`` above. Any other name is
+    returned as it is."""
     if solver != "auto":
         return solver
-    dense = N * ninputs <= DENSE_MAX_INPUTS and N * max(ninputs, noutputs) <= 4000
+    limit = DENSE_MAX_INPUTS["general" if general_rows else "box"]
+    dense = N * ninputs <= limit and N * max(ninputs, noutputs) <= MAX_LIFTED
     return "daqp" if dense else "sparse"
 
 
@@ -244,13 +252,11 @@ class SparseConstrainedQP(_Limits):
             setattr(settings, key, value)
         self.iterations: list[int] = []  # PIQP's iterations per solve
         c, h_l, h_u, x_l, x_u = self._data(np.zeros(N * p), np.zeros(N * m), np.zeros(N * p))
-        self._solver.setup(
-            self._P, c, dynamics.tocsc(), np.zeros(N * n), G_c, h_l, h_u, x_l, x_u
-        )
+        self._solver.setup(self._P, c, dynamics.tocsc(), np.zeros(N * n), G_c, h_l, h_u, x_l, x_u)
 
     def _data(self, e, u, y):
         """The cost vector and the bounds of the trial with lifted ``e``, ``u``, ``y``."""
-        N, m = self.N, self.m
+        N = self.N
         c = np.zeros(N * self._w)
         c[self._du_cols] = self._s2 * u
         c[self._x_cols] = -np.einsum("tnp,tp->tn", self._CtQ, e.reshape(N, self._p)).reshape(-1)

@@ -14,8 +14,8 @@ following scipy's ``LinearOperator`` conventions. Two implementations sit behind
   ``normal_solve`` conjugate gradients on these. Memory O(N (n + m + p)).
 
 :func:`lifted_operator` picks one: as the config's ``nominal.representation`` says, or for
-``auto`` by what the law does with G, dense up to a measured size (``AUTO_DENSE_ROWS``). Whatever fits both agrees to rounding (a
-test holds them to 1e-9 relative).
+``auto`` by what the law does with G, dense up to a measured size (``AUTO_DENSE_ROWS``).
+Whatever fits both agrees to rounding (a test holds them to 1e-9 relative).
 
 The seam for laws that minimise ``q |e - G du|^2 + r |du|^2`` (norm-optimal ILC) or step
 along ``G^T e`` (gradient ILC): call ``G.rmatvec(e)`` for the gradient direction,
@@ -267,7 +267,9 @@ class SimulatedLifted:
 AUTO_DENSE_ROWS = {"solve": 400, "normal": 600, "adjoint": 1000, "default": MAX_LIFTED}
 
 
-def prefers_dense(representation: str, N: int, ninputs: int, noutputs: int, use: str = "default") -> bool:
+def prefers_dense(
+    representation: str, N: int, ninputs: int, noutputs: int, use: str = "default"
+) -> bool:
     """Whether G is held dense for ``use`` (a key of ``AUTO_DENSE_ROWS``): always for
     ``lifted``, never for ``operator``; for ``auto`` while it fits and N max(ninputs,
     noutputs) is within ``AUTO_DENSE_ROWS[use]``. A ``solve`` on a non-square G stays
