@@ -77,8 +77,8 @@ class ILCConstrainedConfig(LearningConfig):
     solver: Literal["auto", "daqp", "sparse", "clarabel", "osqp", "scs"] = Field(
         "auto",
         description="daqp: the dense QP by DAQP's active set (N ninputs <= 4000); sparse: "
-        "the states kept as variables, a banded QP by Clarabel called directly (any N up to "
-        f"{MAX_SPARSE_VARIABLES} variables N (nstates + ninputs)); auto: daqp up to "
+        "the states kept as variables, a banded QP by PIQP's sparse interior point (up to "
+        f"{MAX_SPARSE_VARIABLES:,} variables N (nstates + ninputs)); auto: daqp up to "
         f"N ninputs = {DENSE_MAX_INPUTS['box']} with only input_limits, "
         f"{DENSE_MAX_INPUTS['general']} with rate or output limits, sparse above (the "
         "crossover measured in benchmarks/bench.py); "
