@@ -615,18 +615,22 @@ def bench_constrained(repeats: int = 3) -> dict[str, Any]:
     out: dict[str, Any] = {"dense_max_inputs": DENSE_MAX_INPUTS, "update": {}, "runs": {}}
     for name in ("constrained_rate", "constrained"):
         for N, solvers in solvers_at.items():
-            # a trial with the limits active: the third of a sparse run
+            # a trial with the limits active: the third of a sparse run; each law's state
+            # is the one after the update on the second (DAQP's warm start, as in a run)
             result = run_experiment(_constrained_config(name, N, "sparse", 3))
-            k = min(3, len(result.error_history) - 1)
-            u, y = result.inputs[k], result.outputs[k]
-            trial = Trial(u=u, y=y, e=result.reference - y)
+            trials = [
+                Trial(u=u, y=y, e=result.reference - y)
+                for u, y in zip(result.inputs[2:4], result.outputs[2:4], strict=True)
+            ]
+            previous, trial = trials
             laws, setup_s = {}, {}
             for solver in solvers:
                 cfg = _constrained_config(name, N, solver, 3)
                 t0 = time.perf_counter()
                 law = make_law(cfg)
                 setup_s[solver] = time.perf_counter() - t0
-                laws[solver] = (law, law.start()[1])
+                warm = law.update({**law.start()[1], "updates": 1}, previous, ()).state
+                laws[solver] = (law, warm)
             timings = measure_many(
                 {
                     s: (lambda l=l, st=st, trial=trial: l.update(st, trial, ()))

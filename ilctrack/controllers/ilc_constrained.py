@@ -176,11 +176,12 @@ class ConstrainedLaw:
     def requests(self, state: State, trial: Trial):
         return ()
 
-    def _solve(self, e: np.ndarray, u: np.ndarray, y: np.ndarray, count: int) -> np.ndarray:
-        """du of the QP for the lifted error, input and output of the last trial."""
+    def _solve(self, e, u, y, count: int, working_set=None) -> np.ndarray:
+        """du of the QP for the lifted error, input and output of the last trial (DAQP
+        starts from ``working_set``, the last update's, kept in the state)."""
         what = f"ILC-constrained update {count}"
         if self._direct is not None:
-            return self._direct.solve(e, u, y, what)
+            return self._direct.solve(e, u, y, what, working_set)
         self._e.value, self._u.value, self._y.value = e, u, y
         solve(self._qp, self.solver, what)
         return np.asarray(self._du.value)
@@ -188,13 +189,18 @@ class ConstrainedLaw:
     def update(self, state: State, trial: Trial, measured) -> Update:
         count = int(state["updates"]) + 1
         e = lift(trial.e)
-        du = self.alpha * self._solve(e, lift(trial.u), lift(trial.y), count)
+        du = self.alpha * self._solve(
+            e, lift(trial.u), lift(trial.y), count, state.get("working_set")
+        )
         u = trial.u + unlift(du, self._ninputs)
         if self.limits is not None:  # the solver meets the box to its tolerance; make it exact
             u = np.clip(u, *self.limits)
         predicted = float(np.linalg.norm(self._q * (e - self.G.matvec(du / self.alpha))))
+        next_state = {"updates": count}
+        if self.solver == "daqp":  # DAQP's start for the next update (plain data)
+            next_state["working_set"] = self._direct.working_set.copy()
         return Update(
-            u, {"updates": count}, {"step": float(np.abs(du).max()), "predicted_error": predicted}
+            u, next_state, {"step": float(np.abs(du).max()), "predicted_error": predicted}
         )
 
 

@@ -18,8 +18,9 @@ lifted, time-major). Halved and without its constant, the cost is ``1/2 du^T H d
 and only ``f`` and the bounds move between trials. Two formulations of the same problem:
 
 * :class:`DenseConstrainedQP`: ``H`` is formed and factored once and the problem handed to
-  DAQP (a dual active-set solver: exact once its active set is right, and warm-started by
-  the working set of the previous trial). Memory O((N m)^2), setup O((N m)^3).
+  DAQP (a dual active-set solver: exact once its active set is right; warm-started by the
+  last trial's working set, which the law keeps in its state). Memory O((N m)^2), setup
+  O((N m)^3).
 * :class:`SparseConstrainedQP`: the states stay variables, ``z = [du_0, x_1, du_1, x_2,
   ...]`` with ``x`` the predicted state change: the dynamics are ``N nstates`` equality rows
   ``x_{t+1} - A x_t - B du_t = 0`` (x_0 = 0), the cost is block diagonal
@@ -163,6 +164,8 @@ class DenseConstrainedQP(_Limits):
         # DAQP keeps pointers to its data: keep them alive on self
         self._H, self._M = np.eye(N * m), np.ascontiguousarray(M)
         self._upper, self._lower = np.full(size, _DAQP_INF), np.full(size, -_DAQP_INF)
+        self._cold = np.zeros(size, dtype=np.int32)  # DAQP's sense flags: all inactive
+        self.working_set = self._cold
         flag, _ = self._model.setup(self._H, np.zeros(N * m), self._M, self._upper, self._lower)
         if flag < 0:
             raise SolverFailure(
@@ -172,8 +175,10 @@ class DenseConstrainedQP(_Limits):
         # enough iterations to add and drop every constraint a few times
         self._model.settings = {"primal_tol": 1e-10, "iter_limit": max(1000, 10 * size)}
 
-    def solve(self, e, u, y, what: str) -> np.ndarray:
-        """``du`` ``(N m,)`` for the lifted error, input and output of the last trial."""
+    def solve(self, e, u, y, what: str, working_set=None) -> np.ndarray:
+        """``du`` ``(N m,)`` for the lifted error, input and output of the last trial,
+        started from ``working_set`` (DAQP's sense flags, one per constraint row; None: cold);
+        the optimum's own is left in ``self.working_set`` for the next trial."""
         f = self._s2 * u - self._GtQ @ e
         upper, lower = [], []
         if self.input_limits is not None:
@@ -189,13 +194,26 @@ class DenseConstrainedQP(_Limits):
         # LAPACK's triangular solve called directly (scipy.linalg.solve_triangular's checks
         # cost 0.1 ms each at N m = 200, more than DAQP's solve; measured)
         f_v = _trtrs(self._L, f, lower=1)[0]
+        # The start is the working set handed in (the last trial's, kept in the law's
+        # state), never DAQP's memory of its last call: the update is then a function of
+        # the trial and the state alone, so a session that restores the law between trials
+        # gives the run's numbers (DAQP's own warm start left an ill-conditioned QP, R = S =
+        # 0, 1e-8 apart). Cold, every limit active from scratch, the paper's N = 100 QP took
+        # 7-14 ms instead of 0.2-0.7 ms (measured).
+        sense = self._cold if working_set is None else np.asarray(working_set, dtype=np.int32)
         if upper:
-            self._model.update(f=f_v, bupper=np.concatenate(upper), blower=np.concatenate(lower))
+            self._model.update(
+                f=f_v, bupper=np.concatenate(upper), blower=np.concatenate(lower), sense=sense
+            )
         else:
             self._model.update(f=f_v)
-        v, _, flag, _ = self._model.solve()
+        v, _, flag, info = self._model.solve()
         if flag <= 0:
             raise SolverFailure(what, _DAQP_STATUS.get(flag, SolveStatus.ERROR), f"DAQP {flag}")
+        # DAQP's sense flags of the optimum: 1 an active upper bound (lam > 0), 3 = 1 + 2
+        # an active lower one (lam < 0), 0 inactive
+        lam = np.asarray(info["lam"])
+        self.working_set = np.where(lam > 0, 1, np.where(lam < 0, 3, 0)).astype(np.int32)
         return _trtrs(self._L, np.asarray(v), lower=1, trans=1)[0]  # du = L^{-T} v
 
 
@@ -274,8 +292,9 @@ class SparseConstrainedQP(_Limits):
         h_u = np.concatenate(high) if high else None
         return c, h_l, h_u, x_l, x_u
 
-    def solve(self, e, u, y, what: str) -> np.ndarray:
-        """``du`` ``(N m,)`` for the lifted error, input and output of the last trial."""
+    def solve(self, e, u, y, what: str, working_set=None) -> np.ndarray:
+        """``du`` ``(N m,)`` for the lifted error, input and output of the last trial (an
+        interior point starts afresh: ``working_set`` is not used)."""
         c, h_l, h_u, x_l, x_u = self._data(e, u, y)
         if h_l is None:
             self._solver.update(c=c, x_l=x_l, x_u=x_u)
