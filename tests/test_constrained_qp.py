@@ -264,3 +264,48 @@ def test_the_sparse_path_is_refused_above_its_size():
             "controller.max_iterations=0",
             f"dt={10.0 / steps}",
         )
+
+
+def _long_run(N: int, solver: str, iterations: int):
+    from conftest import shipped
+
+    from ilctrack.experiment.runner import run_experiment
+
+    cfg = shipped(
+        "constrained_rate",
+        f"dt={10.0 / N}",
+        "collocation=null",
+        "controller.init=zeros",
+        f"controller.solver={solver}",
+        f"controller.max_iterations={iterations}",
+    )
+    return cfg, run_experiment(cfg)
+
+
+@pytest.mark.slow
+def test_at_N_1000_the_sparse_path_gives_the_dense_paths_run():
+    _, dense = _long_run(1000, "daqp", 4)
+    _, sparse = _long_run(1000, "sparse", 4)
+    assert dense.status == sparse.status == "max_iterations"
+    np.testing.assert_allclose(sparse.error_history, dense.error_history, rtol=1e-7)
+    assert np.abs(sparse.inputs[-1] - dense.inputs[-1]).max() < 1e-5
+
+
+@pytest.mark.slow
+def test_at_N_10000_every_limit_holds_on_every_trial():
+    # configs/constrained_rate.yaml at dt = 1 ms: box 0.9, rate 0.2 per sample, outputs in
+    # [-2.05, 1.05] on the nominal prediction; no dense path exists at this size
+    cfg, result = _long_run(10_000, "auto", 2)
+    assert result.status == "max_iterations" and len(result.error_history) == 3
+    assert result.error_history[-1] < 0.5 * result.error_history[0]
+    assert np.abs(result.inputs).max() <= 0.9
+    for k in (1, 2):
+        assert np.abs(np.diff(result.inputs[k], axis=0)).max() <= 0.2 + 1e-7
+    from ilctrack.core.operators import SimulatedLifted
+    from ilctrack.experiment.build import build_experiment
+
+    G = SimulatedLifted(build_experiment(cfg).problem.nominal, 10_000)
+    for k in (0, 1):  # u_{k+1} = u_k + alpha du: the prediction y_k + G du within bounds
+        du = (result.inputs[k + 1] - result.inputs[k]).reshape(-1) / cfg.controller.alpha
+        predicted = result.outputs[k].reshape(-1) + G.matvec(du)
+        assert predicted.min() >= -2.05 - 1e-6 and predicted.max() <= 1.05 + 1e-6
