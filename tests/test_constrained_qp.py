@@ -252,6 +252,18 @@ def test_the_dense_solvers_are_refused_above_the_dense_size(solver, steps, messa
         )
 
 
+def test_auto_is_refused_above_the_sparse_size_naming_what_it_chose():
+    steps = constrained_qp.MAX_SPARSE_VARIABLES // 6 + 1
+    with pytest.raises(ConfigError, match=r"with solver auto \(sparse\) has"):
+        make_config(
+            "ilc_qp",
+            "controller.kind=ilc_constrained",
+            "controller.init=zeros",
+            "controller.max_iterations=0",
+            f"dt={10.0 / steps}",
+        )
+
+
 def test_the_sparse_path_is_refused_above_its_size():
     limit = constrained_qp.MAX_SPARSE_VARIABLES
     steps = limit // 6 + 1  # nstates + ninputs = 6 on the paper's plant

@@ -216,16 +216,17 @@ def check(params: Config, problem: TrackingProblem) -> None:
     check_levels(params.S, model.ninputs, "controller.S", "input", positive=False)
     N, m, p = problem.N, model.ninputs, model.noutputs
     solver = formulation(params.solver, N, m, p, _general_rows(params))
+    named = solver if solver == params.solver else f"{params.solver} ({solver})"
     if solver == "sparse":  # the states kept: memory linear in N
         variables = N * (model.nstates + m)
         if variables > MAX_SPARSE_VARIABLES:
             raise ValueError(
-                f"duration: ilc_constrained with solver sparse has N (nstates + ninputs) = "
+                f"duration: ilc_constrained with solver {named} has N (nstates + ninputs) = "
                 f"{variables} variables for N = {N}; at most {MAX_SPARSE_VARIABLES}: shorten "
                 "duration or lengthen dt"
             )
     else:  # daqp and cvxpy hold the dense lifted G and the dense Hessian
-        DenseLifted.check_dense(N, m, p, f"ilc_constrained with solver {solver}")
+        DenseLifted.check_dense(N, m, p, f"ilc_constrained with solver {named}")
     if problem.input_limits is None and params.rate_limit is None and params.output_limits is None:
         raise ValueError(
             "controller.kind: ilc_constrained needs a constraint: set input_limits, "
