@@ -47,12 +47,14 @@ from ilctrack.core.solve import SolverFailure, SolveStatus
 
 # solver "auto": DAQP while N ninputs is at most this, the sparse formulation above. Measured
 # on this 2-core machine (benchmarks/bench.py, constrained_ilc "runs": whole 10-update runs
-# of the shipped configs at N = 100 ... 500, daqp against sparse). With only the box
-# (configs/constrained.yaml, R = S = 0: a singular cost, which slows the interior point)
-# DAQP wins to N = 500 (1.7 s against 3.4 s); with rate or output limits, general rows whose
-# active set DAQP builds one row at a time (configs/constrained_rate.yaml), they are even at
-# N = 200 (0.59 s, 0.56 s) and the sparse path wins from N = 300 (0.80 s against 1.28 s).
-DENSE_MAX_INPUTS = {"box": 1000, "general": 400}
+# of the shipped configs at N = 100 ... 500, daqp against sparse, load average 15-20). With
+# only the box (configs/constrained.yaml, R = S = 0: a singular cost, which slows the
+# interior point) DAQP is faster to N = 500 (0.18 s against 1.6 s at N = 200, 2.7 s against
+# 3.4 s at N = 500); with rate or output limits, general rows whose active set DAQP builds
+# one row at a time (configs/constrained_rate.yaml), DAQP wins at N = 100 (0.09 s against
+# 0.17 s) and the sparse path from N = 200 on (0.31 s against 0.37 s; 0.69 s against 3.3 s
+# at N = 500).
+DENSE_MAX_INPUTS = {"box": 1000, "general": 200}
 # The sparse formulation's size limit, N (nstates + ninputs) variables. Measured: N = 100,000
 # on the paper's plant (600,000 variables, rate and output limits) took 0.93 GB peak for the
 # whole run and 27 s for one update; this bound is about 1.5 GB.
@@ -126,7 +128,7 @@ class DenseConstrainedQP(_Limits):
     constraint row ``k^T du`` becomes ``(L^{-1} k)^T v``. DAQP works on ``L^{-1}`` of its
     Hessian internally, and computes ``A L^{-T}`` with plain loops (34 s for the 4000 rows
     of N = 1000 with rate and output limits, measured); given ``H = I`` it skips that, and
-    the product here is one BLAS triangular solve (about a second there).
+    the product here is one BLAS triangular solve (the whole setup there: 3.2 s).
     """
 
     def __init__(self, G, q, r, s, *, N, input_limits, rate_limit, output_limits) -> None:
