@@ -14,7 +14,7 @@ What is measured, all on the paper's setup (``ilctrack.paper.configs``, N = 100 
 4. ``lqr_gain``   -- building the ILC-LQR gain ``lqr_gain(G_nominal, Q, R)`` for N = 100.
 5. ``run_experiment`` -- the wall time of ``run_experiment`` for each paper config.
 6. ``representation`` -- per law family that uses G (ilc_qp's solve, norm-optimal,
-   gradient), the law's setup and one update with G dense and simulated, N = 50 ... 2000:
+   gradient), the law's setup and one update with G dense and simulated, N = 100 ... 1000:
    the crossover behind ``nominal.representation: auto`` (``operators.AUTO_DENSE_ROWS``).
 7. ``constrained_ilc`` -- constrained ILC's QP by cvxpy (the reference), DAQP and the
    sparse PIQP path at N = 100, 1000, 10,000, and whole runs of daqp against sparse: the
@@ -538,7 +538,7 @@ def _law_on(kind: str, N: int, representation: str):
     return cfg, problem, Trial(u=u, y=y, e=problem.reference - y)
 
 
-def bench_representation(sizes=(50, 100, 200, 300, 500, 1000, 2000), repeats: int = 3):
+def bench_representation(sizes=(100, 200, 250, 300, 400, 500, 600, 800, 1000), repeats: int = 3):
     """Per law family, the setup (the law built on a fresh problem: G formed or not,
     factorised, sigma_max) and one update, with G dense (``lifted``) and simulated
     (``operator``), interleaved; and a run's worth, setup + 10 updates. The rule of
