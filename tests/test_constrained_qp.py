@@ -321,3 +321,26 @@ def test_at_N_10000_every_limit_holds_on_every_trial():
         du = (result.inputs[k + 1] - result.inputs[k]).reshape(-1) / cfg.controller.alpha
         predicted = result.outputs[k].reshape(-1) + G.matvec(du)
         assert predicted.min() >= -2.05 - 1e-6 and predicted.max() <= 1.05 + 1e-6
+
+
+def test_the_daqp_update_is_a_function_of_its_state_and_trial():
+    # DAQP starts from the working set in the law's state, never from its memory of the last
+    # call: the same (state, trial) gives the same plan bit for bit whatever ran between,
+    # and a warm start lands where a cold one does (to rounding)
+    from ilctrack.core.protocol import Trial
+
+    problem, config, (e, u, y) = random_case(61, 4, 2, 2, 40)
+    y = problem.nominal.lifted(40) @ u
+    chosen = law(problem, "daqp", config)
+    start = {"updates": 0}
+
+    def trial(scale):
+        return Trial(u=u.reshape(40, 2), y=y.reshape(40, 2), e=scale * e.reshape(40, 2))
+
+    first = chosen.update(start, trial(1.0), ())
+    assert first.state["working_set"].any()  # limits are active: a working set to keep
+    again = chosen.update(first.state, trial(0.9), ()).plan
+    chosen.update(start, trial(-0.5), ())  # something else in between
+    assert np.array_equal(chosen.update(first.state, trial(0.9), ()).plan, again)
+    cold = chosen.update(start, trial(0.9), ()).plan
+    assert np.abs(cold - again).max() < 1e-8
