@@ -13,6 +13,12 @@ What is measured, all on the paper's setup (``ilctrack.paper.configs``, N = 100 
    their time ratios and the largest differences between the ``du``.
 4. ``lqr_gain``   -- building the ILC-LQR gain ``lqr_gain(G_nominal, Q, R)`` for N = 100.
 5. ``run_experiment`` -- the wall time of ``run_experiment`` for each paper config.
+6. ``representation`` -- per law family that uses G (ilc_qp's solve, norm-optimal,
+   gradient), the law's setup and one update with G dense and simulated, N = 100 ... 1000:
+   the crossover behind ``nominal.representation: auto`` (``operators.AUTO_DENSE_ROWS``).
+7. ``constrained_ilc`` -- constrained ILC's QP by cvxpy (the reference), DAQP and the
+   sparse PIQP path at N = 100, 1000, 10,000, and whole runs of daqp against sparse: the
+   rule behind ``solver: auto`` (``constrained_qp.DENSE_MAX_INPUTS``).
 
 How it is timed, and how to read it. The machine is shared and noisy, so every number is a
 repeated measurement with ``time.perf_counter`` (see ``measure_many``). A function is first
@@ -539,6 +545,166 @@ def bench_norm_optimal_update(N: int = 100_000, repeats: int = 5) -> dict[str, A
     trial = Trial(u=u, y=y, e=problem.reference - y)
     timing = measure(lambda: law.update(state, trial, ()), repeats, min_batch_s=0.0)
     return {"N": N, "setup_s": setup, **asdict(timing)}
+# --------------------------------------------------------------------------- issue 21
+
+
+# The laws whose work depends on how G_nominal is held (ilc_mf and ilc_pd never touch G;
+# ilc_lqr's gain is dense whatever the representation), with the paper's parameters.
+REPRESENTATION_LAWS = {
+    "ilc_qp": {"solver": "direct"},
+    "ilc_norm_optimal": {"Q": 1.0, "R": 1e-4},
+    "ilc_gradient": {},
+}
+
+
+def _law_on(kind: str, N: int, representation: str):
+    """(law, its start state, a trial) for ``kind`` on the paper's model at N samples, G
+    held as ``representation``; the law's build (G, factorisations, sigma_max) is timed by
+    the caller."""
+    data = paper_config("ilc_qp")
+    data.pop("collocation")
+    data["dt"] = 10.0 / N
+    data["nominal"] = {**data["nominal"], "representation": representation}
+    data["controller"] = {"kind": kind, "init": "zeros", **REPRESENTATION_LAWS[kind]}
+    cfg = validate(data, f"bench:{kind}:{N}:{representation}")
+    problem, plant = build(cfg)
+    u = np.zeros((N, problem.nominal.ninputs))
+    y = plant.run(u)
+    return cfg, problem, Trial(u=u, y=y, e=problem.reference - y)
+
+
+def bench_representation(sizes=(100, 200, 250, 300, 400, 500, 600, 800, 1000), repeats: int = 3):
+    """Per law family, the setup (the law built on a fresh problem: G formed or not,
+    factorised, sigma_max) and one update, with G dense (``lifted``) and simulated
+    (``operator``), interleaved; and a run's worth, setup + 10 updates. The rule of
+    ``representation: auto`` (ilctrack.core.operators.AUTO_DENSE_ROWS) comes from here."""
+    import dataclasses
+
+    from ilctrack.core.operators import DenseLifted
+
+    out: dict[str, Any] = {}
+    for kind in REPRESENTATION_LAWS:
+        for N in sizes:
+            if not DenseLifted.fits(N, 2, 2):
+                continue
+            built, fns = {}, {}
+            for representation in ("lifted", "operator"):
+                cfg, problem, trial = _law_on(kind, N, representation)
+                spec = REGISTRY[kind]
+
+                def setup(cfg=cfg, problem=problem, spec=spec):
+                    fresh = dataclasses.replace(problem)  # no cached G
+                    return spec.build(cfg.controller, fresh)
+
+                law = setup()
+                state = law.start()[1]
+                built[representation] = (law, state, trial)
+                fns[f"setup {representation}"] = setup
+                fns[f"update {representation}"] = lambda law=law, state=state, trial=trial: (
+                    law.update(state, trial, ())
+                )
+            timings = measure_many(fns, repeats, min_batch_s=0.02)
+            plans = {r: law.update(s, t, ()).plan for r, (law, s, t) in built.items()}
+            row: dict[str, Any] = {"kind": kind, "N": N}
+            for representation in ("lifted", "operator"):
+                setup_s = timings[f"setup {representation}"].median_s
+                update_s = timings[f"update {representation}"].median_s
+                row[representation] = {
+                    "setup_s": setup_s,
+                    "update_s": update_s,
+                    "run_10_updates_s": setup_s + 10 * update_s,
+                }
+            row["faster"] = min(("lifted", "operator"), key=lambda r: row[r]["run_10_updates_s"])
+            scale = max(float(np.abs(plans["lifted"]).max()), 1e-300)
+            row["max_rel_diff_plan"] = float(
+                np.abs(plans["lifted"] - plans["operator"]).max() / scale
+            )
+            out[f"{kind} N={N}"] = row
+    return out
+
+
+def _constrained_config(name: str, N: int, solver: str, iterations: int) -> ExperimentConfig:
+    from ilctrack.config.load import load_config
+
+    data = load_config(Path("configs") / f"{name}.yaml").model_dump(mode="json")
+    data.pop("collocation")
+    data["dt"] = 10.0 / N
+    data["controller"].update(init="zeros", solver=solver, max_iterations=iterations)
+    return validate(data, f"bench:{name}:{N}:{solver}")
+
+
+def bench_constrained(repeats: int = 3) -> dict[str, Any]:
+    """Constrained ILC (configs/constrained_rate.yaml: box, rate and output limits; and
+    configs/constrained.yaml: the box, R = S = 0) without collocation, at N = 100, 1000,
+    10,000: one update (the QP on trial 3 of a run, limits active) by each solver, set up
+    once and interleaved, with the setup time and the largest |du| difference to the first
+    solver; and whole 10-update runs of daqp against sparse, the crossover behind
+    ``solver: auto`` (ilctrack.core.constrained_qp.DENSE_MAX_INPUTS)."""
+    from ilctrack.core.constrained_qp import DENSE_MAX_INPUTS
+
+    solvers_at = {
+        100: ("clarabel", "daqp", "sparse"),
+        1000: ("daqp", "sparse"),
+        10_000: ("sparse",),
+    }
+    out: dict[str, Any] = {"dense_max_inputs": DENSE_MAX_INPUTS, "update": {}, "runs": {}}
+    for name in ("constrained_rate", "constrained"):
+        for N, solvers in solvers_at.items():
+            # a trial with the limits active: the third of a sparse run; each law's state
+            # is the one after the update on the second (DAQP's warm start, as in a run)
+            result = run_experiment(_constrained_config(name, N, "sparse", 3))
+            trials = [
+                Trial(u=u, y=y, e=result.reference - y)
+                for u, y in zip(result.inputs[2:4], result.outputs[2:4], strict=True)
+            ]
+            previous, trial = trials
+            laws, setup_s = {}, {}
+            for solver in solvers:
+                cfg = _constrained_config(name, N, solver, 3)
+                t0 = time.perf_counter()
+                law = make_law(cfg)
+                setup_s[solver] = time.perf_counter() - t0
+                warm = law.update({**law.start()[1], "updates": 1}, previous, ()).state
+                laws[solver] = (law, warm)
+            timings = measure_many(
+                {
+                    s: (lambda l=l, st=st, trial=trial: l.update(st, trial, ()))
+                    for s, (l, st) in laws.items()
+                },
+                repeats,
+                min_batch_s=0.0,
+            )
+            plans = {s: l.update(st, trial, ()).plan for s, (l, st) in laws.items()}
+            first = solvers[0]
+            G = laws[first][0].G
+            out["update"][f"{name} N={N}"] = {
+                s: {
+                    "setup_s": setup_s[s],
+                    "update_median_s": timings[s].median_s,
+                    "update_best_s": timings[s].best_s,
+                    f"max_abs_diff_u_to_{first}": float(np.abs(plans[s] - plans[first]).max()),
+                    # where du is ill-determined (R = S = 0, cond(G) large) the predicted
+                    # output is still determined: compare G u_next too
+                    f"max_abs_diff_Gu_to_{first}": float(
+                        np.abs(G.matvec(lift(plans[s] - plans[first]))).max()
+                    ),
+                }
+                for s in solvers
+            }
+            out["update"][f"{name} N={N}"]["load_average"] = os.getloadavg()
+        for N in (100, 200, 300, 500):
+            row = {}
+            for solver in ("daqp", "sparse"):
+                cfg = _constrained_config(name, N, solver, 10)
+                t0 = time.perf_counter()
+                result = run_experiment(cfg)
+                row[solver] = {
+                    "run_s": time.perf_counter() - t0,
+                    "status": result.status.value,
+                    "final_error": result.error_history[-1],
+                }
+            out["runs"][f"{name} N={N}"] = row
+    return out
 
 
 def bench_lqr_svd_vs_dare(sizes=(100, 200, 400)) -> dict[str, Any]:
@@ -895,6 +1061,86 @@ def report_markdown(report: dict[str, Any]) -> str:
                 f"{r['max_rel_diff']:.1e}",
             )
         )
+    lines += [
+        "",
+        "## representation: auto, per use of G: a law's setup and 10 updates, dense vs simulated",
+        "",
+        _row(
+            "law",
+            "N",
+            "dense setup ms",
+            "dense update ms",
+            "simulated setup ms",
+            "simulated update ms",
+            "faster",
+            "max rel diff",
+        ),
+        _row(*["---"] * 8),
+    ]
+    for r in report["representation"].values():
+        d, o = r["lifted"], r["operator"]
+        lines.append(
+            _row(
+                r["kind"],
+                r["N"],
+                f"{d['setup_s'] * 1e3:.2f}",
+                f"{d['update_s'] * 1e3:.3f}",
+                f"{o['setup_s'] * 1e3:.2f}",
+                f"{o['update_s'] * 1e3:.3f}",
+                r["faster"],
+                f"{r['max_rel_diff_plan']:.1e}",
+            )
+        )
+    con = report["constrained_ilc"]
+    lines += [
+        "",
+        "## Constrained ILC: one update (limits active) per solver",
+        "",
+        _row(
+            "case",
+            "solver",
+            "setup s",
+            "update median ms",
+            "update best ms",
+            "max diff u",
+            "max diff G u",
+        ),
+        _row(*["---"] * 7),
+    ]
+    for case, row in con["update"].items():
+        for solver, v in row.items():
+            if solver == "load_average":
+                continue
+            diffs = [v[k] for k in v if k.startswith("max_abs_diff")]
+            lines.append(
+                _row(
+                    case,
+                    solver,
+                    f"{v['setup_s']:.3f}",
+                    f"{v['update_median_s'] * 1e3:.2f}",
+                    f"{v['update_best_s'] * 1e3:.2f}",
+                    f"{diffs[0]:.1e}",
+                    f"{diffs[1]:.1e}",
+                )
+            )
+    lines += [
+        "",
+        f"Whole 10-update runs, daqp against sparse (solver auto's rule: "
+        f"`{json.dumps(con['dense_max_inputs'])}` lifted inputs):",
+        "",
+        _row("case", "daqp s", "sparse s", "daqp status", "sparse status"),
+        _row(*["---"] * 5),
+    ]
+    for case, row in con["runs"].items():
+        lines.append(
+            _row(
+                case,
+                f"{row['daqp']['run_s']:.3f}",
+                f"{row['sparse']['run_s']:.3f}",
+                row["daqp"]["status"],
+                row["sparse"]["status"],
+            )
+        )
     qp, rp = report["ilc_qp_update"], report["reproduce_paper"]
     lines += [
         "",
@@ -1080,6 +1326,8 @@ def main(argv: list[str] | None = None) -> int:
     report["lqr_svd_vs_dare"] = bench_lqr_svd_vs_dare()
     report["norm_optimal_update"] = bench_norm_optimal_update()
     report["ilc_scaling"] = bench_ilc_scaling()
+    report["representation"] = bench_representation()
+    report["constrained_ilc"] = bench_constrained()
     report["run_experiment"] = bench_experiments(args.experiment_repeats)
     report["reproduce_paper"] = bench_reproduce_paper()
     report["bench_wall_s"] = time.perf_counter() - start
