@@ -8,6 +8,7 @@ matplotlib backend)::
     table = ilctrack.compare([cfg, ...])    # Comparison: .rows, .markdown(), .plot()
     report = ilctrack.check_contraction(cfg)  # paper eq. 47
     ilctrack.laws()                         # every registered controller kind
+    pendulum = ilctrack.ode_model(f, h, states=["theta", "omega"], inputs=["tau"])
 
 Imports are lazy, so that ``import ilctrack`` (and the command line's start) stays cheap.
 """
@@ -34,6 +35,7 @@ __all__ = [
     "laws",
     "load_config",
     "model_from_control",
+    "ode_model",
     "run",
 ]
 
@@ -97,6 +99,17 @@ def check_contraction(config: ExperimentConfig) -> ContractionReport:
 
     require_invertible_nominal(config)
     return _check(config)
+
+
+def ode_model(f, h, *, states, inputs, parameters=None, outputs=None):
+    """A nonlinear model ``dx/dt = f(x, u, p)``, ``y = h(x, p)`` from Python functions,
+    traced once with CasADi symbols (:func:`ilctrack.core.nonlinear.ode_model`): index
+    ``x``, ``u``, ``p`` by name (``x["theta"]``, ``x.theta``) or position (``x[0]``). The
+    result discretises (``.discretize(dt)``), simulates and linearises like a config's
+    ``kind: ode`` model."""
+    from ilctrack.core.nonlinear import ode_model as _ode_model
+
+    return _ode_model(f, h, states=states, inputs=inputs, parameters=parameters, outputs=outputs)
 
 
 def model_from_control(system: Any) -> dict:

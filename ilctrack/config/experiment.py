@@ -225,15 +225,91 @@ def _strip(coefficients: list[float]) -> list[float]:
     return out
 
 
+class OdeEquations(_Schema):
+    """A nonlinear (or linear) system as equations: dx/dt = f(x, u, p), y = h(x, p), with
+    named states, inputs and parameters. Each entry of ``dynamics`` and ``outputs`` is an
+    expression in a whitelist grammar (ilctrack.core.expressions: numbers, the declared
+    names, + - * / **, parentheses, sin cos tan exp log sqrt tanh abs sign atan2 min max),
+    parsed, never evaluated as code. The input is held over each sample (zero-order hold)
+    and integrated by RK4 (ilctrack.core.nonlinear); a model that is linear (f = A x + B u,
+    h = C x) is the LTI model of its Jacobians, discretised exactly like ``kind: ss``."""
+
+    kind: Literal["ode"] = "ode"
+    states: list[str] = Field(min_length=1, description="State names, in the order of x0.")
+    inputs: list[str] = Field(min_length=1, description="Input names (u).")
+    parameters: dict[str, Number] = Field(
+        default_factory=dict, description="Parameter names and values, usable in expressions."
+    )
+    dynamics: dict[str, str | Number] = Field(
+        description="dx/dt: one expression per state, keyed by the state's name."
+    )
+    outputs: dict[str, str | Number] = Field(
+        description="y: one expression per output (of states and parameters), keyed by a name."
+    )
+    substeps: Integer | None = Field(
+        None,
+        ge=1,
+        le=1000,
+        description="RK4 substeps per sample; default: enough that |df/dx| dt / substeps "
+        "<= 0.02 at x0.",
+    )
+    _model: object = PrivateAttr(None)
+
+    @model_validator(mode="after")
+    def _parses(self) -> OdeEquations:
+        from ilctrack.core.nonlinear import OdeModel
+
+        if len(self.states) > MAX_STATES:
+            raise ValueError(f"states: has {len(self.states)}; ilctrack takes at most {MAX_STATES}")
+        for part, names in (("inputs", self.inputs), ("outputs", list(self.outputs))):
+            if len(names) > MAX_SIGNALS:
+                raise ValueError(f"{part}: has {len(names)}; ilctrack takes at most {MAX_SIGNALS}")
+        self._model = OdeModel.from_expressions(
+            states=self.states,
+            inputs=self.inputs,
+            parameters=self.parameters,
+            dynamics=self.dynamics,
+            outputs=self.outputs,
+            field="",
+        )
+        return self
+
+    def ode_model(self):
+        """The parsed :class:`ilctrack.core.nonlinear.OdeModel`."""
+        return self._model
+
+    @property
+    def dt(self) -> None:
+        return None  # always continuous time
+
+    @property
+    def nstates(self) -> int:
+        return len(self.states)
+
+    @property
+    def ninputs(self) -> int:
+        return len(self.inputs)
+
+    @property
+    def noutputs(self) -> int:
+        return len(self.outputs)
+
+    def dims(self) -> tuple[int, int, int]:
+        return self.nstates, self.ninputs, self.noutputs
+
+
 def _model_kind(value: object) -> str:
     if isinstance(value, dict):
         return value.get("kind", "ss")
     return getattr(value, "kind", "ss")
 
 
-# A model: state space (kind: ss, the default) or transfer functions (kind: tf).
+# A model: state space (kind: ss, the default), transfer functions (kind: tf) or
+# equations (kind: ode).
 Model = Annotated[
-    Annotated[LTIModel, Tag("ss")] | Annotated[TransferFunction, Tag("tf")],
+    Annotated[LTIModel, Tag("ss")]
+    | Annotated[TransferFunction, Tag("tf")]
+    | Annotated[OdeEquations, Tag("ode")],
     Discriminator(_model_kind),
 ]
 
@@ -255,8 +331,15 @@ class NominalTransferFunction(TransferFunction, _Held):
     """The model the controller believes, as transfer functions, and how its G is held."""
 
 
+class NominalOdeEquations(OdeEquations, _Held):
+    """The model the controller believes, as equations, and how its G is held (for a
+    nonlinear model: the G of its linearisation along a trajectory)."""
+
+
 NominalModelKind = Annotated[
-    Annotated[NominalModel, Tag("ss")] | Annotated[NominalTransferFunction, Tag("tf")],
+    Annotated[NominalModel, Tag("ss")]
+    | Annotated[NominalTransferFunction, Tag("tf")]
+    | Annotated[NominalOdeEquations, Tag("ode")],
     Discriminator(_model_kind),
 ]
 
@@ -694,10 +777,7 @@ def _entries(n: int) -> str:
     return f"{n} entry" if n == 1 else f"{n} entries"
 
 
-def _size(matrix: list[list[float]]) -> str:
-    return f"{len(matrix)}x{len(matrix[0])}"
-
-
 def _sizes(model) -> dict[str, str]:
-    A, B, C = model.state_space()
-    return {"A": _size(A), "B": _size(B), "C": _size(C)}
+    """The sizes of A, B and C (of the linearisation, for kind: ode)."""
+    n, m, p = model.dims()
+    return {"A": f"{n}x{n}", "B": f"{n}x{m}", "C": f"{p}x{n}"}

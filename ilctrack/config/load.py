@@ -544,6 +544,9 @@ def _walk(loc: tuple) -> _Where:
             models = _models_in(field)
             path.append(part)
             indices = 0
+        elif isinstance(part, str) and typing.get_origin(field) is dict and not models:
+            path.append(part)  # a key of a mapping field (kind: ode's parameters.m)
+            field = typing.get_args(field)[1]
         elif isinstance(part, str):
             plain_union = True  # Weight: 'number' or 'matrix'
         else:
@@ -615,6 +618,10 @@ def _describe(error: dict) -> str:
         )
     if msg.startswith("Value error, "):
         msg = msg[len("Value error, ") :]
+        # A model's own check may name its sub-field ("dynamics.omega: ..."): join the paths
+        head = re.split(r"[.:]", msg, maxsplit=1)[0]
+        if where and len(at.models) == 1 and head in at.models[0].model_fields:
+            return f"{where}.{msg}"
         # Cross-field checks name their own field: "x0: must have ..."
         return f"{where}: {msg}" if where else msg
     # pydantic's "..., got a number with a fractional part": the value itself says it

@@ -109,9 +109,9 @@ class _Builder:
         self.symbols = symbols
         self.field = field
 
-    def fail(self, node: ast.AST, what: str) -> ValueError:
+    def fail(self, node: ast.AST, what: str, tail: str = "") -> ValueError:
         column = getattr(node, "col_offset", -1) + 1
-        return ValueError(f"{self.field}: {what} at column {column} of {self.source!r}")
+        return ValueError(f"{self.field}: {what} at column {column} of {self.source!r}{tail}")
 
     def build(self, node: ast.AST) -> ca.SX:
         if isinstance(node, ast.Constant):
@@ -129,8 +129,8 @@ class _Builder:
             known = sorted(self.symbols)
             raise self.fail(
                 node,
-                f"unknown name {node.id!r}{did_you_mean(node.id, known + sorted(FUNCTIONS))}; "
-                f"the declared names are {', '.join(known)}",
+                f"unknown name {node.id!r}{did_you_mean(node.id, known + sorted(FUNCTIONS))}",
+                f"; the declared names are {', '.join(known)}",
             )
         if isinstance(node, ast.BinOp):
             operation = _BINARY.get(type(node.op))
@@ -165,7 +165,7 @@ class _Builder:
         if name not in FUNCTIONS:
             hint = did_you_mean(name, sorted(FUNCTIONS))
             raise self.fail(
-                node, f"unknown function {name!r}{hint}; allowed: {', '.join(FUNCTIONS)}"
+                node, f"unknown function {name!r}{hint}", f"; allowed: {', '.join(FUNCTIONS)}"
             )
         if node.keywords:
             raise self.fail(node, f"{name}() takes no keyword arguments")

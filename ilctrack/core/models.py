@@ -54,6 +54,14 @@ class DiscreteStateSpace:
         """One step of eq. 11: the next state."""
         return self.A @ x + self.B @ u
 
+    def output(self, x: np.ndarray) -> np.ndarray:
+        """``y = C x`` of one state (the same method as a nonlinear model's)."""
+        return self.C @ x
+
+    def outputs(self, states: np.ndarray) -> np.ndarray:
+        """``C x`` of every row of ``states`` ``(K, nstates)``: ``(K, noutputs)``."""
+        return states @ self.C.T
+
     def simulate(self, u: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Run eq. 11-12 from ``x0`` under ``u`` ``(N, ninputs)``.
 

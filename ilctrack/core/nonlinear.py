@@ -90,6 +90,7 @@ class OdeModel:
         """The model whose ``dynamics`` (dx/dt, one expression per state, keyed by state)
         and ``outputs`` (one expression per output, keyed by its name) are text in the
         grammar of :mod:`ilctrack.core.expressions`. ValueError("<field>.<part>: ...")."""
+        dot = f"{field}." if field else ""  # field "" for a schema that prefixes its own
         names = _declare(states, inputs, parameters, field)
         x = ca.SX.sym("x", len(states))
         u = ca.SX.sym("u", len(inputs))
@@ -104,26 +105,26 @@ class OdeModel:
         if extra:
             s = extra[0]
             raise ValueError(
-                f"{field}.dynamics.{s}: {s!r} is not a state{did_you_mean(str(s), list(states))}; "
+                f"{dot}dynamics.{s}: {s!r} is not a state{did_you_mean(str(s), list(states))}; "
                 f"the states are {', '.join(states)}"
             )
         if missing:
             raise ValueError(
-                f"{field}.dynamics: no equation for the state{'s' if len(missing) > 1 else ''} "
+                f"{dot}dynamics: no equation for the state{'s' if len(missing) > 1 else ''} "
                 f"{', '.join(missing)}; give dx/dt for every state ({', '.join(states)})"
             )
         if not outputs:
-            raise ValueError(f"{field}.outputs: needs at least one output expression")
+            raise ValueError(f"{dot}outputs: needs at least one output expression")
         for name in outputs:
             if not isinstance(name, str) or not name.isidentifier():
-                raise ValueError(f"{field}.outputs: {name!r} is not a valid output name")
+                raise ValueError(f"{dot}outputs: {name!r} is not a valid output name")
         xdot = ca.vertcat(
-            *[parse_expression(dynamics[s], symbols, f"{field}.dynamics.{s}") for s in states]
+            *[parse_expression(dynamics[s], symbols, f"{dot}dynamics.{s}") for s in states]
         )
         output_symbols = {k: v for k, v in symbols.items() if k not in inputs}
         y = []
         for name, text in outputs.items():
-            where = f"{field}.outputs.{name}"
+            where = f"{dot}outputs.{name}"
             try:
                 y.append(parse_expression(text, output_symbols, where))
             except ValueError as exc:
@@ -221,22 +222,21 @@ def _mentions(text: object, name: str) -> bool:
 
 def _declare(states, inputs, parameters, field: str) -> list[str]:
     """Every declared name, or ValueError naming the field of a bad or repeated one."""
+    dot = f"{field}." if field else ""
     seen: dict[str, str] = {}
     groups = (("states", list(states)), ("inputs", list(inputs)), ("parameters", list(parameters)))
     from ilctrack.core.expressions import FUNCTIONS
 
     for part, names in groups:
         if part != "parameters" and not names:
-            raise ValueError(f"{field}.{part}: needs at least one name")
+            raise ValueError(f"{dot}{part}: needs at least one name")
         for name in names:
             if not isinstance(name, str) or not name.isidentifier():
-                raise ValueError(f"{field}.{part}: {name!r} is not a valid name")
+                raise ValueError(f"{dot}{part}: {name!r} is not a valid name")
             if name in FUNCTIONS:
-                raise ValueError(f"{field}.{part}: {name!r} is a function name; rename it")
+                raise ValueError(f"{dot}{part}: {name!r} is a function name; rename it")
             if name in seen:
-                raise ValueError(
-                    f"{field}.{part}: {name!r} is declared twice (also in {seen[name]})"
-                )
+                raise ValueError(f"{dot}{part}: {name!r} is declared twice (also in {seen[name]})")
             seen[name] = part
     for name, value in dict(parameters).items():
         if (
@@ -244,7 +244,7 @@ def _declare(states, inputs, parameters, field: str) -> list[str]:
             or not isinstance(value, int | float)
             or not math.isfinite(float(value))
         ):
-            raise ValueError(f"{field}.parameters.{name}: must be a finite number, got {value!r}")
+            raise ValueError(f"{dot}parameters.{name}: must be a finite number, got {value!r}")
     return list(seen)
 
 

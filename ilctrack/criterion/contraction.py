@@ -27,6 +27,7 @@ from ilctrack.criterion.norms import (
     operator_figures,
     paper_criterion,
 )
+from ilctrack.core.nonlinear import DiscreteOde
 from ilctrack.core.numerics import check_invertible_lifted, finite_markov
 from ilctrack.core.operators import SimulatedLifted
 from ilctrack.core.solve import SolverFailure
@@ -146,6 +147,11 @@ def require_invertible_nominal(cfg: ExperimentConfig) -> None:
     """
     experiment = build_experiment(cfg)
     problem = experiment.problem
+    if isinstance(experiment.plant_model, DiscreteOde):
+        raise ValueError(
+            "plant: check-contraction needs an LTI plant; this plant (kind: ode) is nonlinear, "
+            "and the criterion of eq. 47 holds for it only locally (not computed yet)"
+        )
     check_invertible_lifted(
         problem.nominal, problem.N, "check-contraction", square=True, field="nominal.B"
     )

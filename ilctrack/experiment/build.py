@@ -18,6 +18,7 @@ from ilctrack.config.experiment import (
     CsvReference,
     ExperimentConfig,
     FigureEight,
+    OdeEquations,
     SampledReference,
     WaypointPath,
 )
@@ -26,6 +27,7 @@ from ilctrack.controllers.base import LawSpec
 from ilctrack.core.collocation import CollocationPlan, waypoint_steps
 from ilctrack.core.filters import check_filter
 from ilctrack.core.models import DiscreteStateSpace
+from ilctrack.core.nonlinear import DiscreteOde
 from ilctrack.core.numerics import discretize
 from ilctrack.core.operators import MAX_LIFTED, DenseLifted
 from ilctrack.experiment.plant import PlantDisturbance
@@ -49,7 +51,8 @@ MAX_COLLOCATION_VARIABLES = 500_000
 class Experiment:
     config: ExperimentConfig
     problem: TrackingProblem  # what the controller sees: the nominal model
-    plant_model: DiscreteStateSpace | None  # the actual plant, for the trial source only
+    # the actual plant, for the trial source only (DiscreteOde: a nonlinear kind: ode)
+    plant_model: DiscreteStateSpace | DiscreteOde | None
     spec: LawSpec
     disturbance: PlantDisturbance | None = None  # for the trial source only
 
@@ -62,7 +65,7 @@ class Experiment:
         """The plant's initial state (zeros of its own size when x0 is left out)."""
         return self.config.plant_initial_state()
 
-    def actual_plant(self, what: str) -> DiscreteStateSpace:
+    def actual_plant(self, what: str) -> DiscreteStateSpace | DiscreteOde:
         """The plant's model, or ValueError("plant: ...") for a learning-only config."""
         if self.plant_model is None:
             raise ValueError(
@@ -116,9 +119,48 @@ def collocation_plan(cfg: ExperimentConfig, nstates: int) -> CollocationPlan | N
     )
 
 
-def discrete_model(model, dt: float, field: str) -> DiscreteStateSpace:
+def ode_discrete_model(
+    model: OdeEquations, dt: float, x0: np.ndarray, field: str
+) -> DiscreteStateSpace | DiscreteOde:
+    """A ``kind: ode`` model at dt: the exact ZOH of its Jacobians when it is linear (the
+    same experiment as the matrix form), the RK4 ZOH discretisation otherwise
+    (:mod:`ilctrack.core.nonlinear`). ValueError("<field>.dynamics.<state>: ...") when f
+    or its Jacobian is not finite at x0 (with u = 0), or h for ``outputs``."""
+    ode = model.ode_model()
+    if x0.shape != (ode.nstates,):
+        x0 = np.zeros(ode.nstates)  # the plant's own rest state (x0 left out)
+    u0 = np.zeros(ode.ninputs)
+    with np.errstate(all="ignore"):
+        xdot, y = ode.evaluate(x0, u0)
+        A, B, C = ode.jacobians(x0, u0)
+    for i, state in enumerate(ode.states):
+        for what, values in (("value", xdot[i : i + 1]), ("derivative", np.r_[A[i], B[i]])):
+            if not np.all(np.isfinite(values)):
+                raise ValueError(
+                    f"{field}.dynamics.{state}: its {what} at x0 = {x0.tolist()} (u = 0) is "
+                    "not finite; check the expression (a division by zero, log or sqrt of "
+                    "a non-positive number?)"
+                )
+    for i, name in enumerate(ode.outputs):
+        if not (np.isfinite(y[i]) and np.all(np.isfinite(C[i]))):
+            raise ValueError(
+                f"{field}.outputs.{name}: its value or derivative at x0 = {x0.tolist()} is "
+                "not finite; check the expression"
+            )
+    if ode.is_linear:
+        linear = ode.state_space()
+        return discretize(linear.A, linear.B, linear.C, dt, field)
+    return ode.discretize(dt, substeps=model.substeps, x0=x0)
+
+
+def discrete_model(model, dt: float, field: str, x0: np.ndarray | None = None):
     """A config's model at the sample time dt: ZOH of a continuous one (paper eq. 11-12),
-    or a discrete one as given (its own dt must be the config's)."""
+    or a discrete one as given (its own dt must be the config's); a ``kind: ode`` model by
+    :func:`ode_discrete_model` (from ``x0``)."""
+    if isinstance(model, OdeEquations):
+        return ode_discrete_model(
+            model, dt, np.zeros(model.nstates) if x0 is None else np.asarray(x0, float), field
+        )
     A, B, C = model.state_space()
     if model.dt is None:
         return discretize(A, B, C, dt, field)
@@ -194,8 +236,12 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
     if isinstance(built, Experiment) and built.config is cfg:
         return built
     # Every controller and the plant run on the ZOH discretisation (paper eq. 11-12).
-    plant = None if cfg.plant is None else discrete_model(cfg.plant, cfg.dt, "plant")
-    nominal = discrete_model(cfg.nominal, cfg.dt, "nominal")
+    plant = (
+        None
+        if cfg.plant is None
+        else discrete_model(cfg.plant, cfg.dt, "plant", cfg.plant_initial_state())
+    )
+    nominal = discrete_model(cfg.nominal, cfg.dt, "nominal", cfg.initial_state())
     problem = TrackingProblem(
         nominal=nominal,
         reference=sample_reference(cfg),
@@ -212,6 +258,11 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
             "representation operator (or auto)"
         )
     spec = REGISTRY[cfg.controller.kind]
+    if isinstance(nominal, DiscreteOde):
+        raise ValueError(
+            f"nominal: {spec.label_for(cfg.controller)} needs a linear nominal model; this "
+            "one (kind: ode) is nonlinear"
+        )
     spec.check(cfg.controller, problem)
     measures_state = spec.measures_state is not None and spec.measures_state(cfg.controller)
     if plant is not None and measures_state and plant.nstates != nominal.nstates:

@@ -11,6 +11,9 @@ here and nowhere else. A trial of input ``u`` from initial state ``x0`` measures
     x_{t+1} = A x_t + B (u_t + d_in[t] + v_in[t])
     y[t]    = C x_{t+1} + d_out[t] + v_out[t] + n[t]
 
+(for a nonlinear plant, ``kind: ode``: ``x_{t+1} = F(x_t, u_t + d_in[t] + v_in[t])``, the
+ZOH RK4 step of :mod:`ilctrack.core.nonlinear`, and ``h(x_{t+1})`` for ``C x_{t+1}``)
+
 with ``d_in``, ``d_out`` the repeating disturbance (the same every trial), ``v_in``,
 ``v_out`` the trial-varying one and ``n`` the measurement noise (both white Gaussian,
 fresh each trial). Every trial draws from one numpy Generator seeded with the config's
@@ -25,8 +28,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ilctrack.core.protocol import Policy
 from ilctrack.core.models import DiscreteStateSpace
+from ilctrack.core.nonlinear import DiscreteOde
+from ilctrack.core.protocol import Policy
 
 
 @dataclass(frozen=True)
@@ -54,7 +58,7 @@ class SimulatedPlant:
 
     def __init__(
         self,
-        model: DiscreteStateSpace,
+        model: DiscreteStateSpace | DiscreteOde,
         x0: np.ndarray,
         disturbance: PlantDisturbance | None = None,
         seed: int = 0,
@@ -113,12 +117,13 @@ class SimulatedPlant:
                     u[k] = policy(k, measurement)
                     x = model.step(x, u[k] + d_in[k])
                     states[k] = x
-                    measurement = model.C @ x + d_out[k] + noise[k]  # y[k], seen at k + 1
+                    # y[k], seen at k + 1
+                    measurement = model.output(x) + d_out[k] + noise[k]
             else:
                 for k in range(N):
                     u[k] = policy(k, x)
                     x = model.step(x, u[k] + d_in[k])
                     states[k] = x
-            y = states @ model.C.T + d_out
+            y = model.outputs(states) + d_out
             self.last_noise_free = y
             return u, y + noise

@@ -1,0 +1,250 @@
+"""``kind: ode`` in configs: the paper's setup as equations, a nonlinear plant, bad input.
+
+* The paper's plant and model (eq. 7-10) written as equations are the same experiment as
+  the matrix form: Table 1's numbers (ILC-QP 0.4, 0.08, 0.016, 0.0032; MPC 0.1197;
+  check-contraction 0.2) to 1e-9, against runs of ``configs/ilc_qp.yaml`` and
+  ``configs/mpc.yaml``.
+* A nonlinear pendulum plant that is not in the repository: the outputs a run records equal
+  an independent integration (scipy's ``solve_ivp``, DOP853, rtol = atol = 1e-12) of the
+  plant under the inputs it records, to 1e-6, open loop (ILC) and closed loop (MPC).
+* Every bad expression is one line naming the field, exit code 2, from the real CLI.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import yaml
+from scipy.integrate import solve_ivp
+from typer.testing import CliRunner
+
+import ilctrack
+from ilctrack.cli.app import app
+from ilctrack.config.load import load_config, validate
+
+runner = CliRunner()
+
+
+def paper_as_equations(velocity_gain: float) -> dict:
+    """Paper eq. 7-10 as kind: ode: positions move at ``velocity_gain`` times the velocity."""
+    return {
+        "kind": "ode",
+        "states": ["px", "vx", "py", "vy"],
+        "inputs": ["ax", "ay"],
+        "parameters": {"k": velocity_gain},
+        "dynamics": {"px": "k*vx", "vx": "ax", "py": "k*vy", "vy": "ay"},
+        "outputs": {"x": "px", "y": "py"},
+    }
+
+
+def with_equations(name: str) -> tuple:
+    matrix = load_config(f"configs/{name}.yaml")
+    data = yaml.safe_load(open(f"configs/{name}.yaml"))
+    data["plant"] = paper_as_equations(0.8)
+    data["nominal"] = paper_as_equations(1.0)
+    return matrix, validate(data, "equations")
+
+
+def test_paper_ilc_qp_as_equations_gives_table_1():
+    matrix, equations = with_equations("ilc_qp")
+    a, b = ilctrack.run(matrix), ilctrack.run(equations)
+    assert np.abs(np.subtract(a.error_history, b.error_history)).max() < 1e-9
+    assert b.error_history[:4] == pytest.approx([0.4, 0.08, 0.016, 0.0032], abs=1e-9)
+    assert np.abs(a.outputs - b.outputs).max() < 1e-9
+    report = ilctrack.check_contraction(equations)
+    assert report.paper.norm_2 == pytest.approx(0.2, abs=1e-9)
+    assert report.paper.spectral_radius == pytest.approx(0.2, abs=1e-9)
+
+
+def test_paper_mpc_as_equations_gives_table_1():
+    matrix, equations = with_equations("mpc")
+    a, b = ilctrack.run(matrix), ilctrack.run(equations)
+    assert b.error_history[0] == pytest.approx(0.1197, abs=1e-4)
+    assert abs(a.error_history[0] - b.error_history[0]) < 1e-9
+    assert np.abs(a.outputs - b.outputs).max() < 1e-9
+
+
+# -- a nonlinear plant --------------------------------------------------------------
+
+# A pendulum that is not in the repository; the nominal model is its small-angle
+# linearisation with a wrong mass and damping (sin(theta) ~ theta).
+PLANT = {"m": 0.8, "l": 0.4, "b": 0.07, "g": 9.81}
+
+
+def pendulum(dynamics_omega: str, parameters: dict) -> dict:
+    return {
+        "kind": "ode",
+        "states": ["theta", "omega"],
+        "inputs": ["tau"],
+        "parameters": parameters,
+        "dynamics": {"theta": "omega", "omega": dynamics_omega},
+        "outputs": {"angle": "theta"},
+    }
+
+
+NONLINEAR = "(tau - b*omega - m*g*l*sin(theta)) / (m*l**2)"
+SMALL_ANGLE = "(tau - b*omega - m*g*l*theta) / (m*l**2)"
+
+
+def pendulum_config(controller: dict, **top) -> dict:
+    dt, N = 0.02, 100
+    t = dt * np.arange(1, N + 1)
+    reference = 0.6 * np.sin(np.pi * t / t[-1]) ** 2  # a swing out to 0.6 rad and back
+    data = {
+        "name": "pendulum",
+        "dt": dt,
+        "duration": dt * N,
+        "plant": pendulum(NONLINEAR, PLANT),
+        "nominal": pendulum(SMALL_ANGLE, {**PLANT, "m": 1.0, "b": 0.05}),
+        "reference": {"kind": "samples", "values": reference[:, None].tolist()},
+        "input_limits": [-50.0, 50.0],
+        "controller": {"init": "zeros", **controller}
+        if "ilc" in controller["kind"]
+        else controller,
+    }
+    data.update(top)
+    return data
+
+
+def integrate(u: np.ndarray, dt: float, x0=(0.0, 0.0), parameters=PLANT) -> np.ndarray:
+    """theta at t = dt ... N dt by solve_ivp under the ZOH input ``u`` ``(N, 1)``."""
+    m, l, b, g = (parameters[k] for k in ("m", "l", "b", "g"))
+    x = np.asarray(x0, float)
+    angles = []
+    for uk in u[:, 0]:
+        sol = solve_ivp(
+            lambda t, s, uk=uk: [s[1], (uk - b * s[1] - m * g * l * np.sin(s[0])) / (m * l**2)],
+            (0.0, dt),
+            x,
+            method="DOP853",
+            rtol=1e-12,
+            atol=1e-12,
+        )
+        x = sol.y[:, -1]
+        angles.append(x[0])
+    return np.array(angles)
+
+
+def test_nonlinear_plant_under_ilc_matches_an_independent_integration():
+    cfg = validate(
+        pendulum_config({"kind": "ilc_qp", "max_iterations": 8, "tolerance": 1e-4}), "pendulum"
+    )
+    result = ilctrack.run(cfg)
+    # a linear model of a nonlinear plant: the error still falls (model-inversion ILC)
+    assert result.error_history[-1] < 0.1 * result.error_history[0]
+    for k in (0, len(result.error_history) - 1):
+        recorded = result.outputs[k][:, 0]
+        assert np.abs(recorded - integrate(result.inputs[k], cfg.dt)).max() < 1e-6
+
+
+def test_nonlinear_plant_under_mpc_matches_an_independent_integration():
+    cfg = validate(
+        pendulum_config({"kind": "mpc", "horizon": 10, "Q": 100.0, "R": 0.01}),
+        "pendulum",
+    )
+    result = ilctrack.run(cfg)
+    assert result.error_history[0] < 0.2
+    recorded = result.outputs[0][:, 0]
+    assert np.abs(recorded - integrate(result.inputs[0], cfg.dt)).max() < 1e-6
+
+
+def test_noise_stays_on_the_nonlinear_plant():
+    disturbance = {"measurement_noise": {"sigma": 0.01}}
+    cfg = validate(
+        pendulum_config({"kind": "ilc_qp", "max_iterations": 2}, disturbance=disturbance, seed=3),
+        "pendulum",
+    )
+    result = ilctrack.run(cfg)
+    recorded = result.outputs[0][:, 0]
+    clean = integrate(result.inputs[0], cfg.dt)
+    assert 0.005 < np.std(recorded - clean) < 0.02  # the noise is there, at its sigma
+    assert result.noise_free_error_history is not None
+
+
+def test_check_contraction_refuses_a_nonlinear_plant_in_one_line(tmp_path):
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump(pendulum_config({"kind": "ilc_qp"})))
+    out = runner.invoke(app, ["check-contraction", str(path)])
+    assert out.exit_code == 2
+    assert "plant: check-contraction needs an LTI plant" in out.output
+    assert "Traceback" not in out.output
+
+
+# -- bad input: one line naming the field, exit 2 -------------------------------------
+
+
+def broken(where: str, change) -> dict:
+    data = copy.deepcopy(pendulum_config({"kind": "ilc_qp"}))
+    change(data[where])
+    return data
+
+
+BAD = {
+    "unknown name": (
+        broken("plant", lambda m: m["dynamics"].update(omega="(tau - b*omgea) / m")),
+        "plant.dynamics.omega: unknown name 'omgea' (did you mean 'omega'?) at column 10",
+    ),
+    "syntax error": (
+        broken("nominal", lambda m: m["dynamics"].update(omega="tau -* 2")),
+        "nominal.dynamics.omega: syntax error at column 6",
+    ),
+    "missing state": (
+        broken("plant", lambda m: m["dynamics"].pop("omega")),
+        "plant.dynamics: no equation for the state omega",
+    ),
+    "extra state": (
+        broken("plant", lambda m: m["dynamics"].update(omegaa="0")),
+        "plant.dynamics.omegaa: 'omegaa' is not a state (did you mean 'omega'?)",
+    ),
+    "wrong arity": (
+        broken("plant", lambda m: m["dynamics"].update(omega="sin(theta, 2)")),
+        "plant.dynamics.omega: sin() takes 1 argument, got 2",
+    ),
+    "code, not an expression": (
+        broken("plant", lambda m: m["dynamics"].update(omega="__import__('os').getcwd()")),
+        "plant.dynamics.omega: ",
+    ),
+    "non-finite value at x0": (
+        broken("plant", lambda m: m["dynamics"].update(omega="log(theta)")),
+        "plant.dynamics.omega: its value at x0 = [0.0, 0.0] (u = 0) is not finite",
+    ),
+    "non-finite derivative at x0": (
+        broken("nominal", lambda m: m["dynamics"].update(omega="sqrt(theta) + tau")),
+        "nominal.dynamics.omega: its derivative at x0 = [0.0, 0.0] (u = 0) is not finite",
+    ),
+    "output uses an input": (
+        broken("plant", lambda m: m["outputs"].update(angle="theta + tau")),
+        "plant.outputs.angle: an output may not use the input 'tau'",
+    ),
+    "parameter not a number": (
+        broken("plant", lambda m: m["parameters"].update(m="heavy")),
+        "plant.parameters.m: input should be a valid number",
+    ),
+    "unknown key": (
+        broken("plant", lambda m: m.update(dynamic={})),
+        "plant.dynamic: unknown key; did you mean 'dynamics'?",
+    ),
+    "a name declared twice": (
+        broken("plant", lambda m: m["parameters"].update(theta=1.0)),
+        "plant.parameters: 'theta' is declared twice (also in states)",
+    ),
+    "dimensions differ": (
+        broken("nominal", lambda m: m["outputs"].update(speed="omega")),
+        "nominal: must have the plant's dimensions",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_ode_config_is_one_line_and_exit_2(case, tmp_path):
+    data, fragment = BAD[case]
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    out = runner.invoke(app, ["validate", str(path)])
+    assert out.exit_code == 2, out.output
+    lines = [line for line in out.output.splitlines() if line.strip()]
+    assert len(lines) == 1, out.output
+    assert f"{path}: {fragment}" in lines[0], lines[0]
+    assert "Traceback" not in out.output
