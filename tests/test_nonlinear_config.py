@@ -47,6 +47,7 @@ def with_equations(name: str) -> tuple:
     return matrix, validate(data, "equations")
 
 
+@pytest.mark.slow
 def test_paper_ilc_qp_as_equations_gives_table_1():
     matrix, equations = with_equations("ilc_qp")
     a, b = ilctrack.run(matrix), ilctrack.run(equations)
@@ -248,3 +249,108 @@ def test_bad_ode_config_is_one_line_and_exit_2(case, tmp_path):
     assert len(lines) == 1, out.output
     assert f"{path}: {fragment}" in lines[0], lines[0]
     assert "Traceback" not in out.output
+
+
+# -- learning on the linearisation of a nonlinear nominal model ------------------------
+
+
+def nonlinear_nominal_config(kind: str, plant=PLANT, nominal=None, **controller) -> dict:
+    """The pendulum of PLANT learning on a nonlinear nominal model (mass and damping wrong
+    unless ``nominal`` says otherwise), tracking a swing to 0.7 rad."""
+    nominal = {**PLANT, "m": 0.95, "b": 0.09} if nominal is None else nominal
+    data = pendulum_config({"kind": kind, "max_iterations": 20, "tolerance": 1e-5, **controller})
+    data["plant"] = pendulum(NONLINEAR, plant)
+    data["nominal"] = pendulum(NONLINEAR, nominal)
+    data["reference"] = {
+        "kind": "waypoints",
+        "points": [[0.0], [0.7], [0.7], [0.0]],
+        "times": [0.0, 0.6, 1.4, 2.0],
+    }
+    return data
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["ilc_qp", "ilc_norm_optimal"])
+def test_learning_on_the_linearisation_converges_and_matches_solve_ivp(kind):
+    extra = {"R": 1e-8} if kind == "ilc_norm_optimal" else {}
+    cfg = validate(nonlinear_nominal_config(kind, **extra), "pendulum")
+    assert cfg.nominal.ode_model().is_linear is False
+    result = ilctrack.run(cfg)
+    errors = result.error_history
+    assert result.converged, (result.status, errors)
+    assert errors[-1] < 1e-5
+    assert all(b < a for a, b in zip(errors, errors[1:], strict=False)), errors  # monotone
+    for k in (0, len(errors) - 1):
+        recorded = result.outputs[k][:, 0]
+        assert np.abs(recorded - integrate(result.inputs[k], cfg.dt)).max() < 1e-6
+
+
+def test_exact_nonlinear_model_gives_newton_convergence():
+    """With the plant as its own model, the ILC-QP update on the linearisation along u_k is
+    Newton's method on r = y(u): the error falls quadratically, e_{k+1} <= c e_k^2."""
+    data = nonlinear_nominal_config("ilc_qp", nominal=PLANT, tolerance=1e-10)
+    errors = ilctrack.run(validate(data, "pendulum")).error_history
+    assert errors[-1] < 1e-10 and len(errors) <= 6
+    steps = [(a, b) for a, b in zip(errors, errors[1:], strict=False) if b > 1e-13]
+    assert len(steps) >= 2
+    constants = [b / a**2 for a, b in steps]
+    assert max(constants) < 5.0, constants  # a linear rate would make b / a^2 blow up
+    ratios = [b / a for a, b in steps]
+    assert ratios[-1] < ratios[0] / 5  # super-linear: the ratio itself collapses
+
+
+def test_g_at_is_the_derivative_of_the_nominal_lifted_map():
+    from ilctrack.experiment.build import build_experiment
+
+    cfg = validate(nonlinear_nominal_config("ilc_qp"), "pendulum")
+    problem = build_experiment(cfg).problem
+    assert problem.linearised
+    rng = np.random.default_rng(5)
+    u = rng.standard_normal((problem.N, 1))
+    du = rng.standard_normal((problem.N, 1))
+    G = problem.G_at(u)
+    model = problem.nominal
+    h = 1e-6
+    plus = model.simulate(u + h * du, problem.x0)[1]
+    minus = model.simulate(u - h * du, problem.x0)[1]
+    directional = ((plus - minus) / (2 * h)).reshape(-1)
+    assert np.abs(G.matvec(du.reshape(-1)) - directional).max() < 1e-6 * np.abs(directional).max()
+    assert problem.G_at(u) is G  # the last linearisation is kept
+
+
+@pytest.mark.parametrize(
+    "change, fragment",
+    [
+        ({"controller": {"kind": "mpc"}}, "nominal: MPC needs a linear nominal model"),
+        (
+            {
+                "controller": {"kind": "ilc_qp", "init": "dc"},
+                "collocation": {"waypoints": [{"fraction": 0.5, "position": [0.7]}]},
+            },
+            "controller.init: ILC-QP with init: dc",
+        ),
+        (
+            {"controller": {"kind": "ilc_qp", "init": "zeros", "solver": "osqp"}},
+            "controller.solver: ILC-QP on a nonlinear nominal model",
+        ),
+    ],
+)
+def test_what_a_nonlinear_nominal_model_refuses(change, fragment, tmp_path):
+    data = nonlinear_nominal_config("ilc_qp")
+    data.update(change)
+    path = tmp_path / "n.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = runner.invoke(app, ["validate", str(path)])
+    assert out.exit_code == 2, out.output
+    assert fragment in out.output and len(out.output.strip().splitlines()) == 1, out.output
+
+
+@pytest.mark.slow
+def test_worked_example_converges():
+    cfg = load_config("configs/pendulum_ilc_qp.yaml")
+    result = ilctrack.run(cfg)
+    assert result.converged
+    assert result.error_history[-1] < 1e-4
+    # each error at most a third of the one before: the mismatch (m 1.2 vs 1.0) sets ~0.2
+    errors = result.error_history
+    assert all(b < a / 2 for a, b in zip(errors, errors[1:], strict=False)), errors

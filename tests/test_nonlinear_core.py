@@ -24,6 +24,7 @@ from ilctrack.core.ltv import (
 )
 from ilctrack.core.models import StateSpace
 from ilctrack.core.nonlinear import OdeModel, ode_model
+from ilctrack.core.solve import SolverFailure
 
 PENDULUM = dict(m=0.7, l=0.35, b=0.05, g=9.81)
 
@@ -382,8 +383,10 @@ def test_singular_first_markov_parameter_is_refused():
     model = LTVModel(A=A, B=B, C=C)
     # here D_t = C_t B_t = 0 except at t = 3: refused at t = 0
     for op in (SimulatedLTVLifted(model), DenseLTVLifted(model)):
-        with pytest.raises(ValueError, match="singular at sample t = 0"):
+        with pytest.raises(SolverFailure, match="singular at sample t = 0"):
             op.solve(np.ones(N))
+    with pytest.raises(ValueError, match="^nominal: .* singular at sample t = 0"):
+        model.markov_check()
 
 
 def test_representation_picks_the_operator():

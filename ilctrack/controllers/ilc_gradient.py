@@ -69,6 +69,7 @@ class GradientLaw:
         self.G = problem.G
         self.init = init
         self.max_trials = max_iterations + 1
+        self.beta_fraction = beta_fraction
         sigma = largest_singular_value(self.G)
         self.beta_max = 2.0 / sigma**2
         self.beta = beta_fraction / sigma**2
@@ -81,6 +82,10 @@ class GradientLaw:
         return ()
 
     def update(self, state: State, trial: Trial, measured) -> Update:
+        if self.problem.linearised:  # a nonlinear model: G of its linearisation at u_k
+            self.G = self.problem.G_at(trial.u)
+            sigma = largest_singular_value(self.G)
+            self.beta_max, self.beta = 2.0 / sigma**2, self.beta_fraction / sigma**2
         du = self.beta * self.G.rmatvec(lift(trial.e))
         return Update(
             trial.u + unlift(du, self._ninputs),

@@ -80,6 +80,30 @@ def _dense_gain(G: np.ndarray, q: np.ndarray, r: np.ndarray):
     return apply
 
 
+def _operator_gain(G, q: np.ndarray, r: np.ndarray, rtol: float = 1e-10, maxiter: int = 1000):
+    """``apply(e)`` returns L e = (G^T Q G + R)^{-1} G^T Q e by conjugate gradients on G's
+    matvec and rmatvec (the LTV G of a nonlinear model above the dense size, whose
+    Riccati sweep would be time-varying); SolverFailure (inaccurate) short of ``rtol``."""
+    import scipy.sparse.linalg as spla
+
+    from ilctrack.core.solve import SolverFailure, SolveStatus
+
+    n = G.shape[1]
+    normal = spla.LinearOperator(
+        (n, n), matvec=lambda x: G.rmatvec(q * G.matvec(x)) + r * x, dtype=float
+    )
+
+    def apply(e: np.ndarray) -> np.ndarray:
+        du, info = spla.cg(normal, G.rmatvec(q * e), rtol=rtol, atol=0.0, maxiter=maxiter)
+        if info != 0:
+            raise SolverFailure(
+                "norm-optimal update (CG)", SolveStatus.INACCURATE, f"no convergence in {maxiter}"
+            )
+        return du
+
+    return apply
+
+
 def _riccati_gain(model, N: int, q: np.ndarray, r: np.ndarray):
     """``apply(e)`` returns L e by a Riccati sweep over the trial, the state-space form of
     norm-optimal ILC (Amann, Owens and Rogers): du minimises
@@ -162,6 +186,8 @@ class NormOptimalLaw:
         self.r = lifted_weights(R, model.ninputs, N)
         if problem.dense:
             self._gain = _dense_gain(self.G.matrix, self.q, self.r)
+        elif problem.linearised:
+            self._gain = _operator_gain(self.G, self.q, self.r)
         else:
             self._gain = _riccati_gain(problem.nominal, N, self.q, self.r)
         self._ninputs = model.ninputs
@@ -174,6 +200,12 @@ class NormOptimalLaw:
 
     def update(self, state: State, trial: Trial, measured) -> Update:
         e = lift(trial.e)
+        if self.problem.linearised:  # a nonlinear model: G of its linearisation at u_k
+            self.G = self.problem.G_at(trial.u)
+            dense = self.problem.dense
+            self._gain = (_dense_gain if dense else _operator_gain)(
+                self.G.matrix if dense else self.G, self.q, self.r
+            )
         du = self._gain(e)
         predicted = e - self.G.matvec(du)
         size = float(np.sqrt(e @ (self.q * e)))

@@ -90,7 +90,7 @@ class QPLaw(LearningLaw):
 
     def delta(self, e: np.ndarray, update: int) -> np.ndarray:
         """du of eq. 45 for the lifted error ``e``."""
-        if update == 1:
+        if update == 1 or self.problem.linearised:
             self._check_conditioning(update)
         if self.solver == "direct":
             return self.G.solve(e)
@@ -101,6 +101,8 @@ class QPLaw(LearningLaw):
     def update(self, state: State, trial: Trial, measured) -> Update:
         e = lift(trial.e)
         count = int(state["updates"]) + 1
+        if self.problem.linearised:  # a nonlinear model: G of its linearisation at u_k
+            self.G = self.problem.G_at(trial.u)
         du = self.delta(e, count)
         scale = max(float(np.abs(e).max()), np.finfo(float).tiny)
         residual = float(np.abs(self.G.matvec(du) - e).max()) / scale
@@ -113,8 +115,16 @@ class QPLaw(LearningLaw):
 
 def check(params: Config, problem: TrackingProblem) -> None:
     model = problem.nominal
-    check_invertible_lifted(model, problem.N, "ilc_qp", square=False)
     m, p, N = model.ninputs, model.noutputs, problem.N
+    if problem.linearised:  # a nonlinear model: its linearisation along the zero input
+        if m != p:
+            raise ValueError(
+                f"controller.kind: ilc_qp on a nonlinear nominal model inverts its "
+                f"linearisation, which needs ninputs = noutputs, got {m} and {p}"
+            )
+        problem.G.model.markov_check()
+    else:
+        check_invertible_lifted(model, problem.N, "ilc_qp", square=False)
     if params.solver != "direct":
         DenseLifted.check_dense(N, m, p, f"ilc_qp with solver {params.solver}")
     if not problem.dense and m != p:

@@ -38,6 +38,7 @@ from functools import cached_property
 import numpy as np
 
 from ilctrack.core.operators import DenseLifted, SimulatedLifted
+from ilctrack.core.solve import SolverFailure, SolveStatus
 
 # |D_t^{-1}| |D_t| above this: the inverse LTV system is refused as singular at t
 MAX_MARKOV_CONDITION = 1e12
@@ -117,6 +118,15 @@ class LTVModel:
             )
 
 
+def invertible(model: LTVModel) -> None:
+    """:meth:`LTVModel.markov_check` at run time: a SolverFailure (a status of the run,
+    with the trials so far), not a ValueError (a refused config)."""
+    try:
+        model.markov_check()
+    except ValueError as exc:
+        raise SolverFailure("G_nominal^-1", SolveStatus.ERROR, str(exc)) from None
+
+
 class SimulatedLTVLifted:
     """G of the module docstring by LTV recursions, never formed: memory O(N n^2)."""
 
@@ -126,6 +136,8 @@ class SimulatedLTVLifted:
         self.N = model.N
         self.ninputs, self.noutputs = model.ninputs, model.noutputs
         self.shape = (self.N * self.noutputs, self.N * self.ninputs)
+
+    check_size = staticmethod(DenseLifted.check_size)
 
     @property
     def matrix(self) -> np.ndarray:
@@ -151,7 +163,7 @@ class SimulatedLTVLifted:
 
     @cached_property
     def _inverse(self) -> tuple[np.ndarray, np.ndarray]:
-        self.model.markov_check()
+        invertible(self.model)
         D = np.matmul(self.model.C, self.model.B)
         return np.linalg.inv(D), np.matmul(self.model.C, self.model.A)
 
@@ -187,7 +199,7 @@ class DenseLTVLifted(DenseLifted):
 
     def solve(self, e: np.ndarray) -> np.ndarray:
         if self.ninputs == self.noutputs:
-            self.model.markov_check()
+            invertible(self.model)
         return super().solve(e)
 
 

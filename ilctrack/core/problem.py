@@ -2,6 +2,13 @@
 
 A controller gets the nominal model, the reference, the initial state and the input
 limits. It never gets the actual plant; see :mod:`ilctrack.experiment.plant`.
+
+The nominal model is LTI (:class:`~ilctrack.core.models.DiscreteStateSpace`) or nonlinear
+(:class:`~ilctrack.core.nonlinear.DiscreteOde`, ``kind: ode``). A model-based law asks
+:meth:`TrackingProblem.G_at` for the lifted operator at its current input: the constant
+``G`` of eq. 17 for an LTI model, and for a nonlinear one the lifted LTV operator of the
+linearisation along the trajectory the model predicts for that input, from ``x0``
+(:mod:`ilctrack.core.ltv`): ``y(u + du) = y(u) + G_at(u) du + O(|du|^2)``.
 """
 
 from __future__ import annotations
@@ -12,16 +19,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ilctrack.core.ltv import DenseLTVLifted, SimulatedLTVLifted, ltv_lifted_operator
 from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.operators import DenseLifted, SimulatedLifted, lifted_operator
 
 if TYPE_CHECKING:
     from ilctrack.core.collocation import CollocationPlan
+    from ilctrack.core.nonlinear import DiscreteOde  # casadi: imported where it is used
 
 
 @dataclass(frozen=True)
 class TrackingProblem:
-    nominal: DiscreteStateSpace
+    nominal: DiscreteStateSpace | DiscreteOde
     reference: np.ndarray  # (N, noutputs), see ilctrack.core.signals
     x0: np.ndarray  # (nstates,)
     input_limits: tuple[float, float] | None
@@ -46,10 +55,33 @@ class TrackingProblem:
     def dt(self) -> float:
         return self.nominal.dt
 
+    @property
+    def linearised(self) -> bool:
+        """Whether the nominal model is nonlinear, so that G depends on the input."""
+        return not isinstance(self.nominal, DiscreteStateSpace)
+
     @cached_property
-    def G(self) -> DenseLifted | SimulatedLifted:
-        """G_nominal of paper eq. 17 as an operator (built on first use)."""
+    def G(self) -> DenseLifted | SimulatedLifted | DenseLTVLifted | SimulatedLTVLifted:
+        """G_nominal of paper eq. 17 as an operator (built on first use); for a nonlinear
+        model, the linearisation along the zero input (``G_at(0)``)."""
+        if self.linearised:
+            return self.G_at(np.zeros((self.N, self.nominal.ninputs)))
         return lifted_operator(self.nominal, self.N, self.representation)
+
+    def G_at(self, u: np.ndarray):
+        """The lifted operator at the input ``u`` ``(N, ninputs)``: ``G`` for an LTI model;
+        for a nonlinear one, the LTV operator of the model linearised along its own
+        trajectory from ``x0`` under ``u`` (module docstring), remembered for the last
+        input asked."""
+        if not self.linearised:
+            return self.G
+        u = np.ascontiguousarray(u, dtype=float)
+        key = u.tobytes()
+        cache = self.__dict__.setdefault("_linearisation", {})
+        if cache.get("key") != key:
+            ltv = self.nominal.linearise(u, self.x0)
+            cache.update(key=key, G=ltv_lifted_operator(ltv, self.representation))
+        return cache["G"]
 
     @property
     def dense(self) -> bool:

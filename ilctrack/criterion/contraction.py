@@ -27,7 +27,7 @@ from ilctrack.criterion.norms import (
     operator_figures,
     paper_criterion,
 )
-from ilctrack.core.nonlinear import DiscreteOde
+from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.numerics import check_invertible_lifted, finite_markov
 from ilctrack.core.operators import SimulatedLifted
 from ilctrack.core.solve import SolverFailure
@@ -147,7 +147,12 @@ def require_invertible_nominal(cfg: ExperimentConfig) -> None:
     """
     experiment = build_experiment(cfg)
     problem = experiment.problem
-    if isinstance(experiment.plant_model, DiscreteOde):
+    if problem.linearised:
+        raise ValueError(
+            "nominal: check-contraction needs an LTI nominal model; this one (kind: ode) is "
+            "nonlinear, and the criterion of eq. 47 holds for it only locally (not computed yet)"
+        )
+    if not isinstance(experiment.plant_model, DiscreteStateSpace | None):
         raise ValueError(
             "plant: check-contraction needs an LTI plant; this plant (kind: ode) is nonlinear, "
             "and the criterion of eq. 47 holds for it only locally (not computed yet)"

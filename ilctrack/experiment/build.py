@@ -11,6 +11,7 @@ and the run reuses what it built.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -27,12 +28,14 @@ from ilctrack.controllers.base import LawSpec
 from ilctrack.core.collocation import CollocationPlan, waypoint_steps
 from ilctrack.core.filters import check_filter
 from ilctrack.core.models import DiscreteStateSpace
-from ilctrack.core.nonlinear import DiscreteOde
 from ilctrack.core.numerics import discretize
 from ilctrack.core.operators import MAX_LIFTED, DenseLifted
 from ilctrack.experiment.plant import PlantDisturbance
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.core.reference import figure_eight, paper_circle, read_csv_reference, waypoint_path
+
+if TYPE_CHECKING:  # casadi is imported only where a kind: ode model is built
+    from ilctrack.core.nonlinear import DiscreteOde
 
 # What the trial history of one run may take in memory (inputs and outputs of every trial,
 # kept twice while the result is assembled). Past FULL_HISTORY_BYTES only the first and the
@@ -230,6 +233,32 @@ def plant_disturbance(cfg: ExperimentConfig, nstates: int) -> PlantDisturbance |
     )
 
 
+# Laws that work with a nonlinear nominal model (kind: ode): the model-based ones learn on
+# its linearisation along the trajectory it predicts for the current input
+# (TrackingProblem.G_at); the model-free ones use only its dimensions.
+NONLINEAR_NOMINAL_LAWS = ("ilc_qp", "ilc_norm_optimal", "ilc_gradient", "ilc_pd", "ilc_mf")
+
+
+def check_nonlinear_nominal(cfg: ExperimentConfig, spec: LawSpec) -> None:
+    """ValueError("nominal: ...") unless the law can run on a nonlinear nominal model."""
+    label = spec.label_for(cfg.controller)
+    if cfg.controller.kind not in NONLINEAR_NOMINAL_LAWS:
+        raise ValueError(
+            f"nominal: {label} needs a linear nominal model, and this one (kind: ode) is "
+            f"nonlinear; on a nonlinear model ilctrack runs {', '.join(NONLINEAR_NOMINAL_LAWS)}"
+        )
+    if getattr(cfg.controller, "init", None) == "dc":
+        raise ValueError(
+            f"controller.init: {label} with init: dc plans by direct collocation on a linear "
+            "model, and the nominal model (kind: ode) is nonlinear: use init: zeros"
+        )
+    if getattr(cfg.controller, "solver", "direct") != "direct":
+        raise ValueError(
+            f"controller.solver: {label} on a nonlinear nominal model solves each update on "
+            "its linearisation directly: use solver: direct"
+        )
+
+
 def build_experiment(cfg: ExperimentConfig) -> Experiment:
     """The built experiment of ``cfg`` (made once per config object and kept on it)."""
     built = cfg._built
@@ -258,11 +287,8 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
             "representation operator (or auto)"
         )
     spec = REGISTRY[cfg.controller.kind]
-    if isinstance(nominal, DiscreteOde):
-        raise ValueError(
-            f"nominal: {spec.label_for(cfg.controller)} needs a linear nominal model; this "
-            "one (kind: ode) is nonlinear"
-        )
+    if not isinstance(nominal, DiscreteStateSpace):
+        check_nonlinear_nominal(cfg, spec)
     spec.check(cfg.controller, problem)
     measures_state = spec.measures_state is not None and spec.measures_state(cfg.controller)
     if plant is not None and measures_state and plant.nstates != nominal.nstates:

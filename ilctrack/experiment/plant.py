@@ -25,12 +25,15 @@ the plant really did, for the noise-free error the runner records.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ilctrack.core.models import DiscreteStateSpace
-from ilctrack.core.nonlinear import DiscreteOde
 from ilctrack.core.protocol import Policy
+
+if TYPE_CHECKING:
+    from ilctrack.core.nonlinear import DiscreteOde
 
 
 @dataclass(frozen=True)
