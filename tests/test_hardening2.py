@@ -550,8 +550,8 @@ A4 = [[0, 1, 0, 0], [0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0.5]]
 
 
 # The README's examples are written for the paper's plant (4 states, 2 outputs): every
-# shipped config of that plant takes them; the servo configs have another plant.
-PAPER_PLANT_CONFIGS = [p for p in CONFIGS if "servo" not in p.name]
+# shipped config of that plant takes them; the servo and pendulum configs have another plant.
+PAPER_PLANT_CONFIGS = [p for p in CONFIGS if "servo" not in p.name and "pendulum" not in p.name]
 
 
 @pytest.mark.parametrize("config", PAPER_PLANT_CONFIGS, ids=lambda p: p.name)

@@ -253,7 +253,15 @@ class OdeEquations(_Schema):
         description="RK4 substeps per sample; default: enough that |df/dx| dt / substeps "
         "<= 0.02 at x0.",
     )
-    _model: object = PrivateAttr(None)
+    _model: object = PrivateAttr(None)  # the parsed OdeModel, made by _parses
+
+    def __eq__(self, other: object) -> bool:
+        # The fields only: _model (derived from them) is a new object per validation.
+        if not isinstance(other, OdeEquations):
+            return NotImplemented
+        return type(self) is type(other) and self.__dict__ == other.__dict__
+
+    __hash__ = None  # a model holds mappings: it is not hashable
 
     @model_validator(mode="after")
     def _parses(self) -> OdeEquations:
