@@ -164,13 +164,42 @@ def test_noise_stays_on_the_nonlinear_plant():
     assert result.noise_free_error_history is not None
 
 
-def test_check_contraction_refuses_a_nonlinear_plant_in_one_line(tmp_path):
+def test_check_contraction_of_a_nonlinear_model_is_local_and_exact_at_rest(tmp_path):
+    """Linearised at rest (trial 0's input is zero), the pendulum is a linear oscillator
+    whose input gain is 1 / (m l^2); with b / m the same for plant and model, G_actual =
+    (m_nominal / m_plant) G_nominal exactly, so I - G_a G_n^{-1} = (1 - 0.8) I: every
+    figure is 0.2."""
+    data = nonlinear_nominal_config(
+        "ilc_qp", plant={**PLANT, "m": 1.0, "b": 0.075}, nominal={**PLANT, "m": 0.8, "b": 0.06}
+    )
+    report = ilctrack.check_contraction(validate(data, "pendulum"))
+    assert report.system == "linearisation"
+    assert report.paper.norm_2 == pytest.approx(0.2, abs=1e-9)
+    assert report.paper.norm_inf == pytest.approx(0.2, abs=1e-9)
+    assert report.paper.spectral_radius == pytest.approx(0.2, abs=1e-9)
     path = tmp_path / "p.yaml"
-    path.write_text(yaml.safe_dump(pendulum_config({"kind": "ilc_qp"})))
+    path.write_text(yaml.safe_dump(data))
     out = runner.invoke(app, ["check-contraction", str(path)])
-    assert out.exit_code == 2
-    assert "plant: check-contraction needs an LTI plant" in out.output
-    assert "Traceback" not in out.output
+    assert out.exit_code == 0, out.output
+    assert "local monotonic convergence of ILC-QP in the 2-norm: guaranteed" in out.output
+    # a nonlinear plant under a linear model: the plant's linearisation, the same figures
+    data["nominal"] = pendulum(SMALL_ANGLE, {**PLANT, "m": 0.8, "b": 0.06})
+    report = ilctrack.check_contraction(validate(data, "pendulum"))
+    assert report.paper.norm_2 == pytest.approx(0.2, abs=1e-9)
+
+
+def test_local_criterion_predicts_the_first_update_for_small_errors():
+    """The local figure is the first update's contraction for a reference near trial 0's
+    trajectory: with a 0.01 rad swing, ||e_1||_2 / ||e_0||_2 <= ||I - G_a G_n^{-1}||_2
+    (and not far below it for this mismatch)."""
+    data = nonlinear_nominal_config("ilc_qp", max_iterations=1, norm="2")
+    data["reference"]["points"] = [[0.0], [0.01], [0.01], [0.0]]
+    cfg = validate(data, "pendulum")
+    bound = ilctrack.check_contraction(cfg).paper.norm_2
+    errors = ilctrack.run(cfg).error_history
+    assert 0.0 < bound < 1.0
+    assert errors[1] / errors[0] <= bound * (1 + 1e-3)
+    assert errors[1] / errors[0] > 0.3 * bound
 
 
 # -- bad input: one line naming the field, exit 2 -------------------------------------

@@ -586,6 +586,8 @@ def check_contraction_cmd(
         title = "||I - G_actual G_nominal^-1||  (paper eq. 47)"
         if report.system == "closed_loop":
             title = "||I - T_actual T_nominal^-1||  (eq. 47 on the closed loops under MPC)"
+        if report.system == "linearisation":
+            title = "||I - G_actual G_nominal^-1||  (eq. 47, linearised along trial 0: local)"
         table = Table(title=title)
         table.add_column("measure")
         table.add_column("value", justify="right")
@@ -617,6 +619,13 @@ def check_contraction_cmd(
                 markup=False,
             )
             out.print(f"monotonic convergence of ILC-QP on the closed loop: {verdict}")
+        elif report.system == "linearisation":
+            out.print(
+                "G: the plant and the nominal model linearised along trial 0's input (a "
+                "nonlinear model): a local statement, for small errors near that trajectory",
+                markup=False,
+            )
+            out.print(f"local monotonic convergence of ILC-QP in the 2-norm: {verdict}")
         else:
             out.print(f"monotonic convergence of ILC-QP in the 2-norm: {verdict}")
     raise typer.Exit(report.exit_code)

@@ -20,7 +20,11 @@ import numpy as np
 
 from ilctrack.experiment.build import build_experiment
 from ilctrack.config.experiment import ExperimentConfig
+from ilctrack.core.collocation import initial_input
+from ilctrack.core.operators import DenseLifted
 from ilctrack.criterion.norms import (
+    DEFAULT_TOLERANCE,
+    EPS,
     CriterionFigures,
     Figure,
     operator_criterion,
@@ -86,7 +90,8 @@ class ContractionReport:
     law: str  # the controller the law operator belongs to
     law_operator: OperatorNorms | None  # I - G_actual L for the config's own law, if linear
     # what G is: "plant" (eq. 47 as printed), or "closed_loop" (mpc_ilc: G_actual and
-    # G_nominal are the lifted closed loops under its MPC, from the feedforward to y)
+    # G_nominal are the lifted closed loops under its MPC, from the feedforward to y), or
+    # "linearisation" (a nonlinear plant or model: both linearised along trial 0, local)
     system: str = "plant"
     learner: str | None = None  # mpc_ilc: the learning law of its feedforward
 
@@ -147,26 +152,108 @@ def require_invertible_nominal(cfg: ExperimentConfig) -> None:
     """
     experiment = build_experiment(cfg)
     problem = experiment.problem
-    if problem.linearised:
-        raise ValueError(
-            "nominal: check-contraction needs an LTI nominal model; this one (kind: ode) is "
-            "nonlinear, and the criterion of eq. 47 holds for it only locally (not computed yet)"
-        )
-    if not isinstance(experiment.plant_model, DiscreteStateSpace | None):
-        raise ValueError(
-            "plant: check-contraction needs an LTI plant; this plant (kind: ode) is nonlinear, "
-            "and the criterion of eq. 47 holds for it only locally (not computed yet)"
-        )
+    if _nonlinear(experiment):
+        _require_local(cfg, experiment)
+        return
     check_invertible_lifted(
         problem.nominal, problem.N, "check-contraction", square=True, field="nominal.B"
     )
     finite_markov(experiment.actual_plant("check-contraction"), problem.N, "plant")
 
 
+def _nonlinear(experiment) -> bool:
+    """Whether the plant or the nominal model is nonlinear (kind: ode)."""
+    plant = experiment.actual_plant("check-contraction")
+    return experiment.problem.linearised or not isinstance(plant, DiscreteStateSpace)
+
+
+def _trial_zero_input(cfg: ExperimentConfig, problem) -> np.ndarray:
+    return initial_input(problem, getattr(cfg.controller, "init", "zeros"))
+
+
+def _require_local(cfg: ExperimentConfig, experiment) -> None:
+    """What the local criterion needs: a square, dense G whose linearisation along trial
+    0's input is invertible (every C_t B_t), and a law that learns on the plant itself."""
+    problem = experiment.problem
+    m, p, N = problem.nominal.ninputs, problem.nominal.noutputs, problem.N
+    if experiment.spec.learns_on is not None:
+        raise ValueError(
+            f"controller.kind: check-contraction of {cfg.controller.kind} learns on the closed "
+            "loop under its MPC, which is not linearised for a nonlinear plant"
+        )
+    if m != p:
+        raise ValueError(
+            f"controller.kind: check-contraction needs G_nominal square, ninputs = noutputs, "
+            f"got {m} inputs and {p} outputs"
+        )
+    DenseLifted.check_dense(N, m, p, "check-contraction on a nonlinear model")
+    if problem.linearised:
+        problem.G_at(_trial_zero_input(cfg, problem)).model.markov_check()
+
+
+def _local_report(cfg: ExperimentConfig, experiment) -> ContractionReport:
+    """Eq. 47 on the linearisations along trial 0: ``M = I - G_a G_n^{-1}`` with ``G_a``
+    the plant's and ``G_n`` the nominal model's lifted LTV operator, each linearised along
+    its own trajectory under trial 0's input (the law's initial input) from its x0 (an
+    LTI model's G as it is). Local: it says what an ILC-QP update does to small errors
+    near that trajectory, not what happens far from it. ``M`` is block lower triangular
+    (causality): its blocks above the diagonal are set to their exact zero, and its
+    spectral radius is the largest |eigenvalue| of the diagonal blocks
+    ``I - D_a,t D_n,t^{-1}``, ``D_t = C_t B_t``."""
+    _require_local(cfg, experiment)
+    problem = experiment.problem
+    N, m = problem.N, problem.nominal.ninputs
+    u0 = _trial_zero_input(cfg, problem)
+    plant = experiment.actual_plant("check-contraction")
+    with np.errstate(all="ignore"):
+        if isinstance(plant, DiscreteStateSpace):
+            G_actual = plant.lifted(N)
+        else:
+            G_actual = plant.linearise(u0, experiment.plant_x0).lifted()
+        G_nominal = problem.G_at(u0).matrix
+        M = paper_operator(G_actual, G_nominal)
+    blocks = M.reshape(N, m, N, m)
+    upper = np.triu_indices(N, 1)
+    blocks.transpose(0, 2, 1, 3)[upper] = 0.0  # exact zeros of a causal operator
+    norms = operator_figures(blocks.reshape(N * m, N * m))
+    diagonal = np.arange(N)
+    Da = G_actual.reshape(N, m, N, m)[diagonal, :, diagonal, :]
+    Dn = G_nominal.reshape(N, m, N, m)[diagonal, :, diagonal, :]
+    with np.errstate(all="ignore"):
+        step = np.eye(m) - np.linalg.solve(Dn.transpose(0, 2, 1), Da.transpose(0, 2, 1)).transpose(
+            0, 2, 1
+        )
+        radius = float(np.abs(np.linalg.eigvals(step)).max())
+        cond_D = float(np.linalg.cond(Dn).max())
+    spectral = Figure.bounded(
+        radius,
+        m * EPS * cond_D * max(radius, 1.0),
+        DEFAULT_TOLERANCE,
+        f"cond D_n {cond_D:.1e}",
+        "spectral radius",
+    )
+    figures = CriterionFigures(
+        norms.norm_2,
+        norms.norm_inf,
+        spectral,
+        None,
+        "linearisations along trial 0's input (local): dense SVD and row sums of "
+        "I - G_a G_n^-1, eigenvalues of its diagonal blocks",
+    )
+    return ContractionReport(
+        paper=OperatorNorms(figures),
+        law=cfg.controller.kind,
+        law_operator=None,
+        system="linearisation",
+    )
+
+
 def check_contraction(cfg: ExperimentConfig) -> ContractionReport:
     """The figures of eq. 47 for ``cfg`` (see :func:`require_invertible_nominal` for what
     must hold first), and of its law's own operator when the law is linear."""
     experiment = build_experiment(cfg)
+    if _nonlinear(experiment):
+        return _local_report(cfg, experiment)
     problem, plant, spec = experiment.problem, experiment.plant_model, experiment.spec
     N = problem.N
     params = cfg.controller
