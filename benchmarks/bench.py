@@ -257,6 +257,44 @@ def bench_ilc_qp(repeats: int) -> dict[str, Any]:
     }
 
 
+def bench_nonlinear(repeats: int, N: int = 1000) -> dict[str, Any]:
+    """configs/pendulum_ilc_qp.yaml at N samples (dt = 3 s / N): a trial of the RK4 plant,
+    the nominal model's linearisation along it, and a whole ILC-QP update (linearisation,
+    LTV G, its conditioning check and du = G^{-1} e), dense and as the operator."""
+    out: dict[str, Any] = {"N": N}
+    for representation in ("lifted", "operator"):
+        cfg = ilctrack.load_config(
+            "configs/pendulum_ilc_qp.yaml",
+            overrides=[f"dt={3.0 / N}", f"nominal.representation={representation}"],
+        )
+        experiment = build_experiment(cfg)
+        problem, plant = experiment.problem, experiment.plant_model
+        u = np.zeros((N, 1))
+        y = plant.simulate(u, experiment.plant_x0)[1]
+        trial = Trial(u=u, y=y, e=problem.reference - y)
+        law = make_law(cfg)
+        state = law.start()[1]
+        # each update linearises afresh: a new input every call (the cache keeps the last)
+        inputs = iter(1e-9 * k * np.ones((N, 1)) for k in range(1, 10**6))
+
+        def update() -> None:
+            law.update(state, Trial(u=next(inputs), y=y, e=trial.e), ())
+
+        timings = measure_many(
+            {
+                "plant_trial": lambda: plant.simulate(u, experiment.plant_x0),
+                "linearise": lambda: problem.nominal.linearise(next(inputs), problem.x0),
+                "ilc_qp_update": update,
+            },
+            repeats,
+        )
+        out[representation] = {
+            "substeps": plant.substeps,
+            **{name: asdict(t) for name, t in timings.items()},
+        }
+    return out
+
+
 def bench_lqr_gain(repeats: int) -> dict[str, Any]:
     cfg = paper("ilc_lqr")
     problem, _ = build(cfg)
@@ -699,6 +737,21 @@ def report_markdown(report: dict[str, Any]) -> str:
         f"`python -m ilctrack.paper.figures` (what make reproduce-paper runs): {rp['paper_s']:.2f} s "
         f"(rc {rp['returncode']}); `ilctrack --help`: {rp['help_s']:.2f} s",
         "",
+        "## A nonlinear pendulum (kind: ode), configs/pendulum_ilc_qp.yaml",
+        "",
+        "| G held as | plant trial (RK4) | linearisation | ILC-QP update incl. linearisation |",
+        "|---|---|---|---|",
+        *(
+            _row(
+                f"{kind} (N = {report['nonlinear']['N']})",
+                *(
+                    f"{report['nonlinear'][kind][name]['median_s'] * 1e3:.2f} ms"
+                    for name in ("plant_trial", "linearise", "ilc_qp_update")
+                ),
+            )
+            for kind in ("lifted", "operator")
+        ),
+        "",
         f"load average at the end: {os.getloadavg()}; bench time {report['bench_wall_s']:.0f} s",
         "",
     ]
@@ -859,6 +912,7 @@ def main(argv: list[str] | None = None) -> int:
     report["qp_solvers"] = bench_qp_solvers()
     report["ilc_qp_update"] = bench_ilc_qp(args.repeats)
     report["lqr_gain"] = bench_lqr_gain(args.repeats)
+    report["nonlinear"] = bench_nonlinear(args.repeats)
     report["lqr_svd_vs_dare"] = bench_lqr_svd_vs_dare()
     report["ilc_scaling"] = bench_ilc_scaling()
     report["run_experiment"] = bench_experiments(args.experiment_repeats)
