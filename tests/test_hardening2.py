@@ -550,8 +550,9 @@ A4 = [[0, 1, 0, 0], [0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0.5]]
 
 
 # The README's examples are written for the paper's plant (4 states, 2 outputs): every
-# shipped config of that plant takes them; the servo and pendulum configs have another plant.
-PAPER_PLANT_CONFIGS = [p for p in CONFIGS if "servo" not in p.name and "pendulum" not in p.name]
+# shipped config of that plant takes them; the servo, pendulum and arm configs have others.
+OTHER_PLANTS = ("servo", "pendulum", "arm")
+PAPER_PLANT_CONFIGS = [p for p in CONFIGS if not any(name in p.name for name in OTHER_PLANTS)]
 
 
 @pytest.mark.parametrize("config", PAPER_PLANT_CONFIGS, ids=lambda p: p.name)

@@ -314,18 +314,38 @@ def test_learning_on_the_linearisation_converges_and_matches_solve_ivp(kind):
         assert np.abs(recorded - integrate(result.inputs[k], cfg.dt)).max() < 1e-6
 
 
-def test_exact_nonlinear_model_gives_newton_convergence():
-    """With the plant as its own model, the ILC-QP update on the linearisation along u_k is
-    Newton's method on r = y(u): the error falls quadratically, e_{k+1} <= c e_k^2."""
+def test_exact_nonlinear_model_is_inverted_in_one_update():
+    """ILC-QP's constraint y_n(u_k + du) = y_n(u_k) + e_k solved on the model by Newton
+    steps: with the plant as its own model, the first update meets the reference."""
     data = nonlinear_nominal_config("ilc_qp", nominal=PLANT, tolerance=1e-10)
-    errors = ilctrack.run(validate(data, "pendulum")).error_history
-    assert errors[-1] < 1e-10 and len(errors) <= 6
-    steps = [(a, b) for a, b in zip(errors, errors[1:], strict=False) if b > 1e-13]
-    assert len(steps) >= 2
-    constants = [b / a**2 for a, b in steps]
-    assert max(constants) < 5.0, constants  # a linear rate would make b / a^2 blow up
-    ratios = [b / a for a, b in steps]
-    assert ratios[-1] < ratios[0] / 5  # super-linear: the ratio itself collapses
+    result = ilctrack.run(validate(data, "pendulum"))
+    assert result.converged and len(result.error_history) == 2
+    assert result.error_history[1] < 1e-10
+    assert result.diagnostics["constraint_residual"][0] < 1e-10
+    assert result.diagnostics["model_newton_steps"][0] >= 2  # nonlinear: more than one step
+
+
+def test_model_inversion_meets_its_constraint_and_is_one_step_for_a_linear_model():
+    from ilctrack.experiment.build import build_experiment
+
+    problem = build_experiment(validate(nonlinear_nominal_config("ilc_qp"), "p")).problem
+    rng = np.random.default_rng(2)
+    u = 0.5 * rng.standard_normal((problem.N, 1))
+    e = 0.05 * np.sin(np.linspace(0, 3, problem.N))[:, None]
+    du, residual, steps = problem.invert_nominal(u, e)
+    y = lambda v: problem.nominal.simulate(v, problem.x0)[1]  # noqa: E731
+    assert np.abs(y(u + du) - y(u) - e).max() < 1e-9 * np.abs(e).max()
+    assert residual < 1e-10 and steps >= 2
+    # the single linearised step is not this (the model is nonlinear) ...
+    one_step = problem.G_at(u).solve(e.reshape(-1)).reshape(-1, 1)
+    assert np.abs(one_step - du).max() > 1e-6
+    # ... and on an LTI model the inversion is G^{-1} e in one step
+    linear = nonlinear_nominal_config("ilc_qp")
+    linear["nominal"] = pendulum(SMALL_ANGLE, {**PLANT, "m": 0.95, "b": 0.09})
+    lti = build_experiment(validate(linear, "p")).problem
+    du, residual, steps = lti.invert_nominal(u, e)
+    assert steps == 1
+    assert np.abs(du.reshape(-1) - lti.G.solve(e.reshape(-1))).max() < 1e-12
 
 
 def test_g_at_is_the_derivative_of_the_nominal_lifted_map():
@@ -380,6 +400,74 @@ def test_worked_example_converges():
     result = ilctrack.run(cfg)
     assert result.converged
     assert result.error_history[-1] < 1e-4
-    # each error at most a third of the one before: the mismatch (m 1.2 vs 1.0) sets ~0.2
+    # each error below half the one before (measured: 0.21 ... 0.44)
     errors = result.error_history
     assert all(b < a / 2 for a, b in zip(errors, errors[1:], strict=False)), errors
+
+
+# -- the two-link arm (configs/arm_ilc_qp.yaml): definitions, MIMO, tanh friction -------
+
+
+def arm_rhs(parameters: dict):
+    """The arm of configs/arm_ilc_qp.yaml written again in numpy, for solve_ivp."""
+    m1, m2, l1, l2, g, b, fc, v0 = (
+        parameters[k] for k in ("m1", "m2", "l1", "l2", "g", "b", "fc", "v0")
+    )
+
+    def rhs(s, tau):
+        q1, q2, w1, w2 = s
+        M = np.array(
+            [
+                [(m1 + m2) * l1**2 + m2 * l2**2 + 2 * m2 * l1 * l2 * np.cos(q2),
+                 m2 * l2**2 + m2 * l1 * l2 * np.cos(q2)],
+                [m2 * l2**2 + m2 * l1 * l2 * np.cos(q2), m2 * l2**2],
+            ]
+        )  # fmt: skip
+        hc = m2 * l1 * l2 * np.sin(q2)
+        coriolis = np.array([-hc * (2 * w1 * w2 + w2**2), hc * w1**2])
+        gravity = np.array(
+            [(m1 + m2) * g * l1 * np.cos(q1) + m2 * g * l2 * np.cos(q1 + q2),
+             m2 * g * l2 * np.cos(q1 + q2)]
+        )  # fmt: skip
+        friction = b * np.array([w1, w2]) + fc * np.tanh(np.array([w1, w2]) / v0)
+        acc = np.linalg.solve(M, tau - coriolis - gravity - friction)
+        return [w1, w2, acc[0], acc[1]]
+
+    return rhs
+
+
+@pytest.mark.slow
+def test_arm_converges_under_ilc_qp_and_matches_solve_ivp():
+    cfg = load_config("configs/arm_ilc_qp.yaml")
+    result = ilctrack.run(cfg)
+    errors = result.error_history
+    assert result.converged and errors[-1] < 1e-3 and len(errors) <= 11, errors
+    rhs = arm_rhs(cfg.plant.parameters)
+    u = result.inputs[-1]
+    x = np.asarray(cfg.x0, float)
+    angles = []
+    for k in range(u.shape[0]):
+        sol = solve_ivp(
+            lambda t, s, uk=u[k]: rhs(s, uk), (0.0, cfg.dt), x, method="DOP853",
+            rtol=1e-12, atol=1e-12,
+        )  # fmt: skip
+        x = sol.y[:, -1]
+        angles.append(x[:2])
+    assert np.abs(result.outputs[-1] - np.array(angles)).max() < 1e-6
+
+
+def test_definitions_are_fields_of_their_own():
+    data = yaml.safe_load(open("configs/arm_ilc_qp.yaml"))
+    data["plant"]["definitions"]["M22"] = "m2*l2**2 + payload"
+    with pytest.raises(ValueError, match=r"plant\.definitions\.M22: unknown name 'payload'"):
+        validate(data, "arm")
+    data = yaml.safe_load(open("configs/arm_ilc_qp.yaml"))
+    data["plant"]["outputs"]["joint1"] = "q1 + 1e-12*r1"  # r1 holds tau1
+    with pytest.raises(
+        ValueError, match=r"plant\.outputs\.joint1: an output may not use the input 'tau1'"
+    ):
+        validate(data, "arm")
+    data = yaml.safe_load(open("configs/arm_ilc_qp.yaml"))
+    data["plant"]["definitions"]["q1"] = "0"
+    with pytest.raises(ValueError, match=r"plant\.definitions: 'q1' is declared twice"):
+        validate(data, "arm")

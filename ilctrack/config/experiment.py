@@ -240,6 +240,11 @@ class OdeEquations(_Schema):
     parameters: dict[str, Number] = Field(
         default_factory=dict, description="Parameter names and values, usable in expressions."
     )
+    definitions: dict[str, str | Number] = Field(
+        default_factory=dict,
+        description="Named intermediate expressions, in order (each may use the names "
+        "before it); usable in dynamics and outputs.",
+    )
     dynamics: dict[str, str | Number] = Field(
         description="dx/dt: one expression per state, keyed by the state's name."
     )
@@ -278,6 +283,7 @@ class OdeEquations(_Schema):
             parameters=self.parameters,
             dynamics=self.dynamics,
             outputs=self.outputs,
+            definitions=self.definitions,
             field="",
         )
         return self

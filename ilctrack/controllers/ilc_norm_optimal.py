@@ -72,7 +72,12 @@ def _dense_gain(G: np.ndarray, q: np.ndarray, r: np.ndarray):
     (to move to an operator path, solve G^T Q G + R with conjugate gradients)."""
     H = G.T @ (q[:, None] * G)
     H[np.diag_indices_from(H)] += r
-    factor = scipy.linalg.cho_factor(H, check_finite=False)
+    try:
+        factor = scipy.linalg.cho_factor(H, check_finite=False)
+    except np.linalg.LinAlgError as exc:  # R too small for a G that is (nearly) singular
+        from ilctrack.core.solve import SolverFailure, SolveStatus
+
+        raise SolverFailure("norm-optimal gain", SolveStatus.ILL_CONDITIONED, str(exc)) from None
 
     def apply(e: np.ndarray) -> np.ndarray:
         return scipy.linalg.cho_solve(factor, G.T @ (q * e), check_finite=False)

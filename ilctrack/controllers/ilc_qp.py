@@ -101,8 +101,15 @@ class QPLaw(LearningLaw):
     def update(self, state: State, trial: Trial, measured) -> Update:
         e = lift(trial.e)
         count = int(state["updates"]) + 1
-        if self.problem.linearised:  # a nonlinear model: G of its linearisation at u_k
+        if self.problem.linearised:  # a nonlinear model: eq. 45 on the model itself
             self.G = self.problem.G_at(trial.u)
+            self._check_conditioning(count)
+            du, residual, steps = self.problem.invert_nominal(trial.u, trial.e)
+            return Update(
+                trial.u + du,
+                {"updates": count},
+                {"constraint_residual": residual, "model_newton_steps": float(steps)},
+            )
         du = self.delta(e, count)
         scale = max(float(np.abs(e).max()), np.finfo(float).tiny)
         residual = float(np.abs(self.G.matvec(du) - e).max()) / scale

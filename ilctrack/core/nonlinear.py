@@ -85,13 +85,18 @@ class OdeModel:
         parameters: Mapping[str, float],
         dynamics: Mapping[str, str | float],
         outputs: Mapping[str, str | float],
+        definitions: Mapping[str, str | float] | None = None,
         field: str = "model",
     ) -> OdeModel:
         """The model whose ``dynamics`` (dx/dt, one expression per state, keyed by state)
         and ``outputs`` (one expression per output, keyed by its name) are text in the
-        grammar of :mod:`ilctrack.core.expressions`. ValueError("<field>.<part>: ...")."""
+        grammar of :mod:`ilctrack.core.expressions`; ``definitions`` are named
+        intermediate expressions (a mass matrix entry, a friction torque), in order, each
+        usable by the later ones, the dynamics and the outputs. ValueError("<field>.<part>:
+        ...")."""
         dot = f"{field}." if field else ""  # field "" for a schema that prefixes its own
-        names = _declare(states, inputs, parameters, field)
+        definitions = dict(definitions or {})
+        _declare(states, inputs, parameters, field, definitions)
         x = ca.SX.sym("x", len(states))
         u = ca.SX.sym("u", len(inputs))
         p = ca.SX.sym("p", len(parameters))
@@ -100,6 +105,8 @@ class OdeModel:
             **{s: u[i] for i, s in enumerate(inputs)},
             **{s: p[i] for i, s in enumerate(parameters)},
         }
+        for name, text in definitions.items():
+            symbols[name] = parse_expression(text, symbols, f"{dot}definitions.{name}")
         missing = [s for s in states if s not in dynamics]
         extra = [s for s in dynamics if s not in states]
         if extra:
@@ -121,21 +128,18 @@ class OdeModel:
         xdot = ca.vertcat(
             *[parse_expression(dynamics[s], symbols, f"{dot}dynamics.{s}") for s in states]
         )
-        output_symbols = {k: v for k, v in symbols.items() if k not in inputs}
         y = []
         for name, text in outputs.items():
             where = f"{dot}outputs.{name}"
-            try:
-                y.append(parse_expression(text, output_symbols, where))
-            except ValueError as exc:
-                used = [s for s in inputs if _mentions(text, s)]
-                if used:
-                    raise ValueError(
-                        f"{where}: an output may not use the input {used[0]!r}: ilctrack "
-                        "measures y[k] one sample after u[k] acted (no direct feedthrough)"
-                    ) from None
-                raise exc
-        del names
+            expression = parse_expression(text, symbols, where)
+            used = [s for i, s in enumerate(inputs) if ca.depends_on(expression, u[i])]
+            if used:
+                raise ValueError(
+                    f"{where}: an output may not use the input {used[0]!r} (itself or "
+                    "through a definition): ilctrack measures y[k] one sample after u[k] "
+                    "acted (no direct feedthrough)"
+                )
+            y.append(expression)
         return cls(
             states=tuple(states),
             inputs=tuple(inputs),
@@ -214,21 +218,20 @@ class OdeModel:
         return DiscreteOde(model=self, dt=float(dt), substeps=M)
 
 
-def _mentions(text: object, name: str) -> bool:
-    import re
-
-    return re.search(rf"\b{re.escape(name)}\b", str(text)) is not None
-
-
-def _declare(states, inputs, parameters, field: str) -> list[str]:
+def _declare(states, inputs, parameters, field: str, definitions=()) -> list[str]:
     """Every declared name, or ValueError naming the field of a bad or repeated one."""
     dot = f"{field}." if field else ""
     seen: dict[str, str] = {}
-    groups = (("states", list(states)), ("inputs", list(inputs)), ("parameters", list(parameters)))
+    groups = (
+        ("states", list(states)),
+        ("inputs", list(inputs)),
+        ("parameters", list(parameters)),
+        ("definitions", list(definitions)),
+    )
     from ilctrack.core.expressions import FUNCTIONS
 
     for part, names in groups:
-        if part != "parameters" and not names:
+        if part in ("states", "inputs") and not names:
             raise ValueError(f"{dot}{part}: needs at least one name")
         for name in names:
             if not isinstance(name, str) or not name.isidentifier():

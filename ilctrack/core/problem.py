@@ -22,6 +22,7 @@ import numpy as np
 from ilctrack.core.ltv import DenseLTVLifted, SimulatedLTVLifted, ltv_lifted_operator
 from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.operators import DenseLifted, SimulatedLifted, lifted_operator
+from ilctrack.core.solve import SolverFailure, SolveStatus
 
 if TYPE_CHECKING:
     from ilctrack.core.collocation import CollocationPlan
@@ -79,9 +80,61 @@ class TrackingProblem:
         key = u.tobytes()
         cache = self.__dict__.setdefault("_linearisation", {})
         if cache.get("key") != key:
-            ltv = self.nominal.linearise(u, self.x0)
+            with np.errstate(all="ignore"):
+                ltv = self.nominal.linearise(u, self.x0)
+            finite = [np.isfinite(M).all() for M in (ltv.A, ltv.B, ltv.C, ltv.states)]
+            if not all(finite):
+                raise SolverFailure(
+                    "linearisation of the nominal model",
+                    SolveStatus.ERROR,
+                    "its trajectory under the current input, or its Jacobians along it, is "
+                    "not finite (the model escapes): no G to learn with",
+                )
             cache.update(key=key, G=ltv_lifted_operator(ltv, self.representation))
         return cache["G"]
+
+    def invert_nominal(
+        self, u: np.ndarray, e: np.ndarray, *, max_steps: int = 30, rtol: float = 1e-10
+    ) -> tuple[np.ndarray, float, int]:
+        """``du`` with ``y_n(u + du) = y_n(u) + e`` on a nonlinear nominal model ``y_n``:
+        the constraint of ILC-QP (paper eq. 45, ``G du = e``) on the model itself rather
+        than on its linearisation at ``u``. Newton's method on the model, so no plant trial:
+        each step solves ``G_at(v) s = target - y_n(v)`` (the LTV operator at the current
+        iterate ``v``) and halves ``s`` until the residual's max-norm falls (backtracking).
+        Stops when the residual is at most ``rtol`` max|e|, or after ``max_steps``; a step
+        that no halving makes reduce the residual is a SolverFailure. For an LTI model the
+        first step is exact. Returns ``du`` ``(N, ninputs)``, the residual relative to
+        max|e| and the number of Newton steps."""
+        m = self.nominal.ninputs
+        u = np.asarray(u, dtype=float)
+        with np.errstate(all="ignore"):
+            y_u = self.nominal.simulate(u, self.x0)[1]
+        target = y_u + e
+        size = max(float(np.abs(e).max()), np.finfo(float).tiny)
+        v, residual = u.copy(), np.asarray(e, dtype=float)
+        error = float(np.abs(residual).max())
+        steps = 0
+        while steps < max_steps and error > rtol * size:
+            direction = self.G_at(v).solve(residual.reshape(-1)).reshape(-1, m)
+            fraction = 1.0
+            while True:
+                candidate = v + fraction * direction
+                with np.errstate(all="ignore"):
+                    trial = target - self.nominal.simulate(candidate, self.x0)[1]
+                trial_error = float(np.abs(trial).max())
+                if trial_error < error:  # NaN compares False: halve
+                    break
+                fraction /= 2
+                if fraction < 1e-6:
+                    raise SolverFailure(
+                        "nonlinear model inversion",
+                        SolveStatus.INACCURATE,
+                        f"after {steps} Newton steps no step along the linearisation reduces "
+                        f"the model's residual ({error / size:.2e} of max|e_k|)",
+                    )
+            v, residual, error = candidate, trial, trial_error
+            steps += 1
+        return v - u, error / size, steps
 
     @property
     def dense(self) -> bool:
