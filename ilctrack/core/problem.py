@@ -76,9 +76,17 @@ class TrackingProblem:
         input asked."""
         if not self.linearised:
             return self.G
+        ltv, cache = self._linearisation(u)
+        if "G" not in cache:
+            cache["G"] = ltv_lifted_operator(ltv, self.representation)
+        return cache["G"]
+
+    def _linearisation(self, u: np.ndarray):
+        """The LTV model along the nominal trajectory under ``u`` (the last one kept), and
+        the cache entry that holds it."""
         u = np.ascontiguousarray(u, dtype=float)
         key = u.tobytes()
-        cache = self.__dict__.setdefault("_linearisation", {})
+        cache = self.__dict__.setdefault("_linearisation_cache", {})
         if cache.get("key") != key:
             with np.errstate(all="ignore"):
                 ltv = self.nominal.linearise(u, self.x0)
@@ -90,8 +98,9 @@ class TrackingProblem:
                     "its trajectory under the current input, or its Jacobians along it, is "
                     "not finite (the model escapes): no G to learn with",
                 )
-            cache.update(key=key, G=ltv_lifted_operator(ltv, self.representation))
-        return cache["G"]
+            cache.clear()
+            cache.update(key=key, ltv=ltv)
+        return cache["ltv"], cache
 
     def invert_nominal(
         self, u: np.ndarray, e: np.ndarray, *, max_steps: int = 30, rtol: float = 1e-10
@@ -99,8 +108,9 @@ class TrackingProblem:
         """``du`` with ``y_n(u + du) = y_n(u) + e`` on a nonlinear nominal model ``y_n``:
         the constraint of ILC-QP (paper eq. 45, ``G du = e``) on the model itself rather
         than on its linearisation at ``u``. Newton's method on the model, so no plant trial:
-        each step solves ``G_at(v) s = target - y_n(v)`` (the LTV operator at the current
-        iterate ``v``) and halves ``s`` until the residual's max-norm falls (backtracking).
+        each step solves ``G_at(v) s = target - y_n(v)`` (the LTV linearisation at the
+        current iterate ``v``, by its inverse system: O(N nstates^2), whatever the
+        representation) and halves ``s`` until the residual's max-norm falls (backtracking).
         Stops when the residual is at most ``rtol`` max|e|, or after ``max_steps``; a step
         that no halving makes reduce the residual is a SolverFailure. For an LTI model the
         first step is exact. Returns ``du`` ``(N, ninputs)``, the residual relative to
@@ -115,7 +125,11 @@ class TrackingProblem:
         error = float(np.abs(residual).max())
         steps = 0
         while steps < max_steps and error > rtol * size:
-            direction = self.G_at(v).solve(residual.reshape(-1)).reshape(-1, m)
+            if self.linearised:
+                step_operator = SimulatedLTVLifted(self._linearisation(v)[0])
+            else:
+                step_operator = self.G
+            direction = step_operator.solve(residual.reshape(-1)).reshape(-1, m)
             fraction = 1.0
             while True:
                 candidate = v + fraction * direction
