@@ -1,8 +1,8 @@
 # yaml-language-server: $schema=../docs/config.schema.json
-# A nonlinear pendulum (issue 18) under ILC-QP learning on the linearisation of a wrong
-# model: before each update the nominal model is linearised along the trajectory it
-# predicts for the current input (ilctrack.core.problem.TrackingProblem.G_at), and
-# du = G_t^{-1} e_k is applied by the inverse LTV system.
+# A nonlinear pendulum (issue 18) under ILC-QP on a wrong nonlinear model: each update
+# solves eq. 45 on the model, y_n(u_k + du) = y_n(u_k) + e_k, by Newton steps on its
+# linearisation along the trajectory it predicts (TrackingProblem.invert_nominal), with no
+# extra plant trial (docs/nonlinear.md).
 name: pendulum_ilc_qp
 dt: 0.02                # s
 duration: 3.0           # s, N = 150 steps
