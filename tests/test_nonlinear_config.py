@@ -471,3 +471,20 @@ def test_definitions_are_fields_of_their_own():
     data["plant"]["definitions"]["q1"] = "0"
     with pytest.raises(ValueError, match=r"plant\.definitions: 'q1' is declared twice"):
         validate(data, "arm")
+
+
+def test_operator_and_dense_linearisations_give_the_same_learning():
+    """Above the dense size the LTV G is simulated (norm-optimal: conjugate gradients on
+    G^T Q G + R); forced here on a short trial, it must learn what the dense G learns.
+    (R = 1e-3 keeps G^T Q G + R well enough conditioned that CG's residual tolerance of
+    1e-10 bounds the input's error: measured 1e-8 relative; at R = 1e-6 it is 8e-6.)"""
+    results = {}
+    for representation in ("lifted", "operator"):
+        data = nonlinear_nominal_config("ilc_norm_optimal", max_iterations=3, R=1e-3)
+        data["nominal"]["representation"] = representation
+        results[representation] = ilctrack.run(validate(data, "pendulum"))
+    dense, operator = results["lifted"], results["operator"]
+    assert np.abs(dense.inputs - operator.inputs).max() < 1e-6 * np.abs(dense.inputs).max()
+    gradient = nonlinear_nominal_config("ilc_gradient", max_iterations=4)
+    errors = ilctrack.run(validate(gradient, "pendulum")).error_history
+    assert all(b < a for a, b in zip(errors, errors[1:], strict=False)), errors
