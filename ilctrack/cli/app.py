@@ -734,6 +734,12 @@ def _print_contraction(report) -> None:
             "(T_actual on the plant, T_nominal on the nominal model)",
             markup=False,
         )
+    if report.system == "linearisation":
+        out.print(
+            "G: the plant and the nominal model linearised along trial 0's input (a "
+            "nonlinear model): a local statement, for small errors near that trajectory",
+            markup=False,
+        )
     if report.frequency is not None:
         import math
 

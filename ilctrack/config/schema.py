@@ -7,7 +7,7 @@ with the laws (``check``) and in :mod:`ilctrack.experiment.build`.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag
 
@@ -52,6 +52,11 @@ class Schema(BaseModel):
 
 class ScoredConfig(Schema):
     """What every controller shares: when a trial counts as on target."""
+
+    # whether the law runs on a nonlinear nominal model (kind: ode): on its linearisation
+    # along the predicted trajectory (model-based laws), or on its dimensions alone
+    # (model-free laws); a law declares it in its own config model
+    nonlinear_nominal: ClassVar[bool] = False
 
     tolerance: Number = Field(0.01, gt=0, description="Converged when norm(e) < tolerance.")
     norm: NormName = Field(

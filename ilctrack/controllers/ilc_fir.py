@@ -20,7 +20,7 @@ Lifted, du = L e with L block banded Toeplitz: ``taps[j]`` on block diagonal ``l
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 from pydantic import Field
@@ -37,6 +37,7 @@ class ILCFIRConfig(LearningConfig):
     """FIR-filter ILC: u_{k+1} = Q(u_k + L e_k), (L e)[t] = sum_j taps[j] e[t + lead - j]."""
 
     kind: Literal["ilc_fir"] = "ilc_fir"
+    nonlinear_nominal: ClassVar[bool] = True  # see ScoredConfig
     taps: list[ScalarOrMatrix] = Field(
         min_length=1,
         description="The learning filter's taps, lag 0 first: each a scalar (times I) or "

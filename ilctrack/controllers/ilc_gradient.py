@@ -16,7 +16,7 @@ model.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import scipy.sparse.linalg
@@ -35,6 +35,7 @@ class ILCGradientConfig(LearningConfig):
     """Gradient ILC: du = beta G_nominal^T e_k, beta = beta_fraction / sigma_max(G)^2."""
 
     kind: Literal["ilc_gradient"] = "ilc_gradient"
+    nonlinear_nominal: ClassVar[bool] = True  # see ScoredConfig
     beta_fraction: Number = Field(
         1.0,
         gt=0,
@@ -69,6 +70,7 @@ class GradientLaw:
         self.G = problem.lifted_for("adjoint")  # dense or simulated: the measured crossover
         self.init = init
         self.max_trials = max_iterations + 1
+        self.beta_fraction = beta_fraction
         sigma = largest_singular_value(self.G)
         self.beta_max = 2.0 / sigma**2
         self.beta = beta_fraction / sigma**2
@@ -81,6 +83,10 @@ class GradientLaw:
         return ()
 
     def update(self, state: State, trial: Trial, measured) -> Update:
+        if self.problem.linearised:  # a nonlinear model: G of its linearisation at u_k
+            self.G = self.problem.G_at(trial.u)
+            sigma = largest_singular_value(self.G)
+            self.beta_max, self.beta = 2.0 / sigma**2, self.beta_fraction / sigma**2
         du = self.beta * self.G.rmatvec(lift(trial.e))
         return Update(
             trial.u + unlift(du, self._ninputs),

@@ -62,7 +62,7 @@ Diagnostics per update: ``step_size`` alpha_k; with ``bb_safeguarded`` also
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 from pydantic import Field
@@ -80,6 +80,7 @@ class ILCMFConfig(LearningConfig):
     """Model-free ILC: adjoint by a time-reversed trial, Barzilai-Borwein step (eq. 37-43)."""
 
     kind: Literal["ilc_mf"] = "ilc_mf"
+    nonlinear_nominal: ClassVar[bool] = True  # see ScoredConfig
     max_iterations: Integer = Field(200, ge=0, description="Most learning updates.")
     initial_step: Number = Field(
         0.01, gt=0, description="alpha on the first update and when BB fails (eq. 43)."

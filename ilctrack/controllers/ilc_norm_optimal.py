@@ -33,7 +33,7 @@ nominal model's prediction of the next error.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import scipy.linalg
@@ -52,6 +52,7 @@ class ILCNormOptimalConfig(LearningConfig):
     """Norm-optimal ILC: du = (G^T Q G + R + S)^{-1} (G^T Q e_k - S u_k) on the nominal model."""
 
     kind: Literal["ilc_norm_optimal"] = "ilc_norm_optimal"
+    nonlinear_nominal: ClassVar[bool] = True  # see ScoredConfig
     Q: Levels = Field(1.0, description="Error weight: one number or one per output (> 0).")
     R: Levels = Field(1e-6, description="Input-change weight: one number or one per input (> 0).")
     S: Levels = Field(
@@ -87,10 +88,43 @@ def _dense_gain(G: np.ndarray, q: np.ndarray, r: np.ndarray, s: np.ndarray):
     ``q``, ``r``, ``s`` are the lifted diagonal weights."""
     H = G.T @ (q[:, None] * G)
     H[np.diag_indices_from(H)] += r + s
-    factor = scipy.linalg.cho_factor(H, check_finite=False)
+    try:
+        factor = scipy.linalg.cho_factor(H, check_finite=False)
+    except np.linalg.LinAlgError as exc:  # R too small for a G that is (nearly) singular
+        from ilctrack.core.solve import SolverFailure, SolveStatus
+
+        raise SolverFailure("norm-optimal gain", SolveStatus.ILL_CONDITIONED, str(exc)) from None
 
     def apply(e: np.ndarray, u: np.ndarray) -> np.ndarray:
         return scipy.linalg.cho_solve(factor, G.T @ (q * e) - s * u, check_finite=False)
+
+    return apply
+
+
+def _operator_gain(
+    G, q: np.ndarray, r: np.ndarray, s: np.ndarray, rtol: float = 1e-10, maxiter: int = 1000
+):
+    """``apply(e, u)`` returns du = (G^T Q G + R + S)^{-1} (G^T Q e - S u) by conjugate
+    gradients on G's matvec and rmatvec (the LTV G of a nonlinear model above the dense
+    size, whose Riccati sweep would be time-varying); SolverFailure (inaccurate) short of
+    ``rtol``."""
+    import scipy.sparse.linalg as spla
+
+    from ilctrack.core.solve import SolverFailure, SolveStatus
+
+    n = G.shape[1]
+    normal = spla.LinearOperator(
+        (n, n), matvec=lambda x: G.rmatvec(q * G.matvec(x)) + (r + s) * x, dtype=float
+    )
+
+    def apply(e: np.ndarray, u: np.ndarray) -> np.ndarray:
+        rhs = G.rmatvec(q * e) - s * u
+        du, info = spla.cg(normal, rhs, rtol=rtol, atol=0.0, maxiter=maxiter)
+        if info != 0:
+            raise SolverFailure(
+                "norm-optimal update (CG)", SolveStatus.INACCURATE, f"no convergence in {maxiter}"
+            )
+        return du
 
     return apply
 
@@ -191,6 +225,8 @@ class NormOptimalLaw:
         self.s = lifted_weights(S, model.ninputs, N)
         if problem.dense_for("normal"):
             self._gain = _dense_gain(self.G.matrix, self.q, self.r, self.s)
+        elif problem.linearised:
+            self._gain = _operator_gain(self.G, self.q, self.r, self.s)
         else:
             self._gain = _riccati_gain(problem.nominal, N, self.q, self.r, self.s)
         self._ninputs = model.ninputs
@@ -203,6 +239,12 @@ class NormOptimalLaw:
 
     def update(self, state: State, trial: Trial, measured) -> Update:
         e = lift(trial.e)
+        if self.problem.linearised:  # a nonlinear model: G of its linearisation at u_k
+            self.G = self.problem.G_at(trial.u)
+            if self.problem.dense:
+                self._gain = _dense_gain(self.G.matrix, self.q, self.r, self.s)
+            else:
+                self._gain = _operator_gain(self.G, self.q, self.r, self.s)
         du = self._gain(e, lift(trial.u))
         predicted = e - self.G.matvec(du)
         size = float(np.sqrt(e @ (self.q * e)))

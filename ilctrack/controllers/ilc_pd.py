@@ -25,7 +25,7 @@ states the frequency-domain criterion (:mod:`ilctrack.criterion.frequency`).
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 from pydantic import Field
@@ -42,6 +42,7 @@ class ILCPDConfig(LearningConfig):
     """P/PD-type ILC: u_{k+1}[t] = u_k[t] + kp e_k[t+lead] + kd (e_k[t+lead] - e_k[t+lead-1])."""
 
     kind: Literal["ilc_pd"] = "ilc_pd"
+    nonlinear_nominal: ClassVar[bool] = True  # see ScoredConfig
     kp: ScalarOrMatrix = Field(
         description="Proportional learning gain: a scalar (times I) or ninputs x noutputs."
     )

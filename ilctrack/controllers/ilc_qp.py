@@ -14,7 +14,7 @@ met eq. 45.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 from pydantic import Field
@@ -38,6 +38,7 @@ class ILCQPConfig(LearningConfig):
     """ILC with du = argmin du^T du s.t. G_nominal du = e_k (paper eq. 26-31)."""
 
     kind: Literal["ilc_qp"] = "ilc_qp"
+    nonlinear_nominal: ClassVar[bool] = True  # see ScoredConfig
     solver: Literal["direct", "clarabel", "osqp", "scs"] = Field(
         "direct",
         description="direct: G_nominal^+ e_k from a factorisation made once; "
@@ -97,7 +98,7 @@ class QPLaw(LearningLaw):
 
     def delta(self, e: np.ndarray, update: int) -> np.ndarray:
         """du of eq. 45 for the lifted error ``e``."""
-        if update == 1:
+        if update == 1 or self.problem.linearised:
             self._check_conditioning(update)
         if self.solver == "direct":
             return self.G.solve(e)
@@ -108,6 +109,15 @@ class QPLaw(LearningLaw):
     def update(self, state: State, trial: Trial, measured) -> Update:
         e = lift(trial.e)
         count = int(state["updates"]) + 1
+        if self.problem.linearised:  # a nonlinear model: eq. 45 on the model itself
+            self.G = self.problem.G_at(trial.u)
+            self._check_conditioning(count)
+            du, residual, steps = self.problem.invert_nominal(trial.u, trial.e)
+            return Update(
+                trial.u + du,
+                {"updates": count},
+                {"constraint_residual": residual, "model_newton_steps": float(steps)},
+            )
         du = self.delta(e, count)
         scale = max(float(np.abs(e).max()), np.finfo(float).tiny)
         residual = float(np.abs(self.G.matvec(du) - e).max()) / scale
@@ -120,8 +130,21 @@ class QPLaw(LearningLaw):
 
 def check(params: Config, problem: TrackingProblem) -> None:
     model = problem.nominal
-    check_invertible_lifted(model, problem.N, "ilc_qp", square=False)
     m, p, N = model.ninputs, model.noutputs, problem.N
+    if problem.linearised:  # a nonlinear model: its linearisation along the zero input
+        if m != p:
+            raise ValueError(
+                f"controller.kind: ilc_qp on a nonlinear nominal model inverts its "
+                f"linearisation, which needs ninputs = noutputs, got {m} and {p}"
+            )
+        problem.G.model.markov_check()
+        if params.solver != "direct":
+            raise ValueError(
+                "controller.solver: ILC-QP on a nonlinear nominal model solves each update "
+                "on its linearisation directly: use solver: direct"
+            )
+    else:
+        check_invertible_lifted(model, problem.N, "ilc_qp", square=False)
     if params.solver != "direct":
         DenseLifted.check_dense(N, m, p, f"ilc_qp with solver {params.solver}")
     if not problem.dense_for("solve") and m != p:

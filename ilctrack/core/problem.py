@@ -2,6 +2,13 @@
 
 A controller gets the nominal model, the reference, the initial state and the input
 limits. It never gets the actual plant; see :mod:`ilctrack.experiment.plant`.
+
+The nominal model is LTI (:class:`~ilctrack.core.models.DiscreteStateSpace`) or nonlinear
+(:class:`~ilctrack.core.nonlinear.DiscreteOde`, ``kind: ode``). A model-based law asks
+:meth:`TrackingProblem.G_at` for the lifted operator at its current input: the constant
+``G`` of eq. 17 for an LTI model, and for a nonlinear one the lifted LTV operator of the
+linearisation along the trajectory the model predicts for that input, from ``x0``
+(:mod:`ilctrack.core.ltv`): ``y(u + du) = y(u) + G_at(u) du + O(|du|^2)``.
 """
 
 from __future__ import annotations
@@ -12,16 +19,19 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ilctrack.core.ltv import DenseLTVLifted, SimulatedLTVLifted, ltv_lifted_operator
 from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.operators import DenseLifted, SimulatedLifted, lifted_operator, prefers_dense
+from ilctrack.core.solve import SolverFailure, SolveStatus
 
 if TYPE_CHECKING:
     from ilctrack.core.collocation import CollocationPlan
+    from ilctrack.core.nonlinear import DiscreteOde  # casadi: imported where it is used
 
 
 @dataclass(frozen=True)
 class TrackingProblem:
-    nominal: DiscreteStateSpace
+    nominal: DiscreteStateSpace | DiscreteOde
     reference: np.ndarray  # (N, noutputs), see ilctrack.core.signals
     x0: np.ndarray  # (nstates,)
     input_limits: tuple[float, float] | None
@@ -46,10 +56,99 @@ class TrackingProblem:
     def dt(self) -> float:
         return self.nominal.dt
 
+    @property
+    def linearised(self) -> bool:
+        """Whether the nominal model is nonlinear, so that G depends on the input."""
+        return not isinstance(self.nominal, DiscreteStateSpace)
+
     @cached_property
-    def G(self) -> DenseLifted | SimulatedLifted:
-        """G_nominal of paper eq. 17 as an operator (built on first use)."""
+    def G(self) -> DenseLifted | SimulatedLifted | DenseLTVLifted | SimulatedLTVLifted:
+        """G_nominal of paper eq. 17 as an operator (built on first use); for a nonlinear
+        model, the linearisation along the zero input (``G_at(0)``)."""
+        if self.linearised:
+            return self.G_at(np.zeros((self.N, self.nominal.ninputs)))
         return lifted_operator(self.nominal, self.N, self.representation)
+
+    def G_at(self, u: np.ndarray):
+        """The lifted operator at the input ``u`` ``(N, ninputs)``: ``G`` for an LTI model;
+        for a nonlinear one, the LTV operator of the model linearised along its own
+        trajectory from ``x0`` under ``u`` (module docstring), remembered for the last
+        input asked."""
+        if not self.linearised:
+            return self.G
+        ltv, cache = self._linearisation(u)
+        if "G" not in cache:
+            cache["G"] = ltv_lifted_operator(ltv, self.representation)
+        return cache["G"]
+
+    def _linearisation(self, u: np.ndarray):
+        """The LTV model along the nominal trajectory under ``u`` (the last one kept), and
+        the cache entry that holds it."""
+        u = np.ascontiguousarray(u, dtype=float)
+        key = u.tobytes()
+        cache = self.__dict__.setdefault("_linearisation_cache", {})
+        if cache.get("key") != key:
+            with np.errstate(all="ignore"):
+                ltv = self.nominal.linearise(u, self.x0)
+            finite = [np.isfinite(M).all() for M in (ltv.A, ltv.B, ltv.C, ltv.states)]
+            if not all(finite):
+                raise SolverFailure(
+                    "linearisation of the nominal model",
+                    SolveStatus.ERROR,
+                    "its trajectory under the current input, or its Jacobians along it, is "
+                    "not finite (the model escapes): no G to learn with",
+                )
+            cache.clear()
+            cache.update(key=key, ltv=ltv)
+        return cache["ltv"], cache
+
+    def invert_nominal(
+        self, u: np.ndarray, e: np.ndarray, *, max_steps: int = 30, rtol: float = 1e-10
+    ) -> tuple[np.ndarray, float, int]:
+        """``du`` with ``y_n(u + du) = y_n(u) + e`` on a nonlinear nominal model ``y_n``:
+        the constraint of ILC-QP (paper eq. 45, ``G du = e``) on the model itself rather
+        than on its linearisation at ``u``. Newton's method on the model, so no plant trial:
+        each step solves ``G_at(v) s = target - y_n(v)`` (the LTV linearisation at the
+        current iterate ``v``, by its inverse system: O(N nstates^2), whatever the
+        representation) and halves ``s`` until the residual's max-norm falls (backtracking).
+        Stops when the residual is at most ``rtol`` max|e|, or after ``max_steps``; a step
+        that no halving makes reduce the residual is a SolverFailure. For an LTI model the
+        first step is exact. Returns ``du`` ``(N, ninputs)``, the residual relative to
+        max|e| and the number of Newton steps."""
+        m = self.nominal.ninputs
+        u = np.asarray(u, dtype=float)
+        with np.errstate(all="ignore"):
+            y_u = self.nominal.simulate(u, self.x0)[1]
+        target = y_u + e
+        size = max(float(np.abs(e).max()), np.finfo(float).tiny)
+        v, residual = u.copy(), np.asarray(e, dtype=float)
+        error = float(np.abs(residual).max())
+        steps = 0
+        while steps < max_steps and error > rtol * size:
+            if self.linearised:
+                step_operator = SimulatedLTVLifted(self._linearisation(v)[0])
+            else:
+                step_operator = self.G
+            direction = step_operator.solve(residual.reshape(-1)).reshape(-1, m)
+            fraction = 1.0
+            while True:
+                candidate = v + fraction * direction
+                with np.errstate(all="ignore"):
+                    trial = target - self.nominal.simulate(candidate, self.x0)[1]
+                trial_error = float(np.abs(trial).max())
+                if trial_error < error:  # NaN compares False: halve
+                    break
+                fraction /= 2
+                if fraction < 1e-6:
+                    raise SolverFailure(
+                        "nonlinear model inversion",
+                        SolveStatus.INACCURATE,
+                        f"after {steps} Newton steps no step along the linearisation reduces "
+                        f"the model's residual ({error / size:.2e} of max|e_k|)",
+                    )
+            v, residual, error = candidate, trial, trial_error
+            steps += 1
+        return v - u, error / size, steps
 
     @property
     def dense(self) -> bool:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +21,7 @@ from ilctrack.config.experiment import (
     CsvReference,
     ExperimentConfig,
     FigureEight,
+    OdeEquations,
     SampledReference,
     WaypointPath,
 )
@@ -35,6 +37,9 @@ from ilctrack.experiment.plant import PlantDisturbance
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.core.solve import SolverFailure
 from ilctrack.core.reference import MAX_CSV_BYTES, figure_eight, paper_circle, read_csv_reference, waypoint_path
+
+if TYPE_CHECKING:  # casadi is imported only where a kind: ode model is built
+    from ilctrack.core.nonlinear import DiscreteOde
 
 # What the trial history of one run may take in memory (inputs and outputs of every trial,
 # kept twice while the result is assembled). Past FULL_HISTORY_BYTES only the first and the
@@ -57,7 +62,8 @@ FILTER_DC_TOLERANCE = 1e-6
 class Experiment:
     config: ExperimentConfig
     problem: TrackingProblem  # what the controller sees: the nominal model
-    plant_model: DiscreteStateSpace | None  # the actual plant, for the trial source only
+    # the actual plant, for the trial source only (DiscreteOde: a nonlinear kind: ode)
+    plant_model: DiscreteStateSpace | DiscreteOde | None
     spec: LawSpec
     disturbance: PlantDisturbance | None = None  # for the trial source only
 
@@ -70,7 +76,7 @@ class Experiment:
         """The plant's initial state (zeros of its own size when x0 is left out)."""
         return self.config.plant_initial_state()
 
-    def actual_plant(self, what: str) -> DiscreteStateSpace:
+    def actual_plant(self, what: str) -> DiscreteStateSpace | DiscreteOde:
         """The plant's model, or ValueError("plant: ...") for a learning-only config."""
         if self.plant_model is None:
             raise ValueError(
@@ -137,9 +143,48 @@ def collocation_plan(cfg: ExperimentConfig, nstates: int) -> CollocationPlan | N
     )
 
 
-def discrete_model(model, dt: float, field: str) -> DiscreteStateSpace:
+def ode_discrete_model(
+    model: OdeEquations, dt: float, x0: np.ndarray, field: str
+) -> DiscreteStateSpace | DiscreteOde:
+    """A ``kind: ode`` model at dt: the exact ZOH of its Jacobians when it is linear (the
+    same experiment as the matrix form), the RK4 ZOH discretisation otherwise
+    (:mod:`ilctrack.core.nonlinear`). ValueError("<field>.dynamics.<state>: ...") when f
+    or its Jacobian is not finite at x0 (with u = 0), or h for ``outputs``."""
+    ode = model.ode_model()
+    if x0.shape != (ode.nstates,):
+        x0 = np.zeros(ode.nstates)  # the plant's own rest state (x0 left out)
+    u0 = np.zeros(ode.ninputs)
+    with np.errstate(all="ignore"):
+        xdot, y = ode.evaluate(x0, u0)
+        A, B, C = ode.jacobians(x0, u0)
+    for i, state in enumerate(ode.states):
+        for what, values in (("value", xdot[i : i + 1]), ("derivative", np.r_[A[i], B[i]])):
+            if not np.all(np.isfinite(values)):
+                raise ValueError(
+                    f"{field}.dynamics.{state}: its {what} at x0 = {x0.tolist()} (u = 0) is "
+                    "not finite; check the expression (a division by zero, log or sqrt of "
+                    "a non-positive number?)"
+                )
+    for i, name in enumerate(ode.outputs):
+        if not (np.isfinite(y[i]) and np.all(np.isfinite(C[i]))):
+            raise ValueError(
+                f"{field}.outputs.{name}: its value or derivative at x0 = {x0.tolist()} is "
+                "not finite; check the expression"
+            )
+    if ode.is_linear:
+        linear = ode.state_space()
+        return discretize(linear.A, linear.B, linear.C, dt, field)
+    return ode.discretize(dt, substeps=model.substeps, x0=x0)
+
+
+def discrete_model(model, dt: float, field: str, x0: np.ndarray | None = None):
     """A config's model at the sample time dt: ZOH of a continuous one (paper eq. 11-12),
-    or a discrete one as given (its own dt must be the config's)."""
+    or a discrete one as given (its own dt must be the config's); a ``kind: ode`` model by
+    :func:`ode_discrete_model` (from ``x0``)."""
+    if isinstance(model, OdeEquations):
+        return ode_discrete_model(
+            model, dt, np.zeros(model.nstates) if x0 is None else np.asarray(x0, float), field
+        )
     A, B, C = model.state_space()
     if model.dt is None:
         return discretize(A, B, C, dt, field)
@@ -243,6 +288,27 @@ def _check_filter_works(q_filter, dt: float, N: int) -> None:
         )
 
 
+def check_nonlinear_nominal(cfg: ExperimentConfig, spec: LawSpec) -> None:
+    """ValueError("nominal: ...") unless the law can run on a nonlinear nominal model: the
+    model-based laws that learn on its linearisation along the trajectory it predicts for
+    the current input (TrackingProblem.G_at) and the model-free ones, which use only its
+    dimensions, declare so (their config's ``nonlinear_nominal``)."""
+    from ilctrack.controllers import REGISTRY
+
+    label = spec.label_for(cfg.controller)
+    if not cfg.controller.nonlinear_nominal:
+        able = [k for k, s in REGISTRY.items() if s.config.nonlinear_nominal]
+        raise ValueError(
+            f"nominal: {label} needs a linear nominal model, and this one (kind: ode) is "
+            f"nonlinear; on a nonlinear model ilctrack runs {', '.join(able)}"
+        )
+    if cfg.controller.collocation_use() is not None:
+        raise ValueError(
+            f"controller.init: {label} with init: dc plans by direct collocation on a linear "
+            "model, and the nominal model (kind: ode) is nonlinear: use init: zeros"
+        )
+
+
 def build_experiment(cfg: ExperimentConfig) -> Experiment:
     """The built experiment of ``cfg`` (made once per config object and kept on it)."""
     built = cfg._built
@@ -272,8 +338,12 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
                 "init: zeros, a shorter trial or a longer dt"
             )
     # Every controller and the plant run on the ZOH discretisation (paper eq. 11-12).
-    plant = None if cfg.plant is None else discrete_model(cfg.plant, cfg.dt, "plant")
-    nominal = discrete_model(cfg.nominal, cfg.dt, "nominal")
+    plant = (
+        None
+        if cfg.plant is None
+        else discrete_model(cfg.plant, cfg.dt, "plant", cfg.plant_initial_state())
+    )
+    nominal = discrete_model(cfg.nominal, cfg.dt, "nominal", cfg.initial_state())
     problem = TrackingProblem(
         nominal=nominal,
         reference=sample_reference(cfg),
@@ -289,6 +359,8 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
             f"{N * p}x{N * m} for N = {N}; at most {MAX_LIFTED} rows and columns: use "
             "representation operator (or auto)"
         )
+    if not isinstance(nominal, DiscreteStateSpace):
+        check_nonlinear_nominal(cfg, spec)
     try:
         spec.check(cfg.controller, problem)
     except SolverFailure as exc:
