@@ -1025,19 +1025,33 @@ def sweep(
             show_default=False,
         ),
     ] = None,
+    worker_timeout: Annotated[
+        float,
+        typer.Option(
+            "--worker-timeout",
+            min=0.1,
+            max=86400,
+            metavar="SECONDS",
+            help="With --scheduler: how long to wait for a worker to join.",
+        ),
+    ] = 60.0,
     quiet: Quiet = False,
     as_json: AsJson = False,
 ) -> None:
     """Run a config over a grid or random draws of dotted keys, on Dask, into one table
     (sweep.parquet, sweep.csv), summary.md and the convergence-map figures."""
-    from ilctrack.sweeps.spec import load_sweep
     from ilctrack.sweeps.run import (
+        ClusterFailed,
         NotASweepFolder,
         SchedulerUnreachable,
+        SweepMismatch,
+        SweepProgress,
         new_sweep_folder,
         read_sweep_file,
         run_sweep,
+        versions_text,
     )
+    from ilctrack.sweeps.spec import CorruptPoint, load_sweep
 
     if workers is not None and scheduler is not None:
         raise fail("sweep: --workers is for the local cluster; not with --scheduler")
@@ -1059,27 +1073,52 @@ def sweep(
         _check_writable(results_dir)
         folder = new_sweep_folder(results_dir, spec.name)
     # Not _exit_on_interrupt: a Ctrl-C keeps every finished point, and says how to resume.
-    kept = (
-        f"interrupted: finished points are kept in {printable(str(folder))}; "
-        f"continue with: ilctrack sweep --resume {printable(str(folder))}"
-    )
+    progress = SweepProgress()
+
+    def interrupted() -> typer.Exit:
+        where = printable(str(folder))
+        if progress.tables:
+            message = (
+                f"interrupted: every point and the table are written in {where} "
+                f"(a figure may be missing: ilctrack sweep --resume {where} draws them)"
+            )
+        else:
+            message = (
+                f"interrupted: finished points are kept in {where}; no table written; "
+                f"continue with: ilctrack sweep --resume {where}"
+            )
+        err.print(message, markup=False)
+        _REPORTED.append(message)  # main() adds no "no result written" after it
+        return typer.Exit(INTERRUPTED)
+
     try:
         with _sweep_progress(spec.name, len(spec.points), quiet or as_json) as on_point:
             outcome = run_sweep(
-                spec, folder, workers=workers, scheduler=scheduler, on_point=on_point
+                spec,
+                folder,
+                workers=workers,
+                scheduler=scheduler,
+                on_point=on_point,
+                worker_timeout=worker_timeout,
+                progress=progress,
             )
     except KeyboardInterrupt:
-        err.print(kept, markup=False)
-        raise typer.Exit(INTERRUPTED) from None
-    except SchedulerUnreachable as exc:
+        raise interrupted() from None
+    except (SchedulerUnreachable, ClusterFailed) as exc:
+        _forget_new_folder(folder, resume)
         raise fail(str(exc), 1) from None
+    except (SweepMismatch, CorruptPoint) as exc:
+        _forget_new_folder(folder, resume)
+        raise fail(str(exc)) from None
     except Exception as exc:
         if _after_interrupt(exc):  # clean-up that failed while a Ctrl-C was handled
-            err.print(kept, markup=False)
-            raise typer.Exit(INTERRUPTED) from None
+            raise interrupted() from None
         if isinstance(exc, OSError):
             raise fail(f"sweep: cannot write under {folder}: {exc.strerror or exc}", 1) from None
         raise
+    mixed = versions_text(outcome.rows)
+    if mixed:
+        err.print(f"note: {printable(mixed)}", markup=False)
     statuses = ", ".join(f"{n} {s}" for s, n in sorted(outcome.statuses.items()))
     if as_json:
         _emit_json(
@@ -1100,6 +1139,18 @@ def sweep(
             soft_wrap=True,
         )
         out.print(f"written: {printable(str(outcome.folder))}", markup=False)
+
+
+def _forget_new_folder(folder: Path, resume: Path | None) -> None:
+    """Remove the sweep folder this command made when nothing was computed into it (the
+    scheduler could not be reached): a new folder only, never one given to --resume."""
+    if resume is not None:
+        return
+    import shutil
+
+    points = folder / "points"
+    if not points.is_dir() or not any(points.glob("[!.]*.json")):
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def main() -> None:

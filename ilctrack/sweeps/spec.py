@@ -23,11 +23,13 @@ cluster, :mod:`ilctrack.sweeps.run`). Rows are plain JSON data, stored one file 
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import itertools
 import json
 import math
 import os
+import stat
 import tempfile
 import time
 from dataclasses import dataclass
@@ -45,6 +47,41 @@ ERROR = "error"  # the point raised on its worker (a bug, or an unexpected input
 WORKER_DIED = "worker_died"  # the worker running it died too often (KilledWorker)
 # Statuses that say nothing about the point itself: a resume runs these again.
 RETRIED = (WORKER_DIED,)
+
+
+# The most points a sweep may have (grid or draws), counted from the axes' sizes before
+# any value is made: 100,000 points of ~0.1 s each are about 3 hours on 1 core, and the
+# client holds one resolved config a point (a few kB each).
+MAX_POINTS = 100_000
+MAX_NAME_CHARS = 100
+# A stored point (points/KEY.json) is a row of ~40 short fields; far below this.
+MAX_POINT_BYTES = 1 << 20
+
+
+def check_name(name: str) -> None:
+    """ValueError unless ``name`` can name a folder: one path component, printable."""
+    if not name or len(name) > MAX_NAME_CHARS:
+        raise ValueError(f"must be 1 to {MAX_NAME_CHARS} characters")
+    if "/" in name or "\\" in name:
+        raise ValueError(f"{name!r} names a path; a name is one folder name (no / or \\)")
+    if name.startswith("."):
+        raise ValueError(f"{name!r} starts with a dot (a hidden or partial folder)")
+    if any(ord(c) < 0x20 or 0x7F <= ord(c) < 0xA0 for c in name):
+        raise ValueError(f"{name!r} holds a control character")
+
+
+def _all_finite(value: Any) -> bool:
+    """Whether every number in ``value`` (nested lists and mappings too) is finite."""
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, float) and not math.isfinite(item):
+            return False
+        if isinstance(item, dict):
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)
+    return True
 
 
 class _Schema(BaseModel):
@@ -71,7 +108,19 @@ class SweepFile(_Schema):
         "{normal: [mean, std]}, {choice: [...]}."
     )
     random: RandomDraws = Field(default_factory=RandomDraws, description="Grid or draws.")
-    name: str | None = Field(None, description="Names the sweep folder (default: file stem).")
+    name: str | None = Field(
+        None,
+        description="Names the sweep folder (default: file stem): at most "
+        f"{MAX_NAME_CHARS} characters, no path separator, no control character, "
+        "not starting with a dot.",
+    )
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, name: str | None) -> str | None:
+        if name is not None:
+            check_name(name)
+        return name
 
     @field_validator("axes")
     @classmethod
@@ -113,6 +162,8 @@ def _parse_axis(key: str, spec: Any, axes: dict[str, Any]) -> tuple[str, Any]:
     if isinstance(spec, list):
         if not spec:
             raise ValueError(f"{key}: an empty list of values")
+        if not _all_finite(spec):
+            raise ValueError(f"{key}: a value is NaN or infinite; axis values must be finite")
         return "values", spec
     if not isinstance(spec, dict) or len(spec) != 1:
         raise ValueError(
@@ -139,6 +190,8 @@ def _parse_axis(key: str, spec: Any, axes: dict[str, Any]) -> tuple[str, Any]:
     elif kind == "choice":
         if not isinstance(value, list) or not value:
             raise ValueError(f"{key}: choice must be a non-empty list, got {value!r}")
+        if not _all_finite(value):
+            raise ValueError(f"{key}: a choice is NaN or infinite; axis values must be finite")
     elif kind == "same_as":
         if value not in axes or value == key:
             raise ValueError(f"{key}: same_as names no other axis: {value!r}")
@@ -149,6 +202,25 @@ def _parse_axis(key: str, spec: Any, axes: dict[str, Any]) -> tuple[str, Any]:
     return kind, value
 
 
+def _axis_size(kind: str, value: Any) -> int:
+    """How many values a grid axis has, from its spec alone (nothing allocated)."""
+    if kind == "values":
+        return len(value)
+    if kind in ("linspace", "logspace"):
+        return int(value[2])
+    if kind == "range":
+        return int(value[1]) - int(value[0])
+    return 1  # same_as follows another axis; a distribution has no grid size
+
+
+def count_points(axes: dict[str, tuple[str, Any]], draws: int) -> int:
+    """The number of points of a sweep: ``draws``, or the product of the grid axes'
+    sizes (a ``same_as`` axis adds none). Computed before any point is made."""
+    if draws:
+        return draws
+    return math.prod(_axis_size(kind, value) for kind, value in axes.values())
+
+
 def _grid_values(key: str, kind: str, value: Any) -> list:
     if kind == "values":
         return list(value)
@@ -156,7 +228,8 @@ def _grid_values(key: str, kind: str, value: Any) -> list:
     if kind == "linspace":
         return [_round(v) for v in np.linspace(value[0], value[1], int(value[2]))]
     if kind == "logspace":
-        return [_round(v) for v in np.logspace(value[0], value[1], int(value[2]))]
+        with np.errstate(over="ignore"):  # an overflow is refused by the caller
+            return [_round(v) for v in np.logspace(value[0], value[1], int(value[2]))]
     if kind == "range":
         return list(range(int(value[0]), int(value[1])))
     raise ValueError(f"{key}: {kind} is a distribution: set random.draws > 0 to draw from it")
@@ -170,6 +243,8 @@ def _draw(kind: str, value: Any, rng: np.random.Generator, key: str):
     if kind in ("values", "choice"):
         return copy.deepcopy(value[int(rng.integers(len(value)))])
     if kind == "uniform":
+        if not math.isfinite(value[1] - value[0]):
+            raise ValueError(f"{key}: uniform's span {value!r} overflows; narrow it")
         return float(rng.uniform(value[0], value[1]))
     if kind == "loguniform":
         return float(math.exp(rng.uniform(math.log(value[0]), math.log(value[1]))))
@@ -230,18 +305,36 @@ def parse_sweep(text: str, source: str, *, base_dir: Path | None = None) -> Swee
         raise ConfigError(f"{source}: base: {exc}") from None
     kinds = {key: _parse_axis(key, value, spec.axes) for key, value in spec.axes.items()}
     free = [key for key, (kind, _) in kinds.items() if kind != "same_as"]
+    count = count_points(kinds, spec.random.draws)
+    if count > MAX_POINTS:
+        what = (
+            f"random.draws is {count}"
+            if spec.random.draws
+            else "the grid has "
+            + (" x ".join(str(_axis_size(*kinds[k])) for k in free) + " = " if len(free) > 1 else "")
+            + f"{count} points"
+        )
+        raise ConfigError(f"{source}: {what}; a sweep has at most {MAX_POINTS} points")
     try:
         if spec.random.draws == 0:
             grids = [_grid_values(key, *kinds[key]) for key in free]
+            for key, values in zip(free, grids, strict=True):
+                if not _all_finite(values):  # logspace: [0, 400, 3] overflows to inf
+                    raise ValueError(f"{key}: makes a value that is not finite (overflow)")
             combos = [dict(zip(free, values, strict=True)) for values in itertools.product(*grids)]
         else:
             rng = np.random.default_rng(spec.random.seed)
-            combos = [
-                {key: _draw(*kinds[key], rng, key) for key in free}
-                for _ in range(spec.random.draws)
-            ]
+            combos = []
+            for _ in range(spec.random.draws):
+                combo = {key: _draw(*kinds[key], rng, key) for key in free}
+                for key, value in combo.items():
+                    if not _all_finite(value):  # uniform: [-1e308, 1e308] spans inf
+                        raise ValueError(f"{key}: drew a value that is not finite (overflow)")
+                combos.append(combo)
     except ValueError as exc:
         raise ConfigError(f"{source}: axes.{exc}") from None
+    except OverflowError as exc:  # loguniform's exp, normal's range
+        raise ConfigError(f"{source}: axes: a value overflows: {exc}") from None
     points = []
     for combo in combos:
         point = {}
@@ -253,8 +346,87 @@ def parse_sweep(text: str, source: str, *, base_dir: Path | None = None) -> Swee
             resolve_point(base, points[0])
         except ConfigError as exc:
             raise ConfigError(f"{source}: axes: {str(exc).removeprefix('--set ')}") from None
+        unknown = unknown_axis_keys(base, points, spec.axes)
+        if unknown:
+            key, hint = unknown[0]
+            raise ConfigError(f"{source}: axes.{key}: unknown key{hint}")
     name = spec.name or Path(source).stem
     return Sweep(name, base_path, base, tuple(spec.axes), tuple(points), text)
+
+
+def _dotted_keys(data: Any, prefix: str = "") -> list[str]:
+    """Every dotted key of config data (``plant.A.0.1``; list items by index)."""
+    keys, stack = [], [(prefix, data)]
+    while stack:
+        path, item = stack.pop()
+        if path:
+            keys.append(path)
+        if isinstance(item, dict):
+            stack.extend((f"{path}.{k}" if path else str(k), v) for k, v in item.items())
+        elif isinstance(item, list):
+            stack.extend((f"{path}.{i}" if path else str(i), v) for i, v in enumerate(item))
+    return keys
+
+
+def _names_key(loc: tuple, parts: list[str]) -> bool:
+    """Whether a pydantic error location names the dotted key ``parts`` (or a key under
+    it): the key's parts appear in order in ``loc``, which ends at one of them (a union's
+    tag, ``controller.ilc_qp.tolerence``, is a part of ``loc`` but not of the key)."""
+    where = [str(p) for p in loc]
+    for end in range(1, len(parts) + 1):
+        head, found = parts[:end], 0
+        for item in where:
+            if found < len(head) and item == head[found]:
+                found += 1
+        if found == len(head) and where and where[-1] == head[-1]:
+            return True
+    return False
+
+
+def unknown_axis_keys(
+    base: dict[str, Any], points: tuple[dict[str, Any], ...] | list, axes: dict[str, Any]
+) -> list[tuple[str, str]]:
+    """The axis keys the schema has no field for, each with a did-you-mean hint: a key is
+    unknown when it is an unknown key (``extra_forbidden``) in every kind of point (one
+    point a distinct combination of the ``*.kind`` axes: ``controller.kp`` is a key of
+    ilc_pd, not of ilc_qp). The choices for the hint are the dotted keys of the base
+    config as the schema fills it in (defaults included)."""
+    import difflib
+
+    from ilctrack.config.experiment import ExperimentConfig
+
+    kind_axes = [k for k in axes if k == "kind" or k.endswith(".kind")]
+    seen, samples = set(), []
+    for point in points:
+        tag = json.dumps([point.get(k) for k in kind_axes], sort_keys=True, default=str)
+        if tag not in seen:
+            seen.add(tag)
+            samples.append(point)
+    unknown_everywhere: set[str] | None = None
+    for point in samples:
+        try:
+            ExperimentConfig.model_validate(resolve_point(base, point))
+            return []  # one kind of point knows every key
+        except (ValidationError, RecursionError) as exc:
+            errors = exc.errors() if isinstance(exc, ValidationError) else []
+        except ConfigError:
+            continue
+        extra = [tuple(e["loc"]) for e in errors if e["type"] == "extra_forbidden"]
+        here = {k for k in axes if any(_names_key(loc, k.split(".")) for loc in extra)}
+        unknown_everywhere = here if unknown_everywhere is None else unknown_everywhere & here
+    if not unknown_everywhere:
+        return []
+    try:
+        from ilctrack.results.metrics import config_dump
+
+        choices = _dotted_keys(config_dump(ExperimentConfig.model_validate(base)))
+    except (ValidationError, RecursionError):
+        choices = _dotted_keys(base)
+    out = []
+    for key in (k for k in axes if k in unknown_everywhere):
+        guess = difflib.get_close_matches(key, choices, n=1)
+        out.append((key, f"; did you mean {guess[0]!r}?" if guess else ""))
+    return out
 
 
 def load_sweep(path: str | Path) -> Sweep:
@@ -411,7 +583,23 @@ def run_point(config: dict[str, Any]) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - a point's failure is its row, never the sweep's
         row = {"status": ERROR, "message": f"{type(exc).__name__}: {exc}".splitlines()[0]}
     row["wall_time_s"] = _since(start)
+    row["ilctrack_version"] = ilctrack_version()
     return row
+
+
+def run_points(configs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """:func:`run_point` of each config, in order: one Dask task runs a batch of points
+    (:func:`ilctrack.sweeps.run.batch_size`), so the per-task cost is paid once a batch."""
+    return [run_point(config) for config in configs]
+
+
+@functools.cache
+def ilctrack_version() -> str:
+    """The version of the ilctrack computing a row (a worker's may differ from the
+    client's on a shared cluster: each row records its own)."""
+    import ilctrack
+
+    return str(ilctrack.__version__)
 
 
 def _since(start: float) -> float:
@@ -440,6 +628,7 @@ COLUMNS = (
     *(f"law_{c}" for c in CRITERION_COLUMNS),
     "law_status",
     "wall_time_s",
+    "ilctrack_version",  # of the process that computed the row
 )
 
 
@@ -467,6 +656,8 @@ def complete_row(task: Task, result: dict[str, Any]) -> dict[str, Any]:
     for column in COLUMNS:
         row.setdefault(column, None)
     row.update(result)
+    if not row.get("ilctrack_version"):  # a row made on the client (invalid, worker died)
+        row["ilctrack_version"] = ilctrack_version()
     return row
 
 
@@ -474,9 +665,91 @@ def failed_row(task: Task, status: str, message: str) -> dict[str, Any]:
     return complete_row(task, {"status": status, "message": message})
 
 
+def read_bounded(path: str | Path, limit: int) -> bytes:
+    """The bytes of a regular file of at most ``limit`` bytes. ValueError (one line) for
+    a larger file or one that is not a regular file (a FIFO or /dev/zero would never
+    end); OSError as the system gives it. The one small-file reader of the sweep files:
+    opened non-blocking, so a FIFO without a writer cannot hang the open."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ValueError("not a regular file")
+        chunks, size = [], 0
+        while True:
+            chunk = os.read(fd, min(1 << 20, limit + 1 - size))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+            if size > limit:
+                raise ValueError(f"larger than {_size_text(limit)}")
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
+def _size_text(nbytes: int) -> str:
+    return f"{nbytes >> 20} MB" if nbytes >= 1 << 20 else f"{nbytes} bytes"
+
+
+ROW_HASH = "row_sha256"  # stored beside a row (points/KEY.json), never in the table
+
+
+def row_hash(row: dict[str, Any]) -> str:
+    """SHA-256 of a row's canonical JSON (sorted keys), its own hash field left out."""
+    text = json.dumps(
+        {k: v for k, v in row.items() if k != ROW_HASH},
+        sort_keys=True,
+        separators=(",", ":"),
+        allow_nan=False,
+    )
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+class CorruptPoint(ValueError):
+    """A stored point that is not what ilctrack wrote: edited, truncated, not a row.
+    ``str()`` is one line naming the file."""
+
+    def __init__(self, path: Path, why: str) -> None:
+        super().__init__(
+            f"{path}: {why}; not a point this sweep stored (delete the file to compute "
+            "the point again)"
+        )
+        self.path = path
+
+
+def _check_row(path: Path, raw: bytes) -> dict[str, Any]:
+    try:
+        row = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        raise CorruptPoint(path, "not JSON text") from None
+    if not isinstance(row, dict) or not row:
+        what = "an empty object" if row == {} else f"a JSON {type(row).__name__}"
+        raise CorruptPoint(path, f"{what}, not a row")
+    if row.get("key") != path.stem:
+        raise CorruptPoint(path, "its key is not its file name")
+    if not isinstance(row.get("status"), str):
+        raise CorruptPoint(path, "no status")
+    if ROW_HASH not in row:
+        raise CorruptPoint(path, f"no {ROW_HASH} (not written by this ilctrack)")
+    try:
+        expected = row_hash(row)
+    except (TypeError, ValueError):  # NaN in a row ilctrack never writes
+        raise CorruptPoint(path, "a value that is not strict JSON") from None
+    if row[ROW_HASH] != expected:
+        raise CorruptPoint(path, "edited since it was stored (its hash does not match)")
+    return row
+
+
 class PointStore:
     """Finished points of a sweep: one JSON file a key under ``folder/points``, written
-    atomically (a temporary file renamed), so a point is either stored whole or absent."""
+    atomically (a temporary file renamed), so a point is either stored whole or absent.
+
+    Each row is stored with :data:`ROW_HASH`, the SHA-256 of the rest of it, and a row's
+    ``key`` is the hash of the resolved config it was computed from
+    (:func:`ilctrack.results.metrics.config_hash`): a resume uses a stored row only when
+    both match (an edited row raises :class:`CorruptPoint`; a row of another config has
+    another key, and is not looked up)."""
 
     def __init__(self, folder: Path) -> None:
         self.folder = Path(folder) / "points"
@@ -486,6 +759,8 @@ class PointStore:
         return self.folder / f"{key}.json"
 
     def put(self, row: dict[str, Any]) -> None:
+        row = {k: v for k, v in row.items() if k != ROW_HASH}
+        row[ROW_HASH] = row_hash(row)
         text = json.dumps(row, sort_keys=True, allow_nan=False)
         fd, tmp = tempfile.mkstemp(dir=self.folder, prefix=".", suffix=".partial")
         try:
@@ -499,15 +774,28 @@ class PointStore:
             raise
 
     def get(self, key: str) -> dict[str, Any] | None:
+        """The stored row of ``key`` (without its hash), None when there is none;
+        CorruptPoint when the file is not a row this store wrote."""
+        path = self.path(key)
         try:
-            return json.loads(self.path(key).read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
+            raw = read_bounded(path, MAX_POINT_BYTES)
+        except FileNotFoundError:
             return None
+        except OSError as exc:
+            raise CorruptPoint(path, f"cannot read: {exc.strerror or exc}") from None
+        except ValueError as exc:
+            raise CorruptPoint(path, str(exc)) from None
+        row = _check_row(path, raw)
+        row.pop(ROW_HASH)
+        return row
 
-    def finished(self) -> dict[str, dict[str, Any]]:
-        """Every stored row that a resume keeps (not the RETRIED statuses), by key."""
+    def finished(self, keys: set[str] | None = None) -> dict[str, dict[str, Any]]:
+        """Every stored row that a resume keeps (not the RETRIED statuses), by key; only
+        those of ``keys`` when given (the points of the sweep being run)."""
         rows = {}
         for path in self.folder.glob("[!.]*.json"):  # not a ".*.partial" being written
+            if keys is not None and path.stem not in keys:
+                continue
             row = self.get(path.stem)
             if row is not None and row.get("status") not in RETRIED:
                 rows[path.stem] = row

@@ -138,15 +138,18 @@ def _axis_range(rows: list[dict[str, Any]], key: str) -> str:
 
 
 def summary_markdown(rows: list[dict[str, Any]], sweep: Sweep) -> str:
-    from ilctrack.sweeps.run import numeric_axes
+    from ilctrack.sweeps.run import numeric_axes, versions, versions_text
 
     mismatch = numeric_axes(sweep)
+    mixed = versions_text(rows)
     lines = [
         f"# Sweep {sweep.name}",
         "",
         f"Base config: `{sweep.base_path}`; {len(rows)} points over "
-        f"{', '.join(f'`{a}`' for a in sweep.axes)}.",
+        f"{', '.join(f'`{a}`' for a in sweep.axes)}; computed by ilctrack "
+        f"{', '.join(sorted(versions(rows)))}.",
         "",
+        *([f"**Note:** {mixed}.", ""] if mixed else []),
         "## Outcomes",
         "",
         "| controller | points | " + " | ".join(_statuses(rows)) + " |",
