@@ -489,7 +489,12 @@ def compare(
     if tables and (len(tables) < len(configs) or set_):
         raise fail("compare: give configs or sweep tables, not both (and no --set on a table)")
     if tables:  # nothing to run: the rows were measured by the sweep
-        summary = {"rows": [row for path in tables for row in sweep_table_rows(path)]}
+        from ilctrack.sweeps.table import BadTable
+
+        try:
+            summary = {"rows": [row for path in tables for row in sweep_table_rows(path)]}
+        except BadTable as exc:
+            raise fail(str(exc)) from None
     elif configs:
         cfgs = [_load(path, set_, simulated="compare") for path in configs]
     else:
@@ -524,6 +529,7 @@ def compare(
     if quiet and not as_json:
         return
     from rich.table import Table
+    from rich.text import Text
 
     table = Table(title="Table 1, measured")
     for column in (
@@ -538,7 +544,8 @@ def compare(
         table.add_column(column, overflow="fold")
     for row in summary["rows"]:
         final = "n/a" if row["final_error"] is None else f"{row['final_error']:.3g}"
-        table.add_row(
+        # Text, not markup, and escapes shown: a sweep table's names are the user's text
+        cells = (
             row["controller"],
             row["model_required"],
             row["paper_convergence"],
@@ -547,6 +554,7 @@ def compare(
             str(row["plant_trials"]),
             input_text(row),
         )
+        table.add_row(*(Text(printable(str(cell))) for cell in cells))
     human = err if as_json else out
     if not quiet:
         human.print(table)
@@ -775,7 +783,7 @@ def figure(
         where = f" ({exc.filename})" if exc.filename else ""
         raise fail(f"figure --out {out_path}: cannot write: {why}{where}", 1) from None
     for path in written if not quiet else ():
-        out.print(f"written: {path}", markup=False)
+        out.print(f"written: {printable(str(path))}", markup=False)
 
 
 @app.command()
@@ -790,7 +798,7 @@ def export(
     """Write a run's trials as CSV: trial-NNN.csv with t_u, the inputs, t_y, the outputs and
     the reference (names from the config's signals)."""
     from ilctrack.results.check import NotAResultFolder, read_run_folder
-    from ilctrack.results.tables import trial_csv
+    from ilctrack.results.export import ExportRefused, plan_export, write_export
 
     try:
         recorded = read_run_folder(run_dir)
@@ -798,16 +806,15 @@ def export(
         raise fail(str(exc)) from None
     cfg = _load(str(recorded.config_path), [])
     target = out_dir if out_dir is not None else run_dir / "csv"
-    arrays = recorded.arrays
     try:
-        target.mkdir(parents=True, exist_ok=True)
-        written = []
-        for k in range(arrays["u"].shape[0]):
-            path = target / f"trial-{k:03d}.csv"
-            tmp = path.with_name(f".{path.name}.tmp")
-            tmp.write_text(trial_csv(cfg, arrays, k))
-            os.replace(tmp, path)
-            written.append(path)
+        plan = plan_export(cfg, recorded.arrays, recorded.metrics, run_dir)
+    except ExportRefused as exc:
+        raise fail(str(exc)) from None
+    try:
+        with _exit_on_interrupt():  # the partial folder is gone: "no result written" holds
+            written = write_export(cfg, recorded.arrays, plan, target)
+    except ExportRefused as exc:
+        raise fail(str(exc)) from None
     except OSError as exc:
         raise fail(f"export --out {target}: cannot write: {exc.strerror or exc}", 1) from None
     if not quiet:

@@ -102,8 +102,17 @@ def read_csv_reference(path: str, N: int, dt: float, noutputs: int, resample: bo
     data = np.array([r for r in rows if r is not None])
     t_y = dt * np.arange(1, N + 1)
     if resample:
-        if len(data) < 2 or np.any(np.diff(data[:, 0]) <= 0):
+        with np.errstate(over="ignore"):
+            steps = np.diff(data[:, 0]) if len(data) >= 2 else np.array([])
+            span = data[-1, 0] - data[0, 0] if len(data) >= 2 else 0.0
+        if len(data) < 2 or np.any(steps <= 0):
             raise ValueError(f"reference.path: {path}: needs increasing times to resample")
+        if not (np.all(np.isfinite(steps)) and np.isfinite(span)):
+            # t = -1e308 ... 1e308: the step overflows to inf and np.interp's slope is 0
+            raise ValueError(
+                f"reference.path: {path}: its times span {data[0, 0]:g} ... {data[-1, 0]:g} s, "
+                "more than a float can hold; resampling needs a finite time span"
+            )
         if data[0, 0] > t_y[0] + 1e-9 or data[-1, 0] < t_y[-1] - 1e-9:
             raise ValueError(
                 f"reference.path: {path}: covers t = {data[0, 0]:g} ... {data[-1, 0]:g} s; "

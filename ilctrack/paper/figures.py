@@ -39,6 +39,67 @@ def _replace(path: Path, write: Callable[[Path], object]) -> Path:
     return path
 
 
+def _replace_all(writes: list[tuple[Path, Callable[[Path], object]]]) -> list[Path]:
+    """Write every file under a temporary name first, then rename them all (a Ctrl-C
+    held back meanwhile): a failure while drawing or writing leaves every file as it was,
+    not a new figure beside an old sidecar."""
+    from ilctrack.results.folders import sigint_held
+
+    staged: list[tuple[Path, Path]] = []
+    try:
+        for path, write in writes:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+            staged.append((tmp, path))
+            write(tmp)
+        with sigint_held():
+            for tmp, path in staged:
+                os.replace(tmp, path)
+    finally:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+    return [path for path, _ in writes]
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+MAX_SIDECAR_BYTES = 64 << 20
+
+
+def _made_by_figure(path: Path, keys: tuple[str, ...]) -> bool:
+    """Whether the existing ``path`` is a file ``figure`` writes beside its --out: a PNG
+    (the compare plot) or a JSON object with ``keys`` (the metrics or the table's rows).
+    Read with a bound, never following a FIFO."""
+    import json
+
+    from ilctrack.sweeps.spec import read_bounded
+
+    try:
+        raw = read_bounded(path, MAX_SIDECAR_BYTES)
+    except (OSError, ValueError):
+        return False
+    if path.suffix == ".png":
+        return raw.startswith(PNG_SIGNATURE)
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        return False
+    return isinstance(data, dict) and all(k in data for k in keys)
+
+
+def refuse_clobbering(name: str, out: Path) -> None:
+    """ValueError when a file ``figure NAME --out OUT`` writes beside OUT exists and is
+    not one a figure wrote (``keep.json`` beside ``--out keep.png``): it is never
+    overwritten. ``out`` itself is the user's to name, and is replaced."""
+    kind, _ = FIGURES[name]
+    keys = ("status", "error_history") if kind is not None else ("rows",)
+    for path in outputs(name, out)[1:]:
+        if os.path.lexists(path) and not _made_by_figure(path, keys):
+            raise ValueError(
+                f"--out {out}: {path} exists and is not a file a figure wrote; it is left as "
+                "it is: move it or choose another --out"
+            )
+
+
 # Image formats a figure may be written in (matplotlib's, by the suffix of --out).
 IMAGE_SUFFIXES = (".png", ".svg", ".pdf")
 
@@ -66,6 +127,7 @@ def make_figure(
 ) -> list[Path]:
     kind, title = FIGURES[name]
     outputs(name, out)  # refuse an unusable --out before any run
+    refuse_clobbering(name, out)
     if kind is not None:
         if len(cfgs) != 1 or cfgs[0].controller.kind != kind:
             got = ", ".join(c.controller.kind for c in cfgs)
@@ -78,20 +140,31 @@ def make_figure(
             if name == "fig4" and result.config.signals.planar
             else plotting.plot_outputs
         )
-        figure = _replace(out, lambda p: plotting.save_figure(draw(result, title=title), p))
-        sidecar = _replace(out.with_suffix(".json"), lambda p: write_json(p, metrics(result)))
-        return [figure, sidecar]
+        refuse_clobbering(name, out)  # again: a file may have appeared during the run
+        return _replace_all(
+            [
+                (out, lambda p: plotting.save_figure(draw(result, title=title), p)),
+                (out.with_suffix(".json"), lambda p: write_json(p, metrics(result))),
+            ]
+        )
     results = [run(cfg) for cfg in cfgs]
     rows = table_rows(results)
-    table = _replace(out, lambda p: p.write_text(f"**{title}**\n\n" + table_markdown(rows)))
-    data = _replace(out.with_suffix(".json"), lambda p: write_json(p, {"rows": rows}))
-    plot = _replace(
-        out.with_name(out.stem + "_error_vs_iteration.png"),
-        lambda p: plotting.save_figure(
-            plotting.plot_compare(results, title="Tracking error over trials, all controllers"), p
-        ),
+    refuse_clobbering(name, out)
+    return _replace_all(
+        [
+            (out, lambda p: p.write_text(f"**{title}**\n\n" + table_markdown(rows))),
+            (out.with_suffix(".json"), lambda p: write_json(p, {"rows": rows})),
+            (
+                out.with_name(out.stem + "_error_vs_iteration.png"),
+                lambda p: plotting.save_figure(
+                    plotting.plot_compare(
+                        results, title="Tracking error over trials, all controllers"
+                    ),
+                    p,
+                ),
+            ),
+        ]
     )
-    return [table, data, plot]
 
 
 # The files of `make reproduce-paper`: name -> (file, the config kinds behind it).

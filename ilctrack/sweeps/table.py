@@ -68,19 +68,120 @@ def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
             writer.writerow([_cell(row.get(n)) for n in names])
 
 
+# The most bytes of a sweep table `compare` reads: 100,000 points (MAX_POINTS) of ~40
+# columns are ~60 MB of csv.
+MAX_TABLE_BYTES = 256 << 20
+# Columns `compare` needs of a sweep table; integer and number columns (empty: none).
+REQUIRED_COLUMNS = (
+    "key", "name", "controller", "status", "iterations", "plant_trials", "final_error",
+    "tolerance", "norm",
+)
+INTEGER_COLUMNS = ("iterations", "trials", "plant_trials")
+NUMBER_COLUMNS = (
+    "first_error", "final_error", "tolerance", "peak_transient", "wall_time_s",
+    *(f"{p}_{c}" for p in ("eq47", "law") for c in ("norm_2", "norm_inf", "spectral_radius")),
+)
+
+
+class BadTable(ValueError):
+    """A sweep table that is not what a sweep writes: one line naming the file."""
+
+
+def _table_bytes(path: Path) -> bytes:
+    from ilctrack.sweeps.spec import read_bounded
+
+    try:
+        return read_bounded(path, MAX_TABLE_BYTES)
+    except FileNotFoundError:
+        raise BadTable(f"{path}: no such file") from None
+    except OSError as exc:
+        raise BadTable(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise BadTable(f"{path}: {exc}") from None
+
+
+def _parse_rows(path: Path, raw: bytes) -> tuple[list[str], list[dict[str, Any]]]:
+    if path.suffix == ".parquet":
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        try:
+            table = pq.read_table(pa.BufferReader(raw))
+            return list(table.column_names), table.to_pylist()
+        except (pa.ArrowException, OSError, ValueError, TypeError, IndexError) as exc:
+            why = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise BadTable(f"{path}: not a readable parquet table ({why[:200]})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise BadTable(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    if "\x00" in text:
+        raise BadTable(f"{path}: holds a NUL byte: not a csv table")
+    try:
+        reader = csv.reader(text.splitlines())
+        header = next(reader, None)
+        if not header:
+            raise BadTable(f"{path}: empty (no header line)")
+        if len(set(header)) != len(header):
+            twice = next(n for n in header if header.count(n) > 1)
+            raise BadTable(f"{path}: the column {twice!r} is given twice")
+        rows = []
+        for line, cells in enumerate(reader, start=2):
+            if len(cells) != len(header):
+                raise BadTable(
+                    f"{path}: line {line} has {len(cells)} cells; the header has {len(header)}"
+                )
+            rows.append({k: (v if v != "" else None) for k, v in zip(header, cells, strict=True)})
+    except csv.Error as exc:
+        raise BadTable(f"{path}: not a csv table ({exc})") from None
+    return header, rows
+
+
+def _check_rows(path: Path, names: list[str], rows: list[dict[str, Any]]) -> None:
+    """Every REQUIRED_COLUMNS present; integer and number cells parse as such (finite)."""
+    missing = [c for c in REQUIRED_COLUMNS if c not in names]
+    if missing:
+        raise BadTable(f"{path}: not a sweep table: no column {', '.join(missing)}")
+    for i, row in enumerate(rows, start=1):
+        for column in INTEGER_COLUMNS + NUMBER_COLUMNS:
+            value = row.get(column)
+            if value is None:
+                continue
+            ok = True
+            if column in INTEGER_COLUMNS:
+                if isinstance(value, str):
+                    ok = value.strip().lstrip("-").isdigit() and len(value) < 20
+                else:
+                    ok = isinstance(value, int) and not isinstance(value, bool)
+            else:
+                try:
+                    number = float(value) if isinstance(value, str | int | float) else None
+                except ValueError:
+                    number = None
+                ok = number is not None and not isinstance(value, bool) and math.isfinite(number)
+            if not ok:
+                shown = repr(value) if len(repr(value)) <= 40 else repr(value)[:40] + "..."
+                raise BadTable(
+                    f"{path}: row {i}, column {column}: {shown} is not "
+                    f"{'an integer' if column in INTEGER_COLUMNS else 'a finite number'}"
+                )
+        if not isinstance(row.get("status"), str):
+            raise BadTable(f"{path}: row {i}: no status")
+
+
 def read_table(path: Path) -> list[dict[str, Any]]:
     """The rows of a sweep table: ``sweep.parquet`` (or ``sweep.csv``, its cells as
-    text), or the one inside a sweep folder."""
+    text), or the one inside a sweep folder. BadTable (one line naming the file) for a
+    file that is not a sweep's table: too large, not a regular file, not parquet or
+    UTF-8 csv, a column :data:`REQUIRED_COLUMNS` missing, a cell that is not a number
+    where a sweep writes one."""
     path = Path(path)
     if path.is_dir():
         parquet = path / "sweep.parquet"
         path = parquet if parquet.exists() else path / "sweep.csv"
-    if path.suffix == ".parquet":
-        import pyarrow.parquet as pq
-
-        return pq.read_table(path).to_pylist()
-    with open(path, newline="") as f:
-        return [{k: (v if v != "" else None) for k, v in r.items()} for r in csv.DictReader(f)]
+    names, rows = _parse_rows(path, _table_bytes(path))
+    _check_rows(path, names, rows)
+    return rows
 
 
 def is_sweep_table(path: str | Path) -> bool:
