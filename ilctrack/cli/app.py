@@ -1056,6 +1056,7 @@ def sweep(
         new_sweep_folder,
         read_sweep_file,
         run_sweep,
+        stored_name,
         versions_text,
     )
     from ilctrack.sweeps.spec import CorruptPoint, load_sweep
@@ -1074,6 +1075,10 @@ def sweep(
         spec = load_sweep(sweep_file if sweep_file is not None else kept_file)
     except ConfigError as exc:
         raise fail(str(exc)) from None
+    if sweep_file is None and resume is not None:  # the kept sweep.yaml: keep its name too
+        import dataclasses
+
+        spec = dataclasses.replace(spec, name=stored_name(resume) or spec.name)
     if resume is not None:
         folder = resume
     else:

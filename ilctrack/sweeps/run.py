@@ -96,12 +96,11 @@ def read_sweep_file(folder: Path) -> Path:
 
 
 def spec_hash(sweep: Sweep, todo: list[Task]) -> str:
-    """SHA-256 of what makes the sweep: its name, axes and every point's key (the hash of
-    its resolved config) and axis values. Two sweep files with the same points have the
-    same hash whatever their layout; another base, axis or value changes it."""
+    """SHA-256 of what makes the sweep: its axes and every point's key (the hash of its
+    resolved config) and axis values. Two sweep files with the same points have the same
+    hash whatever their layout or name; another base, axis or value changes it."""
     text = json.dumps(
         {
-            "name": sweep.name,
             "axes": list(sweep.axes),
             "points": [[t.key, t.values] for t in todo],
         },
@@ -128,6 +127,17 @@ class SweepMismatch(ValueError):
 
 
 MAX_MANIFEST_BYTES = 64 << 20  # 100,000 points of a few axes each: ~20 MB
+
+
+def stored_name(folder: Path) -> str | None:
+    """The name a sweep folder's manifest records (None when it cannot be read: then
+    :func:`check_resume` says why)."""
+    try:
+        stored = json.loads(read_bounded(Path(folder) / "manifest.json", MAX_MANIFEST_BYTES))
+    except (OSError, ValueError, RecursionError):
+        return None
+    name = stored.get("name") if isinstance(stored, dict) else None
+    return name if isinstance(name, str) else None
 
 
 def check_resume(folder: Path, manifest: dict[str, Any]) -> None:

@@ -188,7 +188,8 @@ def is_sweep_table(path: str | Path) -> bool:
     path = Path(path)
     if path.is_dir():
         return (path / "sweep.parquet").exists() or (path / "sweep.csv").exists()
-    return path.name in ("sweep.parquet", "sweep.csv") and path.is_file()
+    # any file by that name, a FIFO too: read_table refuses what is not a regular file
+    return path.name in ("sweep.parquet", "sweep.csv") and path.exists() and not path.is_dir()
 
 
 def _number(value: Any) -> float | None:
