@@ -423,7 +423,7 @@ def test_a_scheduler_without_workers_is_refused_after_the_wait(tmp_path):
     from distributed import LocalCluster
 
     path = _write_sweep(tmp_path, "  plant.A.0.1: [0.5]")
-    with LocalCluster(n_workers=0, processes=False, host="127.0.0.1", dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=0, host="127.0.0.1", dashboard_address="127.0.0.1:0") as cluster:
         result = runner.invoke(
             app,
             ["sweep", str(path), "-q", "--scheduler", cluster.scheduler_address,

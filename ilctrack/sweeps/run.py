@@ -315,9 +315,16 @@ def dask_client(
         finally:
             client.close()
         return
+    from ilctrack.results.folders import sigint_held
+
     cluster = None
     try:
-        cluster = _start_local_cluster(workers or os.cpu_count() or 1)
+        # A Ctrl-C while the cluster starts is held back until it has started (1-3 s),
+        # then raised here and the cluster closed below: cut in the middle, distributed
+        # leaves a half-started cluster that its exit hook fails to close
+        # (AssertionError: Status.init, a traceback after the interrupt line).
+        with sigint_held():
+            cluster = _start_local_cluster(workers or os.cpu_count() or 1)
         client = Client(cluster)
         try:
             yield client

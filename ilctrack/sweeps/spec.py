@@ -403,9 +403,12 @@ def unknown_axis_keys(
             seen.add(tag)
             samples.append(point)
     unknown_everywhere: set[str] | None = None
+    from ilctrack.results.folders import sigint_held
+
     for point in samples:
         try:
-            ExperimentConfig.model_validate(resolve_point(base, point))
+            with sigint_held():  # pydantic turns a Ctrl-C in a discriminator into a warning
+                ExperimentConfig.model_validate(resolve_point(base, point))
             return []  # one kind of point knows every key
         except (ValidationError, RecursionError) as exc:
             errors = exc.errors() if isinstance(exc, ValidationError) else []
@@ -489,6 +492,7 @@ def tasks(sweep: Sweep) -> list[Task]:
     the worker, in :func:`run_point`: a point they refuse is an ``invalid_config`` row."""
     from ilctrack.config.experiment import ExperimentConfig
     from ilctrack.config.load import validate
+    from ilctrack.results.folders import sigint_held
     from ilctrack.results.metrics import config_dump, config_hash
 
     out = []
@@ -496,7 +500,10 @@ def tasks(sweep: Sweep) -> list[Task]:
         try:
             data = resolve_point(sweep.base, values)
             try:
-                cfg = ExperimentConfig.model_validate(data)
+                # pydantic turns a Ctrl-C inside a union's discriminator into a printed
+                # warning and goes on: held back until the point is validated
+                with sigint_held():
+                    cfg = ExperimentConfig.model_validate(data)
             except (ValidationError, RecursionError):
                 validate(data, f"point {i}")  # raises, with the one-line message
                 raise AssertionError("validate accepted what the schema refused") from None
