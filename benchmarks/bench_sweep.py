@@ -1,12 +1,20 @@
-"""Sweep throughput: points per second on a local Dask cluster of 1 and of 2 workers.
+"""Sweep throughput on a local Dask cluster of 1 and of 2 workers, two ways.
 
-Each point is an ILC-PD run of the paper's setup (configs/ilc_pd.yaml's law, 500 trials
-that do not reach the tolerance, so every point does the same work: about a second).
-The cluster is started and warmed (ilctrack imported on every worker) before the clock
-starts, so the figure is the sweep's own throughput through ``run_sweep``, storing and
-tabulating included, not the seconds a cluster takes to start.
+Each point is an ILC-PD run of the paper's setup (configs/ilc_pd.yaml's law, ``--trials``
+trials that do not reach the tolerance, so every point does the same work: with the
+default 50, about 0.1 s on an idle core, the point size of issue 21 item 5).
 
-    python benchmarks/bench_sweep.py --out results/bench_sweep.json [--points 24]
+- ``warm``: the cluster is started and warmed (ilctrack imported on every worker) before
+  the clock starts: the sweep's own throughput through ``run_sweep``, storing and
+  tabulating included, not the seconds a cluster takes to start.
+- ``command``: the whole ``ilctrack sweep`` process, as a user waits for it: the program's
+  start, validation, the cluster's start and close, the table and the figures.
+
+Both on ``--points`` grids (default 40 and 200). The speed-up of 2 workers over 1 needs
+two idle cores: the load average before and after each is recorded, and a figure
+measured under load says little.
+
+    python benchmarks/bench_sweep.py --out results/bench_sweep.json [--points 40 200]
 """
 
 from __future__ import annotations
@@ -17,6 +25,8 @@ import json
 import logging
 import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -24,35 +34,61 @@ from pathlib import Path
 import yaml
 
 from ilctrack.paper.configs import paper_config
-from ilctrack.sweeps.spec import parse_sweep
 from ilctrack.sweeps.run import run_sweep
+from ilctrack.sweeps.spec import parse_sweep
 
 
-def _sweep(folder: Path, points: int):
+def _sweep_text(folder: Path, points: int, trials: int) -> str:
     data = paper_config("ilc_qp")
     data["controller"] = {
         "kind": "ilc_pd",
         "init": "dc",
         "kp": 0.0,
         "kd": 5.0,
-        "max_iterations": 500,
-        "tolerance": 1e-6,  # never reached: every point runs all 500 trials
+        "max_iterations": trials,
+        "tolerance": 1e-6,  # never reached: every point runs all its trials
         "norm": "inf",
     }
     base = folder / "base.yaml"
     base.write_text(yaml.safe_dump(data))
-    text = (
-        f"base: {base}\naxes:\n  plant.A.0.1: {{linspace: [1.5, 2.0, {points}]}}\n"
+    return (
+        f"base: {base}\nname: bench\naxes:\n  plant.A.0.1: {{linspace: [1.5, 2.0, {points}]}}\n"
         "  plant.A.2.3: {same_as: plant.A.0.1}\n"
     )
-    return parse_sweep(text, "bench_sweep")
 
 
-def _throughput(workers: int, points: int) -> dict:
+def _command(workers: int, points: int, trials: int) -> dict:
+    """The whole `ilctrack sweep` process, cold, on a new local cluster."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "sweep.yaml"
+        path.write_text(_sweep_text(Path(tmp), points, trials))
+        ilctrack = Path(sys.executable).parent / "ilctrack"
+        load = os.getloadavg()[0]
+        start = time.perf_counter()
+        done = subprocess.run(
+            [str(ilctrack), "sweep", str(path), "--workers", str(workers), "--json"]
+            + ["--results-dir", str(Path(tmp) / "res")],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        elapsed = time.perf_counter() - start
+    report = json.loads(done.stdout)
+    assert report["computed"] == points, report
+    return {
+        "workers": workers,
+        "points": points,
+        "seconds": round(elapsed, 3),
+        "points_per_s": round(points / elapsed, 4),
+        "load_average_before": round(load, 2),
+    }
+
+
+def _throughput(workers: int, points: int, trials: int) -> dict:
     from distributed import Client, LocalCluster
 
     with tempfile.TemporaryDirectory() as tmp:
-        sweep = _sweep(Path(tmp), points)
+        sweep = parse_sweep(_sweep_text(Path(tmp), points, trials), "bench_sweep")
         with (
             LocalCluster(
                 n_workers=workers,
@@ -64,7 +100,11 @@ def _throughput(workers: int, points: int) -> dict:
             Client(cluster) as client,
         ):
             # warm-up: the imports of a point (numpy, scipy, cvxpy, ilctrack) on every worker
-            for module in ("ilctrack.experiment.runner", "ilctrack.criterion.contraction", "ilctrack.sweeps.spec"):
+            for module in (
+                "ilctrack.experiment.runner",
+                "ilctrack.criterion.contraction",
+                "ilctrack.sweeps.spec",
+            ):
                 client.run(importlib.import_module, module)
             start = time.perf_counter()
             outcome = run_sweep(
@@ -89,31 +129,48 @@ def _throughput(workers: int, points: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("results/bench_sweep.json"))
-    parser.add_argument("--points", type=int, default=24)
+    parser.add_argument("--points", type=int, nargs="+", default=[40, 200])
+    parser.add_argument("--trials", type=int, default=50)
     args = parser.parse_args()
     load_before = os.getloadavg()[0]
-    runs = [_throughput(workers, args.points) for workers in (1, 2)]
-    report = {
-        "what": "sweep points per second, local Dask cluster (ILC-PD points of ~1 s each)",
+    report: dict = {
+        "what": f"sweep points per second, local Dask cluster (ILC-PD points of {args.trials}"
+        " trials each)",
         "cores": os.cpu_count(),
         # other work on the machine: a 2-over-1 speed-up needs two idle cores
         "load_average_before": round(load_before, 2),
-        "load_average_after": round(os.getloadavg()[0], 2),
         "machine": platform.machine(),
-        "runs": runs,
-        "speedup_2_over_1": round(runs[1]["points_per_s"] / runs[0]["points_per_s"], 3),
+        "grids": [],
     }
+    for points in args.points:
+        warm = [_throughput(workers, points, args.trials) for workers in (1, 2)]
+        command = [_command(workers, points, args.trials) for workers in (1, 2)]
+        report["grids"].append(
+            {
+                "points": points,
+                "warm": warm,
+                "command": command,
+                "speedup_2_over_1_warm": round(
+                    warm[1]["points_per_s"] / warm[0]["points_per_s"], 3
+                ),
+                "speedup_2_over_1_command": round(
+                    command[1]["points_per_s"] / command[0]["points_per_s"], 3
+                ),
+            }
+        )
+    report["load_average_after"] = round(os.getloadavg()[0], 2)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
-    for run in runs:
-        print(
-            f"sweep, {run['workers']} worker(s): {run['points_per_s']:.3f} points/s "
-            f"({run['points']} points in {run['seconds']:.1f} s; workers busy "
-            f"{run['worker_busy_fraction']:.0%} of the time)"
-        )
+    for grid in report["grids"]:
+        for kind in ("warm", "command"):
+            one, two = grid[kind]
+            print(
+                f"{grid['points']} points, {kind}: 1 worker {one['seconds']:.1f} s, "
+                f"2 workers {two['seconds']:.1f} s: {grid[f'speedup_2_over_1_{kind}']:.2f}x"
+            )
     print(
-        f"speed-up 2 over 1 worker: {report['speedup_2_over_1']:.2f}x (load average "
-        f"{load_before:.1f} before); written: {args.out}"
+        f"load average {load_before:.1f} before, {report['load_average_after']:.1f} after "
+        f"({report['cores']} cores); written: {args.out}"
     )
 
 

@@ -68,8 +68,14 @@ def _one_line(result, code: int, *needles: str) -> str:
 # (axes and extra lines, what the one line must say)
 REFUSED = [
     # a misspelt axis key, with did-you-mean against the schema's dotted keys
-    ("  controller.tolerence: [0.1, 0.2]", "controller.tolerence: unknown key; did you mean 'controller.tolerance'"),
-    ("  controler.tolerance: [0.1]", "controler.tolerance: unknown key; did you mean 'controller.tolerance'"),
+    (
+        "  controller.tolerence: [0.1, 0.2]",
+        "controller.tolerence: unknown key; did you mean 'controller.tolerance'",
+    ),
+    (
+        "  controler.tolerance: [0.1]",
+        "controler.tolerance: unknown key; did you mean 'controller.tolerance'",
+    ),
     ("  plant.AA: [[[0]]]", "plant.AA: unknown key; did you mean 'plant.A'"),
     ("  duraton: [1.0, 2.0]", "duraton: unknown key; did you mean 'duration'"),
     ("  controller.kpp: [1]\n  controller.kind: [ilc_pd, ilc_qp]", "controller.kpp: unknown key"),
@@ -139,8 +145,10 @@ def test_the_point_count_is_refused_before_a_value_is_made(tmp_path, monkeypatch
 def test_the_count_is_the_number_of_points_made(tmp_path, axes):
     """count_points (from the specs alone) against the points parse_sweep makes."""
     sweep = parse_sweep(_write_sweep(tmp_path, axes).read_text(), "s")
-    kinds = {k: sweep_spec._parse_axis(k, v, yaml.safe_load(f"a:\n{axes}")["a"]) for k, v in
-             yaml.safe_load(f"a:\n{axes}")["a"].items()}
+    kinds = {
+        k: sweep_spec._parse_axis(k, v, yaml.safe_load(f"a:\n{axes}")["a"])
+        for k, v in yaml.safe_load(f"a:\n{axes}")["a"].items()
+    }
     assert count_points(kinds, 0) == len(sweep.points)
     assert len({json.dumps(p, sort_keys=True) for p in sweep.points}) == len(sweep.points)
 
@@ -149,7 +157,9 @@ def test_a_key_of_one_law_on_a_law_axis_is_accepted(tmp_path):
     """controller.kd is ilc_pd's; with ilc_qp beside it, those points are rows, not a
     refused file."""
     sweep = parse_sweep(
-        _write_sweep(tmp_path, "  controller.kind: [ilc_pd, ilc_qp]\n  controller.kd: [1.0]").read_text(),
+        _write_sweep(
+            tmp_path, "  controller.kind: [ilc_pd, ilc_qp]\n  controller.kd: [1.0]"
+        ).read_text(),
         "s",
     )
     assert len(sweep.points) == 2
@@ -184,7 +194,9 @@ def test_a_stored_row_records_its_hash_and_version(tmp_path):
         row = json.loads(path.read_text())
         assert row["row_sha256"] == row_hash(row) and row["key"] == path.stem
         assert row["ilctrack_version"] == ilctrack.__version__
-    table = json.loads(json.dumps(__import__("ilctrack.sweeps.table").sweeps.table.read_table(folder)))
+    table = json.loads(
+        json.dumps(__import__("ilctrack.sweeps.table").sweeps.table.read_table(folder))
+    )
     assert all("row_sha256" not in r and r["ilctrack_version"] for r in table)
     # a resume of the same sweep reuses every row
     again = _sweep("--resume", str(folder))
@@ -303,7 +315,9 @@ def test_ctrl_c_after_the_table_says_the_table_is_written(tmp_path, monkeypatch,
         raise KeyboardInterrupt
 
     monkeypatch.setattr(ilctrack.plots.sweep, "plot_criterion_vs_reality", interrupt)
-    monkeypatch.setattr(sys, "argv", ["ilctrack", "sweep", str(path), "--results-dir", str(tmp_path / "r"), "-q"])
+    monkeypatch.setattr(
+        sys, "argv", ["ilctrack", "sweep", str(path), "--results-dir", str(tmp_path / "r"), "-q"]
+    )
     _REPORTED.clear()
     with pytest.raises(SystemExit) as exit_:
         main()
@@ -327,7 +341,9 @@ def test_ctrl_c_before_the_table_says_no_table(tmp_path, monkeypatch, capsys):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(table, "write_parquet", interrupt)
-    monkeypatch.setattr(sys, "argv", ["ilctrack", "sweep", str(path), "--results-dir", str(tmp_path / "r"), "-q"])
+    monkeypatch.setattr(
+        sys, "argv", ["ilctrack", "sweep", str(path), "--results-dir", str(tmp_path / "r"), "-q"]
+    )
     _REPORTED.clear()
     with pytest.raises(SystemExit) as exit_:
         main()
@@ -410,7 +426,15 @@ def test_sweep_on_a_false_scheduler_exits_1_in_one_line(tmp_path, mode, monkeypa
         path = _write_sweep(tmp_path, "  plant.A.0.1: [0.5]")
         result = runner.invoke(
             app,
-            ["sweep", str(path), "-q", "--scheduler", server.address, "--results-dir", str(tmp_path / "r")],
+            [
+                "sweep",
+                str(path),
+                "-q",
+                "--scheduler",
+                server.address,
+                "--results-dir",
+                str(tmp_path / "r"),
+            ],
         )
         _one_line(result, 1, f"--scheduler {server.address}")
     finally:
@@ -426,8 +450,17 @@ def test_a_scheduler_without_workers_is_refused_after_the_wait(tmp_path):
     with LocalCluster(n_workers=0, host="127.0.0.1", dashboard_address="127.0.0.1:0") as cluster:
         result = runner.invoke(
             app,
-            ["sweep", str(path), "-q", "--scheduler", cluster.scheduler_address,
-             "--worker-timeout", "1", "--results-dir", str(tmp_path / "r")],
+            [
+                "sweep",
+                str(path),
+                "-q",
+                "--scheduler",
+                cluster.scheduler_address,
+                "--worker-timeout",
+                "1",
+                "--results-dir",
+                str(tmp_path / "r"),
+            ],
         )
     _one_line(result, 1, "no worker joined within 1 s")
 
@@ -479,12 +512,16 @@ def test_ctrl_c_while_the_local_cluster_starts(tmp_path, monkeypatch):
     _one_line(result, 130, "interrupted: finished points are kept")
 
 
-@pytest.mark.parametrize(("points", "workers", "size"), [(4, 2, 1), (40, 2, 5), (40, 1, 10), (200, 2, 16), (3, 8, 1)])
+@pytest.mark.parametrize(
+    ("points", "workers", "size"), [(4, 2, 1), (40, 2, 5), (40, 1, 10), (200, 2, 16), (3, 8, 1)]
+)
 def test_batch_size(points, workers, size):
     from ilctrack.sweeps.run import MAX_POINTS_PER_TASK, TASKS_PER_WORKER, batch_size
 
     assert batch_size(points, workers) == size
-    assert size == max(1, min(MAX_POINTS_PER_TASK, math.ceil(points / (TASKS_PER_WORKER * workers))))
+    assert size == max(
+        1, min(MAX_POINTS_PER_TASK, math.ceil(points / (TASKS_PER_WORKER * workers)))
+    )
 
 
 # --- compare on sweep tables ------------------------------------------------------------------
@@ -520,7 +557,13 @@ def test_compare_refuses_unreadable_tables(tmp_path):
     cases.append((nul, (header + "\n" + lines[0].replace(",", ",\x00", 1) + "\n").encode(), "NUL"))
     garbage = tmp_path / "garbage" / "sweep.parquet"
     cases.append((garbage, b"PAR1" + os.urandom(200) + b"PAR1", "not a readable parquet table"))
-    cases.append((tmp_path / "trunc" / "sweep.parquet", (good.parent / "sweep.parquet").read_bytes()[:-40], "not a readable parquet"))
+    cases.append(
+        (
+            tmp_path / "trunc" / "sweep.parquet",
+            (good.parent / "sweep.parquet").read_bytes()[:-40],
+            "not a readable parquet",
+        )
+    )
     ragged = tmp_path / "ragged" / "sweep.csv"
     cases.append((ragged, (header + "\n" + lines[0] + ",extra\n").encode(), "line 2 has"))
     for column, value, what in (
@@ -535,7 +578,13 @@ def test_compare_refuses_unreadable_tables(tmp_path):
         path = tmp_path / f"cell-{column}-{value}" / "sweep.csv"
         line = io.StringIO()
         csv.writer(line).writerow(cells)
-        cases.append((path, (header + "\n" + line.getvalue()).encode(), f"column {column}: {value!r} is not {what}"))
+        cases.append(
+            (
+                path,
+                (header + "\n" + line.getvalue()).encode(),
+                f"column {column}: {value!r} is not {what}",
+            )
+        )
     for path, content, message in cases:
         path.parent.mkdir()
         path.write_bytes(content)
@@ -563,7 +612,9 @@ def test_compare_shows_a_tables_text_escaped(tmp_path, monkeypatch):
     monkeypatch.setenv("COLUMNS", "400")  # one line a row: no cell folded
     result = runner.invoke(app, ["compare", str(folder)])
     assert result.exit_code == 0, result.output
-    assert "\x1b" not in result.output and "\r" not in result.output and "\u202e" not in result.output
+    assert (
+        "\x1b" not in result.output and "\r" not in result.output and "\u202e" not in result.output
+    )
     # shown, not obeyed: the escapes as text, the markup as text (rich would eat "[/]")
     assert "\\x1b" in result.output and "evil[/]" in result.output and "\\u202e" in result.output
 
@@ -610,11 +661,25 @@ def test_export_refuses_trials_that_disagree_with_the_config(tmp_path):
     arrays = dict(np.load(folder / "trials.npz"))
     K, N, m = arrays["u"].shape
     cases = [
-        ({**arrays, "u": np.zeros((K, N, m + 1))}, "holds 3 inputs a sample, but config.yaml's signals.inputs names 2"),
+        (
+            {**arrays, "u": np.zeros((K, N, m + 1))},
+            "holds 3 inputs a sample, but config.yaml's signals.inputs names 2",
+        ),
         ({**arrays, "y": np.zeros((K, N, 3))}, "reference is"),
         ({**arrays, "u": np.zeros((K - 1, N, m))}, "u is"),
-        ({**arrays, "u": arrays["u"][:1], "y": arrays["y"][:1]}, f"holds 1 trials, but metrics.json says {K}"),
-        ({**arrays, "u": np.zeros((300000, 0, 2)), "y": np.zeros((300000, 0, 2)), "reference": np.zeros((0, 2))}, "nothing to export"),
+        (
+            {**arrays, "u": arrays["u"][:1], "y": arrays["y"][:1]},
+            f"holds 1 trials, but metrics.json says {K}",
+        ),
+        (
+            {
+                **arrays,
+                "u": np.zeros((300000, 0, 2)),
+                "y": np.zeros((300000, 0, 2)),
+                "reference": np.zeros((0, 2)),
+            },
+            "nothing to export",
+        ),
         ({**arrays, "u": arrays["u"][0]}, "must be (trials, samples, signals)"),
         ({k: v for k, v in arrays.items() if k != "reference"}, "no array 'reference'"),
         ({**arrays, "t_u": arrays["t_u"][:-1]}, "t_u is"),
@@ -668,11 +733,19 @@ def test_export_never_overwrites_a_folder_it_did_not_make(tmp_path):
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("keep me")
-    _one_line(runner.invoke(app, ["export", str(folder), "--out", str(mine), "-q"]), 2, "is not an earlier export")
+    _one_line(
+        runner.invoke(app, ["export", str(folder), "--out", str(mine), "-q"]),
+        2,
+        "is not an earlier export",
+    )
     assert (mine / "notes.txt").read_text() == "keep me" and len(list(mine.iterdir())) == 1
     afile = tmp_path / "afile"
     afile.write_text("x")
-    _one_line(runner.invoke(app, ["export", str(folder), "--out", str(afile), "-q"]), 2, "is not an earlier export")
+    _one_line(
+        runner.invoke(app, ["export", str(folder), "--out", str(afile), "-q"]),
+        2,
+        "is not an earlier export",
+    )
     assert afile.read_text() == "x"
 
 
@@ -683,7 +756,9 @@ def test_figure_never_overwrites_a_side_file_it_did_not_write(tmp_path):
     keep = tmp_path / "keep.json"
     keep.write_text('{"mine": true}')
     config = str(Path(__file__).parent.parent / "configs" / "ilc_qp.yaml")
-    result = runner.invoke(app, ["figure", "fig5", config, "--out", str(tmp_path / "keep.png"), "-q"])
+    result = runner.invoke(
+        app, ["figure", "fig5", config, "--out", str(tmp_path / "keep.png"), "-q"]
+    )
     _one_line(result, 2, "keep.json exists and is not a file a figure wrote")
     assert keep.read_text() == '{"mine": true}' and not (tmp_path / "keep.png").exists()
     # its own side file is replaced: a second figure over the first

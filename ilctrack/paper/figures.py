@@ -10,12 +10,12 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
+from ilctrack.config.experiment import ExperimentConfig
+from ilctrack.experiment.runner import RunResult, run_experiment
 from ilctrack.plots import runs as plotting
 from ilctrack.results.comparison import table_markdown, table_rows
-from ilctrack.config.experiment import ExperimentConfig
 from ilctrack.results.metrics import metrics
 from ilctrack.results.run_folder import write_json
-from ilctrack.experiment.runner import RunResult, run_experiment
 
 # name -> (controller kind it needs, title)
 FIGURES: dict[str, tuple[str | None, str]] = {

@@ -106,8 +106,9 @@ def plan_export(cfg, arrays: dict[str, np.ndarray], metrics: dict[str, Any], fol
             f"(a run keeps every trial, or its first and last)"
         )
     if len(trials) > MAX_EXPORT_TRIALS:
-        raise ExportRefused(f"{npz}: {len(trials)} trials; an export writes at most "
-                            f"{MAX_EXPORT_TRIALS} files")
+        raise ExportRefused(
+            f"{npz}: {len(trials)} trials; an export writes at most {MAX_EXPORT_TRIALS} files"
+        )
     return ExportPlan(trials)
 
 

@@ -25,6 +25,7 @@ import logging
 import math
 import os
 import tempfile
+import threading
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -226,7 +227,7 @@ def probe_scheduler(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
 
     try:
         asyncio.run(handshake())
-    except (TimeoutError, asyncio.TimeoutError):
+    except TimeoutError:
         raise SchedulerUnreachable(
             f"--scheduler {address}: no Dask handshake within {timeout:g} s "
             "(nothing answers there, or not a Dask scheduler)"
@@ -241,13 +242,11 @@ def probe_scheduler(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
                 f"--scheduler {address}: cannot connect: {_first_line(exc)}"
             ) from None
         raise SchedulerUnreachable(
-            f"--scheduler {address}: does not answer as a Dask scheduler "
-            f"({type(exc).__name__})"
+            f"--scheduler {address}: does not answer as a Dask scheduler ({type(exc).__name__})"
         ) from None
     except Exception as exc:  # noqa: BLE001 - struct.error, MemoryError, protocol errors
         raise SchedulerUnreachable(
-            f"--scheduler {address}: does not answer as a Dask scheduler "
-            f"({type(exc).__name__})"
+            f"--scheduler {address}: does not answer as a Dask scheduler ({type(exc).__name__})"
         ) from None
 
 
@@ -388,12 +387,25 @@ def run_sweep(
         else:
             todo[task.key] = task
     total, finished = len({t.key for t in all_tasks}), len(done)
-    if todo:
-        finished = _compute(
-            todo, store, done, workers, scheduler, on_point, finished, total, worker_timeout
-        )
-    rows = [{**done[t.key], **axis_values(t.values)} for t in all_tasks]
-    written = write_outputs(rows, folder, sweep, figures=figures, progress=progress)
+    cluster = contextlib.ExitStack()
+    closing = None
+    try:
+        if todo:
+            client = cluster.enter_context(
+                dask_client(workers=workers, scheduler=scheduler, worker_timeout=worker_timeout)
+            )
+            finished = _compute(client, todo, store, done, on_point, finished, total)
+            # The cluster closes (1-1.5 s of waiting for worker processes to exit) while
+            # the table and figures are written (CPU work): not one after the other.
+            closing = threading.Thread(target=cluster.close, name="ilctrack-cluster-close")
+            closing.start()
+        rows = [{**done[t.key], **axis_values(t.values)} for t in all_tasks]
+        written = write_outputs(rows, folder, sweep, figures=figures, progress=progress)
+    finally:
+        if closing is not None:
+            closing.join()
+        else:
+            cluster.close()
     return SweepOutcome(folder, rows, len(todo), reused, written)
 
 
@@ -424,46 +436,47 @@ def batch_size(points: int, workers: int) -> int:
     return max(1, min(MAX_POINTS_PER_TASK, math.ceil(points / (TASKS_PER_WORKER * workers))))
 
 
-def _compute(todo, store, done, workers, scheduler, on_point, finished, total, worker_timeout):
+def _compute(client, todo, store, done, on_point, finished, total) -> int:
+    """Run ``todo``'s points on ``client``'s cluster in batches (:func:`batch_size`),
+    storing each row as its batch returns; the count of finished points."""
     from distributed import as_completed
     from distributed.scheduler import KilledWorker
 
-    with dask_client(workers=workers, scheduler=scheduler, worker_timeout=worker_timeout) as client:
-        nworkers = max(1, len(client.scheduler_info(n_workers=-1).get("workers", {})))
-        items = list(todo.items())
-        size = batch_size(len(items), nworkers)
-        batches = [items[i : i + size] for i in range(0, len(items), size)]
-        # The key names the batch by its points: resubmitting a finished key would return
-        # its result.
-        futures = {}
-        for batch in batches:
-            name = hashlib.sha256("".join(k for k, _ in batch).encode()).hexdigest()[:40]
-            configs = [task.config for _, task in batch]
-            future = client.submit(run_points, configs, key=f"ilctrack-points-{name}", pure=False)
-            futures[future] = [task for _, task in batch]
-        try:
-            for future in as_completed(futures):
-                batch_tasks = futures[future]
-                try:
-                    results = future.result()
-                    rows = [complete_row(t, r) for t, r in zip(batch_tasks, results, strict=True)]
-                except KilledWorker as exc:
-                    why = f"the worker running it died: {_first_line(exc)}"
-                    rows = [failed_row(t, WORKER_DIED, why) for t in batch_tasks]
-                except Exception as exc:  # noqa: BLE001 - e.g. a result that cannot be read
-                    why = f"{type(exc).__name__}: {_first_line(exc)}"
-                    rows = [failed_row(t, ERROR, why) for t in batch_tasks]
-                future.release()
-                for task, row in zip(batch_tasks, rows, strict=True):
-                    store.put(row)
-                    done[task.key] = row
-                    finished += 1
-                    if on_point is not None:
-                        on_point(row, finished, total)
-        finally:
-            for future in futures:
-                if not future.done():
-                    future.cancel()
+    nworkers = max(1, len(client.scheduler_info(n_workers=-1).get("workers", {})))
+    items = list(todo.items())
+    size = batch_size(len(items), nworkers)
+    batches = [items[i : i + size] for i in range(0, len(items), size)]
+    # The key names the batch by its points: resubmitting a finished key would return
+    # its result.
+    futures = {}
+    for batch in batches:
+        name = hashlib.sha256("".join(k for k, _ in batch).encode()).hexdigest()[:40]
+        configs = [task.config for _, task in batch]
+        future = client.submit(run_points, configs, key=f"ilctrack-points-{name}", pure=False)
+        futures[future] = [task for _, task in batch]
+    try:
+        for future in as_completed(futures):
+            batch_tasks = futures[future]
+            try:
+                results = future.result()
+                rows = [complete_row(t, r) for t, r in zip(batch_tasks, results, strict=True)]
+            except KilledWorker as exc:
+                why = f"the worker running it died: {_first_line(exc)}"
+                rows = [failed_row(t, WORKER_DIED, why) for t in batch_tasks]
+            except Exception as exc:  # noqa: BLE001 - e.g. a result that cannot be read
+                why = f"{type(exc).__name__}: {_first_line(exc)}"
+                rows = [failed_row(t, ERROR, why) for t in batch_tasks]
+            future.release()
+            for task, row in zip(batch_tasks, rows, strict=True):
+                store.put(row)
+                done[task.key] = row
+                finished += 1
+                if on_point is not None:
+                    on_point(row, finished, total)
+    finally:
+        for future in futures:
+            if not future.done():
+                future.cancel()
     return finished
 
 

@@ -311,7 +311,11 @@ def parse_sweep(text: str, source: str, *, base_dir: Path | None = None) -> Swee
             f"random.draws is {count}"
             if spec.random.draws
             else "the grid has "
-            + (" x ".join(str(_axis_size(*kinds[k])) for k in free) + " = " if len(free) > 1 else "")
+            + (
+                " x ".join(str(_axis_size(*kinds[k])) for k in free) + " = "
+                if len(free) > 1
+                else ""
+            )
             + f"{count} points"
         )
         raise ConfigError(f"{source}: {what}; a sweep has at most {MAX_POINTS} points")

@@ -73,12 +73,23 @@ def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
 MAX_TABLE_BYTES = 256 << 20
 # Columns `compare` needs of a sweep table; integer and number columns (empty: none).
 REQUIRED_COLUMNS = (
-    "key", "name", "controller", "status", "iterations", "plant_trials", "final_error",
-    "tolerance", "norm",
+    "key",
+    "name",
+    "controller",
+    "status",
+    "iterations",
+    "plant_trials",
+    "final_error",
+    "tolerance",
+    "norm",
 )
 INTEGER_COLUMNS = ("iterations", "trials", "plant_trials")
 NUMBER_COLUMNS = (
-    "first_error", "final_error", "tolerance", "peak_transient", "wall_time_s",
+    "first_error",
+    "final_error",
+    "tolerance",
+    "peak_transient",
+    "wall_time_s",
     *(f"{p}_{c}" for p in ("eq47", "law") for c in ("norm_2", "norm_inf", "spectral_radius")),
 )
 
