@@ -186,6 +186,7 @@ def _first_folder(tmp_path: Path) -> Path:
     return Path(report["folder"])
 
 
+@pytest.mark.slow
 def test_a_stored_row_records_its_hash_and_version(tmp_path):
     folder = _first_folder(tmp_path)
     import ilctrack
@@ -252,6 +253,7 @@ def test_a_fifo_point_does_not_hang(tmp_path):
         PointStore(folder).get(path.stem)
 
 
+@pytest.mark.slow
 def test_a_resume_with_another_sweep_file_is_refused_and_changes_nothing(tmp_path):
     folder = _first_folder(tmp_path)
     before = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
@@ -282,6 +284,7 @@ def test_a_corrupt_manifest_is_refused(tmp_path, content, message):
     _one_line(result, 2, "manifest.json", message)
 
 
+@pytest.mark.slow
 def test_a_resume_that_mixes_versions_says_so(tmp_path):
     folder = _first_folder(tmp_path)
     store = PointStore(folder)
@@ -546,6 +549,7 @@ def test_compare_refuses_a_table_without_the_sweep_columns(tmp_path):
         _one_line(_compare(path), 2, str(path), "not a sweep table: no column", missing)
 
 
+@pytest.mark.slow
 def test_compare_refuses_unreadable_tables(tmp_path):
     good = _table(tmp_path)
     header, *lines = good.read_text().splitlines()
@@ -597,6 +601,7 @@ def test_compare_of_a_fifo_table_does_not_hang(tmp_path):
     _one_line(_compare(path), 2, "not a regular file")
 
 
+@pytest.mark.slow
 def test_compare_shows_a_tables_text_escaped(tmp_path, monkeypatch):
     """A label holding a terminal escape, a carriage return and rich markup: printed as
     visible text, never obeyed."""
@@ -638,6 +643,7 @@ def _run_folder(tmp_path: Path, monkeypatch=None, long: bool = False, **top) -> 
     return write_run(result, tmp_path / "runs")
 
 
+@pytest.mark.slow
 def test_export_names_the_kept_trials_of_a_long_run_by_their_number(tmp_path, monkeypatch):
     folder = _run_folder(tmp_path, monkeypatch, long=True)
     metrics = json.loads((folder / "metrics.json").read_text())
@@ -656,6 +662,7 @@ def test_export_names_the_kept_trials_of_a_long_run_by_their_number(tmp_path, mo
         assert math.isclose(error, metrics["error_history"][-1], rel_tol=1e-9)
 
 
+@pytest.mark.slow
 def test_export_refuses_trials_that_disagree_with_the_config(tmp_path):
     folder = _run_folder(tmp_path)
     arrays = dict(np.load(folder / "trials.npz"))
@@ -691,6 +698,7 @@ def test_export_refuses_trials_that_disagree_with_the_config(tmp_path):
         assert not (folder / "csv").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "content", [b"", b"PK\x03\x04garbage", os.urandom(300), b"\x93NUMPY garbage"]
 )
@@ -700,6 +708,7 @@ def test_export_of_a_corrupt_trials_file_is_one_line(tmp_path, content):
     _one_line(runner.invoke(app, ["export", str(folder), "-q"]), 2, "trials.npz")
 
 
+@pytest.mark.slow
 def test_ctrl_c_in_export_leaves_no_folder_that_looks_complete(tmp_path, monkeypatch):
     import ilctrack.results.export as export
 
@@ -728,6 +737,7 @@ def test_ctrl_c_in_export_leaves_no_folder_that_looks_complete(tmp_path, monkeyp
     assert sorted(p.name for p in folder.iterdir() if "csv" in p.name) == ["csv"]
 
 
+@pytest.mark.slow
 def test_export_never_overwrites_a_folder_it_did_not_make(tmp_path):
     folder = _run_folder(tmp_path)
     mine = tmp_path / "mine"
@@ -752,6 +762,7 @@ def test_export_never_overwrites_a_folder_it_did_not_make(tmp_path):
 # --- figure and the csv reference --------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_figure_never_overwrites_a_side_file_it_did_not_write(tmp_path):
     keep = tmp_path / "keep.json"
     keep.write_text('{"mine": true}')
