@@ -793,3 +793,20 @@ def test_a_csv_reference_over_an_overflowing_time_span_is_refused(tmp_path):
     # a wide but finite span interpolates: the midpoint of (-1e300, 1) and (1e300, 3) is 2
     path.write_text("t,x,y\n-1e300,1,2\n1e300,3,4\n")
     np.testing.assert_allclose(read_csv_reference(str(path), 3, 0.1, 2, True), [[2, 3]] * 3)
+
+
+def test_a_batch_of_points_gives_the_rows_of_each_point_alone(tmp_path):
+    """run_points (one Dask task a batch) against run_point of each config on its own:
+    the same rows, bit for bit but the wall time, in order."""
+    from ilctrack.sweeps.spec import run_point, run_points, tasks
+
+    sweep = parse_sweep(_write_sweep(tmp_path, "  plant.A.0.1: [0.7, 1.3]").read_text(), "s")
+    configs = [t.config for t in tasks(sweep)]
+    batch = run_points(configs)
+    alone = [run_point(c) for c in configs]
+
+    def stable(row):
+        return {k: v for k, v in row.items() if k != "wall_time_s"}
+
+    assert [stable(r) for r in batch] == [stable(r) for r in alone]
+    assert batch[0]["final_error"] != batch[1]["final_error"]  # two points, not one twice
