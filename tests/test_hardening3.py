@@ -375,7 +375,7 @@ def test_a_930_byte_trials_npz_cannot_make_export_write_300000_files(folder):
     done = cli.invoke(app, ["export", str(folder)])
     assert done.exit_code == 2, done.output
     line = one_line(done.output)
-    assert "trials.npz: u has shape (300000, 0, 2)" in line, line
+    assert "trials.npz" in line and "300000 trials of 0 samples" in line, line
     assert not (folder / "csv").exists()
 
 
@@ -389,9 +389,8 @@ def test_export_refuses_more_trials_than_its_config_can_run(folder):
     np.savez_compressed(folder / "trials.npz", **arrays)
     done = cli.invoke(app, ["export", str(folder)])
     assert done.exit_code == 2, done.output
-    assert f"holds {max_trials + 1} trials; a run of its config.yaml has at most {max_trials}" in (
-        one_line(done.output)
-    )
+    line = one_line(done.output)
+    assert f"holds {max_trials + 1} trials" in line and f"{max_trials} were run" in line, line
     assert not (folder / "csv").exists()
 
 

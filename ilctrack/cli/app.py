@@ -566,7 +566,12 @@ def compare(
     if tables and (len(tables) < len(configs) or set_):
         raise fail("compare: give configs or sweep tables, not both (and no --set on a table)")
     if tables:  # nothing to run: the rows were measured by the sweep
-        rows = [row for path in tables for row in sweep_table_rows(path, paper=paper)]
+        from ilctrack.sweeps.table import BadTable
+
+        try:
+            rows = [row for path in tables for row in sweep_table_rows(path, paper=paper)]
+        except BadTable as exc:
+            raise fail(str(exc)) from None
         summary = {"rows": rows}
     elif configs:
         cfgs = [_load(path, set_, simulated="compare") for path in configs]
@@ -612,6 +617,7 @@ def compare(
     if quiet and not as_json:
         return
     from rich.table import Table
+    from rich.text import Text
 
     table = Table(title="Table 1, measured")
     columns = ["controller", "model required", "paper", "measured", "final error"]
@@ -624,7 +630,9 @@ def compare(
         final = "n/a" if row["final_error"] is None else f"{row['final_error']:.3g}"
         cells = [row["controller"], row["model_required"], row.get("paper_convergence", "")]
         cells += [row["convergence"], final, str(row["plant_trials"]), input_text(row)]
-        table.add_row(*(cells if paper else cells[:2] + cells[3:]))
+        cells = cells if paper else cells[:2] + cells[3:]
+        # Text, not markup, and escapes shown: a sweep table's names are the user's text
+        table.add_row(*(Text(printable(str(cell))) for cell in cells))
     human = err if as_json else out
     if not quiet:
         human.print(table)
@@ -927,7 +935,7 @@ def figure(
         where = f" ({exc.filename})" if exc.filename else ""
         raise fail(f"figure --out {out_path}: cannot write: {why}{where}", 1) from None
     for path in written if not quiet else ():
-        out.print(f"written: {path}", markup=False)
+        out.print(f"written: {printable(str(path))}", markup=False)
 
 
 @app.command()
@@ -942,7 +950,7 @@ def export(
     """Write a run's trials as CSV: trial-NNN.csv with t_u, the inputs, t_y, the outputs and
     the reference (names from the config's signals)."""
     from ilctrack.results.check import NotAResultFolder, read_run_folder
-    from ilctrack.results.tables import trial_csv
+    from ilctrack.results.export import ExportRefused, plan_export, write_export
 
     try:
         recorded = read_run_folder(run_dir)
@@ -950,23 +958,15 @@ def export(
         raise fail(str(exc)) from None
     cfg = _load(str(recorded.config_path), [])
     target = out_dir if out_dir is not None else run_dir / "csv"
-    arrays = recorded.arrays
-    from ilctrack.experiment.build import build_experiment
-    from ilctrack.results.tables import exported_trials
-
-    try:  # count first, write after
-        trials = exported_trials(cfg, arrays, build_experiment(cfg).max_trials)
-    except ValueError as exc:
-        raise fail(f"corrupt: {run_dir}/{exc}") from None
     try:
-        target.mkdir(parents=True, exist_ok=True)
-        written = []
-        for k in range(trials):
-            path = target / f"trial-{k:03d}.csv"
-            tmp = path.with_name(f".{path.name}.tmp")
-            tmp.write_text(trial_csv(cfg, arrays, k))
-            os.replace(tmp, path)
-            written.append(path)
+        plan = plan_export(cfg, recorded.arrays, recorded.metrics, run_dir)
+    except ExportRefused as exc:
+        raise fail(str(exc)) from None
+    try:
+        with _exit_on_interrupt():  # the partial folder is gone: "no result written" holds
+            written = write_export(cfg, recorded.arrays, plan, target)
+    except ExportRefused as exc:
+        raise fail(str(exc)) from None
     except OSError as exc:
         raise fail(f"export --out {target}: cannot write: {exc.strerror or exc}", 1) from None
     if not quiet:
@@ -1213,19 +1213,33 @@ def sweep(
             show_default=False,
         ),
     ] = None,
+    worker_timeout: Annotated[
+        float,
+        typer.Option(
+            "--worker-timeout",
+            min=0.1,
+            max=86400,
+            metavar="SECONDS",
+            help="With --scheduler: how long to wait for a worker to join.",
+        ),
+    ] = 60.0,
     quiet: Quiet = False,
     as_json: AsJson = False,
 ) -> None:
     """Run a config over a grid or random draws of dotted keys, on Dask, into one table
     (sweep.parquet, sweep.csv), summary.md and the convergence-map figures."""
-    from ilctrack.sweeps.spec import load_sweep
     from ilctrack.sweeps.run import (
+        ClusterFailed,
         NotASweepFolder,
         SchedulerUnreachable,
+        SweepMismatch,
+        SweepProgress,
         new_sweep_folder,
         read_sweep_file,
         run_sweep,
+        stored_name,
     )
+    from ilctrack.sweeps.spec import CorruptPoint, load_sweep, versions_text
 
     if workers is not None and scheduler is not None:
         raise fail("sweep: --workers is for the local cluster; not with --scheduler")
@@ -1241,33 +1255,62 @@ def sweep(
         spec = load_sweep(sweep_file if sweep_file is not None else kept_file)
     except ConfigError as exc:
         raise fail(str(exc)) from None
+    if sweep_file is None and resume is not None:  # the kept sweep.yaml: keep its name too
+        import dataclasses
+
+        spec = dataclasses.replace(spec, name=stored_name(resume) or spec.name)
     if resume is not None:
         folder = resume
     else:
         _check_writable(results_dir)
         folder = new_sweep_folder(results_dir, spec.name)
     # Not _exit_on_interrupt: a Ctrl-C keeps every finished point, and says how to resume.
-    kept = (
-        f"interrupted: finished points are kept in {printable(str(folder))}; "
-        f"continue with: ilctrack sweep --resume {printable(str(folder))}"
-    )
+    progress = SweepProgress()
+
+    def interrupted() -> typer.Exit:
+        where = printable(str(folder))
+        if progress.tables:
+            message = (
+                f"interrupted: every point and the table are written in {where} "
+                f"(a figure may be missing: ilctrack sweep --resume {where} draws them)"
+            )
+        else:
+            message = (
+                f"interrupted: finished points are kept in {where}; no table written; "
+                f"continue with: ilctrack sweep --resume {where}"
+            )
+        err.print(message, markup=False)
+        _REPORTED.append(message)  # main() adds no "no result written" after it
+        return typer.Exit(INTERRUPTED)
+
     try:
         with _sweep_progress(spec.name, len(spec.points), quiet or as_json) as on_point:
             outcome = run_sweep(
-                spec, folder, workers=workers, scheduler=scheduler, on_point=on_point
+                spec,
+                folder,
+                workers=workers,
+                scheduler=scheduler,
+                on_point=on_point,
+                worker_timeout=worker_timeout,
+                progress=progress,
             )
     except KeyboardInterrupt:
-        err.print(kept, markup=False)
-        raise typer.Exit(INTERRUPTED) from None
-    except SchedulerUnreachable as exc:
+        raise interrupted() from None
+    except (SchedulerUnreachable, ClusterFailed) as exc:
+        _forget_new_folder(folder, resume)
         raise fail(str(exc), 1) from None
+    except (SweepMismatch, CorruptPoint) as exc:
+        _forget_new_folder(folder, resume)
+        raise fail(str(exc)) from None
     except Exception as exc:
         if _after_interrupt(exc):  # clean-up that failed while a Ctrl-C was handled
-            err.print(kept, markup=False)
-            raise typer.Exit(INTERRUPTED) from None
+            raise interrupted() from None
         if isinstance(exc, OSError):
             raise fail(f"sweep: cannot write under {folder}: {exc.strerror or exc}", 1) from None
         raise
+    mixed = versions_text(outcome.rows)
+    if mixed:
+        err.print(f"note: {printable(mixed)}", markup=False)
     statuses = ", ".join(f"{n} {s}" for s, n in sorted(outcome.statuses.items()))
     if as_json:
         _emit_json(
@@ -1288,6 +1331,18 @@ def sweep(
             soft_wrap=True,
         )
         out.print(f"written: {printable(str(outcome.folder))}", markup=False)
+
+
+def _forget_new_folder(folder: Path, resume: Path | None) -> None:
+    """Remove the sweep folder this command made when nothing was computed into it (the
+    scheduler could not be reached): a new folder only, never one given to --resume."""
+    if resume is not None:
+        return
+    import shutil
+
+    points = folder / "points"
+    if not points.is_dir() or not any(points.glob("[!.]*.json")):
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def main() -> None:
