@@ -90,7 +90,7 @@ def test_csv_reference_relative_to_the_config_and_resampled(tmp_path):
 
     from ilctrack.config.load import ConfigError
 
-    with _pytest.raises(ConfigError, match="reference.path: .*1001 samples; expected N = 100"):
+    with _pytest.raises(ConfigError, match="reference.path: .*1001 samples, expected N = 100"):
         load_config(config)
     data["reference"]["resample"] = True
     config.write_text(yaml.safe_dump(data))

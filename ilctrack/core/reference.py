@@ -69,52 +69,29 @@ def waypoint_path(N: int, dt: float, points: np.ndarray, times: np.ndarray | Non
 
 
 def read_csv_reference(path: str, N: int, dt: float, noutputs: int, resample: bool) -> np.ndarray:
-    """A reference ``(N, noutputs)`` from a CSV file (header ``t,...``; see
-    :class:`ilctrack.config.experiment.CsvReference`); ValueError("reference.path: ...") naming the line."""
+    """A reference ``(N, noutputs)`` from a CSV file: an optional header ``t,<names>``, then
+    rows of ``t`` and ``noutputs`` values, read as :mod:`ilctrack.core.csvio` reads (``,`` ``;``
+    tab, ``#`` comments); see :class:`ilctrack.config.experiment.CsvReference`.
+    ValueError("reference.path: ...") naming the line."""
+    from ilctrack.core import csvio
+
     try:
-        lines = open(path, encoding="utf-8-sig").read().splitlines()
-    except OSError as exc:
-        raise ValueError(f"reference.path: cannot read {path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"reference.path: {path} is not UTF-8 text") from None
-    rows = []
-    for number, line in enumerate(lines, start=1):
-        if not line.strip() or line.startswith("#"):
-            continue
-        cells = line.split(",")
-        if not rows and cells[0].strip() == "t":
-            if len(cells) != noutputs + 1:
-                raise ValueError(
-                    f"reference.path: {path}: line {number}: {len(cells) - 1} output columns, "
-                    f"the model has {noutputs}"
-                )
-            rows.append(None)  # the header
-            continue
-        try:
-            values = [float(c) for c in cells]
-        except ValueError:
-            raise ValueError(f"reference.path: {path}: line {number}: not a number") from None
-        if len(values) != noutputs + 1 or not np.all(np.isfinite(values)):
-            raise ValueError(
-                f"reference.path: {path}: line {number}: expected t and {noutputs} finite values"
+        table = csvio.read_table(path, header=None, source=path)
+        if table.header_line is not None and table.columns[0] != "t":
+            raise table.fail(
+                table.header_line, f"the first column is {table.columns[0]!r}; expected t"
             )
-        rows.append(values)
-    data = np.array([r for r in rows if r is not None])
-    t_y = dt * np.arange(1, N + 1)
-    if resample:
-        if len(data) < 2 or np.any(np.diff(data[:, 0]) <= 0):
-            raise ValueError(f"reference.path: {path}: needs increasing times to resample")
-        if data[0, 0] > t_y[0] + 1e-9 or data[-1, 0] < t_y[-1] - 1e-9:
-            raise ValueError(
-                f"reference.path: {path}: covers t = {data[0, 0]:g} ... {data[-1, 0]:g} s; "
-                f"the trial needs {t_y[0]:g} ... {t_y[-1]:g}"
+        if table.width != noutputs + 1:
+            raise table.fail(
+                table.header_line or (table.rows[0][0] if table.rows else None),
+                f"{table.width - 1} output columns, the model has {noutputs}",
             )
-        return np.column_stack(
-            [np.interp(t_y, data[:, 0], data[:, j]) for j in range(1, len(data[0]))]
-        )
-    if len(data) != N or np.max(np.abs(data[:, 0] - t_y)) > 1e-6 * dt:
-        raise ValueError(
-            f"reference.path: {path}: {len(data)} samples; expected N = {N} at t = dt ... N dt "
-            "(set reference.resample: true to interpolate)"
-        )
-    return data[:, 1:]
+        values = table.numbers(list(range(noutputs + 1)))
+        t, lines = values[:, 0], [n for n, _ in table.rows]
+        t_y = dt * np.arange(1, N + 1)
+        if resample:
+            return csvio.resample(table, t, values[:, 1:], t_y)
+        csvio.check_times(table, t, lines, t_y, hint="set reference.resample: true to interpolate")
+    except csvio.CsvError as exc:
+        raise ValueError(f"reference.path: {exc}") from None
+    return values[:, 1:]

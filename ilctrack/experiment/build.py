@@ -149,16 +149,22 @@ def _repeating(rep, cfg: ExperimentConfig, width: int) -> np.ndarray:
         t = cfg.dt * (np.arange(N) + (1 if rep.at == "output" else 0))
         wave = np.sin(2 * np.pi * rep.frequency_hz * t + rep.phase)
         return wave[:, None] * _levels(rep.amplitude, width)
+    from ilctrack.core import csvio
+
     try:
-        values = np.loadtxt(rep.file, delimiter=",", ndmin=2, dtype=float)
-    except (OSError, ValueError) as exc:
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ValueError(f"disturbance.repeating.file: cannot read {rep.file}: {first}") from None
-    if values.shape != (N, width) or not np.all(np.isfinite(values)):
-        raise ValueError(
-            f"disturbance.repeating.file: must hold N x {rep.at}s = {N}x{width} finite "
-            f"numbers, got {values.shape[0]}x{values.shape[1]}"
-        )
+        text = csvio.read_text(rep.file)
+    except csvio.CsvError as exc:
+        raise ValueError(f"disturbance.repeating.file: cannot read {exc}") from None
+    try:  # N rows x width values, no header (``#`` comments, ``,`` ``;`` or tab)
+        table = csvio.parse_table(text, source=rep.file, header=False)
+        if table.width != width or len(table.rows) != N:
+            raise ValueError(
+                f"disturbance.repeating.file: must hold N x {rep.at}s = {N}x{width} finite "
+                f"numbers, got {len(table.rows)}x{table.width}: {rep.file}"
+            )
+        values = table.numbers(list(range(width)))
+    except csvio.CsvError as exc:
+        raise ValueError(f"disturbance.repeating.file: {exc}") from None
     return values
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ilctrack.core.csvio import format_table
+
 from ilctrack.experiment.runner import RunResult
 
 
@@ -46,6 +48,4 @@ def trial_csv(cfg, arrays: dict[str, np.ndarray], k: int) -> str:
     outputs = [s.name for s in signals.outputs] if signals.outputs else [f"y{i}" for i in range(p)]
     header = ["t_u", *inputs, "t_y", *outputs, *(f"{o}_ref" for o in outputs)]
     columns = np.column_stack([t_u, arrays["u"][k], t_y, arrays["y"][k], arrays["reference"]])
-    rows = [",".join(header)]
-    rows += [",".join(repr(float(v)) for v in row) for row in columns]
-    return "\n".join(rows) + "\n"
+    return format_table(header, columns)

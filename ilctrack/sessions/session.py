@@ -31,12 +31,9 @@ column per output (``signals.outputs`` names, else ``y0, ...``), ``t = (k+1) dt`
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
-import math
 import os
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,13 +46,12 @@ from ilctrack.controllers import REGISTRY
 from ilctrack.core.protocol import Trial, load_state, save_state
 from ilctrack.results.metrics import config_dump
 from ilctrack.core.signals import error_norm
+from ilctrack.core.csvio import write_atomic as _write_atomic
+from ilctrack.sessions.exchange import SessionError, issue as _issue, issued_input, read_answer
+from ilctrack.sessions.exchange import measured_copy
 
 SESSION_FILE = "session.json"
 FORMAT = 1
-
-
-class SessionError(ValueError):
-    """A session or a measured file that cannot be used; ``str()`` is one line."""
 
 
 @dataclass(frozen=True)
@@ -69,146 +65,6 @@ class Issued:
 
 
 # --------------------------------------------------------------------------- files
-
-
-def _write_atomic(path: Path, text: str | bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    data = text.encode() if isinstance(text, str) else text
-    with open(tmp, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-
-
-def _names(cfg: ExperimentConfig, which: str) -> list[str]:
-    given = getattr(cfg.signals, which)
-    if given is not None:
-        return [s.name for s in given]
-    width = cfg.nominal.ninputs if which == "inputs" else cfg.nominal.noutputs
-    return [f"{'u' if which == 'inputs' else 'y'}{i}" for i in range(width)]
-
-
-def _table(t: np.ndarray, values: np.ndarray, names: list[str]) -> str:
-    out = io.StringIO()
-    out.write(",".join(["t", *names]) + "\n")
-    for time, row in zip(t, values, strict=True):
-        out.write(",".join(repr(float(x)) for x in (time, *row)) + "\n")
-    return out.getvalue()
-
-
-def _digest(body: str) -> str:
-    return hashlib.sha256(body.encode()).hexdigest()[:12]
-
-
-def _issue(folder: Path, name: str, cfg: ExperimentConfig, u: np.ndarray) -> str:
-    """Write the input ``u`` ``(N, ninputs)`` as ``folder/name``; return its hash."""
-    body = _table(cfg.dt * np.arange(len(u)), u, _names(cfg, "inputs"))
-    digest = _digest(body)
-    _write_atomic(folder / name, f"# ilctrack issued: {name} sha256={digest}\n{body}")
-    return digest
-
-
-def read_measured(
-    path: Path, cfg: ExperimentConfig, answers: str, digest: str, *, resample: bool = False
-) -> np.ndarray:
-    """The measured outputs ``(N, noutputs)`` in ``path``, checked against the config (its
-    columns, length, sample times, finite values) and against the file it must answer."""
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise SessionError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SessionError(f"{path}: cannot read: {exc}") from None
-    lines = text.splitlines()
-    stem = Path(answers).stem
-    if lines and lines[0].startswith("#"):
-        match = re.fullmatch(r"#\s*ilctrack answers:\s*(\S+)\s+sha256=([0-9a-f]+)\s*", lines[0])
-        if match is None:
-            raise SessionError(
-                f"{path}: line 1: expected '# ilctrack answers: {answers} sha256={digest}'"
-            )
-        if (match.group(1), match.group(2)) != (answers, digest):
-            raise SessionError(
-                f"{path}: answers {match.group(1)} sha256={match.group(2)}, but the session "
-                f"waits for {answers} sha256={digest} (an answer to another input?)"
-            )
-        lines = lines[1:]
-        first = 2
-    elif f"{stem}-{digest}" in path.name:
-        first = 1
-    else:
-        raise SessionError(
-            f"{path}: does not say which input it answers: its first line must be "
-            f"'# ilctrack answers: {answers} sha256={digest}' (or its name hold "
-            f"'{stem}-{digest}')"
-        )
-    want = ["t", *_names(cfg, "outputs")]
-    if not lines:
-        raise SessionError(f"{path}: line {first}: no header; expected {','.join(want)}")
-    header = [h.strip() for h in lines[0].split(",")]
-    if header != want:
-        missing = [h for h in want if h not in header]
-        extra = [h for h in header if h not in want]
-        why = (
-            (f"missing {', '.join(missing)}" if missing else f"unknown {', '.join(extra)}")
-            if (missing or extra)
-            else "columns in another order"
-        )
-        raise SessionError(
-            f"{path}: line {first}: columns {','.join(header)}; expected {','.join(want)} ({why})"
-        )
-    rows = []
-    for number, line in enumerate(lines[1:], start=first + 1):
-        if not line.strip():
-            continue
-        cells = line.split(",")
-        if len(cells) != len(want):
-            raise SessionError(
-                f"{path}: line {number}: {len(cells)} values, expected {len(want)} (truncated?)"
-            )
-        try:
-            values = [float(c) for c in cells]
-        except ValueError:
-            raise SessionError(
-                f"{path}: line {number}: not a number: {line.strip()[:60]}"
-            ) from None
-        if not all(math.isfinite(v) for v in values):
-            raise SessionError(f"{path}: line {number}: a value is not finite (NaN or inf)")
-        rows.append((number, values))
-    N, dt = cfg.steps, cfg.dt
-    t_y = dt * np.arange(1, N + 1)
-    data = np.array([v for _, v in rows]) if rows else np.zeros((0, len(want)))
-    if resample:
-        return _resampled(path, data, t_y)
-    if len(rows) != N:
-        raise SessionError(
-            f"{path}: {len(rows)} samples, expected N = {N} (t = {dt:g} ... {N * dt:g} s); "
-            "--resample interpolates a trial sampled otherwise"
-        )
-    for (number, values), expected in zip(rows, t_y, strict=True):
-        if abs(values[0] - expected) > 1e-6 * dt:
-            raise SessionError(
-                f"{path}: line {number}: t = {values[0]:g}, expected {expected:g} (sample time "
-                f"dt = {dt:g}; --resample interpolates a trial sampled otherwise)"
-            )
-    return data[:, 1:]
-
-
-def _resampled(path: Path, data: np.ndarray, t_y: np.ndarray) -> np.ndarray:
-    """Linear interpolation of the measured columns onto the config's output times."""
-    if len(data) < 2:
-        raise SessionError(f"{path}: {len(data)} samples: too few to resample")
-    t = data[:, 0]
-    if np.any(np.diff(t) <= 0):
-        raise SessionError(f"{path}: the time column must increase to be resampled")
-    tolerance = 1e-9 * max(1.0, abs(t_y[-1]))
-    if t[0] > t_y[0] + tolerance or t[-1] < t_y[-1] - tolerance:
-        raise SessionError(
-            f"{path}: covers t = {t[0]:g} ... {t[-1]:g} s; resampling needs "
-            f"{t_y[0]:g} ... {t_y[-1]:g} s"
-        )
-    return np.column_stack([np.interp(t_y, t, data[:, j]) for j in range(1, data.shape[1])])
 
 
 # --------------------------------------------------------------------------- the session
@@ -301,11 +157,6 @@ def init(cfg: ExperimentConfig, folder: Path, *, clip: bool = False) -> tuple[Is
     return Issued(folder / name, "trial", 0), [warning] if warning else []
 
 
-def _issued_input(folder: Path, cfg: ExperimentConfig, name: str) -> np.ndarray:
-    lines = (folder / name).read_text().splitlines()[2:]
-    return np.array([[float(x) for x in line.split(",")[1:]] for line in lines if line])
-
-
 def _npy(array: np.ndarray) -> bytes:
     buffer = io.BytesIO()
     np.save(buffer, np.asarray(array, dtype=float), allow_pickle=False)
@@ -326,10 +177,11 @@ def step(
     kill can be repeated with the same file."""
     cfg, meta = load(folder)
     pending = meta["pending"]
-    y = read_measured(measured, cfg, pending["file"], pending["sha256"], resample=resample)
+    answer_read = read_answer(measured, cfg, pending["file"], pending["sha256"], resample=resample)
+    y = answer_read.y
     trial = int(meta["trial"])
     answer = folder / ("measured-" + pending["file"].split("-", 1)[1])
-    copy = _table(cfg.dt * np.arange(1, cfg.steps + 1), y, _names(cfg, "outputs"))
+    copy = measured_copy(cfg, y)
     if answer.exists() and answer.read_text() != copy:  # never overwrite a measured trial
         raise SessionError(f"{answer}: already holds another measurement of {pending['file']}")
     experiment, law = _law(cfg)
@@ -339,7 +191,7 @@ def step(
     size = None
     fresh: dict[int, np.ndarray] = {}  # request inputs made in this step, by index
     if pending["kind"] == "trial":
-        u = _issued_input(folder, cfg, pending["file"])
+        u = issued_input(folder, cfg, pending["file"], pending["sha256"])
         y_trial = y
         size = error_norm(problem.reference - y, cfg.controller.norm)
         requests = law.requests(state, Trial(u=u, y=y, e=problem.reference - y))
@@ -371,7 +223,7 @@ def step(
     for j, request_u in fresh.items():
         writes.append((folder / f".request-{trial:03d}-{j}.npy", _npy(request_u)))
     done = len(answered)
-    warnings: list[str] = []
+    warnings: list[str] = list(answer_read.warnings)
     if done < len(kinds):  # the next extra experiment
         kind = kinds[done]
         name = f"request-{trial:03d}-{done}-{kind}.csv"
