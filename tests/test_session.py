@@ -336,3 +336,90 @@ def test_the_bring_your_own_plant_tutorial_runs_as_written(tmp_path):
         hold = (result.t_y > 5.5) & (result.t_y < 6.6)
         error = np.abs(result.reference - result.outputs[-1])[hold].max()
         assert error == pytest.approx(held, abs=1e-4), name
+
+
+def as_logger(measured: Path, out: Path, *, answer_line: bool = True) -> Path:
+    """The machine's measured file as a data logger writes it (standard library only): ';'
+    separated, a comment, channels renamed (t -> time, x -> pos_x, y -> pos_y) and in
+    another order, two extra channels, a units row marked '# units:'."""
+    lines = measured.read_text().splitlines()
+    rows = [line.split(",") for line in lines[2:]]
+    text = [lines[0]] if answer_line else []
+    text += ["# logger ACME-7, channel dump", "# units: s;;m;V;m", "time;status;pos_y;volts;pos_x"]
+    text += [f"{t};OK;{y};12.0;{x}" for t, x, y in rows]
+    out.write_text("\n".join(text) + "\n")
+    return out
+
+
+def test_a_logger_csv_is_read_with_its_column_map_kept_in_the_session(tmp_path):
+    config = ROOT / "configs/ilc_qp.yaml"
+    session = tmp_path / "s"
+    issued = cli("learn", "init", config, "--session", session)
+    expected = run_experiment(load_config(config)).error_history
+    errors = []
+    for k in range(3):
+        plain = tmp_path / f"plain-{k}.csv"
+        machine.answer(session / "config.yaml", Path(issued["next"]), plain)
+        logged = as_logger(plain, tmp_path / f"logged-{k}.csv")
+        extra = ("--columns", "t=time,x=pos_x,y=pos_y") if k == 0 else ()  # then kept
+        result = runner.invoke(
+            app, ["learn", "step", str(session), "--measured", str(logged), *extra, "--json"]
+        )
+        assert result.exit_code == 0, result.output
+        # the ignored channels are listed once, on stderr
+        assert result.stderr.count("ignored 2 other columns: status, volts") == 1
+        issued = json.loads(result.stdout)
+        errors.append(issued["error"])
+    np.testing.assert_allclose(errors, expected[:3], rtol=1e-9)
+    assert json.loads((session / "session.json").read_text())["columns"] == {
+        "t": "time", "x": "pos_x", "y": "pos_y"
+    }
+    # the session's copy is the plain layout, the same outputs
+    copy = np.loadtxt(session / "measured-000.csv", delimiter=",", skiprows=1)
+    plain = np.loadtxt(tmp_path / "plain-0.csv", delimiter=",", skiprows=2)
+    np.testing.assert_array_equal(copy[:, 1:], plain[:, 1:])
+
+
+def test_a_logger_file_in_other_units_or_unmapped_is_refused_with_the_line(tmp_path, started):
+    session, measured = started
+    logged = as_logger(measured, tmp_path / "l.csv")
+    line = error_line("learn", "step", session, "--measured", logged)
+    assert "line 4: columns time,status,pos_y,volts,pos_x; expected t,x,y (missing t, x, y)" in line
+    mm = logged.with_name("mm.csv")
+    mm.write_text(logged.read_text().replace("# units: s;;m;V;m", "# units: s;;mm;V;mm"))
+    line = error_line(
+        "learn", "step", session, "--measured", mm, "--columns", "t=time,x=pos_x,y=pos_y"
+    )
+    assert "line 3: x is in 'mm', the config's signals say 'm'" in line
+    line = error_line("learn", "step", session, "--measured", logged, "--columns", "x")
+    assert line == "error: --columns: 'x' is not NAME=COLUMN"
+
+
+def test_the_hash_in_the_file_name_answers_as_the_docs_say(tmp_path, started):
+    session, measured = started
+    pending = json.loads((session / "session.json").read_text())["pending"]
+    named = tmp_path / f"input-000-{pending['sha256']}.csv"
+    as_logger(measured, named, answer_line=False)
+    columns = ("--columns", "t=time,x=pos_x,y=pos_y")
+    issued = cli("learn", "step", session, "--measured", named, *columns)
+    assert issued["error"] == pytest.approx(0.4)
+    assert "input-000-df2f0f5bacd5.csv" in (ROOT / "docs/learn-on-your-machine.md").read_text()
+
+
+@pytest.mark.parametrize(
+    "tamper,expected",
+    [
+        (lambda x: [x[0], x[1], x[2].replace(",", ",1", 1), *x[3:]], "changed since it was issued"),
+        (lambda x: x[1:], "line 1: expected '# ilctrack issued: input-000.csv sha256="),
+        (lambda x: [x[0], *(l.replace(",", ";") for l in x[1:])], "changed since it was issued"),
+    ],
+    ids=["values edited", "comment line removed (a spreadsheet)", "saved with ';'"],
+)
+def test_an_issued_input_edited_after_issue_is_refused(started, tamper, expected):
+    session, measured = started
+    issued = session / "input-000.csv"
+    issued.write_text("\n".join(tamper(issued.read_text().splitlines())) + "\n")
+    before = {p.name: p.read_bytes() for p in session.iterdir()}
+    line = error_line("learn", "step", session, "--measured", measured)
+    assert expected in line and "not the input the session issued" in line, line
+    assert {p.name: p.read_bytes() for p in session.iterdir()} == before

@@ -875,18 +875,37 @@ def learn_step(
     resample: Annotated[
         bool, typer.Option("--resample", help="Interpolate a trial sampled at other times.")
     ] = False,
+    columns: Annotated[
+        str | None,
+        typer.Option(
+            "--columns",
+            help="Read outputs from columns named otherwise: x=pos_x,y=pos_y (t=time too); "
+            "kept in the session for the next steps.",
+        ),
+    ] = None,
+    units_row: Annotated[
+        bool, typer.Option("--units-row", help="The row after the header holds units.")
+    ] = False,
     quiet: Quiet = False,
     as_json: AsJson = False,
 ) -> None:
     """Read the measured answer to the last issued file; write the next one."""
+    from ilctrack.core.csvio import parse_column_map
     from ilctrack.sessions import session as sessions
+
+    try:
+        column_map = None if columns is None else parse_column_map(columns)
+    except ValueError as exc:
+        raise fail(str(exc)) from None
     with _exit_on_interrupt():
         try:
-            issued, size, warnings = sessions.step(session, measured, resample=resample)
+            issued, size, warnings = sessions.step(
+                session, measured, resample=resample, columns=column_map, units_row=units_row
+            )
         except (sessions.SessionError, OSError) as exc:
             raise fail(str(exc)) from None
     for warning in warnings:
-        err.print(warning, markup=False)
+        err.print(printable(warning), markup=False)
     if size is not None and not quiet and not as_json:
         out.print(
             f"measured trial {issued.trial - 1 if issued.kind == 'trial' else issued.trial}: "

@@ -401,9 +401,13 @@ def resample(table: Table, t: np.ndarray, values: np.ndarray, onto: np.ndarray) 
     ``onto``; the file's times must increase and cover ``onto``."""
     if len(t) < 2:
         raise table.fail(None, f"{len(t)} samples: too few to resample")
-    step = np.diff(t)
+    with np.errstate(over="ignore"):
+        step = np.diff(t)
     if np.any(~(step > 0)):
         raise table.fail(None, "the time column must increase to be resampled")
+    if not np.all(np.isfinite(step)):
+        # np.interp would take the slope over an infinite step as 0: silently wrong values
+        raise table.fail(None, f"times {t[0]:g} ... {t[-1]:g} s: too far apart to interpolate")
     span = float(onto[-1] - onto[0]) if len(onto) > 1 else abs(float(onto[0])) or 1.0
     tolerance = 1e-9 * max(1.0, abs(float(onto[-1])), span)
     if t[0] > onto[0] + tolerance or t[-1] < onto[-1] - tolerance:
@@ -411,7 +415,6 @@ def resample(table: Table, t: np.ndarray, values: np.ndarray, onto: np.ndarray) 
             None, f"covers t = {t[0]:g} ... {t[-1]:g} s; resampling needs "
             f"{onto[0]:g} ... {onto[-1]:g} s"
         )
-    # np.interp on times near +-1e308 overflows to inf/nan and would give silent garbage
     out = np.column_stack([np.interp(onto, t, values[:, j]) for j in range(values.shape[1])])
     if not np.all(np.isfinite(out)):
         raise table.fail(None, "resampling gave non-finite values (times too large?)")

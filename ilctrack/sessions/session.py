@@ -168,16 +168,33 @@ def _load_npy(path: Path) -> np.ndarray:
 
 
 def step(
-    folder: Path, measured: Path, *, resample: bool = False
+    folder: Path,
+    measured: Path,
+    *,
+    resample: bool = False,
+    columns: dict[str, str] | None = None,
+    units_row: bool = False,
 ) -> tuple[Issued, float | None, list[str]]:
     """Accept the measured answer to the pending file and issue the next one. Returns what
     to run next, the error norm of the trial just measured (None for a request's answer),
     and warnings. Nothing is written until the answer is accepted and the next file is
     computed; ``session.json``, written last, is the commit point, so a step cut short by a
-    kill can be repeated with the same file."""
+    kill can be repeated with the same file. ``columns`` (``{output: file column}``) is kept
+    in the session for the steps after this one; ``units_row``: the row after the header
+    holds units."""
     cfg, meta = load(folder)
     pending = meta["pending"]
-    answer_read = read_answer(measured, cfg, pending["file"], pending["sha256"], resample=resample)
+    if columns is not None:
+        meta["columns"] = dict(columns)
+    answer_read = read_answer(
+        measured,
+        cfg,
+        pending["file"],
+        pending["sha256"],
+        resample=resample,
+        columns=meta.get("columns"),
+        units_row=units_row,
+    )
     y = answer_read.y
     trial = int(meta["trial"])
     answer = folder / ("measured-" + pending["file"].split("-", 1)[1])
