@@ -170,8 +170,10 @@ def test_an_answer_to_an_older_input_is_refused_and_nothing_is_overwritten(start
     session, measured = started
     cli("learn", "step", session, "--measured", measured)
     recorded = (session / "measured-000.csv").read_bytes()
+    # a step retried after it went through: recognised as the accepted answer, not "another"
     line = error_line("learn", "step", session, "--measured", measured)
-    assert "answers input-000.csv" in line and "waits for input-001.csv" in line
+    assert "input-000.csv was already answered: accepted as measured-000.csv" in line, line
+    assert "waits for input-001.csv" in line
     assert (session / "measured-000.csv").read_bytes() == recorded
 
 
@@ -407,19 +409,28 @@ def test_the_hash_in_the_file_name_answers_as_the_docs_say(tmp_path, started):
 
 
 @pytest.mark.parametrize(
-    "tamper,expected",
+    "tamper",
     [
-        (lambda x: [x[0], x[1], x[2].replace(",", ",1", 1), *x[3:]], "changed since it was issued"),
-        (lambda x: x[1:], "line 1: expected '# ilctrack issued: input-000.csv sha256="),
-        (lambda x: [x[0], *(l.replace(",", ";") for l in x[1:])], "changed since it was issued"),
+        lambda x: [x[0], x[1], x[2].replace(",", ",1", 1), *x[3:]],
+        lambda x: x[1:],
+        lambda x: [x[0], *(l.replace(",", ";") for l in x[1:])],
     ],
     ids=["values edited", "comment line removed (a spreadsheet)", "saved with ';'"],
 )
-def test_an_issued_input_edited_after_issue_is_refused(started, tamper, expected):
+def test_an_issued_input_edited_after_issue_is_refused(started, tamper):
     session, measured = started
     issued = session / "input-000.csv"
-    issued.write_text("\n".join(tamper(issued.read_text().splitlines())) + "\n")
+    original = issued.read_text()
+    issued.write_text("\n".join(tamper(original.splitlines())) + "\n")
     before = {p.name: p.read_bytes() for p in session.iterdir()}
     line = error_line("learn", "step", session, "--measured", measured)
-    assert expected in line and "not the input the session issued" in line, line
+    assert f"{issued}: changed since the session wrote it" in line, line
     assert {p.name: p.read_bytes() for p in session.iterdir()} == before
+    # the issued file's own line is the second check, for a session's file read alone
+    from ilctrack.sessions.exchange import SessionError, read_issued
+
+    digest = original.split("sha256=")[1].split()[0]
+    with pytest.raises(SessionError, match="not the input the session issued"):
+        read_issued(issued, digest=digest, names=["a_x", "a_y"], N=100)
+    issued.write_text(original)
+    assert read_issued(issued, digest=digest, names=["a_x", "a_y"], N=100).shape == (100, 2)

@@ -856,11 +856,14 @@ def learn_init(
     quiet: Quiet = False,
     as_json: AsJson = False,
 ) -> None:
-    """Start a learning session: write the first input to apply."""
+    """Start a learning session: write the first input to apply. The files the config
+    refers to are copied into the session, so that it can be moved."""
+    from ilctrack.sessions import portable
     from ilctrack.sessions import session as sessions
+
     cfg = _load(config, set_)
     try:
-        issued, warnings = sessions.init(cfg, session, clip=clip)
+        issued, warnings = portable.start(cfg, session, clip=clip)
     except (sessions.SessionError, OSError) as exc:
         raise fail(str(exc)) from None
     for warning in warnings:
@@ -891,6 +894,7 @@ def learn_step(
 ) -> None:
     """Read the measured answer to the last issued file; write the next one."""
     from ilctrack.core.csvio import parse_column_map
+    from ilctrack.sessions import guard
     from ilctrack.sessions import session as sessions
 
     try:
@@ -899,10 +903,13 @@ def learn_step(
         raise fail(str(exc)) from None
     with _exit_on_interrupt():
         try:
-            issued, size, warnings = sessions.step(
-                session, measured, resample=resample, columns=column_map, units_row=units_row
-            )
-        except (sessions.SessionError, OSError) as exc:
+            with guard.locked(session):  # one step at a time (issue 22, item 3)
+                issued, size, warnings = sessions.step(
+                    session, measured, resample=resample, columns=column_map, units_row=units_row
+                )
+        except sessions.SessionError as exc:
+            raise fail(guard.explain_answered(session, exc)) from None
+        except OSError as exc:
             raise fail(str(exc)) from None
     for warning in warnings:
         err.print(printable(warning), markup=False)
@@ -922,11 +929,13 @@ def learn_status(
     as_json: AsJson = False,
 ) -> None:
     """The error of every measured trial, the law, the next file; draws progress.png."""
-    from ilctrack.sessions import session as sessions
     from ilctrack.plots.runs import save_figure
+    from ilctrack.sessions import guard
+    from ilctrack.sessions import session as sessions
 
     try:
         cfg, meta = sessions.load(session)
+        guard.verify(session, meta)  # every file, the measured copies too
         save_figure(sessions.progress_figure(cfg, meta["errors"]), session / "progress.png")
     except (sessions.SessionError, OSError) as exc:
         raise fail(str(exc)) from None

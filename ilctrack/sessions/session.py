@@ -49,9 +49,10 @@ from ilctrack.core.signals import error_norm
 from ilctrack.core.csvio import write_atomic as _write_atomic
 from ilctrack.sessions.exchange import SessionError, issue as _issue, issued_input, read_answer
 from ilctrack.sessions.exchange import measured_copy
+from ilctrack.sessions import guard
 
 SESSION_FILE = "session.json"
-FORMAT = 1
+FORMAT = 2  # 2: session.json seals the files it relies on (sessions.guard)
 
 
 @dataclass(frozen=True)
@@ -108,6 +109,7 @@ def _limited(cfg: ExperimentConfig, u: np.ndarray, action: str) -> tuple[np.ndar
 
 
 def _save_meta(folder: Path, meta: dict) -> None:
+    meta = guard.seal(folder, meta)
     _write_atomic(folder / SESSION_FILE, json.dumps(meta, indent=2, allow_nan=False) + "\n")
 
 
@@ -118,12 +120,7 @@ def load(folder: Path) -> tuple[ExperimentConfig, dict]:
     meta_path = folder / SESSION_FILE
     if not meta_path.is_file():
         raise SessionError(f"{folder}: not a learning session (no {SESSION_FILE})")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise SessionError(f"{meta_path}: cannot read: {exc}") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise SessionError(f"{meta_path}: not a session file of format {FORMAT}")
+    meta = guard.read_meta(meta_path, FORMAT)
     try:
         cfg = load_config(folder / "config.yaml")
     except ConfigError as exc:
