@@ -953,11 +953,13 @@ def learn_status(
         return
     if quiet:
         return
-    out.print(f"session {printable(str(session))}: {meta['law']} ({cfg.name})", markup=False)
+    out.print(
+        f"session {printable(str(session))}: {printable(meta['law'])} ({cfg.name})", markup=False
+    )
     for k, size in enumerate(meta["errors"]):
         flag = " (below tolerance)" if size < cfg.controller.tolerance else ""
         out.print(f"  trial {k}: {cfg.controller.norm}-norm error {size:.4g}{flag}", markup=False)
-    out.print(f"next: {printable(data['next'])} ({data['next_kind']})", markup=False)
+    out.print(f"next: {printable(data['next'])} ({printable(data['next_kind'])})", markup=False)
     out.print(f"drawn: {printable(data['progress'])}", markup=False)
 
 

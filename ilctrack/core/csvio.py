@@ -143,7 +143,7 @@ class Table:
     def numbers(self, indices: list[int], names: list[str] | None = None) -> np.ndarray:
         """The cells of columns ``indices`` of every row as floats ``(rows, len(indices))``,
         each finite; the first cell that is not is refused with its line."""
-        names = names or [f"column {i + 1}" for i in indices]
+        names = names or [f"{i + 1}" for i in indices]
         out = np.empty((len(self.rows), len(indices)))
         for r, (number, cells) in enumerate(self.rows):
             for c, index in enumerate(indices):

@@ -118,7 +118,7 @@ def load(folder: Path) -> tuple[ExperimentConfig, dict]:
     from ilctrack.config.load import ConfigError, load_config
 
     meta_path = folder / SESSION_FILE
-    if not meta_path.is_file():
+    if not meta_path.exists():
         raise SessionError(f"{folder}: not a learning session (no {SESSION_FILE})")
     meta = guard.read_meta(meta_path, FORMAT)
     try:

@@ -1,0 +1,309 @@
+"""Sessions that can be moved and trusted (issue 20 item 1, issue 22 items 3, 4, 11, 13),
+through the real CLI, with examples/simulated_machine.py (numpy and scipy only) as the
+machine: a session moved and renamed mid-way ends with the history of one left in place; a
+tampered or malformed session is one line naming the file and the problem; two steps at once
+accept one answer; an init cut short leaves nothing that looks like a session."""
+
+import importlib.util
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from ilctrack.cli.app import app
+from ilctrack.config.load import load_config
+from ilctrack.experiment.runner import run_experiment
+
+ROOT = Path(__file__).resolve().parent.parent
+runner = CliRunner()
+
+_spec = importlib.util.spec_from_file_location("machine", ROOT / "examples/simulated_machine.py")
+machine = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(machine)
+
+
+def cli(*args) -> dict:
+    result = runner.invoke(app, [*map(str, args), "--json"])
+    assert result.exit_code == 0, result.output
+    return json.loads(result.stdout)
+
+
+def error_line(*args, code: int = 2) -> str:
+    result = runner.invoke(app, list(map(str, args)))
+    assert result.exit_code == code, result.output
+    assert "Traceback" not in result.output
+    (line,) = result.output.strip().splitlines()
+    assert line.startswith("error: ")
+    return line
+
+
+def files_config(tmp_path: Path) -> Path:
+    """A config naming two files: a csv reference (a figure eight, ';' separated) and
+    disturbance samples, each in its own folder, with paths relative to the config."""
+    tmp_path.mkdir(exist_ok=True)
+    N, dt = 60, 0.05
+    t = dt * np.arange(1, N + 1)
+    theta = 2 * np.pi * t / (N * dt)
+    (tmp_path / "refs").mkdir()
+    (tmp_path / "refs" / "eight.csv").write_text(
+        "# a figure eight\nt;x;y\n"
+        + "".join(f"{a!r};{math.sin(b)!r};{math.sin(2 * b) / 2!r}\n" for a, b in zip(t.tolist(), theta.tolist()))
+    )
+    (tmp_path / "dist").mkdir()
+    np.savetxt(tmp_path / "dist" / "eight.csv", 0.01 * np.ones((N, 2)), delimiter=",")
+    data = yaml.safe_load((ROOT / "configs/ilc_qp.yaml").read_text())
+    data.update(
+        name="portable",
+        input_limits=None,
+        dt=dt,
+        duration=N * dt,
+        reference={"kind": "csv", "path": "refs/eight.csv"},
+        disturbance={"repeating": {"at": "input", "kind": "samples", "file": "dist/eight.csv"}},
+    )
+    data["plant"]["A"] = [[0, 0.7, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0.7], [0, 0, 0, 0]]
+    data["controller"].update(init="zeros", max_iterations=6)
+    data.pop("collocation", None)
+    config = tmp_path / "machine.yaml"
+    config.write_text(yaml.safe_dump(data))
+    return config
+
+
+def step(session: Path, issued: dict, work: Path, k: int) -> dict:
+    measured = work / f"answer-{k}.csv"
+    machine.answer(session / "config.yaml", session / Path(issued["next"]).name, measured)
+    return cli("learn", "step", session, "--measured", measured)
+
+
+def test_a_session_moved_and_renamed_mid_way_ends_with_the_same_history(tmp_path):
+    config = files_config(tmp_path / "here")
+    still, moving = tmp_path / "still", tmp_path / "lab" / "monday"
+    issued = {s: cli("learn", "init", config, "--session", s) for s in (still, moving)}
+    copied = yaml.safe_load((moving / "config.yaml").read_text())
+    assert copied["reference"]["path"] == "files/eight.csv"
+    assert copied["disturbance"]["repeating"]["file"].startswith("files/")
+    errors = {still: [], moving: []}
+    for k in range(5):
+        if k == 2:  # the originals go, the session moves to another folder under a new name
+            shutil.rmtree(tmp_path / "here" / "refs")
+            shutil.rmtree(tmp_path / "here" / "dist")
+            moved = tmp_path / "elsewhere" / "tuesday"
+            moved.parent.mkdir()
+            shutil.move(moving, moved)
+            errors[moved] = errors.pop(moving)
+            issued[moved] = issued.pop(moving)
+            moving = moved
+        for s in (still, moving):
+            issued[s] = step(s, issued[s], tmp_path, k)
+            errors[s].append(issued[s]["error"])
+    assert errors[still] == errors[moving]  # bit for bit
+    assert Path(issued[moving]["next"]).parent == moving
+    status = cli("learn", "status", moving)
+    assert status["errors"] == errors[moving]
+    # and the history is the one `ilctrack run` computes for the same plant (the stand-in
+    # machine applies no disturbance: the run is told so)
+    data = yaml.safe_load((moving / "config.yaml").read_text())
+    del data["disturbance"]
+    (moving / "nodist.yaml").write_text(yaml.safe_dump(data))
+    expected = run_experiment(load_config(moving / "nodist.yaml")).error_history
+    np.testing.assert_allclose(errors[moving], expected[:5], rtol=1e-9)
+
+
+@pytest.fixture
+def session(tmp_path):
+    folder = tmp_path / "s"
+    issued = cli("learn", "init", ROOT / "configs/ilc_qp.yaml", "--session", folder)
+    issued = step(folder, issued, tmp_path, 0)  # one trial in: errors, a state-001, ...
+    measured = tmp_path / "answer-1.csv"
+    machine.answer(folder / "config.yaml", Path(issued["next"]), measured)
+    return folder, measured
+
+
+def _meta(folder: Path, change) -> None:
+    path = folder / "session.json"
+    meta = json.loads(path.read_text())
+    change(meta)
+    path.write_text(json.dumps(meta))
+
+
+TAMPERED = {
+    "errors edited": (
+        lambda f: _meta(f, lambda m: m["errors"].__setitem__(0, 0.001)),
+        "session.json: edited by hand",
+    ),
+    "law swapped in config.yaml": (
+        lambda f: (f / "config.yaml").write_text(
+            (f / "config.yaml").read_text().replace("kind: ilc_qp", "kind: ilc_lqr")
+        ),
+        "config.yaml: changed since the session wrote it",
+    ),
+    "state file truncated": (
+        lambda f: os.truncate(f / "state-001.npz", 10),
+        "state-001.npz: changed since the session wrote it",
+    ),
+    "state file empty": (
+        lambda f: (f / "state-001.npz").write_bytes(b""),
+        "state-001.npz: changed since the session wrote it",
+    ),
+    "state file pickled": (
+        lambda f: np.save(open(f / "state-001.npz", "wb"), np.array([{"u": 1}]), allow_pickle=True),
+        "state-001.npz: changed since the session wrote it",
+    ),
+    "state file a 0-d array": (
+        lambda f: np.savez(f / "state-001.npz", **{"value:u": np.float64(3.0)}),
+        "state-001.npz: changed since the session wrote it",
+    ),
+    "state file removed": (
+        lambda f: (f / "state-001.npz").unlink(),
+        "state-001.npz: missing; the session relies on it",
+    ),
+    "issued input edited": (
+        lambda f: (f / "input-001.csv").write_text(
+            (f / "input-001.csv").read_text().replace("0.", "0.9", 1)
+        ),
+        "input-001.csv: changed since the session wrote it",
+    ),
+    "pending missing": (lambda f: _meta(f, lambda m: m.pop("pending")), "pending: missing"),
+    "pending null": (
+        lambda f: _meta(f, lambda m: m.__setitem__("pending", None)),
+        "pending: must be an object",
+    ),
+    "trial not an integer": (
+        lambda f: _meta(f, lambda m: m.__setitem__("trial", 1.5)),
+        "trial: must be an integer, got 1.5",
+    ),
+    "trial a string": (
+        lambda f: _meta(f, lambda m: m.__setitem__("trial", "1")),
+        "trial: must be an integer",
+    ),
+    "errors a string": (
+        lambda f: _meta(f, lambda m: m.__setitem__("errors", "x")),
+        'errors: must be a list of numbers, got "x"',
+    ),
+    "an error not a number": (
+        lambda f: _meta(f, lambda m: m["errors"].__setitem__(0, "x")),
+        "errors.0: must be a number",
+    ),
+    "state outside the session": (
+        lambda f: _meta(f, lambda m: m.__setitem__("state", "../elsewhere.npz")),
+        "'../elsewhere.npz' is not a file of the session",
+    ),
+    "files missing": (lambda f: _meta(f, lambda m: m.pop("files")), "files: missing"),
+    "not JSON": (lambda f: (f / "session.json").write_text("{"), "session.json: not JSON"),
+    "nested too deeply": (
+        lambda f: (f / "session.json").write_text("[" * 100_000),
+        "session.json: not a session file (nested too deeply)",
+    ),
+    "a list": (lambda f: (f / "session.json").write_text("[]"), "not a session file of format"),
+    "binary": (
+        lambda f: (f / "session.json").write_bytes(b"\x00\xff\xfe"),
+        "session.json: not UTF-8 text",
+    ),
+    "a FIFO": (
+        lambda f: ((f / "session.json").unlink(), os.mkfifo(f / "session.json")),
+        "session.json: not a regular file",
+    ),
+}
+
+
+@pytest.mark.parametrize("tamper", list(TAMPERED))
+def test_a_tampered_or_malformed_session_is_one_line_and_changes_nothing(session, tamper):
+    folder, measured = session
+    change, expected = TAMPERED[tamper]
+    change(folder)
+    before = sorted(p.name for p in folder.iterdir())
+    for command in (("learn", "step", folder, "--measured", measured), ("learn", "status", folder)):
+        line = error_line(*command)
+        assert expected in line, line
+    assert sorted(p.name for p in folder.iterdir()) == before
+
+
+def test_status_checks_every_measured_copy(session):
+    folder, _ = session
+    copy = folder / "measured-000.csv"
+    copy.write_text(copy.read_text().replace("0.1,", "0.1,9", 1))
+    assert "measured-000.csv: changed since the session wrote it" in error_line(
+        "learn", "status", folder
+    )
+
+
+def test_a_step_while_another_holds_the_session_is_refused(session):
+    from ilctrack.sessions import guard
+
+    folder, measured = session
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    with guard.locked(folder):
+        line = error_line("learn", "step", folder, "--measured", measured)
+    assert "another `learn step` is running on this session" in line
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+    assert cli("learn", "step", folder, "--measured", measured)["error"] > 0  # lock released
+
+
+def test_two_steps_at_once_accept_exactly_one_answer(session, tmp_path):
+    folder, measured = session
+    other = tmp_path / "other.csv"  # the same trial, measured with noise: another answer
+    machine.answer(folder / "config.yaml", folder / "input-001.csv", other, noise=1e-9)
+    command = [sys.executable, "-m", "ilctrack"]
+    steps = [
+        subprocess.Popen(
+            [*command, "learn", "step", str(folder), "--measured", str(m), "-q"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for m in (measured, other)
+    ]
+    done = [(p.wait(timeout=300), p.stderr.read()) for p in steps]
+    codes = sorted(code for code, _ in done)
+    assert codes == [0, 2], done
+    (refusal,) = [text for code, text in done if code == 2]
+    assert (
+        "another `learn step` is running" in refusal or "was already answered" in refusal
+    ), refusal
+    assert "Traceback" not in refusal
+    (winner,) = [m for m, (code, _) in zip((measured, other), done) if code == 0]
+    kept = np.loadtxt(folder / "measured-001.csv", delimiter=",", skiprows=1)[:, 1:]
+    sent = np.loadtxt(winner, delimiter=",", skiprows=2)[:, 1:]
+    np.testing.assert_array_equal(kept, sent)
+    assert len(json.loads((folder / "session.json").read_text())["errors"]) == 2
+
+
+def test_an_init_cut_short_leaves_no_session_and_can_be_run_again(tmp_path, monkeypatch):
+    from ilctrack.sessions import session as sessions
+
+    real = sessions._write_atomic
+
+    def full_disk(path, data):
+        if Path(path).name == "session.json":
+            raise OSError(28, "No space left on device")
+        real(path, data)
+
+    monkeypatch.setattr(sessions, "_write_atomic", full_disk)
+    folder = tmp_path / "s"
+    result = runner.invoke(
+        app, ["learn", "init", str(ROOT / "configs/ilc_qp.yaml"), "--session", str(folder)]
+    )
+    assert result.exit_code == 2 and "No space left on device" in result.output
+    assert sorted(tmp_path.iterdir()) == []  # no folder, not even a hidden partial one
+    monkeypatch.setattr(sessions, "_write_atomic", real)
+    assert "input-000.csv" in cli("learn", "init", ROOT / "configs/ilc_qp.yaml", "--session", folder)["next"]
+    # a second init into the session is refused, and leaves it as it was
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    line = error_line("learn", "init", ROOT / "configs/ilc_qp.yaml", "--session", folder)
+    assert "exists and is not empty" in line
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+
+
+def test_status_shows_no_raw_escape_sequences(tmp_path):
+    folder = tmp_path / "s\x1b[2Jx"
+    cli("learn", "init", ROOT / "configs/ilc_qp.yaml", "--session", folder)
+    result = runner.invoke(app, ["learn", "status", str(folder)])
+    assert result.exit_code == 0, result.output
+    assert "\x1b" not in result.output and "\\x1b[2J" in result.output
