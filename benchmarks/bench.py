@@ -53,6 +53,9 @@ from typing import Any
 import numpy as np
 
 import ilctrack
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_session  # noqa: E402  (benchmarks/bench_session.py: learn step latency)
 from ilctrack.experiment.build import build_experiment
 from ilctrack.config.experiment import ExperimentConfig
 from ilctrack.controllers import REGISTRY
@@ -699,6 +702,7 @@ def report_markdown(report: dict[str, Any]) -> str:
         f"`python -m ilctrack.paper.figures` (what make reproduce-paper runs): {rp['paper_s']:.2f} s "
         f"(rc {rp['returncode']}); `ilctrack --help`: {rp['help_s']:.2f} s",
         "",
+        *([bench_session.markdown(report["learn_step"]), ""] if "learn_step" in report else []),
         f"load average at the end: {os.getloadavg()}; bench time {report['bench_wall_s']:.0f} s",
         "",
     ]
@@ -838,6 +842,8 @@ def table(report: dict[str, Any]) -> str:
         f" (max |du| = {qp['max_abs_du']:.2e}, cond(G) = {qp['G_condition_number']:.2e})",
         f"total bench time: {report['bench_wall_s']:.1f} s",
     ]
+    if "learn_step" in report:
+        lines += ["", bench_session.markdown(report["learn_step"])]
     return "\n".join(lines)
 
 
@@ -863,6 +869,7 @@ def main(argv: list[str] | None = None) -> int:
     report["ilc_scaling"] = bench_ilc_scaling()
     report["run_experiment"] = bench_experiments(args.experiment_repeats)
     report["reproduce_paper"] = bench_reproduce_paper()
+    report["learn_step"] = bench_session.bench_learn_step()
     report["bench_wall_s"] = time.perf_counter() - start
 
     args.out.parent.mkdir(parents=True, exist_ok=True)

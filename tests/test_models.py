@@ -36,6 +36,27 @@ def test_zoh_matches_van_loan_block_exponential_for_a_random_plant():
     np.testing.assert_allclose(d.B, E[:5, 5:], rtol=1e-12, atol=1e-14)
 
 
+def test_zoh_is_bit_for_bit_scipy_cont2discrete():
+    """discretize repeats cont2discrete's operations without importing scipy.signal (slow to
+    import): the paper's numbers keep their rounding."""
+    import scipy.signal
+
+    rng = np.random.default_rng(1216)
+    plants = [(M["A"], M["B"], M["C"]) for M in (ACTUAL, NOMINAL)]
+    for n, m, p in ((1, 1, 1), (3, 2, 1), (7, 3, 4)):
+        plants.append((rng.normal(size=(n, n)), rng.normal(size=(n, m)), rng.normal(size=(p, n))))
+    for A, B, C in plants:
+        for dt in (1e-4, 0.1, 0.37):
+            A, B, C = (np.asarray(M, dtype=float) for M in (A, B, C))
+            Ad, Bd, Cd, _, _ = scipy.signal.cont2discrete(
+                (A, B, C, np.zeros((C.shape[0], B.shape[1]))), dt, "zoh"
+            )
+            ours = StateSpace(A=A, B=B, C=C).discretize(dt)
+            np.testing.assert_array_equal(ours.A, Ad)
+            np.testing.assert_array_equal(ours.B, Bd)
+            np.testing.assert_array_equal(ours.C, Cd)
+
+
 @pytest.mark.parametrize("n,m,p", [(4, 2, 2), (3, 1, 1), (6, 3, 2), (5, 2, 4)])
 def test_lifted_operator_equals_simulation(n, m, p):
     rng = np.random.default_rng(n * 100 + m * 10 + p)

@@ -144,7 +144,14 @@ class Table:
         """The cells of columns ``indices`` of every row as floats ``(rows, len(indices))``,
         each finite; the first cell that is not is refused with its line."""
         names = names or [f"{i + 1}" for i in indices]
-        out = np.empty((len(self.rows), len(indices)))
+        try:  # all at once; a failure is looked for cell by cell, for its line
+            out = np.array([[cells[i] for i in indices] for _, cells in self.rows], dtype=float)
+            out = out.reshape(len(self.rows), len(indices))
+        except ValueError:
+            out = None
+        if out is not None and np.all(np.isfinite(out)):
+            return out
+        slow = np.empty((len(self.rows), len(indices)))
         for r, (number, cells) in enumerate(self.rows):
             for c, index in enumerate(indices):
                 text = cells[index]
@@ -166,8 +173,8 @@ class Table:
                     raise self.fail(
                         number, f"a value is not finite (NaN or inf) in column {names[c]}"
                     )
-                out[r, c] = value
-        return out
+                slow[r, c] = value
+        return slow
 
 
 def _unquote(cell: str) -> str:

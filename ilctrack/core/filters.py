@@ -33,7 +33,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.signal
 
 from ilctrack.core.protocol import Controller, Policy, Request, State, Trial, Update
 
@@ -49,6 +48,10 @@ class QFilter:
 
     @property
     def sos(self) -> np.ndarray:
+        # scipy.signal is imported where it is used: it brings scipy.stats, some 0.3 s, which
+        # every command that imports the laws (a session's step) would otherwise pay
+        import scipy.signal
+
         return scipy.signal.butter(self.order, self.cutoff_hz, fs=1 / self.dt, output="sos")
 
     @property
@@ -58,10 +61,14 @@ class QFilter:
 
     def gain(self, frequency_hz: np.ndarray) -> np.ndarray:
         """The designed gain |H(f)|^2 of the forward-backward filter (zero phase)."""
+        import scipy.signal
+
         _, h = scipy.signal.sosfreqz(self.sos, worN=np.atleast_1d(frequency_hz), fs=1 / self.dt)
         return np.abs(h) ** 2
 
     def apply(self, u: np.ndarray) -> np.ndarray:
+        import scipy.signal
+
         pad = None if self.padding == "constant" else self.padding
         if pad is None:
             edge = self.padlen

@@ -20,12 +20,19 @@ class StateSpace:
     C: np.ndarray
 
     def discretize(self, dt: float) -> DiscreteStateSpace:
-        """Exact zero-order-hold discretisation (paper eq. 11-12), by scipy."""
-        import scipy.signal  # a second to import: only where a model is discretised
+        """Exact zero-order-hold discretisation (paper eq. 11-12): ``expm(dt [[A, B], [0, 0]])
+        = [[A_d, B_d], [0, I]]`` (Van Loan's block exponential). The same operations as
+        ``scipy.signal.cont2discrete(..., "zoh")``, so the same bits (a test holds them
+        equal), without importing scipy.signal (with scipy.stats, a second on a busy machine:
+        paid by every ``learn step``)."""
+        import scipy.linalg
 
-        ninputs, noutputs = self.B.shape[1], self.C.shape[0]
-        D = np.zeros((noutputs, ninputs))
-        Ad, Bd, Cd, _, _ = scipy.signal.cont2discrete((self.A, self.B, self.C, D), dt, "zoh")
+        nstates, ninputs = self.B.shape
+        A, B = np.asarray(self.A), np.asarray(self.B)
+        block = np.vstack((np.hstack((A, B)), np.hstack((np.zeros((ninputs, nstates)),
+                                                          np.zeros((ninputs, ninputs))))))
+        exponential = scipy.linalg.expm(dt * block)[:nstates, :]
+        Ad, Bd, Cd = exponential[:, :nstates], exponential[:, nstates:], self.C
         return DiscreteStateSpace(A=Ad, B=Bd, C=Cd, dt=dt)
 
 
