@@ -90,7 +90,7 @@ def test_a_session_moved_and_renamed_mid_way_ends_with_the_same_history(tmp_path
     assert copied["reference"]["path"] == "files/eight.csv"
     assert copied["disturbance"]["repeating"]["file"].startswith("files/")
     errors = {still: [], moving: []}
-    for k in range(5):
+    for k in range(20):
         if k == 2:  # the originals go, the session moves to another folder under a new name
             shutil.rmtree(tmp_path / "here" / "refs")
             shutil.rmtree(tmp_path / "here" / "dist")
@@ -103,17 +103,20 @@ def test_a_session_moved_and_renamed_mid_way_ends_with_the_same_history(tmp_path
         for s in (still, moving):
             issued[s] = step(s, issued[s], tmp_path, k)
             errors[s].append(issued[s]["error"])
+        if issued[still]["next"] is None:
+            break
+    assert issued[moving]["next"] is None and len(errors[moving]) > 3
     assert errors[still] == errors[moving]  # bit for bit
-    assert Path(issued[moving]["next"]).parent == moving
     status = cli("learn", "status", moving)
-    assert status["errors"] == errors[moving]
+    assert status["errors"] == errors[moving] and status["status"] == issued[still]["status"]
     # and the history is the one `ilctrack run` computes for the same plant (the stand-in
     # machine applies no disturbance: the run is told so)
     data = yaml.safe_load((moving / "config.yaml").read_text())
     del data["disturbance"]
     (moving / "nodist.yaml").write_text(yaml.safe_dump(data))
-    expected = run_experiment(load_config(moving / "nodist.yaml")).error_history
-    np.testing.assert_allclose(errors[moving], expected[:5], rtol=1e-9)
+    expected = run_experiment(load_config(moving / "nodist.yaml"))
+    np.testing.assert_allclose(errors[moving], expected.error_history, rtol=1e-9)
+    assert status["status"] == expected.status.value
 
 
 @pytest.fixture
@@ -144,25 +147,25 @@ TAMPERED = {
         ),
         "config.yaml: changed since the session wrote it",
     ),
-    "state file truncated": (
-        lambda f: os.truncate(f / "state-001.npz", 10),
-        "state-001.npz: changed since the session wrote it",
+    "loop file truncated": (
+        lambda f: os.truncate(f / "loop-001.npz", 10),
+        "loop-001.npz: changed since the session wrote it",
     ),
-    "state file empty": (
-        lambda f: (f / "state-001.npz").write_bytes(b""),
-        "state-001.npz: changed since the session wrote it",
+    "loop file empty": (
+        lambda f: (f / "loop-001.npz").write_bytes(b""),
+        "loop-001.npz: changed since the session wrote it",
     ),
-    "state file pickled": (
-        lambda f: np.save(open(f / "state-001.npz", "wb"), np.array([{"u": 1}]), allow_pickle=True),
-        "state-001.npz: changed since the session wrote it",
+    "loop file pickled": (
+        lambda f: np.save(open(f / "loop-001.npz", "wb"), np.array([{"u": 1}]), allow_pickle=True),
+        "loop-001.npz: changed since the session wrote it",
     ),
-    "state file a 0-d array": (
-        lambda f: np.savez(f / "state-001.npz", **{"value:u": np.float64(3.0)}),
-        "state-001.npz: changed since the session wrote it",
+    "loop file a 0-d array": (
+        lambda f: np.savez(f / "loop-001.npz", **{"value:u": np.float64(3.0)}),
+        "loop-001.npz: changed since the session wrote it",
     ),
-    "state file removed": (
-        lambda f: (f / "state-001.npz").unlink(),
-        "state-001.npz: missing; the session relies on it",
+    "loop file removed": (
+        lambda f: (f / "loop-001.npz").unlink(),
+        "loop-001.npz: missing; the session relies on it",
     ),
     "issued input edited": (
         lambda f: (f / "input-001.csv").write_text(
@@ -171,17 +174,29 @@ TAMPERED = {
         "input-001.csv: changed since the session wrote it",
     ),
     "pending missing": (lambda f: _meta(f, lambda m: m.pop("pending")), "pending: missing"),
-    "pending null": (
+    "pending null (as if ended)": (
         lambda f: _meta(f, lambda m: m.__setitem__("pending", None)),
-        "pending: must be an object",
+        "session.json: edited by hand",
     ),
-    "trial not an integer": (
-        lambda f: _meta(f, lambda m: m.__setitem__("trial", 1.5)),
-        "trial: must be an integer, got 1.5",
+    "pending a list": (
+        lambda f: _meta(f, lambda m: m.__setitem__("pending", [])),
+        "pending: must be an object (the file issued last) or null, got []",
     ),
-    "trial a string": (
-        lambda f: _meta(f, lambda m: m.__setitem__("trial", "1")),
-        "trial: must be an integer",
+    "step not an integer": (
+        lambda f: _meta(f, lambda m: m.__setitem__("step", 1.5)),
+        "step: must be an integer, got 1.5",
+    ),
+    "step a string": (
+        lambda f: _meta(f, lambda m: m.__setitem__("step", "1")),
+        "step: must be an integer",
+    ),
+    "status swapped to converged": (
+        lambda f: _meta(f, lambda m: m.__setitem__("status", "converged")),
+        "session.json: edited by hand",
+    ),
+    "escape sequence in the law": (
+        lambda f: _meta(f, lambda m: m.__setitem__("law", "ilc_qp\x1b[2J")),
+        "session.json: edited by hand",
     ),
     "errors a string": (
         lambda f: _meta(f, lambda m: m.__setitem__("errors", "x")),
@@ -191,9 +206,9 @@ TAMPERED = {
         lambda f: _meta(f, lambda m: m["errors"].__setitem__(0, "x")),
         "errors.0: must be a number",
     ),
-    "state outside the session": (
-        lambda f: _meta(f, lambda m: m.__setitem__("state", "../elsewhere.npz")),
-        "'../elsewhere.npz' is not a file of the session",
+    "loop file outside the session": (
+        lambda f: _meta(f, lambda m: m.__setitem__("loop", "../elsewhere.npz")),
+        "loop: '../elsewhere.npz' is not a file of the session",
     ),
     "files missing": (lambda f: _meta(f, lambda m: m.pop("files")), "files: missing"),
     "not JSON": (lambda f: (f / "session.json").write_text("{"), "session.json: not JSON"),

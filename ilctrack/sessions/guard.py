@@ -101,11 +101,11 @@ def seal(folder: Path, meta: dict) -> dict:
 
 
 def relied_on(meta: dict) -> list[str]:
-    """The files the next step reads: the config, the law's state, the pending issued file
-    and the arrays of the trial being answered."""
-    trial = f"{meta['trial']:03d}"
-    names = {"config.yaml", meta["state"], meta["pending"]["file"]}
-    names |= {n for n in meta.get("files", {}) if trial in n and not n.startswith("measured")}
+    """The files the next step reads: the config, the loop where it stands (its arrays:
+    the law's state, the pending plans), the pending issued file and the copied files."""
+    names = {"config.yaml", meta["loop"]}
+    if meta["pending"] is not None:
+        names.add(meta["pending"]["file"])
     names |= {n for n in meta.get("files", {}) if n.startswith(f"{FILES_DIR}/")}
     return sorted(names)
 
@@ -148,34 +148,39 @@ def _field(where: Path, meta: dict, key: str, kind, what: str, *, none: bool = F
     return value
 
 
+def _session_file(where: Path, key: str, name: str) -> None:
+    if "/" in name or "\\" in name or name.startswith(".") or not name:
+        raise SessionError(f"{where}: {key}: {name[:40]!r} is not a file of the session")
+
+
 def check_meta(where: Path, meta) -> None:
     """Refuse a ``session.json`` whose fields are missing or of the wrong type, naming the
-    first such field."""
+    first such field (the layout :mod:`ilctrack.sessions.session` writes)."""
     if not isinstance(meta, dict):
         raise SessionError(f"{where}: not a session file (a JSON object)")
     _field(where, meta, "law", str, "a law's name")
-    trial = _field(where, meta, "trial", int, "an integer")
-    if trial < 0:
-        raise SessionError(f"{where}: trial: must be >= 0, got {trial}")
-    _field(where, meta, "state", str, "a file name")
-    _field(where, meta, "limit_action", str, "'clip' or 'error'")
-    pending = _field(where, meta, "pending", dict, "an object (the file issued last)")
-    for key, kind, what in (("file", str, "a file name"), ("kind", str, "a kind"),
-                            ("sha256", str, "a hash")):
-        if not isinstance(pending.get(key), kind):
-            raise SessionError(f"{where}: pending.{key}: must be {what}")
-    if pending.get("request") is not None and (
-        not isinstance(pending["request"], int) or isinstance(pending["request"], bool)
-    ):
-        raise SessionError(f"{where}: pending.request: must be an integer or null")
+    step = _field(where, meta, "step", int, "an integer")
+    if step < 0:
+        raise SessionError(f"{where}: step: must be >= 0, got {step}")
+    _session_file(where, "loop", _field(where, meta, "loop", str, "a file name"))
+    _field(where, meta, "loop_state", dict, "an object (the trial loop where it stands)")
+    pending = _field(where, meta, "pending", dict, "an object (the file issued last) or null",
+                     none=True)
+    if pending is not None:
+        for key, what in (("file", "a file name"), ("kind", "a kind"), ("key", "a key"),
+                          ("sha256", "a hash")):
+            if not isinstance(pending.get(key), str):
+                raise SessionError(f"{where}: pending.{key}: must be {what}")
+        _session_file(where, "pending.file", pending["file"])
     errors = _field(where, meta, "errors", list, "a list of numbers")
     for k, value in enumerate(errors):
-        if not isinstance(value, (int, float)) or isinstance(value, bool):
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not number and value not in ("inf", "-inf", "nan"):
             raise SessionError(f"{where}: errors.{k}: must be a number")
-    requests = _field(where, meta, "requests", list, "a list of kinds")
-    if not all(isinstance(r, str) for r in requests):
-        raise SessionError(f"{where}: requests: must be a list of kinds")
-    if "columns" in meta and meta["columns"] is not None:
+    for key in ("status", "message", "held"):
+        if meta.get(key) is not None and not isinstance(meta[key], str):
+            raise SessionError(f"{where}: {key}: must be text or null")
+    if meta.get("columns") is not None:
         columns = meta["columns"]
         if not isinstance(columns, dict) or not all(
             isinstance(k, str) and isinstance(v, str) for k, v in columns.items()
@@ -186,9 +191,6 @@ def check_meta(where: Path, meta) -> None:
         inner = name.removeprefix(f"{FILES_DIR}/")
         if not isinstance(value, str) or "/" in inner or "\\" in inner or inner in ("", ".", ".."):
             raise SessionError(f"{where}: files.{name[:40]}: not a file of the session")
-    for name in (meta["state"], pending["file"]):
-        if "/" in name or "\\" in name or name.startswith("."):
-            raise SessionError(f"{where}: {name[:40]!r} is not a file of the session")
 
 
 MAX_META_BYTES = 64 * 2**20  # a session of 100,000 trials' errors and hashes is some 20 MB
