@@ -322,3 +322,50 @@ def test_status_shows_no_raw_escape_sequences(tmp_path):
     result = runner.invoke(app, ["learn", "status", str(folder)])
     assert result.exit_code == 0, result.output
     assert "\x1b" not in result.output and "\\x1b[2J" in result.output
+
+
+def test_a_converged_session_names_and_exports_the_input_run_ends_with(tmp_path):
+    config = ROOT / "configs/ilc_qp.yaml"
+    expected = run_experiment(load_config(config, ["plant.A.0.1=0.7", "plant.A.2.3=0.7"]))
+    folder = tmp_path / "s"
+    issued = cli("learn", "init", config, "--session", folder)
+    plant = yaml.safe_load((folder / "config.yaml").read_text())
+    plant["plant"]["A"][0][1] = plant["plant"]["A"][2][3] = 0.7  # the machine, not the model
+    (tmp_path / "machine.yaml").write_text(yaml.safe_dump(plant))
+    errors = []
+    while issued["next"] is not None:
+        measured = tmp_path / f"m{len(errors)}.csv"
+        machine.answer(tmp_path / "machine.yaml", Path(issued["next"]), measured)
+        issued = cli("learn", "step", folder, "--measured", measured)
+        errors.append(issued["error"])
+    np.testing.assert_allclose(errors, expected.error_history, rtol=1e-9)
+    status = cli("learn", "status", folder)
+    last = len(errors) - 1
+    assert status["status"] == "converged" == expected.status.value and status["converged"]
+    assert status["final_input"] == f"input-{last:03d}.csv" and status["final_trial"] == last
+    assert status["files"]["pending"] is None
+    assert status["files"]["issued"] == [f"input-{k:03d}.csv" for k in range(last + 1)]
+    assert status["files"]["accepted"] == [f"measured-{k:03d}.csv" for k in range(last + 1)]
+    done = cli("learn", "export", folder, "--out", tmp_path / "keep.csv")
+    assert done["trial"] == last and done["status"] == "converged"
+    exported = np.loadtxt(tmp_path / "keep.csv", delimiter=",", skiprows=2)
+    np.testing.assert_array_equal(exported[:, 0], 0.1 * np.arange(100))  # u[k] from t = k dt
+    np.testing.assert_allclose(exported[:, 1:], expected.inputs[-1], rtol=1e-9, atol=1e-12)
+    assert (tmp_path / "keep.csv").read_text().splitlines()[1] == "t,a_x,a_y"
+    # the figure: the last measured output, drawn against the reference
+    from ilctrack.sessions import session as sessions
+
+    cfg, meta = sessions.load(folder)
+    fig = sessions.progress_figure(cfg, folder, meta)
+    errors_axis, path_axis = fig.axes
+    drawn = {line.get_label(): line.get_xydata() for line in path_axis.lines}
+    np.testing.assert_allclose(drawn[f"trial {last}"], expected.outputs[-1], rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(drawn["reference"], expected.reference)
+    assert errors_axis.get_ylabel().endswith("[m]")
+    np.testing.assert_allclose(errors_axis.lines[0].get_ydata(), errors)
+
+
+def test_export_before_any_trial_is_one_line(tmp_path):
+    folder = tmp_path / "s"
+    cli("learn", "init", ROOT / "configs/ilc_qp.yaml", "--session", folder)
+    assert "no trial measured yet" in error_line("learn", "export", folder)

@@ -945,7 +945,9 @@ def learn_status(
     quiet: Quiet = False,
     as_json: AsJson = False,
 ) -> None:
-    """The error of every measured trial, the law, the next file; draws progress.png."""
+    """The error of every measured trial, the status, the files issued, accepted and
+    pending, the final input; draws progress.png (the errors with their unit and the
+    tolerance, the last measured output against the reference)."""
     from ilctrack.plots.runs import save_figure
     from ilctrack.sessions import guard
     from ilctrack.sessions import session as sessions
@@ -954,10 +956,12 @@ def learn_status(
         cfg, meta = sessions.load(session)
         guard.verify(session, meta)  # every file, the measured copies too
         errors = [float(x) for x in meta["errors"]]  # a non-finite one is stored by name
-        save_figure(sessions.progress_figure(cfg, errors), session / "progress.png")
+        final = sessions.final_input(session, cfg, meta) if errors else None
+        save_figure(sessions.progress_figure(cfg, session, meta), session / "progress.png")
     except (sessions.SessionError, OSError) as exc:
         raise fail(str(exc)) from None
     pending = meta.get("pending")
+    files = sessions.session_files(session, meta)
     data = {
         "law": meta["law"],
         "errors": meta["errors"],
@@ -969,6 +973,9 @@ def learn_status(
         "held": meta.get("held"),
         "next": None if pending is None else str(session / pending["file"]),
         "next_kind": None if pending is None else pending["kind"],
+        "files": files,
+        "final_input": None if final is None else final.file,
+        "final_trial": None if final is None else final.trial,
         "progress": str(session / "progress.png"),
     }
     if as_json:
@@ -989,7 +996,64 @@ def learn_status(
     else:
         why = f": {printable(data['message'])}" if data["message"] else ""
         out.print(f"status: {data['status']}{why}; nothing more to apply", markup=False)
+    out.print(f"issued: {_listed(files['issued'])}", markup=False, soft_wrap=True)
+    out.print(f"accepted: {_listed(files['accepted'])}", markup=False, soft_wrap=True)
+    out.print(f"pending: {printable(files['pending'] or 'nothing')}", markup=False)
+    if final is not None:
+        keep = "keep on the machine" if data["status"] else "best so far"
+        out.print(
+            f"final input ({keep}): {final.file} (trial {final.trial}, error {final.error:.4g}); "
+            f"ilctrack learn export {printable(str(session))} writes it",
+            markup=False,
+            soft_wrap=True,
+        )
     out.print(f"drawn: {printable(data['progress'])}", markup=False)
+
+
+def _listed(names: list[str]) -> str:
+    if not names:
+        return "none"
+    shown = names if len(names) <= 6 else [*names[:3], "...", *names[-2:]]
+    return f"{len(names)}: " + printable(", ".join(shown))
+
+
+@learn_app.command("export")
+def learn_export(
+    session: Annotated[Path, typer.Argument(help="The session folder.")],
+    out_file: Annotated[
+        Path | None,
+        typer.Option("--out", help="Where to write; default SESSION/final-input.csv."),
+    ] = None,
+    quiet: Quiet = False,
+    as_json: AsJson = False,
+) -> None:
+    """Write the final learned input (the measured trial with the smallest error: the last
+    one once converged) with its times as CSV: t, then one column per input."""
+    from ilctrack.core.csvio import write_atomic
+    from ilctrack.sessions import session as sessions
+
+    target = out_file if out_file is not None else session / "final-input.csv"
+    try:
+        cfg, meta = sessions.load(session)
+        final = sessions.final_input(session, cfg, meta)
+        text = sessions.final_input_text(cfg, meta, final)
+    except (sessions.SessionError, OSError) as exc:
+        raise fail(str(exc)) from None
+    try:
+        write_atomic(target, text)
+    except OSError as exc:
+        raise fail(f"learn export --out {target}: cannot write: {exc.strerror or exc}", 1) from None
+    data = {"written": str(target), "file": final.file, "trial": final.trial,
+            "error": final.error, "status": meta.get("status")}
+    if as_json:
+        _emit_json(data)
+    elif not quiet:
+        out.print(
+            f"written: {printable(str(target))} ({final.file}, trial {final.trial}, error "
+            f"{final.error:.4g}; session {meta.get('status') or 'still learning'})",
+            markup=False,
+            soft_wrap=True,
+        )
 
 
 class _PlainPointProgress:

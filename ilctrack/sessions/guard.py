@@ -31,7 +31,7 @@ from ilctrack.sessions.exchange import SessionError
 
 LOCK_FILE = ".lock"
 # written by the session but not relied on, or rewritten by design
-_UNRECORDED = {"session.json", "progress.png", LOCK_FILE}
+_UNRECORDED = {"session.json", "progress.png", "final-input.csv", LOCK_FILE}
 
 
 @contextlib.contextmanager

@@ -260,29 +260,97 @@ def step(
     return issued, size, [*answer_read.warnings, *loop.warnings[before:]]
 
 
-def progress_figure(cfg: ExperimentConfig, errors: list[float]):
-    """The error norm of every measured trial (a matplotlib Figure)."""
-    from matplotlib.figure import Figure
-    from matplotlib.ticker import MaxNLocator
+def progress_figure(cfg: ExperimentConfig, folder: Path, meta: dict):
+    """The session's figure (:func:`ilctrack.plots.session.session_figure`): the error of
+    every measured trial and the last measured output against the reference."""
+    from ilctrack.plots.session import session_figure
 
-    from ilctrack.plots.runs import NORM_NAMES
-
-    fig = Figure(figsize=(6, 4))
-    ax = fig.add_subplot()
-    if errors:
-        ax.semilogy(range(len(errors)), errors, "o-", ms=3, label=cfg.controller.kind)
-    ax.axhline(
-        cfg.controller.tolerance,
-        color="k",
-        ls=":",
-        lw=1,
-        label=f"tolerance {cfg.controller.tolerance:g}",
+    k, y = last_measured(folder, cfg, meta)
+    reference = build_experiment(cfg).problem.reference
+    return session_figure(
+        cfg,
+        [float(e) for e in meta["errors"]],
+        reference=reference,
+        last_measured=y,
+        last_trial=k,
+        status=meta.get("status"),
     )
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_xlim(left=-0.5)
-    ax.set_xlabel("measured trial")
-    ax.set_ylabel(NORM_NAMES[cfg.controller.norm])
-    ax.set_title(f"learning session: {cfg.name}")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    return fig
+
+
+# --------------------------------------------------------------------------- what is on disk
+
+
+def session_files(folder: Path, meta: dict) -> dict[str, list[str] | str | None]:
+    """The session's exchanged files: ``issued`` (inputs and requests, in order),
+    ``accepted`` (the measured copies) and ``pending`` (the issued file waiting for its
+    answer; None once the session stopped or holds its input back)."""
+    names = sorted(meta.get("files", {}))
+    pending = meta.get("pending")
+    return {
+        "issued": [n for n in names if n.startswith(("input-", "request-"))],
+        "accepted": [n for n in names if n.startswith("measured-")],
+        "pending": None if pending is None else pending["file"],
+    }
+
+
+@dataclass(frozen=True)
+class FinalInput:
+    """The learned input to keep on the machine: that of the measured trial ``trial`` with
+    the smallest error (the last one when the session converged), from the issued file
+    ``file``; ``u`` ``(N, ninputs)`` at ``t = k dt``."""
+
+    trial: int
+    file: str
+    error: float
+    u: np.ndarray
+    t: np.ndarray
+
+
+def final_input(folder: Path, cfg: ExperimentConfig, meta: dict) -> FinalInput:
+    """The :class:`FinalInput` of the session, read from its issued file after checking that
+    file against the hash the session recorded and its own first line."""
+    from ilctrack.sessions.exchange import read_issued
+
+    errors = [float(e) for e in meta["errors"]]
+    finite = [(e, k) for k, e in enumerate(errors) if np.isfinite(e)]
+    if not finite:
+        raise SessionError(f"{folder}: no trial measured yet (or none with a finite error)")
+    error, trial = min(finite, key=lambda item: (item[0], -item[1]))  # ties: the later trial
+    name = f"input-{trial:03d}.csv"
+    guard.verify(folder, meta, [name])
+    first = read_text(folder / name).partition("\n")[0]
+    digest = first.rpartition("sha256=")[2].strip()
+    u = read_issued(folder / name, digest=digest, names=signal_names(cfg, "inputs"), N=cfg.steps)
+    return FinalInput(trial=trial, file=name, error=error, u=u, t=cfg.dt * np.arange(cfg.steps))
+
+
+def final_input_text(cfg: ExperimentConfig, meta: dict, final: FinalInput) -> str:
+    """The CSV ``learn export`` writes: a comment naming where it comes from, then ``t`` and
+    one column per input (as the issued files, without their hash line)."""
+    from ilctrack.core.csvio import format_table
+
+    status = meta.get("status") or "still learning"
+    first = (
+        f"# ilctrack final input: {final.file} (trial {final.trial} of {cfg.name}, "
+        f"{cfg.controller.norm}-norm error {final.error:.6g}; session {status})"
+    )
+    return format_table(
+        ["t", *signal_names(cfg, "inputs")], np.column_stack([final.t, final.u]), first_line=first
+    )
+
+
+def last_measured(folder: Path, cfg: ExperimentConfig, meta: dict) -> tuple[int | None, Any]:
+    """The last measured trial ``(k, y (N, noutputs))``, from its copy in the session;
+    ``(None, None)`` before the first."""
+    from ilctrack.core import csvio
+
+    k = len(meta["errors"]) - 1
+    if k < 0:
+        return None, None
+    path = folder / f"measured-{k:03d}.csv"
+    try:
+        table = csvio.read_table(path)
+        y = csvio.select(table, ["t", *signal_names(cfg, "outputs")]).values[:, 1:]
+    except csvio.CsvError as exc:
+        raise SessionError(str(exc)) from None
+    return k, y
