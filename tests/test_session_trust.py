@@ -369,3 +369,76 @@ def test_export_before_any_trial_is_one_line(tmp_path):
     folder = tmp_path / "s"
     cli("learn", "init", ROOT / "configs/ilc_qp.yaml", "--session", folder)
     assert "no trial measured yet" in error_line("learn", "export", folder)
+
+
+def logger_file(measured: Path, out: Path) -> Path:
+    """The stand-in machine's answer as a data logger writes it (standard library only):
+    ';' separated, comments, a marked units row, columns renamed and reordered, extra
+    channels."""
+    lines = measured.read_text().splitlines()
+    rows = [line.split(",") for line in lines[2:]]
+    text = [lines[0], "# DAQ-9 export", "# units: ;s;V;m;m", "chan0;time;supply;Y_pos;X_pos"]
+    text += [f"ok;{t};24.0;{y};{x}" for t, x, y in rows]
+    out.write_text("\n".join(text) + "\n")
+    return out
+
+
+def test_the_issue_20_session_moved_logger_csv_limit_hit_once_ends_converged_as_run(tmp_path):
+    config = ROOT / "configs/ilc_qp.yaml"
+    sets = ("--set", "input_limits=[-0.5, 0.5]", "--set", "controller.init=zeros")
+    folder = tmp_path / "lab" / "session"
+    issued = cli("learn", "init", config, "--session", folder, *sets)
+    columns = ("--columns", "t=time,x=X_pos,y=Y_pos")
+    errors, notes = [], 0
+    for k in range(30):
+        if k == 2:  # moved and renamed mid-way
+            moved = tmp_path / "office" / "session-copy"
+            moved.parent.mkdir()
+            shutil.move(folder, moved)
+            folder = moved
+        plain = tmp_path / f"plain-{k}.csv"
+        machine.answer(folder / "config.yaml", folder / Path(issued["next"]).name, plain)
+        logged = logger_file(plain, tmp_path / f"daq-{k}.csv")
+        issued = cli("learn", "step", folder, "--measured", logged, *(columns if k == 0 else ()))
+        errors.append(issued["error"])
+        if issued["next"] is None and issued["held"]:  # the limit, hit once: go on wider
+            notes += 1
+            issued = cli("learn", "go-on", folder, "--limits=-20,20", "--note", "drive allows 20")
+        if issued["next"] is None:
+            break
+    assert notes == 1 and issued["status"] == "converged"
+    expected = run_experiment(
+        load_config(config, ["input_limits=[-20, 20]", "controller.init=zeros"])
+    )
+    np.testing.assert_allclose(errors, expected.error_history, rtol=1e-9)
+    recorded = json.loads((folder / "session.json").read_text())
+    assert [n["action"] for n in recorded["notes"]] == ["limits"]
+    assert recorded["notes"][0]["note"] == "drive allows 20"
+    cli("learn", "export", folder, "--out", tmp_path / "final.csv")
+    final = np.loadtxt(tmp_path / "final.csv", delimiter=",", skiprows=2)
+    np.testing.assert_allclose(final[:, 1:], expected.inputs[-1], rtol=1e-9, atol=1e-12)
+
+
+def test_go_on_is_refused_where_there_is_nothing_to_go_on_from(session):
+    folder, _ = session
+    assert "nothing to go on from: the session waits for the answer to input-001.csv" in (
+        error_line("learn", "go-on", folder, "--clip")
+    )
+    assert "--limits: expected LOW,HIGH" in error_line("learn", "go-on", folder, "--limits", "5")
+
+
+def test_a_stopped_session_goes_on_only_when_asked_and_the_choice_is_recorded(tmp_path):
+    config = ROOT / "configs/ilc_qp.yaml"
+    folder = tmp_path / "s"
+    issued = cli("learn", "init", config, "--session", folder, "--set", "controller.max_iterations=1")
+    for k in range(2):
+        issued = step(folder, issued, tmp_path, k)
+    assert issued["next"] is None and issued["status"] == "max_iterations"
+    assert "--trials N runs N more" in error_line("learn", "go-on", folder, "--clip")
+    issued = cli("learn", "go-on", folder, "--trials", "1", "--note", "one more")
+    assert Path(issued["next"]).name == "input-002.csv"
+    issued = step(folder, issued, tmp_path, 2)
+    assert issued["error"] == pytest.approx(0.016) and issued["next"] is None
+    notes = json.loads((folder / "session.json").read_text())["notes"]
+    assert notes == [{"step": 3, "action": "more_trials", "limits": None, "trials": 1,
+                      "note": "one more"}]

@@ -939,6 +939,54 @@ def _say_stopped(folder: Path, meta: dict, as_json: bool, quiet: bool, extra: di
         out.print(f"session {meta.get('status')}{why}; nothing more to apply", markup=False)
 
 
+@learn_app.command("go-on")
+def learn_go_on(
+    session: Annotated[Path, typer.Argument(help="The session folder.")],
+    clip: Annotated[
+        bool, typer.Option("--clip", help="Issue the held input clipped to the limits.")
+    ] = False,
+    limits: Annotated[
+        str | None,
+        typer.Option("--limits", help="New input limits LOW,HIGH for the held input and after."),
+    ] = None,
+    trials: Annotated[
+        int | None, typer.Option("--trials", help="After a stop: run this many more trials.")
+    ] = None,
+    note: Annotated[str, typer.Option("--note", help="Why; recorded in the session.")] = "",
+    quiet: Quiet = False,
+    as_json: AsJson = False,
+) -> None:
+    """Go on where the session waits for a person: an input held back at the limits
+    (--clip, --limits) or a session that stopped (--trials N); recorded in session.json."""
+    from ilctrack.sessions import guard
+    from ilctrack.sessions import session as sessions
+
+    bounds = None
+    if limits is not None:
+        try:
+            low, high = (float(v) for v in limits.split(","))
+            if not (low < high) or not all(map(lambda v: abs(v) < float("inf"), (low, high))):
+                raise ValueError
+        except ValueError:
+            raise fail(f"--limits: expected LOW,HIGH with LOW < HIGH, got {limits!r}") from None
+        bounds = (low, high)
+    with _exit_on_interrupt():
+        try:
+            with guard.locked(session):
+                issued, warnings = sessions.go_on(
+                    session, clip=clip, limits=bounds, trials=trials, note=note
+                )
+                _, meta = sessions.load(session)
+        except (sessions.SessionError, OSError) as exc:
+            raise fail(str(exc)) from None
+    for warning in warnings:
+        err.print(printable(warning), markup=False)
+    if issued is None:
+        _say_stopped(session, meta, as_json, quiet, {})
+        return
+    _say_next(issued, as_json, quiet, {"status": None})
+
+
 @learn_app.command("status")
 def learn_status(
     session: Annotated[Path, typer.Argument(help="The session folder.")],

@@ -177,6 +177,9 @@ def check_meta(where: Path, meta) -> None:
         number = isinstance(value, (int, float)) and not isinstance(value, bool)
         if not number and value not in ("inf", "-inf", "nan"):
             raise SessionError(f"{where}: errors.{k}: must be a number")
+    notes = _field(where, meta, "notes", list, "a list of notes")
+    if not all(isinstance(n, dict) for n in notes):
+        raise SessionError(f"{where}: notes: must be a list of objects")
     for key in ("status", "message", "held"):
         if meta.get(key) is not None and not isinstance(meta[key], str):
             raise SessionError(f"{where}: {key}: must be text or null")

@@ -354,3 +354,68 @@ def last_measured(folder: Path, cfg: ExperimentConfig, meta: dict) -> tuple[int 
     except csvio.CsvError as exc:
         raise SessionError(str(exc)) from None
     return k, y
+
+
+def go_on(
+    folder: Path,
+    *,
+    clip: bool = False,
+    limits: tuple[float, float] | None = None,
+    trials: int | None = None,
+    note: str = "",
+) -> tuple[Issued | None, list[str]]:
+    """Go on from where the session waits for a person, the choice recorded in
+    ``session.json`` (``notes``): a next input held back at the input limits is issued
+    clipped (``clip``), or as planned within new ``limits`` (clipped to them with ``clip``);
+    a session that stopped (converged, diverged, max_iterations) runs ``trials`` more. The
+    measured trials so far are kept either way (the loop's ``release`` and ``go_on``)."""
+    cfg, meta = load(folder)
+    _, loop = _restore_loop(folder, cfg, meta)
+    before = len(loop.warnings)
+    try:
+        if loop.held is not None:
+            if trials is not None:
+                raise SessionError(
+                    f"{folder}: the next input is held back ({loop.held}): go on with --clip "
+                    "or --limits LOW,HIGH (--trials is for a session that stopped)"
+                )
+            if not clip and limits is None:
+                raise SessionError(f"{folder}: held: say how to go on: --clip or --limits LOW,HIGH")
+            loop.release(action="clip" if clip else "run", limits=limits)
+            action = "clip" if clip else "limits"
+        elif loop.done:
+            if trials is None:
+                raise SessionError(
+                    f"{folder}: the session stopped ({loop.status.value}): --trials N runs N "
+                    "more trials"
+                )
+            if trials < 1:
+                raise SessionError(f"--trials: at least 1, got {trials}")
+            loop.go_on(trials)
+            action = "more_trials"
+        else:
+            pending = meta.get("pending") or {}
+            raise SessionError(
+                f"{folder}: nothing to go on from: the session waits for the answer to "
+                f"{pending.get('file')}"
+            )
+    except LoopError as exc:
+        raise SessionError(f"{folder}: {exc}") from None
+    writes: list = []
+    issued = _issue_next(folder, cfg, loop, meta, writes)
+    meta["step"] = int(meta["step"]) + 1
+    meta.setdefault("notes", []).append(
+        {
+            "step": meta["step"],
+            "action": action,
+            "limits": None if limits is None else [float(limits[0]), float(limits[1])],
+            "trials": trials,
+            "note": note,
+        }
+    )
+    name, meta["loop_state"], data = _save_loop(folder, meta["step"], loop)
+    writes.append((folder / name, data))
+    meta["loop"] = name
+    meta["errors"] = meta["loop_state"]["errors"]
+    _commit(folder, writes, meta)
+    return issued, loop.warnings[before:]
