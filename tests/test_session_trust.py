@@ -221,6 +221,10 @@ TAMPERED = {
         lambda f: (f / "session.json").write_bytes(b"\x00\xff\xfe"),
         "session.json: not UTF-8 text",
     ),
+    "the loop file a FIFO": (
+        lambda f: ((f / "loop-001.npz").unlink(), os.mkfifo(f / "loop-001.npz")),
+        "loop-001.npz: not a regular file",
+    ),
     "a FIFO": (
         lambda f: ((f / "session.json").unlink(), os.mkfifo(f / "session.json")),
         "session.json: not a regular file",

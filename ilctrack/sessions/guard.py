@@ -58,11 +58,26 @@ def locked(folder: Path) -> Iterator[None]:
         os.close(fd)  # releases the lock
 
 
+MAX_FILE_BYTES = 4 * 2**30  # far above any session file (a 100,000-sample trial is some 10 MB)
+
+
 def file_hash(path: Path) -> str:
+    """SHA-256 of the regular file ``path``, read in blocks; a FIFO or a device (which would
+    block or never end) or a file over MAX_FILE_BYTES is refused (SessionError)."""
+    import stat
+
     digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(2**20), b""):
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise SessionError(f"{path}: not a regular file (a device, FIFO or folder)")
+        if info.st_size > MAX_FILE_BYTES:
+            raise SessionError(f"{path}: too large for a session file: {info.st_size} bytes")
+        for block in iter(lambda: os.read(fd, 2**20), b""):
             digest.update(block)
+    finally:
+        os.close(fd)
     return digest.hexdigest()
 
 
