@@ -6,7 +6,7 @@ for it between two trials, beside the update alone, at N = 10,000 (dt = 1 ms, 10
 Each repeat steps a fresh copy of one session (the same step every time) in a subprocess
 (``python -m ilctrack learn step``), timed from start to exit (wall) and by the CPU time the
 child used; ``python -c "import numpy, scipy.linalg"`` is the floor any Python step pays.
-The update alone is the law's ``update`` on the same trial, in this process, warm. Called by
+The update alone is the trial loop told the same measurement, in this process, warm. Called by
 ``benchmarks/bench.py`` (``make bench``) into bench.json and bench.md.
 """
 
@@ -75,22 +75,20 @@ def bench_learn_step(N: int = 10_000, repeats: int = 5) -> dict:
             walls.append(wall)
             cpus.append(cpu)
         floor = [_timed([sys.executable, "-c", "import numpy, scipy.linalg"]) for _ in range(repeats)]
-        # the update alone, warm, on the same trial
-        experiment, law = session._law(cfg)
-        from ilctrack.core.protocol import Trial, load_state
-        from ilctrack.sessions.exchange import issued_input, read_answer
+        # the update alone: the trial loop told the same measurement (the law's update, its
+        # checks and the next plan), in this process, warm; the restore is not timed
+        from ilctrack.sessions.exchange import read_answer
 
         meta = json.loads((tmp / "s" / "session.json").read_text())
-        state = load_state(tmp / "s" / meta["state"])
-        u = issued_input(tmp / "s", cfg, meta["pending"]["file"], meta["pending"]["sha256"])
-        y = read_answer(tmp / "m1.csv", cfg, meta["pending"]["file"], meta["pending"]["sha256"]).y
-        trial = Trial(u=u, y=y, e=experiment.problem.reference - y)
-        law.update(state, trial, ())
+        pending = meta["pending"]
+        y = read_answer(tmp / "m1.csv", cfg, pending["file"], pending["sha256"]).y
         updates = []
-        for _ in range(max(repeats, 5)):
+        for _ in range(max(repeats, 5) + 1):
+            _, loop = session._restore_loop(tmp / "s", cfg, meta)
             t0 = time.perf_counter()
-            law.update(state, trial, ())
+            loop.tell({pending["key"]: y})
             updates.append(time.perf_counter() - t0)
+        updates = updates[1:]  # the first call warms caches
     step = statistics.median(walls)
     update = statistics.median(updates)
     return {
