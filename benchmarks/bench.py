@@ -56,18 +56,19 @@ import ilctrack
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_session  # noqa: E402  (benchmarks/bench_session.py: learn step latency)
-from ilctrack.experiment.build import build_experiment
+
 from ilctrack.config.experiment import ExperimentConfig
-from ilctrack.controllers import REGISTRY
-from ilctrack.core.protocol import Trial
-from ilctrack.core.collocation import direct_collocation
-from ilctrack.controllers.ilc_lqr import lqr_gain
 from ilctrack.config.load import validate
+from ilctrack.controllers import REGISTRY
+from ilctrack.controllers.ilc_lqr import lqr_gain
+from ilctrack.core.collocation import direct_collocation
 from ilctrack.core.numerics import weight_matrix
-from ilctrack.paper.configs import paper_config
+from ilctrack.core.protocol import Trial
+from ilctrack.core.signals import lift, unlift
+from ilctrack.experiment.build import build_experiment
 from ilctrack.experiment.plant import SimulatedPlant
 from ilctrack.experiment.runner import RunResult, run_experiment
-from ilctrack.core.signals import lift, unlift
+from ilctrack.paper.configs import paper_config
 
 
 def build(cfg: ExperimentConfig):

@@ -71,10 +71,14 @@ def bench_learn_step(N: int = 10_000, repeats: int = 5) -> dict:
         walls, cpus = [], []
         for k in range(repeats):
             shutil.copytree(tmp / "s", tmp / f"copy-{k}")
-            wall, cpu = _timed([*command, str(tmp / f"copy-{k}"), "--measured", str(tmp / "m1.csv"), "-q"])
+            wall, cpu = _timed(
+                [*command, str(tmp / f"copy-{k}"), "--measured", str(tmp / "m1.csv"), "-q"]
+            )
             walls.append(wall)
             cpus.append(cpu)
-        floor = [_timed([sys.executable, "-c", "import numpy, scipy.linalg"]) for _ in range(repeats)]
+        floor = [
+            _timed([sys.executable, "-c", "import numpy, scipy.linalg"]) for _ in range(repeats)
+        ]
         # the update alone: the trial loop told the same measurement (the law's update, its
         # checks and the next plan), in this process, warm; the restore is not timed
         from ilctrack.sessions.exchange import read_answer

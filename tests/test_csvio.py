@@ -56,11 +56,15 @@ def _dialects(columns, data):
             "# logger v2\n#\n"
             + ",".join(columns)
             + "\n"
-            + "\n".join(",".join(r) + ("\n\n# pause\n" if i == 3 else "") for i, r in enumerate(rows)),
+            + "\n".join(
+                ",".join(r) + ("\n\n# pause\n" if i == 3 else "") for i, r in enumerate(rows)
+            ),
             {},
         ),
         "quoted header and cells": (
-            ";".join(f'"{c}"' for c in columns) + "\n" + "\n".join(";".join(f'"{v}"' for v in r) for r in rows),
+            ";".join(f'"{c}"' for c in columns)
+            + "\n"
+            + "\n".join(";".join(f'"{v}"' for v in r) for r in rows),
             {},
         ),
         "extra channels, renamed, in another order": (
@@ -74,9 +78,7 @@ def _dialects(columns, data):
     }
 
 
-@pytest.mark.parametrize(
-    "dialect", list(_dialects(["t", "a"], np.zeros((1, 2))))
-)
+@pytest.mark.parametrize("dialect", list(_dialects(["t", "a"], np.zeros((1, 2)))))
 def test_every_logger_dialect_gives_the_plain_files_numbers(tmp_path, data, dialect):
     columns = ["t", "a", "b", "c"]
     text, mapping = _dialects(columns, data)[dialect]
@@ -93,8 +95,11 @@ def test_a_units_row_is_read_when_declared_and_hinted_when_not():
     picked = csvio.select(table, ["t", "y"])
     assert picked.units == ("s", "mm")
     np.testing.assert_array_equal(picked.values, [[0.1, 2], [0.2, 4]])
-    with pytest.raises(csvio.CsvError, match=r"f.csv: line 2: not a number in column t: 's' "
-                       r"\(a units row\? mark it '# units: ...' or pass --units-row\)"):
+    with pytest.raises(
+        csvio.CsvError,
+        match=r"f.csv: line 2: not a number in column t: 's' "
+        r"\(a units row\? mark it '# units: ...' or pass --units-row\)",
+    ):
         csvio.select(csvio.parse_table(text, source="f.csv"), ["t", "x"])
     marked = csvio.parse_table("# units: s;m;mm\n" + text.replace("s;m;mm\n", ""), source="f")
     assert marked.units == ("s", "m", "mm") and marked.units_line == 1
@@ -195,4 +200,6 @@ def test_a_written_file_is_whole_or_absent(tmp_path, monkeypatch):
     monkeypatch.setattr(os, "fsync", full_disk)
     with pytest.raises(OSError):
         csvio.write_atomic(target, "new\n")
-    assert target.read_text() == "old\n" and sorted(p.name for p in tmp_path.iterdir()) == ["out.csv"]
+    assert target.read_text() == "old\n" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "out.csv"
+    ]

@@ -2,11 +2,10 @@
 
 import numpy as np
 import pytest
-import scipy.linalg
 
 from ilctrack.core.models import StateSpace
-from ilctrack.paper.configs import ACTUAL, NOMINAL
 from ilctrack.core.signals import error_norm, lift, time_reverse, unlift
+from ilctrack.paper.configs import ACTUAL, NOMINAL
 from tests.conftest import random_plant
 
 

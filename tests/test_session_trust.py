@@ -55,7 +55,10 @@ def files_config(tmp_path: Path) -> Path:
     (tmp_path / "refs").mkdir()
     (tmp_path / "refs" / "eight.csv").write_text(
         "# a figure eight\nt;x;y\n"
-        + "".join(f"{a!r};{math.sin(b)!r};{math.sin(2 * b) / 2!r}\n" for a, b in zip(t.tolist(), theta.tolist()))
+        + "".join(
+            f"{a!r};{math.sin(b)!r};{math.sin(2 * b) / 2!r}\n"
+            for a, b in zip(t.tolist(), theta.tolist(), strict=True)
+        )
     )
     (tmp_path / "dist").mkdir()
     np.savetxt(tmp_path / "dist" / "eight.csv", 0.01 * np.ones((N, 2)), delimiter=",")
@@ -283,11 +286,11 @@ def test_two_steps_at_once_accept_exactly_one_answer(session, tmp_path):
     codes = sorted(code for code, _ in done)
     assert codes == [0, 2], done
     (refusal,) = [text for code, text in done if code == 2]
-    assert (
-        "another `learn step` is running" in refusal or "was already answered" in refusal
-    ), refusal
+    assert "another `learn step` is running" in refusal or "was already answered" in refusal, (
+        refusal
+    )
     assert "Traceback" not in refusal
-    (winner,) = [m for m, (code, _) in zip((measured, other), done) if code == 0]
+    (winner,) = [m for m, (code, _) in zip((measured, other), done, strict=True) if code == 0]
     kept = np.loadtxt(folder / "measured-001.csv", delimiter=",", skiprows=1)[:, 1:]
     sent = np.loadtxt(winner, delimiter=",", skiprows=2)[:, 1:]
     np.testing.assert_array_equal(kept, sent)
@@ -312,7 +315,10 @@ def test_an_init_cut_short_leaves_no_session_and_can_be_run_again(tmp_path, monk
     assert result.exit_code == 2 and "No space left on device" in result.output
     assert sorted(tmp_path.iterdir()) == []  # no folder, not even a hidden partial one
     monkeypatch.setattr(sessions, "_write_atomic", real)
-    assert "input-000.csv" in cli("learn", "init", ROOT / "configs/ilc_qp.yaml", "--session", folder)["next"]
+    assert (
+        "input-000.csv"
+        in cli("learn", "init", ROOT / "configs/ilc_qp.yaml", "--session", folder)["next"]
+    )
     # a second init into the session is refused, and leaves it as it was
     before = {p.name: p.read_bytes() for p in folder.iterdir()}
     line = error_line("learn", "init", ROOT / "configs/ilc_qp.yaml", "--session", folder)
@@ -434,7 +440,9 @@ def test_go_on_is_refused_where_there_is_nothing_to_go_on_from(session):
 def test_a_stopped_session_goes_on_only_when_asked_and_the_choice_is_recorded(tmp_path):
     config = ROOT / "configs/ilc_qp.yaml"
     folder = tmp_path / "s"
-    issued = cli("learn", "init", config, "--session", folder, "--set", "controller.max_iterations=1")
+    issued = cli(
+        "learn", "init", config, "--session", folder, "--set", "controller.max_iterations=1"
+    )
     for k in range(2):
         issued = step(folder, issued, tmp_path, k)
     assert issued["next"] is None and issued["status"] == "max_iterations"
@@ -444,5 +452,6 @@ def test_a_stopped_session_goes_on_only_when_asked_and_the_choice_is_recorded(tm
     issued = step(folder, issued, tmp_path, 2)
     assert issued["error"] == pytest.approx(0.016) and issued["next"] is None
     notes = json.loads((folder / "session.json").read_text())["notes"]
-    assert notes == [{"step": 3, "action": "more_trials", "limits": None, "trials": 1,
-                      "note": "one more"}]
+    assert notes == [
+        {"step": 3, "action": "more_trials", "limits": None, "trials": 1, "note": "one more"}
+    ]

@@ -272,9 +272,7 @@ def parse_table(
             raise CsvError(f"{source}: line {number}: a units line but no header")
         cells = [c.strip() for c in _split(cells_text, separator, trailing)]
         if len(cells) != width:
-            raise CsvError(
-                f"{source}: line {number}: {len(cells)} units for {width} columns"
-            )
+            raise CsvError(f"{source}: line {number}: {len(cells)} units for {width} columns")
         units, units_line = tuple(cells), number
     if units_row and units is None:
         raise CsvError(f"{source}: a units row was announced (--units-row) but there is none")
@@ -340,8 +338,11 @@ def select(table: Table, names: list[str], *, columns: dict[str, str] | None = N
         )
     wanted = [columns.get(n, n) for n in names]
     header = list(table.columns)
-    missing = [f"{n}" if columns.get(n) is None else f"{n} (mapped to {columns[n]})"
-               for n, w in zip(names, wanted, strict=True) if w not in header]
+    missing = [
+        f"{n}" if columns.get(n) is None else f"{n} (mapped to {columns[n]})"
+        for n, w in zip(names, wanted, strict=True)
+        if w not in header
+    ]
     if missing:
         raise table.fail(
             table.header_line,
@@ -419,8 +420,8 @@ def resample(table: Table, t: np.ndarray, values: np.ndarray, onto: np.ndarray) 
     tolerance = 1e-9 * max(1.0, abs(float(onto[-1])), span)
     if t[0] > onto[0] + tolerance or t[-1] < onto[-1] - tolerance:
         raise table.fail(
-            None, f"covers t = {t[0]:g} ... {t[-1]:g} s; resampling needs "
-            f"{onto[0]:g} ... {onto[-1]:g} s"
+            None,
+            f"covers t = {t[0]:g} ... {t[-1]:g} s; resampling needs {onto[0]:g} ... {onto[-1]:g} s",
         )
     out = np.column_stack([np.interp(onto, t, values[:, j]) for j in range(values.shape[1])])
     if not np.all(np.isfinite(out)):

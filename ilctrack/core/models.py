@@ -29,8 +29,12 @@ class StateSpace:
 
         nstates, ninputs = self.B.shape
         A, B = np.asarray(self.A), np.asarray(self.B)
-        block = np.vstack((np.hstack((A, B)), np.hstack((np.zeros((ninputs, nstates)),
-                                                          np.zeros((ninputs, ninputs))))))
+        block = np.vstack(
+            (
+                np.hstack((A, B)),
+                np.hstack((np.zeros((ninputs, nstates)), np.zeros((ninputs, ninputs)))),
+            )
+        )
         exponential = scipy.linalg.expm(dt * block)[:nstates, :]
         Ad, Bd, Cd = exponential[:, :nstates], exponential[:, nstates:], self.C
         return DiscreteStateSpace(A=Ad, B=Bd, C=Cd, dt=dt)

@@ -76,8 +76,13 @@ def session_figure(
         for i, name in enumerate(names):
             line = ax_path.plot(t, reference[:, i], "--", lw=1, label=f"{name} reference")
             if last_measured is not None:
-                ax_path.plot(t, last_measured[:, i], color=line[0].get_color(), lw=1.2,
-                             label=f"{name}, {measured_label}")
+                ax_path.plot(
+                    t,
+                    last_measured[:, i],
+                    color=line[0].get_color(),
+                    lw=1.2,
+                    label=f"{name}, {measured_label}",
+                )
         ax_path.set_xlabel("t [s]")
         ax_path.set_ylabel("output" + shown)
     ax_path.set_title(f"last measured output: {measured_label}")

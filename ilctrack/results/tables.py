@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 from ilctrack.core.csvio import format_table
-
 from ilctrack.experiment.runner import RunResult
 
 

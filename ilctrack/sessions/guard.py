@@ -179,11 +179,16 @@ def check_meta(where: Path, meta) -> None:
         raise SessionError(f"{where}: step: must be >= 0, got {step}")
     _session_file(where, "loop", _field(where, meta, "loop", str, "a file name"))
     _field(where, meta, "loop_state", dict, "an object (the trial loop where it stands)")
-    pending = _field(where, meta, "pending", dict, "an object (the file issued last) or null",
-                     none=True)
+    pending = _field(
+        where, meta, "pending", dict, "an object (the file issued last) or null", none=True
+    )
     if pending is not None:
-        for key, what in (("file", "a file name"), ("kind", "a kind"), ("key", "a key"),
-                          ("sha256", "a hash")):
+        for key, what in (
+            ("file", "a file name"),
+            ("kind", "a kind"),
+            ("key", "a key"),
+            ("sha256", "a hash"),
+        ):
             if not isinstance(pending.get(key), str):
                 raise SessionError(f"{where}: pending.{key}: must be {what}")
         _session_file(where, "pending.file", pending["file"])

@@ -92,9 +92,7 @@ def start(cfg, folder: Path, *, clip: bool = False):
             os.replace(staged, partial / FILES_DIR)
             for node, key, name in relative:
                 node[key] = name
-            sessions._write_atomic(
-                partial / "config.yaml", yaml.safe_dump(data, sort_keys=False)
-            )
+            sessions._write_atomic(partial / "config.yaml", yaml.safe_dump(data, sort_keys=False))
             meta_path = partial / sessions.SESSION_FILE
             meta = json.loads(meta_path.read_text())
             meta["files"].pop("config.yaml")  # recorded again, as rewritten

@@ -29,22 +29,27 @@ import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
 
-from typing import Any
-
 from ilctrack.config.experiment import ExperimentConfig
 from ilctrack.controllers import REGISTRY
+from ilctrack.core.csvio import read_text
+from ilctrack.core.csvio import write_atomic as _write_atomic
 from ilctrack.experiment.build import build_experiment
 from ilctrack.experiment.loop import Ask, LoopError, TrialLoop
 from ilctrack.experiment.runner import law_loop, law_of, stop_rules
 from ilctrack.results.metrics import config_dump
-from ilctrack.core.csvio import read_text, write_atomic as _write_atomic
 from ilctrack.sessions import guard
-from ilctrack.sessions.exchange import SessionError, issued_text, measured_copy, read_answer
-from ilctrack.sessions.exchange import signal_names
+from ilctrack.sessions.exchange import (
+    SessionError,
+    issued_text,
+    measured_copy,
+    read_answer,
+    signal_names,
+)
 
 SESSION_FILE = "session.json"
 FORMAT = 3  # 3: session.json seals its files (sessions.guard); 2: the trial loop's snapshot
