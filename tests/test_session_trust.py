@@ -455,3 +455,24 @@ def test_a_stopped_session_goes_on_only_when_asked_and_the_choice_is_recorded(tm
     assert notes == [
         {"step": 3, "action": "more_trials", "limits": None, "trials": 1, "note": "one more"}
     ]
+
+
+def test_unreadable_measured_files_and_folders_are_one_line(session, tmp_path):
+    folder, _ = session
+    fifo = tmp_path / "fifo.csv"
+    os.mkfifo(fifo)  # nothing writes to it: a plain read would wait for ever
+    sparse = tmp_path / "huge.csv"
+    with open(sparse, "wb") as f:
+        f.truncate(3 * 2**30)
+    for path, expected in (
+        ("/dev/zero", "/dev/zero: not a regular file"),
+        (fifo, "fifo.csv: not a regular file"),
+        (sparse, "huge.csv: too large"),
+        (tmp_path, "is a folder"),
+    ):
+        assert expected in error_line("learn", "step", folder, "--measured", path)
+    elsewhere = tmp_path / "not-a-session"
+    elsewhere.mkdir()
+    line = error_line("learn", "step", elsewhere, "--measured", fifo)
+    assert "not a learning session (no session.json)" in line
+    assert list(elsewhere.iterdir()) == []  # no .lock left in a folder that is not a session

@@ -39,10 +39,12 @@ def locked(folder: Path) -> Iterator[None]:
     """Hold the session's lock for the block; SessionError at once if another process holds
     it."""
     path = Path(folder) / LOCK_FILE
-    try:
+    if not (Path(folder) / "session.json").exists():  # lock nothing (and write no .lock) else
+        raise SessionError(f"{folder}: not a learning session (no session.json)")
+    try:  # the lock file is made at init; made again if a copy left hidden files out
         fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
-    except FileNotFoundError:
-        raise SessionError(f"{folder}: not a learning session (no such folder)") from None
+    except OSError as exc:
+        raise SessionError(f"{path}: cannot lock the session: {exc.strerror or exc}") from None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
