@@ -363,6 +363,7 @@ def as_logger(measured: Path, out: Path, *, answer_line: bool = True) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_a_logger_csv_is_read_with_its_column_map_kept_in_the_session(tmp_path):
     config = ROOT / "configs/ilc_qp.yaml"
     session = tmp_path / "s"

@@ -85,6 +85,7 @@ def step(session: Path, issued: dict, work: Path, k: int) -> dict:
     return cli("learn", "step", session, "--measured", measured)
 
 
+@pytest.mark.slow
 def test_a_session_moved_and_renamed_mid_way_ends_with_the_same_history(tmp_path):
     config = files_config(tmp_path / "here")
     still, moving = tmp_path / "still", tmp_path / "lab" / "monday"
@@ -268,6 +269,7 @@ def test_a_step_while_another_holds_the_session_is_refused(session):
     assert cli("learn", "step", folder, "--measured", measured)["error"] > 0  # lock released
 
 
+@pytest.mark.slow
 def test_two_steps_at_once_accept_exactly_one_answer(session, tmp_path):
     folder, measured = session
     other = tmp_path / "other.csv"  # the same trial, measured with noise: another answer
@@ -334,6 +336,7 @@ def test_status_shows_no_raw_escape_sequences(tmp_path):
     assert "\x1b" not in result.output and "\\x1b[2J" in result.output
 
 
+@pytest.mark.slow
 def test_a_converged_session_names_and_exports_the_input_run_ends_with(tmp_path):
     config = ROOT / "configs/ilc_qp.yaml"
     expected = run_experiment(load_config(config, ["plant.A.0.1=0.7", "plant.A.2.3=0.7"]))
@@ -393,6 +396,7 @@ def logger_file(measured: Path, out: Path) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_the_issue_20_session_moved_logger_csv_limit_hit_once_ends_converged_as_run(tmp_path):
     config = ROOT / "configs/ilc_qp.yaml"
     sets = ("--set", "input_limits=[-0.5, 0.5]", "--set", "controller.init=zeros")
