@@ -59,18 +59,22 @@ from typing import Any
 import numpy as np
 
 import ilctrack
-from ilctrack.experiment.build import build_experiment
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_session  # noqa: E402  (benchmarks/bench_session.py: learn step latency)
+
 from ilctrack.config.experiment import ExperimentConfig
-from ilctrack.controllers import REGISTRY
-from ilctrack.core.protocol import Trial
-from ilctrack.core.collocation import direct_collocation
-from ilctrack.controllers.ilc_lqr import lqr_gain
 from ilctrack.config.load import validate
+from ilctrack.controllers import REGISTRY
+from ilctrack.controllers.ilc_lqr import lqr_gain
+from ilctrack.core.collocation import direct_collocation
 from ilctrack.core.numerics import weight_matrix
-from ilctrack.paper.configs import paper_config
+from ilctrack.core.protocol import Trial
+from ilctrack.core.signals import lift, unlift
+from ilctrack.experiment.build import build_experiment
 from ilctrack.experiment.plant import SimulatedPlant
 from ilctrack.experiment.runner import RunResult, run_experiment
-from ilctrack.core.signals import lift, unlift
+from ilctrack.paper.configs import paper_config
 
 
 def build(cfg: ExperimentConfig):
@@ -1207,6 +1211,7 @@ def report_markdown(report: dict[str, Any]) -> str:
             for kind in ("lifted", "operator")
         ),
         "",
+        *([bench_session.markdown(report["learn_step"]), ""] if "learn_step" in report else []),
         f"load average at the end: {os.getloadavg()}; bench time {report['bench_wall_s']:.0f} s",
         "",
     ]
@@ -1350,6 +1355,8 @@ def table(report: dict[str, Any]) -> str:
         f" (max |du| = {qp['max_abs_du']:.2e}, cond(G) = {qp['G_condition_number']:.2e})",
         f"total bench time: {report['bench_wall_s']:.1f} s",
     ]
+    if "learn_step" in report:
+        lines += ["", bench_session.markdown(report["learn_step"])]
     return "\n".join(lines)
 
 
@@ -1385,6 +1392,7 @@ def main(argv: list[str] | None = None) -> int:
     report["constrained_ilc"] = bench_constrained()
     report["run_experiment"] = bench_experiments(args.experiment_repeats)
     report["reproduce_paper"] = bench_reproduce_paper()
+    report["learn_step"] = bench_session.bench_learn_step()
     report["bench_wall_s"] = time.perf_counter() - start
     load["after"] = list(os.getloadavg())
 

@@ -241,10 +241,11 @@ def _fifo(tmp_path: Path) -> Path:
     return path
 
 
+# a side file is a regular file: a device or a FIFO is refused before a byte is read
 ATTACKS = {
-    "/dev/zero": (lambda tmp_path: Path("/dev/zero"), "is a character device"),
+    "/dev/zero": (lambda tmp_path: Path("/dev/zero"), "not a regular file"),
     "sparse 2 GB": (_sparse, "too large: 2 GB, at most 256 MB"),
-    "FIFO, no writer": (_fifo, "not read within 0.5 s"),
+    "FIFO, no writer": (_fifo, "not a regular file"),
     "a directory": (lambda tmp_path: tmp_path, "is a directory, not a CSV file"),
 }
 

@@ -234,7 +234,7 @@ def test_an_edited_point_is_refused_on_resume(tmp_path, tamper, message):
         (b'{"key": "x", "status": "conv', "not JSON text"),
         (b"", "not JSON text"),
         (b"[" * 100_000, "not JSON text"),
-        (b" " * (2 << 20), "larger than 1 MB"),
+        (b" " * (2 << 20), "too large: 2 MB, at most 1 MB"),
     ],
 )
 def test_a_corrupt_point_file_is_refused_on_resume(tmp_path, content, message):
@@ -788,7 +788,7 @@ def test_a_csv_reference_over_an_overflowing_time_span_is_refused(tmp_path):
         path.write_text(f"t,x,y\n{first!r},1,2\n{last!r},3,4\n")
         if math.isfinite(last - first):
             continue  # representable: interpolation is exact arithmetic, no refusal needed
-        with pytest.raises(ValueError, match="more than a float can hold"):
+        with pytest.raises(ValueError, match="too far apart to interpolate"):
             read_csv_reference(str(path), 10, 0.1, 2, True)
     # a wide but finite span interpolates: the midpoint of (-1e300, 1) and (1e300, 3) is 2
     path.write_text("t,x,y\n-1e300,1,2\n1e300,3,4\n")

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from ilctrack.cli.app import app
 from ilctrack.controllers import REGISTRY
-from ilctrack.core.protocol import Request, Trial, load_state, save_state
+from ilctrack.core.protocol import load_state, save_state
 from ilctrack.experiment.plant import SimulatedPlant
 from ilctrack.experiment.runner import run_experiment
 from tests.conftest import build, make_config, make_law

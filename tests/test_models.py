@@ -2,11 +2,10 @@
 
 import numpy as np
 import pytest
-import scipy.linalg
 
 from ilctrack.core.models import StateSpace
-from ilctrack.paper.configs import ACTUAL, NOMINAL
 from ilctrack.core.signals import error_norm, lift, time_reverse, unlift
+from ilctrack.paper.configs import ACTUAL, NOMINAL
 from tests.conftest import random_plant
 
 
@@ -75,6 +74,25 @@ def test_loading_configs_and_laws_does_not_import_scipy_signal():
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
+def test_zoh_of_the_paper_models_is_bit_for_bit_cont2discrete():
+    """discretize repeats cont2discrete's operations without importing scipy.signal (slow to
+    import): the paper's numbers keep their rounding."""
+    import scipy.signal
+
+    rng = np.random.default_rng(1216)
+    plants = [(M["A"], M["B"], M["C"]) for M in (ACTUAL, NOMINAL)]
+    for n, m, p in ((1, 1, 1), (3, 2, 1), (7, 3, 4)):
+        plants.append((rng.normal(size=(n, n)), rng.normal(size=(n, m)), rng.normal(size=(p, n))))
+    for A, B, C in plants:
+        for dt in (1e-4, 0.1, 0.37):
+            A, B, C = (np.asarray(M, dtype=float) for M in (A, B, C))
+            Ad, Bd, Cd, _, _ = scipy.signal.cont2discrete(
+                (A, B, C, np.zeros((C.shape[0], B.shape[1]))), dt, "zoh"
+            )
+            ours = StateSpace(A=A, B=B, C=C).discretize(dt)
+            np.testing.assert_array_equal(ours.A, Ad)
+            np.testing.assert_array_equal(ours.B, Bd)
+            np.testing.assert_array_equal(ours.C, Cd)
 
 
 @pytest.mark.parametrize("n,m,p", [(4, 2, 2), (3, 1, 1), (6, 3, 2), (5, 2, 4)])

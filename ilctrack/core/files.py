@@ -97,10 +97,13 @@ def read_bytes(
     limit: int,
     what: str = "file",
     deadline_s: float | None = None,
+    regular_only: bool = False,
 ) -> bytes:
     """At most ``limit`` bytes of ``path`` (a regular file, a FIFO or standard input),
     read by ``deadline_s`` seconds from now (default :data:`DEADLINE_S`). ``what`` names
-    the file in messages (``"config file"``, ``"reference CSV"``). Raises
+    the file in messages (``"config file"``, ``"reference CSV"``). ``regular_only``: a
+    FIFO or standard input is refused too (files a session or a sweep wrote, a measured
+    CSV: always regular files). The one bounded reader of the package; raises
     :class:`UnreadableFile`."""
     allowed = DEADLINE_S if deadline_s is None else deadline_s
     deadline = time.monotonic() + allowed
@@ -120,6 +123,8 @@ def read_bytes(
             return _read_regular(fd, name, info.st_size, limit, deadline, allowed)
         if stat.S_ISDIR(info.st_mode):
             raise UnreadableFile(name, f"is a directory, not a {what}")
+        if regular_only:
+            raise UnreadableFile(name, "not a regular file (a device, FIFO or socket)")
         if stat.S_ISFIFO(info.st_mode) or _is_stdin(info):
             return _read_stream(fd, name, limit, deadline, allowed)
         raise UnreadableFile(
@@ -194,10 +199,11 @@ def read_text(
     limit: int,
     what: str = "file",
     deadline_s: float | None = None,
+    regular_only: bool = False,
 ) -> str:
     """:func:`read_bytes` decoded as UTF-8 (a byte-order mark is dropped); a byte that is
     not UTF-8 is :class:`UnreadableFile` naming its line and column."""
-    raw = read_bytes(path, limit=limit, what=what, deadline_s=deadline_s)
+    raw = read_bytes(path, limit=limit, what=what, deadline_s=deadline_s, regular_only=regular_only)
     try:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:

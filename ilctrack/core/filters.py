@@ -52,6 +52,8 @@ class QFilter:
 
     @property
     def sos(self) -> np.ndarray:
+        # scipy.signal is imported where it is used: it brings scipy.stats, some 0.3 s, which
+        # every command that imports the laws (a session's step) would otherwise pay
         import scipy.signal
 
         return scipy.signal.butter(self.order, self.cutoff_hz, fs=1 / self.dt, output="sos")

@@ -20,24 +20,24 @@ class StateSpace:
     C: np.ndarray
 
     def discretize(self, dt: float) -> DiscreteStateSpace:
-        """Exact zero-order-hold discretisation (paper eq. 11-12).
-
-        ``expm(dt [[A, B], [0, 0]]) = [[A_d, B_d], [0, I]]`` (Van Loan 1978), ``C_d = C``.
-        These are the operations of ``scipy.signal.cont2discrete(..., "zoh")`` one for one,
-        so the numbers are the same bits (a test compares them); scipy.linalg instead of
-        scipy.signal because scipy.signal takes 0.6-0.9 s to import (issue 21).
-        """
+        """Exact zero-order-hold discretisation (paper eq. 11-12): ``expm(dt [[A, B], [0, 0]])
+        = [[A_d, B_d], [0, I]]`` (Van Loan's block exponential). The same operations as
+        ``scipy.signal.cont2discrete(..., "zoh")``, so the same bits (a test holds them
+        equal), without importing scipy.signal (with scipy.stats, a second on a busy machine:
+        paid by every ``learn step``)."""
         import scipy.linalg
 
         nstates, ninputs = self.B.shape
+        A, B = np.asarray(self.A), np.asarray(self.B)
         block = np.vstack(
             (
-                np.hstack((self.A, self.B)),
+                np.hstack((A, B)),
                 np.hstack((np.zeros((ninputs, nstates)), np.zeros((ninputs, ninputs)))),
             )
         )
-        top = scipy.linalg.expm(dt * block)[:nstates, :]
-        return DiscreteStateSpace(A=top[:, :nstates], B=top[:, nstates:], C=self.C, dt=dt)
+        exponential = scipy.linalg.expm(dt * block)[:nstates, :]
+        Ad, Bd, Cd = exponential[:, :nstates], exponential[:, nstates:], self.C
+        return DiscreteStateSpace(A=Ad, B=Bd, C=Cd, dt=dt)
 
 
 @dataclass(frozen=True)

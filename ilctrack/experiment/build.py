@@ -10,7 +10,6 @@ and the run reuses what it built.
 
 from __future__ import annotations
 
-import io
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -28,7 +27,6 @@ from ilctrack.config.experiment import (
 from ilctrack.controllers import REGISTRY
 from ilctrack.controllers.base import LawSpec
 from ilctrack.core.collocation import CollocationPlan, waypoint_steps
-from ilctrack.core.files import UnreadableFile, read_text
 from ilctrack.core.filters import QFilter, check_filter
 from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.numerics import discretize
@@ -36,7 +34,7 @@ from ilctrack.core.operators import MAX_LIFTED, DenseLifted
 from ilctrack.experiment.plant import PlantDisturbance
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.core.solve import SolverFailure
-from ilctrack.core.reference import MAX_CSV_BYTES, figure_eight, paper_circle, read_csv_reference, waypoint_path
+from ilctrack.core.reference import figure_eight, paper_circle, read_csv_reference, waypoint_path
 
 if TYPE_CHECKING:  # casadi is imported only where a kind: ode model is built
     from ilctrack.core.nonlinear import DiscreteOde
@@ -215,27 +213,22 @@ def _repeating(rep, cfg: ExperimentConfig, width: int) -> np.ndarray:
         t = cfg.dt * (np.arange(N) + (1 if rep.at == "output" else 0))
         wave = np.sin(2 * np.pi * rep.frequency_hz * t + rep.phase)
         return wave[:, None] * _levels(rep.amplitude, width)
+    from ilctrack.core import csvio
+
     try:
-        text = read_text(rep.file, limit=MAX_CSV_BYTES, what="CSV file")
-    except UnreadableFile as exc:
+        text = csvio.read_text(rep.file)
+    except csvio.CsvError as exc:
         raise ValueError(f"disturbance.repeating.file: cannot read {exc}") from None
-    # Count first, parse after: the file must have N rows (comments and blank lines aside).
-    rows = sum(1 for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#"))
-    if rows != N:
-        raise ValueError(
-            f"disturbance.repeating.file: must hold N x {rep.at}s = {N}x{width} finite "
-            f"numbers, got {rows} rows"
-        )
-    try:
-        values = np.loadtxt(io.StringIO(text), delimiter=",", ndmin=2, dtype=float)
-    except ValueError as exc:
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ValueError(f"disturbance.repeating.file: cannot read {rep.file}: {first}") from None
-    if values.shape != (N, width) or not np.all(np.isfinite(values)):
-        raise ValueError(
-            f"disturbance.repeating.file: must hold N x {rep.at}s = {N}x{width} finite "
-            f"numbers, got {values.shape[0]}x{values.shape[1]}"
-        )
+    try:  # N rows x width values, no header (``#`` comments, ``,`` ``;`` or tab)
+        table = csvio.parse_table(text, source=rep.file, header=False)
+        if table.width != width or len(table.rows) != N:
+            raise ValueError(
+                f"disturbance.repeating.file: must hold N x {rep.at}s = {N}x{width} finite "
+                f"numbers, got {len(table.rows)}x{table.width}: {rep.file}"
+            )
+        values = table.numbers(list(range(width)))
+    except csvio.CsvError as exc:
+        raise ValueError(f"disturbance.repeating.file: {exc}") from None
     return values
 
 

@@ -17,47 +17,43 @@ A session is a folder:
   accepted, never overwritten; ``trial-NNN.npz``: the trial an update is waiting on;
 * ``progress.png``: the error norm of every measured trial (``learn status``).
 
-An issued file's first line is ``# ilctrack issued: <file> sha256=<12 hex>``. A measured
-file answers it when its first line is ``# ilctrack answers: <file> sha256=<the same>``, or
-when its own name holds ``<file stem>-<hash>``; any other file is refused, so an answer to an
-older input cannot be taken for the current one. Every file is written atomically.
-
-CSV layout: a header line of column names, then one row per sample. Inputs: ``t`` then one
-column per input (``signals.inputs`` names, else ``u0, u1, ...``), ``t = k dt`` for
-``k = 0 ... N-1`` (``u[k]`` is held over ``[t, t + dt)``). Measured outputs: ``t`` then one
-column per output (``signals.outputs`` names, else ``y0, ...``), ``t = (k+1) dt`` (see
-:mod:`ilctrack.core.signals`).
+The issued and measured files, their hash lines and the logger dialects read are those of
+:mod:`ilctrack.sessions.exchange`; every file is written atomically. ``session.json`` holds
+the hash of every file the session relies on and its own (:mod:`ilctrack.sessions.guard`);
+``files/`` holds copies of the files the config refers to (:mod:`ilctrack.sessions.portable`).
 """
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
-import math
-import os
-import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
 
-from typing import Any
-
 from ilctrack.config.experiment import ExperimentConfig
 from ilctrack.controllers import REGISTRY
+from ilctrack.core.csvio import read_text
+from ilctrack.core.csvio import write_atomic as _write_atomic
 from ilctrack.experiment.build import build_experiment
 from ilctrack.experiment.loop import Ask, LoopError, TrialLoop
 from ilctrack.experiment.runner import law_loop, law_of, stop_rules
 from ilctrack.results.metrics import config_dump
+from ilctrack.sessions import guard
+from ilctrack.sessions.exchange import (
+    SessionError,
+    issued_text,
+    measured_copy,
+    read_answer,
+    signal_names,
+)
 
 SESSION_FILE = "session.json"
-FORMAT = 2  # 2: the trial loop's snapshot (loop-NNN.npz); 1 kept a law state only
-
-
-class SessionError(ValueError):
-    """A session or a measured file that cannot be used; ``str()`` is one line."""
+FORMAT = 3  # 3: session.json seals its files (sessions.guard); 2: the trial loop's snapshot
+# (loop-NNN.npz); 1 kept a law state only
 
 
 @dataclass(frozen=True)
@@ -68,149 +64,6 @@ class Issued:
     path: Path
     kind: str
     trial: int
-
-
-# --------------------------------------------------------------------------- files
-
-
-def _write_atomic(path: Path, text: str | bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    data = text.encode() if isinstance(text, str) else text
-    with open(tmp, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-
-
-def _names(cfg: ExperimentConfig, which: str) -> list[str]:
-    given = getattr(cfg.signals, which)
-    if given is not None:
-        return [s.name for s in given]
-    width = cfg.nominal.ninputs if which == "inputs" else cfg.nominal.noutputs
-    return [f"{'u' if which == 'inputs' else 'y'}{i}" for i in range(width)]
-
-
-def _table(t: np.ndarray, values: np.ndarray, names: list[str]) -> str:
-    out = io.StringIO()
-    out.write(",".join(["t", *names]) + "\n")
-    for time, row in zip(t, values, strict=True):
-        out.write(",".join(repr(float(x)) for x in (time, *row)) + "\n")
-    return out.getvalue()
-
-
-def _digest(body: str) -> str:
-    return hashlib.sha256(body.encode()).hexdigest()[:12]
-
-
-def _issue(folder: Path, name: str, cfg: ExperimentConfig, u: np.ndarray) -> str:
-    """Write the input ``u`` ``(N, ninputs)`` as ``folder/name``; return its hash."""
-    body = _table(cfg.dt * np.arange(len(u)), u, _names(cfg, "inputs"))
-    digest = _digest(body)
-    _write_atomic(folder / name, f"# ilctrack issued: {name} sha256={digest}\n{body}")
-    return digest
-
-
-def read_measured(
-    path: Path, cfg: ExperimentConfig, answers: str, digest: str, *, resample: bool = False
-) -> np.ndarray:
-    """The measured outputs ``(N, noutputs)`` in ``path``, checked against the config (its
-    columns, length, sample times, finite values) and against the file it must answer."""
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise SessionError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SessionError(f"{path}: cannot read: {exc}") from None
-    lines = text.splitlines()
-    stem = Path(answers).stem
-    if lines and lines[0].startswith("#"):
-        match = re.fullmatch(r"#\s*ilctrack answers:\s*(\S+)\s+sha256=([0-9a-f]+)\s*", lines[0])
-        if match is None:
-            raise SessionError(
-                f"{path}: line 1: expected '# ilctrack answers: {answers} sha256={digest}'"
-            )
-        if (match.group(1), match.group(2)) != (answers, digest):
-            raise SessionError(
-                f"{path}: answers {match.group(1)} sha256={match.group(2)}, but the session "
-                f"waits for {answers} sha256={digest} (an answer to another input?)"
-            )
-        lines = lines[1:]
-        first = 2
-    elif f"{stem}-{digest}" in path.name:
-        first = 1
-    else:
-        raise SessionError(
-            f"{path}: does not say which input it answers: its first line must be "
-            f"'# ilctrack answers: {answers} sha256={digest}' (or its name hold "
-            f"'{stem}-{digest}')"
-        )
-    want = ["t", *_names(cfg, "outputs")]
-    if not lines:
-        raise SessionError(f"{path}: line {first}: no header; expected {','.join(want)}")
-    header = [h.strip() for h in lines[0].split(",")]
-    if header != want:
-        missing = [h for h in want if h not in header]
-        extra = [h for h in header if h not in want]
-        why = (
-            (f"missing {', '.join(missing)}" if missing else f"unknown {', '.join(extra)}")
-            if (missing or extra)
-            else "columns in another order"
-        )
-        raise SessionError(
-            f"{path}: line {first}: columns {','.join(header)}; expected {','.join(want)} ({why})"
-        )
-    rows = []
-    for number, line in enumerate(lines[1:], start=first + 1):
-        if not line.strip():
-            continue
-        cells = line.split(",")
-        if len(cells) != len(want):
-            raise SessionError(
-                f"{path}: line {number}: {len(cells)} values, expected {len(want)} (truncated?)"
-            )
-        try:
-            values = [float(c) for c in cells]
-        except ValueError:
-            raise SessionError(
-                f"{path}: line {number}: not a number: {line.strip()[:60]}"
-            ) from None
-        if not all(math.isfinite(v) for v in values):
-            raise SessionError(f"{path}: line {number}: a value is not finite (NaN or inf)")
-        rows.append((number, values))
-    N, dt = cfg.steps, cfg.dt
-    t_y = dt * np.arange(1, N + 1)
-    data = np.array([v for _, v in rows]) if rows else np.zeros((0, len(want)))
-    if resample:
-        return _resampled(path, data, t_y)
-    if len(rows) != N:
-        raise SessionError(
-            f"{path}: {len(rows)} samples, expected N = {N} (t = {dt:g} ... {N * dt:g} s); "
-            "--resample interpolates a trial sampled otherwise"
-        )
-    for (number, values), expected in zip(rows, t_y, strict=True):
-        if abs(values[0] - expected) > 1e-6 * dt:
-            raise SessionError(
-                f"{path}: line {number}: t = {values[0]:g}, expected {expected:g} (sample time "
-                f"dt = {dt:g}; --resample interpolates a trial sampled otherwise)"
-            )
-    return data[:, 1:]
-
-
-def _resampled(path: Path, data: np.ndarray, t_y: np.ndarray) -> np.ndarray:
-    """Linear interpolation of the measured columns onto the config's output times."""
-    if len(data) < 2:
-        raise SessionError(f"{path}: {len(data)} samples: too few to resample")
-    t = data[:, 0]
-    if np.any(np.diff(t) <= 0):
-        raise SessionError(f"{path}: the time column must increase to be resampled")
-    tolerance = 1e-9 * max(1.0, abs(t_y[-1]))
-    if t[0] > t_y[0] + tolerance or t[-1] < t_y[-1] - tolerance:
-        raise SessionError(
-            f"{path}: covers t = {t[0]:g} ... {t[-1]:g} s; resampling needs "
-            f"{t_y[0]:g} ... {t_y[-1]:g} s"
-        )
-    return np.column_stack([np.interp(t_y, t, data[:, j]) for j in range(1, data.shape[1])])
 
 
 # --------------------------------------------------------------------------- the session
@@ -236,6 +89,7 @@ def _experiment(cfg: ExperimentConfig):
 
 
 def _save_meta(folder: Path, meta: dict) -> None:
+    meta = guard.seal(folder, meta)  # the hash of every file it relies on, and its own
     _write_atomic(folder / SESSION_FILE, json.dumps(meta, indent=2, allow_nan=False) + "\n")
 
 
@@ -244,14 +98,9 @@ def load(folder: Path) -> tuple[ExperimentConfig, dict]:
     from ilctrack.config.load import ConfigError, load_config
 
     meta_path = folder / SESSION_FILE
-    if not meta_path.is_file():
+    if not meta_path.exists():
         raise SessionError(f"{folder}: not a learning session (no {SESSION_FILE})")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise SessionError(f"{meta_path}: cannot read: {exc}") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise SessionError(f"{meta_path}: not a session file of format {FORMAT}")
+    meta = guard.read_meta(meta_path, FORMAT)
     try:
         cfg = load_config(folder / "config.yaml")
     except ConfigError as exc:
@@ -311,9 +160,10 @@ def _issue_next(
         return None
     ask = asks[0]
     name = _file_for(ask, meta)
-    body = _table(cfg.dt * np.arange(cfg.steps), np.asarray(ask.plan), _names(cfg, "inputs"))
-    digest = _digest(body)
-    writes.append((folder / name, f"# ilctrack issued: {name} sha256={digest}\n{body}"))
+    text, digest = issued_text(
+        name, cfg.dt * np.arange(cfg.steps), np.asarray(ask.plan), signal_names(cfg, "inputs")
+    )
+    writes.append((folder / name, text))
     meta["pending"] = {"file": name, "kind": ask.kind, "key": ask.key, "sha256": digest}
     return Issued(folder / name, ask.kind, ask.trial)
 
@@ -357,14 +207,22 @@ def init(
 
 
 def step(
-    folder: Path, measured: Path, *, resample: bool = False
+    folder: Path,
+    measured: Path,
+    *,
+    resample: bool = False,
+    columns: dict[str, str] | None = None,
+    units_row: bool = False,
 ) -> tuple[Issued | None, float | None, list[str]]:
     """Accept the measured answer to the pending file and issue the next one. Returns what
     to run next (None when the session stopped or holds its next input back: see
     ``load(folder)[1]["status"]`` and ``["held"]``), the error norm of the trial just
     measured (None for a request's answer), and the warnings of this step. The answer
     goes to the one trial loop (:class:`~ilctrack.experiment.loop.TrialLoop`), whose
-    stopping rules, filters and limits are those of ``ilctrack run``."""
+    stopping rules, filters and limits are those of ``ilctrack run``. The measured file is
+    read as :func:`ilctrack.sessions.exchange.read_measured` reads: ``columns`` (``{output:
+    file column}``) is kept in the session for the steps after this one; ``units_row``: the
+    row after the header holds units."""
     cfg, meta = load(folder)
     pending = meta.get("pending")
     if pending is None:
@@ -373,10 +231,21 @@ def step(
             + (f" ({meta['message']})" if meta.get("message") else "")
         )
         raise SessionError(f"{folder}: nothing is waiting for a measurement: {why}")
-    y = read_measured(measured, cfg, pending["file"], pending["sha256"], resample=resample)
+    if columns is not None:
+        meta["columns"] = dict(columns)
+    answer_read = read_answer(
+        measured,
+        cfg,
+        pending["file"],
+        pending["sha256"],
+        resample=resample,
+        columns=meta.get("columns"),
+        units_row=units_row,
+    )
+    y = answer_read.y
     answer = folder / ("measured-" + pending["file"].split("-", 1)[1])
-    copy = _table(cfg.dt * np.arange(1, cfg.steps + 1), y, _names(cfg, "outputs"))
-    if answer.exists() and answer.read_text() != copy:  # never overwrite a measured trial
+    copy = measured_copy(cfg, y)
+    if answer.exists() and read_text(answer) != copy:  # never overwrite a measured trial
         raise SessionError(f"{answer}: already holds another measurement of {pending['file']}")
     _, loop = _restore_loop(folder, cfg, meta)
     before = len(loop.warnings)
@@ -393,32 +262,165 @@ def step(
     meta["loop"] = name
     meta["errors"] = meta["loop_state"]["errors"]  # strict JSON: a non-finite one by name
     _commit(folder, writes, meta)
-    return issued, size, loop.warnings[before:]
+    return issued, size, [*answer_read.warnings, *loop.warnings[before:]]
 
 
-def progress_figure(cfg: ExperimentConfig, errors: list[float]):
-    """The error norm of every measured trial (a matplotlib Figure)."""
-    from matplotlib.figure import Figure
-    from matplotlib.ticker import MaxNLocator
+def progress_figure(cfg: ExperimentConfig, folder: Path, meta: dict):
+    """The session's figure (:func:`ilctrack.plots.session.session_figure`): the error of
+    every measured trial and the last measured output against the reference."""
+    from ilctrack.plots.session import session_figure
 
-    from ilctrack.plots.runs import NORM_NAMES, signal_unit
-
-    fig = Figure(figsize=(6, 4))
-    ax = fig.add_subplot()
-    if errors:
-        ax.semilogy(range(len(errors)), errors, "o-", ms=3, label=cfg.controller.kind)
-    ax.axhline(
-        cfg.controller.tolerance,
-        color="k",
-        ls=":",
-        lw=1,
-        label=f"tolerance {cfg.controller.tolerance:g}",
+    k, y = last_measured(folder, cfg, meta)
+    reference = build_experiment(cfg).problem.reference
+    return session_figure(
+        cfg,
+        [float(e) for e in meta["errors"]],
+        reference=reference,
+        last_measured=y,
+        last_trial=k,
+        status=meta.get("status"),
     )
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_xlim(left=-0.5)
-    ax.set_xlabel("measured trial")
-    ax.set_ylabel(NORM_NAMES[cfg.controller.norm] + signal_unit(cfg.signals))
-    ax.set_title(f"learning session: {cfg.name}")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    return fig
+
+
+# --------------------------------------------------------------------------- what is on disk
+
+
+def session_files(folder: Path, meta: dict) -> dict[str, list[str] | str | None]:
+    """The session's exchanged files: ``issued`` (inputs and requests, in order),
+    ``accepted`` (the measured copies) and ``pending`` (the issued file waiting for its
+    answer; None once the session stopped or holds its input back)."""
+    names = sorted(meta.get("files", {}))
+    pending = meta.get("pending")
+    return {
+        "issued": [n for n in names if n.startswith(("input-", "request-"))],
+        "accepted": [n for n in names if n.startswith("measured-")],
+        "pending": None if pending is None else pending["file"],
+    }
+
+
+@dataclass(frozen=True)
+class FinalInput:
+    """The learned input to keep on the machine: that of the measured trial ``trial`` with
+    the smallest error (the last one when the session converged), from the issued file
+    ``file``; ``u`` ``(N, ninputs)`` at ``t = k dt``."""
+
+    trial: int
+    file: str
+    error: float
+    u: np.ndarray
+    t: np.ndarray
+
+
+def final_input(folder: Path, cfg: ExperimentConfig, meta: dict) -> FinalInput:
+    """The :class:`FinalInput` of the session, read from its issued file after checking that
+    file against the hash the session recorded and its own first line."""
+    from ilctrack.sessions.exchange import read_issued
+
+    errors = [float(e) for e in meta["errors"]]
+    finite = [(e, k) for k, e in enumerate(errors) if np.isfinite(e)]
+    if not finite:
+        raise SessionError(f"{folder}: no trial measured yet (or none with a finite error)")
+    error, trial = min(finite, key=lambda item: (item[0], -item[1]))  # ties: the later trial
+    name = f"input-{trial:03d}.csv"
+    guard.verify(folder, meta, [name])
+    first = read_text(folder / name).partition("\n")[0]
+    digest = first.rpartition("sha256=")[2].strip()
+    u = read_issued(folder / name, digest=digest, names=signal_names(cfg, "inputs"), N=cfg.steps)
+    return FinalInput(trial=trial, file=name, error=error, u=u, t=cfg.dt * np.arange(cfg.steps))
+
+
+def final_input_text(cfg: ExperimentConfig, meta: dict, final: FinalInput) -> str:
+    """The CSV ``learn export`` writes: a comment naming where it comes from, then ``t`` and
+    one column per input (as the issued files, without their hash line)."""
+    from ilctrack.core.csvio import format_table
+
+    status = meta.get("status") or "still learning"
+    first = (
+        f"# ilctrack final input: {final.file} (trial {final.trial} of {cfg.name}, "
+        f"{cfg.controller.norm}-norm error {final.error:.6g}; session {status})"
+    )
+    return format_table(
+        ["t", *signal_names(cfg, "inputs")], np.column_stack([final.t, final.u]), first_line=first
+    )
+
+
+def last_measured(folder: Path, cfg: ExperimentConfig, meta: dict) -> tuple[int | None, Any]:
+    """The last measured trial ``(k, y (N, noutputs))``, from its copy in the session;
+    ``(None, None)`` before the first."""
+    from ilctrack.core import csvio
+
+    k = len(meta["errors"]) - 1
+    if k < 0:
+        return None, None
+    path = folder / f"measured-{k:03d}.csv"
+    try:
+        table = csvio.read_table(path)
+        y = csvio.select(table, ["t", *signal_names(cfg, "outputs")]).values[:, 1:]
+    except csvio.CsvError as exc:
+        raise SessionError(str(exc)) from None
+    return k, y
+
+
+def go_on(
+    folder: Path,
+    *,
+    clip: bool = False,
+    limits: tuple[float, float] | None = None,
+    trials: int | None = None,
+    note: str = "",
+) -> tuple[Issued | None, list[str]]:
+    """Go on from where the session waits for a person, the choice recorded in
+    ``session.json`` (``notes``): a next input held back at the input limits is issued
+    clipped (``clip``), or as planned within new ``limits`` (clipped to them with ``clip``);
+    a session that stopped (converged, diverged, max_iterations) runs ``trials`` more. The
+    measured trials so far are kept either way (the loop's ``release`` and ``go_on``)."""
+    cfg, meta = load(folder)
+    _, loop = _restore_loop(folder, cfg, meta)
+    before = len(loop.warnings)
+    try:
+        if loop.held is not None:
+            if trials is not None:
+                raise SessionError(
+                    f"{folder}: the next input is held back ({loop.held}): go on with --clip "
+                    "or --limits LOW,HIGH (--trials is for a session that stopped)"
+                )
+            if not clip and limits is None:
+                raise SessionError(f"{folder}: held: say how to go on: --clip or --limits LOW,HIGH")
+            loop.release(action="clip" if clip else "run", limits=limits)
+            action = "clip" if clip else "limits"
+        elif loop.done:
+            if trials is None:
+                raise SessionError(
+                    f"{folder}: the session stopped ({loop.status.value}): --trials N runs N "
+                    "more trials"
+                )
+            if trials < 1:
+                raise SessionError(f"--trials: at least 1, got {trials}")
+            loop.go_on(trials)
+            action = "more_trials"
+        else:
+            pending = meta.get("pending") or {}
+            raise SessionError(
+                f"{folder}: nothing to go on from: the session waits for the answer to "
+                f"{pending.get('file')}"
+            )
+    except LoopError as exc:
+        raise SessionError(f"{folder}: {exc}") from None
+    writes: list = []
+    issued = _issue_next(folder, cfg, loop, meta, writes)
+    meta["step"] = int(meta["step"]) + 1
+    meta.setdefault("notes", []).append(
+        {
+            "step": meta["step"],
+            "action": action,
+            "limits": None if limits is None else [float(limits[0]), float(limits[1])],
+            "trials": trials,
+            "note": note,
+        }
+    )
+    name, meta["loop_state"], data = _save_loop(folder, meta["step"], loop)
+    writes.append((folder / name, data))
+    meta["loop"] = name
+    meta["errors"] = meta["loop_state"]["errors"]
+    _commit(folder, writes, meta)
+    return issued, loop.warnings[before:]

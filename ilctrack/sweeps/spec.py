@@ -705,26 +705,20 @@ def failed_row(task: Task, status: str, message: str) -> dict[str, Any]:
 
 
 def read_bounded(path: str | Path, limit: int) -> bytes:
-    """The bytes of a regular file of at most ``limit`` bytes. ValueError (one line) for
-    a larger file or one that is not a regular file (a FIFO or /dev/zero would never
-    end); OSError as the system gives it. The one small-file reader of the sweep files:
-    opened non-blocking, so a FIFO without a writer cannot hang the open."""
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    """The bytes of a regular file of at most ``limit`` bytes, by the package's one bounded
+    reader (:func:`ilctrack.core.files.read_bytes`). ValueError (one line, without the path:
+    the caller names the file) for a larger file or one that is not a regular file (a FIFO
+    or /dev/zero would never end); OSError as the system gives it."""
+    from ilctrack.core.files import UnreadableFile, read_bytes
+
     try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            raise ValueError("not a regular file")
-        chunks, size = [], 0
-        while True:
-            chunk = os.read(fd, min(1 << 20, limit + 1 - size))
-            if not chunk:
-                break
-            chunks.append(chunk)
-            size += len(chunk)
-            if size > limit:
-                raise ValueError(f"larger than {_size_text(limit)}")
-        return b"".join(chunks)
-    finally:
-        os.close(fd)
+        return read_bytes(path, limit=limit, what="sweep file", regular_only=True)
+    except UnreadableFile as exc:
+        if exc.why.startswith(("no such file", "cannot read")):
+            raise FileNotFoundError(exc.why) if exc.why.startswith("no such") else OSError(
+                exc.why
+            ) from None
+        raise ValueError(exc.why) from None
 
 
 def _size_text(nbytes: int) -> str:
