@@ -72,8 +72,9 @@ class MPCConfig(ScoredConfig):
     backend: Literal["condensed", "cvxpy"] = Field(
         "condensed",
         description="condensed: the condensed QP built once, the unconstrained solution or "
-        "DAQP per step (the trajectory of cvxpy's within 1e-6, about 100x faster); cvxpy: "
-        "the problem through cvxpy and `solver` (the reference).",
+        "DAQP per step (the trajectory of cvxpy's within 1e-6; its speed against cvxpy: "
+        "`make bench`, results/bench/bench.md); cvxpy: the problem through cvxpy and `solver` "
+        "(the reference).",
     )
     observer: KalmanConfig | None = Field(
         None,
