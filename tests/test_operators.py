@@ -32,12 +32,12 @@ def random_model(seed, n, m, p, dt=0.05) -> DiscreteStateSpace:
 
 @pytest.mark.parametrize("N", [1, 2, 37, 100, SHORT, SHORT + 1, 1000, 3001])
 def test_block_propagation_equals_the_recursion(N):
-    # up to SHORT: the kept whole-trial map; above: blocks. `loop` is the old short path.
+    # up to SHORT: the plain loop itself; above: blocks
     rng = np.random.default_rng(N)
     model = random_model(N, 5, 2, 3)
     u, x0 = rng.normal(size=(N, 2)), rng.normal(size=5)
     assert rel(propagate(model.A, model.B, u, x0), loop(model.A, model.B, u, x0)) <= 1e-12
-    # the map is kept: a second trial of the same model, other inputs, still exact
+    # a second trial of the same model, other inputs
     u2, x2 = rng.normal(size=(N, 2)), rng.normal(size=5)
     assert rel(propagate(model.A, model.B, u2, x2), loop(model.A, model.B, u2, x2)) <= 1e-12
 
@@ -53,7 +53,7 @@ def test_short_propagation_of_the_papers_plant_and_of_large_models():
         (random_model(3, 60, 5, 2), 200),
         (random_model(4, 3, 1, 1), 256),
     ):
-        # 60 states, 5 inputs at N = 200: too large a map to keep, the loop runs
+        # the paper's plant, a large model and the longest short trial
         m, n = model.ninputs, model.nstates
         for _ in range(3):
             u, x0 = 3 * rng.normal(size=(N, m)), rng.normal(size=n)

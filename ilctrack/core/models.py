@@ -126,41 +126,13 @@ class DiscreteStateSpace:
 # Samples per block of :func:`propagate`: the within-block products cost N L (n + m) n
 # flops, the sequential part N / L small products; 64 balances them for the sizes here.
 BLOCK = 64
-# Up to this many samples, Markov parameters use the plain recursion, and simulation the
-# whole-trial lifted map of :func:`_short_map` (one matrix-vector product).
+# Up to this many samples, simulation and Markov parameters use the plain recursion, the
+# same floating-point operations in the same order as ever: the paper's N = 100 runs keep
+# their numbers bit for bit. (A whole-trial lifted map, one matrix-vector product, is 12x
+# faster at N = 100 and equal to 1e-12, but ILC-MF's adaptive steps amplify such rounding
+# differences about tenfold per update: the paper's run then stops after 112 updates
+# instead of 184, docs/paper-notes.md. Measured for issue 21 and left out.)
 SHORT = 256
-# The lifted map of a short trial is kept (for the few models a run simulates) when its
-# matrix has at most this many entries (2 MB): the paper's plant at N = 100 has 80,000.
-SHORT_MAP_ENTRIES = 2**18
-_SHORT_MAPS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
-_SHORT_MAPS_KEPT = 16
-
-
-def _short_map(A: np.ndarray, B: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(Gamma, Phi)`` with ``x_1 ... x_N`` stacked = ``Gamma lift(u) + Phi x_0``: block
-    ``(i, j)`` of Gamma is ``A^{i-j} B`` for ``j <= i`` (paper eq. 14 for the states),
-    block ``i`` of Phi is ``A^{i+1}``. Built once per (A, B, N) and kept: a run simulates
-    the same plant for every trial. None when the matrix would be too large."""
-    n, m = B.shape
-    if (N * n) * (N * m) > SHORT_MAP_ENTRIES:
-        return None
-    key = (A.shape, B.shape, N, A.tobytes(), B.tobytes())
-    found = _SHORT_MAPS.get(key)
-    if found is not None:
-        return found
-    powers = np.empty((N + 1, n, n))  # A^0 ... A^N
-    powers[0] = np.eye(n)
-    for k in range(N):
-        powers[k + 1] = A @ powers[k]
-    impulse = np.matmul(powers[:N], B)  # A^k B, k = 0 ... N-1
-    lag = np.arange(N)[:, None] - np.arange(N)[None, :]
-    Gamma = impulse[np.clip(lag, 0, None)] * (lag >= 0)[:, :, None, None]  # (N, N, n, m)
-    Gamma = np.ascontiguousarray(Gamma.transpose(0, 2, 1, 3).reshape(N * n, N * m))
-    Phi = powers[1:].reshape(N * n, n)
-    if len(_SHORT_MAPS) >= _SHORT_MAPS_KEPT:
-        _SHORT_MAPS.pop(next(iter(_SHORT_MAPS)))  # the oldest
-    _SHORT_MAPS[key] = (Gamma, Phi)
-    return Gamma, Phi
 
 
 def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np.ndarray:
@@ -171,23 +143,17 @@ def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np
     u_{bL+i}`` (one matrix product for all blocks at once); only the block-start states
     run sequentially, ``x_{(b+1)L} = A^L x_{bL} + T_L u_b``. It is the same recursion
     (rounding apart; a test holds it to the sample-by-sample loop), 31x faster than a
-    Python loop over samples at N = 100,000 (``make bench``, bench.md). Up to ``SHORT`` samples the whole trial is
-    one block, its map built once per model and kept (:func:`_short_map`): the paper's
-    N = 100 trial in one matrix-vector product instead of 100 Python steps.
+    Python loop over samples at N = 100,000 (``make bench``, bench.md). Up to ``SHORT``
+    samples, the plain loop.
     """
     u = np.asarray(u, dtype=float)
     N, m = u.shape
     n = A.shape[0]
     x = np.empty((N + 1, n))
     x[0] = x0
-    if N <= SHORT:  # short: the whole trial's lifted map, one product (issue 21)
-        maps = _short_map(np.asarray(A, dtype=float), np.asarray(B, dtype=float), N)
-        if maps is None:  # too large to keep: the plain loop
-            for k in range(N):
-                x[k + 1] = A @ x[k] + B @ u[k]
-            return x
-        Gamma, Phi = maps
-        x[1:] = (Gamma @ u.reshape(-1) + Phi @ x[0]).reshape(N, n)
+    if N <= SHORT:  # short: the plain loop, the paper's rounding (see SHORT)
+        for k in range(N):
+            x[k + 1] = A @ x[k] + B @ u[k]
         return x
     L = BLOCK
     blocks = -(-N // L)
