@@ -108,11 +108,12 @@ def rescue_runs(results: list[RunResult]) -> Path | None:
 
 
 def write_trials(path: Path, result: RunResult, *, compress: bool = False) -> None:
-    """trials.npz: stored (the default; as fast as the disk: 0.07 s for 100,000-sample
-    trials where deflate took 1.05 s) or deflated (``compress``, about half the size for
-    smooth signals). Both are zip archives of .npy members and read back the same
-    (``numpy.load``, :func:`ilctrack.results.check.read_trials`). numpy writes the members
-    with a fixed date, so equal arrays give equal bytes either way."""
+    """trials.npz: stored (the default) or deflated (``compress``). On an ILC-PD run at
+    N = 100,000 (4 trials, 16.0 MB stored) deflating took 29x as long as storing and gave
+    9.3 MB (one process, 2.6 s against 0.09 s on the loaded 2-CPU machine). Both are zip
+    archives of .npy members and read back the same (``numpy.load``,
+    :func:`ilctrack.results.check.read_trials`). numpy writes the members with a fixed
+    date, so equal arrays give equal bytes either way."""
     save = np.savez_compressed if compress else np.savez
     save(path, **run_arrays(result))
 
