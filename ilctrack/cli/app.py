@@ -362,8 +362,8 @@ def run(
         bool,
         typer.Option(
             "--compress",
-            help="Deflate trials.npz (smaller, slower to write: about 1 s for 100,000-sample "
-            "trials). Default: stored uncompressed. Both read back the same.",
+            help="Deflate trials.npz (about 0.6 of the size, about 30x the time to write). "
+            "Default: stored uncompressed. Both read back the same.",
         ),
     ] = False,
 ) -> None:
