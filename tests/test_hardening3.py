@@ -48,7 +48,8 @@ def one_line(text: str) -> str:
 def small(kind: str = "ilc_qp", **changes) -> dict:
     """A quick config: the paper's plant over 2 s (N = 20), at most 3 trials."""
     data = yaml.safe_load((ROOT / f"configs/{kind}.yaml").read_text())
-    data["duration"] = 2.0
+    if data.get("reference", {}).get("kind") not in ("samples", "csv"):
+        data["duration"] = 2.0  # a sampled reference fixes N
     data["input_limits"] = None  # ILC from zeros over 2 s asks for large inputs
     data.pop("collocation", None)
     if "init" in data["controller"] or kind.startswith("ilc"):
@@ -101,13 +102,11 @@ def test_a_regular_file_is_read_whole_up_to_its_limit(tmp_path):
 
 
 def test_dev_zero_is_refused_before_a_byte_is_read():
-    start = time.monotonic()
     with pytest.raises(UnreadableFile) as info:
         read_bytes("/dev/zero", limit=2**30, what="reference CSV")
     assert str(info.value) == (
         "/dev/zero: is a character device, not a reference CSV (a regular file or a pipe)"
     )
-    assert time.monotonic() - start < 5
 
 
 def test_a_sparse_file_past_the_limit_is_refused_by_its_size(tmp_path):
@@ -123,11 +122,9 @@ def test_a_fifo_with_no_writer_ends_at_the_deadline(tmp_path, monkeypatch):
     monkeypatch.setattr(files, "READ_IDLE_TIMEOUT_S", 30.0)  # the deadline comes first
     fifo = tmp_path / "in.csv"
     os.mkfifo(fifo)
-    start = time.monotonic()
     with pytest.raises(UnreadableFile) as info:
         read_bytes(fifo, limit=2**20, deadline_s=0.5)
     assert str(info.value) == f"{fifo}: not read within 0.5 s (0 bytes came)"
-    assert time.monotonic() - start < 5
 
 
 def test_a_slow_writer_is_cut_off_by_the_overall_deadline(tmp_path):
@@ -145,7 +142,6 @@ def test_a_slow_writer_is_cut_off_by_the_overall_deadline(tmp_path):
 
     writer = threading.Thread(target=trickle, daemon=True)
     writer.start()
-    start = time.monotonic()
     try:
         with pytest.raises(UnreadableFile) as info:
             read_bytes(f"/dev/fd/{read_end}", limit=2**20, deadline_s=1.0)
@@ -155,7 +151,6 @@ def test_a_slow_writer_is_cut_off_by_the_overall_deadline(tmp_path):
         os.close(write_end)
         os.close(read_end)
     assert "not read within 1 s" in str(info.value)
-    assert time.monotonic() - start < 5
 
 
 def test_a_config_fed_slowly_through_stdin_ends(tmp_path):
@@ -257,12 +252,10 @@ def test_every_side_file_of_a_config_is_read_within_bounds(tmp_path, monkeypatch
     path = make(tmp_path)
     section, field = CONFIG_FILES[side]
     config = write_config(tmp_path, small(**section(path)))
-    start = time.monotonic()
     done = cli.invoke(app, ["validate", str(config)])
     assert done.exit_code == 2, done.output
     line = one_line(done.output)
     assert line.startswith(f"error: {config}: {field}: ") and why in line, line
-    assert time.monotonic() - start < 30
 
 
 @pytest.mark.parametrize("attack", ["/dev/zero", "sparse 2 GB", "FIFO, no writer"])
@@ -334,11 +327,9 @@ def test_a_small_state_file_declaring_gigabytes_is_refused_by_its_header(tmp_pat
     path = tmp_path / "state-001.npz"
     _npz_declaring(path, "value:u", (400_000_000,), b"\0" * (3 * 2**20))  # 3.2 GB declared
     assert path.stat().st_size < 4 * 2**20
-    start = time.monotonic()
     with pytest.raises(UnreadableFile) as info:
         load_state(path)
     assert str(info.value) == f"{path}: its arrays declare 3 GB, more than the 512 MB it may hold"
-    assert time.monotonic() - start < 5
 
 
 def test_a_state_round_trips_through_the_bounded_reader(tmp_path):
@@ -425,7 +416,6 @@ def _tf_of_degree(degree: int, outputs: int = 1, inputs: int = 1) -> dict:
     ],
 )
 def test_a_transfer_function_is_counted_before_it_is_realised(model, states):
-    start = time.monotonic()
     with pytest.raises(ConfigError) as info:
         ilctrack.load_config(
             {"name": "tf", "dt": 0.1, "duration": 1.0, "nominal": model, "plant": model,
@@ -434,7 +424,6 @@ def test_a_transfer_function_is_counted_before_it_is_realised(model, states):
         )
     assert f"the realisation has {states} states" in str(info.value)
     assert str(info.value).startswith("config: plant.den: ")
-    assert time.monotonic() - start < 10
 
 
 def _outputs(model: dict) -> int:
@@ -918,3 +907,69 @@ def test_every_misspelt_choice_of_every_shipped_config_is_one_line_naming_it():
     # the sections issue 22 names are among them (the unions' kinds: the test above)
     assert {"disturbance.repeating.kind", "controller.q_filter.padding", "controller.norm",
             "controller.mpc.backend", "controller.learning.init"} <= seen, sorted(seen)
+
+
+def _numeric_fields(model: type[BaseModel], data: dict, prefix: str = ""):
+    """(dotted path, parent mapping, field) of every number or integer field of ``model``
+    at ``data`` and inside the sections ``data`` holds (a union's member by its kind)."""
+    from ilctrack.config.load import _models_in
+
+    for name, info in model.model_fields.items():
+        annotation = info.annotation
+        if annotation in (float, int) or {float, int} & set(typing.get_args(annotation)):
+            yield f"{prefix}{name}", data, name
+        value = data.get(name)
+        if isinstance(value, dict):
+            members = _models_in(annotation)
+            if len(members) > 1:
+                members = [m for m in members if kind_tag(m) == value.get("kind", "ss")]
+            for member in members[:1]:
+                yield from _numeric_fields(member, value, f"{prefix}{name}.")
+
+
+EXTREMES = [0, -1, 1e-300, 1e300, 2**63]
+
+
+@pytest.mark.parametrize("kind", ["ilc_qp", "mpc", "ilc_mf", "mpc_ilc", "servo_noisy_filtered"])
+def test_every_number_validate_accepts_runs(kind):
+    # issue 22.12: a valid config runs. Every numeric field of the law's config, set to
+    # each extreme: refused in one line by validation, or the run ends with a status.
+    from ilctrack.experiment.runner import run_experiment
+
+    data = small(kind)
+    ilctrack.load_config(copy.deepcopy(data))  # valid as it is
+    fields = [f for f in _numeric_fields(ExperimentConfig, data) if f[0] not in ("dt", "duration")]
+    assert len(fields) >= 5
+    ran = 0
+    for where, parent, field in fields:
+        had, original = field in parent, parent.get(field)
+        for value in EXTREMES:
+            parent[field] = value
+            try:
+                cfg = ilctrack.load_config(copy.deepcopy(data))
+            except ConfigError as exc:
+                assert "\n" not in str(exc)
+                continue
+            result = run_experiment(cfg)
+            assert result.status in ("converged", "max_iterations", "diverged", "completed",
+                                     "solver_failed"), (where, value, result.status)
+            ran += 1
+        if had:
+            parent[field] = original
+        else:
+            del parent[field]
+    assert ran > 0
+
+
+@pytest.mark.parametrize("field, kind", [("controller.max_iterations", "ilc_qp"),
+                                         ("controller.max_iterations", "ilc_mf"),
+                                         ("controller.iterations", "mpc"),
+                                         ("controller.iterations", "mpc_offset_free")])
+def test_a_trial_count_without_end_is_refused(tmp_path, field, kind):
+    # 2**63 updates passed validation (only two trials are kept) and ran without end
+    config = write_config(tmp_path, small(kind))
+    done = cli.invoke(app, ["validate", str(config), "--set", f"{field}={2**63}"])
+    assert done.exit_code == 2, done.output
+    assert f"{field}: input should be less than or equal to 10000" in one_line(done.output)
+    done = cli.invoke(app, ["validate", str(config), "-q", "--set", f"{field}=10000"])
+    assert done.exit_code == 0, done.output

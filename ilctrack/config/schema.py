@@ -77,8 +77,14 @@ class LearningConfig(ScoredConfig):
     init: Literal["dc", "zeros"] = Field(
         "dc", description="Input of trial 0: dc (direct collocation, needs `collocation`) or zeros."
     )
+    # A run keeps every trial's error norm and diagnostics (metrics.json; measured: 17 KB
+    # for 300 ILC-MF trials), so 10,000 updates stay far within the 32 MB `run --check`
+    # reads back; an unbounded count (2**63 passed validation) runs without end.
     max_iterations: Integer = Field(
-        50, ge=0, description="Most learning updates (trials after the first)."
+        50,
+        ge=0,
+        le=10_000,
+        description="Most learning updates (trials after the first; at most 10,000).",
     )
     divergence_factor: Number = Field(
         1e6, gt=1, description="Diverged when norm(e) > this times the first trial's norm(e)."

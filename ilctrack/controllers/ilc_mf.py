@@ -79,7 +79,9 @@ class ILCMFConfig(LearningConfig):
     """Model-free ILC: adjoint by a time-reversed trial, Barzilai-Borwein step (eq. 37-43)."""
 
     kind: Literal["ilc_mf"] = "ilc_mf"
-    max_iterations: Integer = Field(200, ge=0, description="Most learning updates.")
+    max_iterations: Integer = Field(
+        200, ge=0, le=10_000, description="Most learning updates (at most 10,000)."
+    )
     initial_step: Number = Field(
         0.01, gt=0, description="alpha on the first update and when BB fails (eq. 43)."
     )

@@ -65,7 +65,9 @@ class MPCConfig(ScoredConfig):
 
     kind: Literal["mpc"] = "mpc"
     horizon: Integer = Field(20, ge=1, description="Prediction horizon in steps.")
-    iterations: Integer = Field(10, ge=1, description="How often the task is repeated.")
+    iterations: Integer = Field(
+        10, ge=1, le=10_000, description="How often the task is repeated (at most 10,000)."
+    )
     Q: Weight = Field(10.0, description="Output-error weight (noutputs x noutputs), eq. 21.")
     R: Weight = Field(0.1, description="Input weight (ninputs x ninputs), eq. 22.")
     solver: SolverName = Field("clarabel", description="cvxpy solver (backend: cvxpy only).")

@@ -54,7 +54,9 @@ class MPCOffsetFreeConfig(ScoredConfig):
 
     kind: Literal["mpc_offset_free"] = "mpc_offset_free"
     horizon: Integer = Field(20, ge=1, description="Prediction horizon in steps.")
-    iterations: Integer = Field(10, ge=1, description="How often the task is repeated.")
+    iterations: Integer = Field(
+        10, ge=1, le=10_000, description="How often the task is repeated (at most 10,000)."
+    )
     Q: Weight = Field(10.0, description="Output-error weight (noutputs x noutputs).")
     R: Weight = Field(0.1, description="Weight on u - u_s, the input's distance from its target.")
     disturbance_model: Literal["input", "output"] = Field(
