@@ -973,3 +973,26 @@ def test_a_trial_count_without_end_is_refused(tmp_path, field, kind):
     assert f"{field}: input should be less than or equal to 10000" in one_line(done.output)
     done = cli.invoke(app, ["validate", str(config), "-q", "--set", f"{field}=10000"])
     assert done.exit_code == 0, done.output
+
+
+def test_a_compare_whose_figure_fails_keeps_its_runs(tmp_path, monkeypatch):
+    from ilctrack.results.comparison import Comparison
+
+    def broken(self, *args, **kwargs):
+        raise ValueError("mathtext: unknown symbol")
+
+    monkeypatch.setattr(Comparison, "plot", broken)
+    configs = [write_config(tmp_path, small(kind), f"{kind}.yaml") for kind in ("ilc_qp", "mpc")]
+    done = cli.invoke(
+        app, ["compare", *map(str, configs), "-q", "--results-dir", str(tmp_path / "r")]
+    )
+    assert done.exit_code == 1, done.output
+    line = one_line(done.output)
+    assert "ValueError: mathtext: unknown symbol" in line and "were saved to " in line, line
+    kept = Path(line.rsplit("were saved to ", 1)[1])
+    runs = sorted(kept.iterdir())
+    assert len(runs) == 2
+    for run in runs:
+        assert {"config.yaml", "metrics.json", "trials.npz"} == {p.name for p in run.iterdir()}
+    # nothing that looks like a finished compare folder
+    assert not [p for p in (tmp_path / "r").iterdir() if not p.name.startswith(".")]

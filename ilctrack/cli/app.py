@@ -541,6 +541,10 @@ def compare(
                     write_json(tmp / "compare.json", summary)
             except OSError as exc:
                 raise _write_failed(exc, results_dir, comparison.results) from None
+            except Exception as exc:  # the figure or the table failed: keep the runs
+                if _after_interrupt(exc):
+                    raise
+                raise _write_failed(exc, results_dir, comparison.results) from None
     if as_json:
         written = {} if folder is None else {"folder": str(folder.final)}
         _emit_json({**written, **summary})
