@@ -64,7 +64,9 @@ class UnreadableFile(ValueError):
 
 
 def megabytes(size: int) -> str:
-    """``size`` bytes as text: ``64 MB``, ``2.5 MB``, ``3.2 GB``."""
+    """``size`` bytes as text: ``300 bytes``, ``64 MB``, ``2.5 MB``, ``3.2 GB``."""
+    if size < 2**20 // 10:
+        return f"{size} bytes"
     if size >= 2**30:
         return f"{size / 2**30:.1f} GB".replace(".0 GB", " GB")
     return f"{size / 2**20:.1f} MB".replace(".0 MB", " MB")
@@ -145,18 +147,20 @@ def _read_regular(
     if size > limit:
         raise _too_large(name, megabytes(size), limit)
     os.set_blocking(fd, True)
-    chunks: list[bytes] = []
-    done = 0
-    while True:
-        chunk = os.read(fd, min(_CHUNK, limit + 1 - done))
-        if not chunk:
-            return b"".join(chunks)
-        chunks.append(chunk)
-        done += len(chunk)
-        if done > limit:  # it grew since fstat
+    # the size fstat gave and one byte more, to see growth: one read, no copies
+    chunks = [os.read(fd, size + 1)]
+    done = len(chunks[0])
+    while done > size:  # it grew since fstat: read on, within the limit
+        if done > limit:
             raise _too_large(name, f"more than {megabytes(limit)} (it grew while read)", limit)
         if time.monotonic() > deadline:
             raise _past_deadline(name, done, allowed)
+        chunk = os.read(fd, min(_CHUNK, limit + 1 - done))
+        if not chunk:
+            break
+        chunks.append(chunk)
+        done += len(chunk)
+    return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
 
 def _read_stream(fd: int, name: str, limit: int, deadline: float, allowed: float) -> bytes:
