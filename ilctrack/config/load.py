@@ -582,9 +582,10 @@ def _from_override(message: str, overrides: typing.Iterable[str]) -> str:
     return ""
 
 
-# How deeply mappings and lists may nest in config data (a MIMO transfer function's
-# coefficients are the deepest a config needs: 6 levels). Checked before pydantic, whose
-# validators recurse: data nested 100,000 deep would end in RecursionError.
+# How deeply mappings and lists may nest in config data given as a mapping (a MIMO
+# transfer function's coefficients are the deepest a config needs: 6 levels). Checked
+# before copy.deepcopy and pydantic, which recurse: data nested 100,000 deep ended in
+# RecursionError. (YAML text is bounded by libyaml's own limit, 1000 levels.)
 MAX_DEPTH = 64
 
 
@@ -592,27 +593,26 @@ def check_data_size(data: Any, source: str) -> None:
     """ConfigError unless ``data`` nests at most MAX_DEPTH levels and holds at most
     MAX_VALUES values (counted without recursion, so a mapping that contains itself
     stops at the depth bound)."""
-    stack = [(data, 1)]
-    values = 0
+    containers = (dict, list, tuple)
+    stack = [(data, 1)] if isinstance(data, containers) else []
+    values = 1
     while stack:
         item, depth = stack.pop()
-        values += 1
+        if depth > MAX_DEPTH:
+            raise ConfigError(
+                f"{source}: nested more than {MAX_DEPTH} levels deep (a config nests "
+                "a few levels: controller.mpc.observer, a matrix's rows)"
+            )
+        children = item.values() if isinstance(item, dict) else item
+        values += len(children)  # scalars are counted here, containers when popped too
         if values > MAX_VALUES:
             raise ConfigError(f"{source}: holds more than {MAX_VALUES} values; at most {MAX_VALUES}")
-        if isinstance(item, dict | list | tuple):
-            if depth > MAX_DEPTH:
-                raise ConfigError(
-                    f"{source}: nested more than {MAX_DEPTH} levels deep (a config nests "
-                    "a few levels: controller.mpc.observer, a matrix's rows)"
-                )
-            children = item.values() if isinstance(item, dict) else item
-            stack.extend((child, depth + 1) for child in children)
+        stack.extend((child, depth + 1) for child in children if isinstance(child, containers))
 
 
 def validate(
     data: dict[str, Any], source: str, overrides: typing.Iterable[str] = ()
 ) -> ExperimentConfig:
-    check_data_size(data, source)
     try:
         cfg = ExperimentConfig.model_validate(data)
     except ValidationError as exc:
