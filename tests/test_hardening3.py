@@ -996,3 +996,22 @@ def test_a_compare_whose_figure_fails_keeps_its_runs(tmp_path, monkeypatch):
         assert {"config.yaml", "metrics.json", "trials.npz"} == {p.name for p in run.iterdir()}
     # nothing that looks like a finished compare folder
     assert not [p for p in (tmp_path / "r").iterdir() if not p.name.startswith(".")]
+
+
+@pytest.mark.parametrize("side", list(CONFIG_FILES))
+def test_a_csv_of_line_breaks_is_counted_before_it_is_split(tmp_path, monkeypatch, side):
+    # 256 MB of line breaks would be a list of 2 GB: the lines are counted first (the
+    # bound is lowered here so that a small file shows it)
+    import ilctrack.core.reference as reference
+    import ilctrack.experiment.build as build
+
+    monkeypatch.setattr(reference, "MAX_CSV_VALUES", 1000)
+    monkeypatch.setattr(build, "MAX_CSV_VALUES", 1000)
+    path = tmp_path / "breaks.csv"
+    path.write_text("\n" * 10_000)
+    section, field = CONFIG_FILES[side]
+    config = write_config(tmp_path, small(**section(path)))
+    done = cli.invoke(app, ["validate", str(config)])
+    assert done.exit_code == 2, done.output
+    line = one_line(done.output)
+    assert line.startswith(f"error: {config}: {field}: {path}: ") and "10001 lines" in line, line

@@ -82,15 +82,17 @@ def read_csv_reference(path: str, N: int, dt: float, noutputs: int, resample: bo
         text = read_text(path, limit=MAX_CSV_BYTES, what="CSV file")
     except UnreadableFile as exc:
         raise ValueError(f"reference.path: {exc}") from None
-    lines = text.splitlines()
-    del text
-    # Count first, allocate after: one row of noutputs + 1 numbers per line at most.
+    # Count first, allocate after: one row of noutputs + 1 numbers per line at most (and
+    # the list of lines itself is 8 bytes a line: 256 MB of line breaks would be 2 GB).
     width = noutputs + 1
-    if len(lines) * width > MAX_CSV_VALUES:
+    count = text.count("\n") + 1
+    if count * width > MAX_CSV_VALUES:
         raise ValueError(
-            f"reference.path: {path}: {len(lines)} lines of {width} values; at most "
+            f"reference.path: {path}: {count} lines of {width} values; at most "
             f"{MAX_CSV_VALUES} values"
         )
+    lines = text.splitlines()
+    del text
     data = np.empty((len(lines), width))
     rows = 0
     header_seen = False

@@ -34,7 +34,7 @@ from ilctrack.core.operators import MAX_LIFTED, DenseLifted
 from ilctrack.experiment.plant import PlantDisturbance
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.core.solve import SolverFailure
-from ilctrack.core.reference import MAX_CSV_BYTES, figure_eight, paper_circle, read_csv_reference, waypoint_path
+from ilctrack.core.reference import MAX_CSV_BYTES, MAX_CSV_VALUES, figure_eight, paper_circle, read_csv_reference, waypoint_path
 
 # What the trial history of one run may take in memory (inputs and outputs of every trial,
 # kept twice while the result is assembled). Past FULL_HISTORY_BYTES only the first and the
@@ -174,7 +174,13 @@ def _repeating(rep, cfg: ExperimentConfig, width: int) -> np.ndarray:
         text = read_text(rep.file, limit=MAX_CSV_BYTES, what="CSV file")
     except UnreadableFile as exc:
         raise ValueError(f"disturbance.repeating.file: cannot read {exc}") from None
-    # Count first, parse after: the file must have N rows (comments and blank lines aside).
+    # Count first, parse after: the file must have N rows (comments and blank lines aside),
+    # each of `width` numbers; a line break is the cheapest count of lines there is.
+    if (text.count("\n") + 1) * width > MAX_CSV_VALUES:
+        raise ValueError(
+            f"disturbance.repeating.file: {rep.file}: more than {MAX_CSV_VALUES} values "
+            f"in {text.count(chr(10)) + 1} lines; it must hold N x {rep.at}s = {N}x{width}"
+        )
     rows = sum(1 for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#"))
     if rows != N:
         raise ValueError(
