@@ -81,7 +81,9 @@ class ILCMFConfig(LearningConfig):
 
     kind: Literal["ilc_mf"] = "ilc_mf"
     nonlinear_nominal: ClassVar[bool] = True  # see ScoredConfig
-    max_iterations: Integer = Field(200, ge=0, description="Most learning updates.")
+    max_iterations: Integer = Field(
+        200, ge=0, le=10_000, description="Most learning updates (at most 10,000)."
+    )
     initial_step: Number = Field(
         0.01, gt=0, description="alpha on the first update and when BB fails (eq. 43)."
     )

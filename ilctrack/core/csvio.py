@@ -35,8 +35,6 @@ import hashlib
 import math
 import os
 import re
-import stat
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 

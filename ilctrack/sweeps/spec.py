@@ -30,7 +30,6 @@ import itertools
 import json
 import math
 import os
-import stat
 import tempfile
 import time
 from dataclasses import dataclass, field
