@@ -1002,11 +1002,9 @@ def test_a_compare_whose_figure_fails_keeps_its_runs(tmp_path, monkeypatch):
 def test_a_csv_of_line_breaks_is_counted_before_it_is_split(tmp_path, monkeypatch, side):
     # 256 MB of line breaks would be a list of 2 GB: the lines are counted first (the
     # bound is lowered here so that a small file shows it)
-    import ilctrack.core.reference as reference
-    import ilctrack.experiment.build as build
+    import ilctrack.core.csvio as csvio
 
-    monkeypatch.setattr(reference, "MAX_CSV_VALUES", 1000)
-    monkeypatch.setattr(build, "MAX_CSV_VALUES", 1000)
+    monkeypatch.setattr(csvio, "MAX_CSV_LINES", 1000)
     path = tmp_path / "breaks.csv"
     path.write_text("\n" * 10_000)
     section, field = CONFIG_FILES[side]

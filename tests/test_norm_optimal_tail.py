@@ -83,12 +83,12 @@ def test_sweep_equals_the_sample_by_sample_sweep(name, N, dt, Q, R, seed):
         model = _as_model(random_plant(rng, n, m, p), dt)
     q = lifted_weights(Q if len(Q) > 1 else Q[0], model.noutputs, N)
     r = lifted_weights(R if len(R) > 1 else R[0], model.ninputs, N)
-    apply = _riccati_gain(model, N, q, r)
+    apply = _riccati_gain(model, N, q, r, np.zeros_like(r))  # no input penalty (S = 0)
     for _ in range(2):  # the gains are kept across updates
         e = rng.normal(size=N * model.noutputs)
         du, T = reference_sweep(model, N, q, r, e)
         assert T > 16, T  # the time-varying end is long enough to be in blocks
-        new = apply(e)
+        new = apply(e, np.zeros(N * model.ninputs))
         assert np.abs(new - du).max() <= 1e-12 * np.abs(du).max()
 
 

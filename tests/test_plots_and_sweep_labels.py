@@ -42,10 +42,14 @@ def test_figures_carry_the_units_of_signals():
     assert [ax.get_ylabel() for ax in figures["path"].axes] == ["x [mm]", "z [mm]"]
     compared = ilctrack.compare([ilctrack.load_config(own("ilc_qp"))]).plot()
     assert compared.axes[0].get_ylabel() == "max |e| (inf-norm) [mm]"
-    from ilctrack.sessions.session import progress_figure  # learn status's progress.png
+    from ilctrack.plots.session import session_figure  # learn status's progress.png
 
     cfg = ilctrack.load_config(own("ilc_qp"))
-    assert progress_figure(cfg, [0.4, 0.04]).axes[0].get_ylabel() == "max |e| (inf-norm) [mm]"
+    reference = np.zeros((cfg.steps, 2))
+    figure = session_figure(
+        cfg, [0.4, 0.04], reference=reference, last_measured=None, last_trial=None, status=None
+    )
+    assert figure.axes[0].get_ylabel() == "max |e| (inf-norm) [mm]"
     # mixed units: none is claimed
     mixed = own("ilc_qp")
     mixed["signals"]["inputs"][1]["unit"] = "N m"

@@ -42,6 +42,9 @@ import numpy as np
 
 # A logger with 100 channels at N = 100,000 writes some 200 MB; more is not a trial.
 MAX_CSV_BYTES = 256 * 2**20
+# Lines of one file: counted before the text is split (256 MB of line breaks would be a
+# list of 2 GB); 100,000-sample trials and their comments fit many times over.
+MAX_CSV_LINES = 2_000_000
 # Overall, for one file (a slow network file system; a regular file on a local disk takes ms).
 READ_DEADLINE_S = 60.0
 SEPARATORS = (",", ";", "\t")
@@ -189,6 +192,9 @@ def parse_table(
     """Parse ``text`` (see the module docstring). ``header``: True, a header line is required;
     False, none (every line is data); None, a header if the first line's first cell is not a
     number. ``units_row``: the first line after the header holds the units."""
+    count = text.count("\n") + 1  # count first, split after
+    if count > MAX_CSV_LINES:
+        raise CsvError(f"{source}: {count} lines; a CSV file of ilctrack has at most {MAX_CSV_LINES}")
     lines = text.splitlines()
     comments: list[tuple[int, str]] = []
     separator = None
