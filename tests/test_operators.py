@@ -155,3 +155,48 @@ def test_long_runs_keep_the_first_and_last_trial():
     assert result.trials_kept == (0, K - 1) and result.inputs.shape[0] == 2
     short = run_experiment(make_config("ilc_qp", "controller.init=zeros"))
     assert short.trials_kept is None and len(short.inputs) == len(short.error_history)
+
+
+def test_the_lifted_operators_are_scipy_linear_operators():
+    # G @ u, G.T @ v, svds(G) and scipy's solvers take every lifted G as it is, dense,
+    # simulated or LTV (here an LTV model that does not vary, so its G is the LTI one);
+    # checked against the dense lifted matrix of a random plant
+    import scipy.sparse.linalg as spla
+
+    from ilctrack.core.ltv import LTVModel, SimulatedLTVLifted
+    from ilctrack.core.models import StateSpace
+    from ilctrack.core.operators import DenseLifted, SimulatedLifted
+    from tests.conftest import random_plant
+
+    rng = np.random.default_rng(11)
+    raw = random_plant(rng, 4, 2, 3)
+    A, B, C = (np.asarray(raw[k], dtype=float) for k in "ABC")
+    model = StateSpace(A=A, B=B, C=C).discretize(0.05)
+    N = 30
+    G = model.lifted(N)
+    u, v = rng.normal(size=G.shape[1]), rng.normal(size=G.shape[0])
+    ltv = LTVModel(
+        A=np.repeat(model.A[None], N, 0),
+        B=np.repeat(model.B[None], N, 0),
+        C=np.repeat(model.C[None], N, 0),
+    )
+    for op in (DenseLifted(model, N), SimulatedLifted(model, N), SimulatedLTVLifted(ltv)):
+        assert isinstance(op, spla.LinearOperator) and op.shape == G.shape
+        np.testing.assert_allclose(op @ u, G @ u, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(op.T @ v, G.T @ v, rtol=1e-10, atol=1e-12)
+        sigma = spla.svds(op, k=1, return_singular_vectors=False)[0]
+        assert sigma == pytest.approx(np.linalg.norm(G, 2), rel=1e-8)
+
+
+def test_the_toeplitz_norm_estimate_is_the_largest_singular_value():
+    # ARPACK on the FFT products against the dense SVD of the lifted block Toeplitz matrix
+    from ilctrack.criterion.norms import _toeplitz_norm_2_estimate
+
+    rng = np.random.default_rng(3)
+    for N, p, m in ((50, 2, 2), (80, 1, 1), (40, 3, 2), (30, 1, 3)):
+        markov = rng.normal(size=(N, p, m)) * (0.9 ** np.arange(N))[:, None, None]
+        T = np.zeros((N * p, N * m))
+        for i in range(N):
+            for j in range(i + 1):
+                T[i * p : (i + 1) * p, j * m : (j + 1) * m] = markov[i - j]
+        assert _toeplitz_norm_2_estimate(markov) == pytest.approx(np.linalg.norm(T, 2), rel=1e-9)

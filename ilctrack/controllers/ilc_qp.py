@@ -82,10 +82,9 @@ class QPLaw(LearningLaw):
         """G_nominal^+ e is only as good as G's conditioning: refuse to apply an update
         whose rounding error alone would be large (whatever the solver says). The simulated
         G checks its inverse system's growth itself (operators.SimulatedLifted.solve)."""
-        estimate = getattr(self.G, "condition_estimate", None)
-        if estimate is None:
+        condition = self.G.condition_estimate()
+        if condition is None:
             return
-        condition = estimate()
         if condition * np.finfo(float).eps > MAX_RELATIVE_ROUNDING:
             raise SolverFailure(
                 f"ILC-QP update {update}",

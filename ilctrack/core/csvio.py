@@ -33,12 +33,13 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from ilctrack.core.files import write_atomic  # noqa: F401 - the one atomic write, used with the CSVs
 
 # A logger with 100 channels at N = 100,000 writes some 200 MB; more is not a trial.
 MAX_CSV_BYTES = 256 * 2**20
@@ -429,20 +430,3 @@ def digest(text: str) -> str:
     """The hash a session writes on a file's first line: the first 12 hex digits of the
     SHA-256 of ``text`` (UTF-8)."""
     return hashlib.sha256(text.encode()).hexdigest()[:12]
-
-
-def write_atomic(path: Path, data: str | bytes) -> None:
-    """Write ``data`` to ``path`` through a hidden temporary file beside it, flushed to disk,
-    then renamed: a reader sees the old file or the whole new one."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    raw = data.encode() if isinstance(data, str) else data
-    try:
-        with open(tmp, "wb") as handle:
-            handle.write(raw)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise

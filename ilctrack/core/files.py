@@ -34,9 +34,12 @@ import os
 import select
 import stat
 import struct
+import tempfile
 import time
 import zipfile
 import zlib
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -351,3 +354,36 @@ __all__ = [
     "read_npz",
     "read_text",
 ]
+
+
+# --- writing --------------------------------------------------------------------------
+
+
+def replace_atomic(path: str | os.PathLike, write: Callable[[Path], object]) -> Path:
+    """Write ``path`` by ``write(tmp)`` into a hidden temporary file beside it (``.NAME.*
+    .tmp``), flushed to disk, then renamed over ``path``: a reader sees the old file or the
+    whole new one, never a part. The temporary file is removed if anything fails (a
+    Ctrl-C included). The one atomic write of the package."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        write(tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_atomic(path: str | os.PathLike, data: str | bytes) -> Path:
+    """:func:`replace_atomic` of ``data`` (text is written as UTF-8)."""
+    raw = data.encode() if isinstance(data, str) else data
+    return replace_atomic(path, lambda tmp: tmp.write_bytes(raw))

@@ -139,8 +139,7 @@ class Robust:
 def robust(controller: Controller, params, dt: float, limits=None) -> Controller:
     """``controller`` wrapped in :class:`Robust` when ``params`` (a LearningConfig) turns
     a filter or a gain on; otherwise ``controller`` itself."""
-    q = getattr(params, "q_filter", None)
-    gain = getattr(params, "learning_gain", 1.0)
+    q, gain = params.q_filter, params.learning_gain
     if q is None and gain == 1.0:
         return controller
     Q = None if q is None else QFilter(q.cutoff_hz, q.order, dt, q.padding)

@@ -37,7 +37,7 @@ from functools import cached_property
 
 import numpy as np
 
-from ilctrack.core.operators import DenseLifted, SimulatedLifted
+from ilctrack.core.operators import DenseLifted, LiftedOperator, SimulatedLifted
 from ilctrack.core.solve import SolverFailure, SolveStatus
 
 # |D_t^{-1}| |D_t| above this: the inverse LTV system is refused as singular at t
@@ -127,7 +127,7 @@ def invertible(model: LTVModel) -> None:
         raise SolverFailure("G_nominal^-1", SolveStatus.ERROR, str(exc)) from None
 
 
-class SimulatedLTVLifted:
+class SimulatedLTVLifted(LiftedOperator):
     """G of the module docstring by LTV recursions, never formed: memory O(N n^2)."""
 
     def __init__(self, model: LTVModel) -> None:

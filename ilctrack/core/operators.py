@@ -31,6 +31,7 @@ from functools import cached_property
 
 import numpy as np
 import scipy.linalg
+from scipy.sparse.linalg import LinearOperator
 
 from ilctrack.core.models import DiscreteStateSpace, propagate
 from ilctrack.core.solve import SolverFailure, SolveStatus
@@ -42,7 +43,35 @@ MAX_LIFTED = 4_000
 MAX_OPERATOR = 10_000_000
 
 
-class DenseLifted:
+class LiftedOperator(LinearOperator):
+    """A lifted G as a :class:`scipy.sparse.linalg.LinearOperator`: ``G @ u``, ``G.T``,
+    ``svds(G)`` and scipy's iterative solvers take it as it is. A subclass sets ``shape``,
+    ``N``, ``ninputs``, ``noutputs`` and defines ``matvec(u)`` (G u) and ``rmatvec(v)``
+    (G^T v) on lifted vectors (:mod:`ilctrack.core.signals`); scipy's machinery reaches them
+    through ``_matvec`` and ``_rmatvec``."""
+
+    dtype = np.dtype(float)
+
+    def _matvec(self, u: np.ndarray) -> np.ndarray:
+        return self.matvec(np.ravel(u))
+
+    def _rmatvec(self, v: np.ndarray) -> np.ndarray:
+        return self.rmatvec(np.ravel(v))
+
+    def _matmat(self, X: np.ndarray) -> np.ndarray:
+        return np.column_stack([self.matvec(np.ravel(x)) for x in X.T])
+
+    def _rmatmat(self, X: np.ndarray) -> np.ndarray:
+        return np.column_stack([self.rmatvec(np.ravel(x)) for x in X.T])
+
+    def condition_estimate(self) -> float | None:
+        """An estimate of G's condition number where it comes cheaply (the dense G's
+        factors); None where it does not (a simulated G checks its inverse system's
+        growth instead)."""
+        return None
+
+
+class DenseLifted(LiftedOperator):
     """G as a dense ``(N noutputs, N ninputs)`` matrix, with its factorisation made once."""
 
     def __init__(self, model: DiscreteStateSpace, N: int) -> None:
@@ -127,7 +156,7 @@ class DenseLifted:
             raise SolverFailure("normal equations", SolveStatus.ERROR, str(exc)) from exc
 
 
-class SimulatedLifted:
+class SimulatedLifted(LiftedOperator):
     """G of eq. 17 as simulations of the model (see the module docstring); never formed.
 
     ``solve`` needs G square with an invertible first Markov parameter ``D = C B_d``: then

@@ -175,24 +175,51 @@ def _toeplitz_matvec(markov: np.ndarray, v: np.ndarray, transpose: bool = False)
     return np.fft.irfft(np.einsum("fpm,fm->fp", H, V), n=L, axis=0)[:N]
 
 
-def _toeplitz_norm_2_estimate(markov: np.ndarray, steps: int = 100) -> float:
-    """A lower estimate of ``||T(markov)||_2`` by power iteration on ``T^T T`` (FFT).
+def _toeplitz_norm_2_estimate(markov: np.ndarray) -> float:
+    """``||T(markov)||_2``, the largest singular value, by ARPACK (``scipy.sparse.linalg.
+    svds``) on the FFT products of :func:`_toeplitz_matvec`, never forming T.
 
-    Used only for the reported ``cond(G_nominal)`` (measured within 2% of the dense
-    SVD's on random plants, and to 1e-13 on the triple integrator); error bounds use
-    upper bounds or reruns instead. ``markov`` is ``(N, p, m)``.
-    """
-    N, _, m = markov.shape
-    v = np.cos(np.arange(N * m) + 1.0).reshape(N, m)  # deterministic, generic
-    estimate = 0.0
-    for _ in range(steps):
-        v = v / np.linalg.norm(v)
-        w = _toeplitz_matvec(markov, v)
-        estimate = float(np.linalg.norm(w))
-        if not np.isfinite(estimate) or estimate == 0.0:
-            return estimate
-        v = _toeplitz_matvec(markov, w, transpose=True)
-    return estimate
+    Used only for the reported ``cond(G_nominal)``; error bounds use upper bounds or reruns
+    instead. ``markov`` is ``(N, p, m)``. A non-finite product (an overflowing model) gives
+    that non-finite number, as the product would."""
+    import scipy.sparse.linalg as spla
+
+    N, p, m = markov.shape
+    v0 = np.cos(np.arange(N * m) + 1.0)  # deterministic, generic: the same figure every run
+    with np.errstate(all="ignore"):
+        probe = _toeplitz_matvec(markov, v0.reshape(N, m))
+    if not np.all(np.isfinite(probe)):
+        return float(np.linalg.norm(probe))
+    if not np.any(probe):
+        return 0.0
+    T = spla.LinearOperator(
+        (N * p, N * m),
+        matvec=lambda v: _toeplitz_matvec(markov, np.reshape(v, (N, m))).reshape(-1),
+        rmatvec=lambda w: _toeplitz_matvec(
+            markov, np.reshape(w, (N, p)), transpose=True
+        ).reshape(-1),
+        dtype=float,
+    )
+    if min(N * p, N * m) < 3:  # ARPACK needs k = 1 < min(shape): form so small a T
+        dense = np.column_stack([T.matvec(column) for column in np.eye(N * m)])
+        return float(np.linalg.norm(dense, 2))
+    try:
+        start = np.cos(np.arange(min(N * p, N * m)) + 1.0)  # svds starts on the smaller side
+        (sigma,) = spla.svds(T, k=1, v0=start, tol=1e-10, return_singular_vectors=False)
+        return float(sigma)
+    except (spla.ArpackNoConvergence, spla.ArpackError):
+        # ARPACK gives up on some degenerate data (an Arnoldi factorisation it cannot
+        # build): a lower estimate by power iteration on T^T T instead, from the same start
+        v = v0.reshape(N, m)
+        estimate = 0.0
+        for _ in range(100):
+            v = v / np.linalg.norm(v)
+            w = _toeplitz_matvec(markov, v)
+            estimate = float(np.linalg.norm(w))
+            if not np.isfinite(estimate) or estimate == 0.0:
+                return estimate
+            v = _toeplitz_matvec(markov, w, transpose=True)
+        return estimate
 
 
 def _toeplitz_norm_2_bound(markov: np.ndarray) -> float:

@@ -29,14 +29,9 @@ FIGURES: dict[str, tuple[str | None, str]] = {
 
 
 def _replace(path: Path, write: Callable[[Path], object]) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    from ilctrack.core.files import replace_atomic
+
+    return replace_atomic(path, write)
 
 
 def _replace_all(writes: list[tuple[Path, Callable[[Path], object]]]) -> list[Path]:

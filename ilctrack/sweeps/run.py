@@ -24,7 +24,6 @@ import json
 import math
 import logging
 import os
-import tempfile
 import threading
 from collections import Counter
 from collections.abc import Callable
@@ -59,14 +58,9 @@ OnPoint = Callable[[dict[str, Any], int, int], None]  # (row, finished, total)
 
 
 def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    from ilctrack.core.files import replace_atomic
+
+    replace_atomic(path, write)
 
 
 def _write_text(path: Path, text: str) -> None:

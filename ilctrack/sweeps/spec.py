@@ -29,8 +29,6 @@ import hashlib
 import itertools
 import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -794,16 +792,9 @@ class PointStore:
         row = {k: v for k, v in row.items() if k != ROW_HASH}
         row[ROW_HASH] = row_hash(row)
         text = json.dumps(row, sort_keys=True, allow_nan=False)
-        fd, tmp = tempfile.mkstemp(dir=self.folder, prefix=".", suffix=".partial")
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path(row["key"]))
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        from ilctrack.core.files import write_atomic
+
+        write_atomic(self.path(row["key"]), text)
 
     def get(self, key: str) -> dict[str, Any] | None:
         """The stored row of ``key`` (without its hash), None when there is none;
@@ -825,7 +816,7 @@ class PointStore:
         """Every stored row that a resume keeps (not the RETRIED statuses), by key; only
         those of ``keys`` when given (the points of the sweep being run)."""
         rows = {}
-        for path in self.folder.glob("[!.]*.json"):  # not a ".*.partial" being written
+        for path in self.folder.glob("[!.]*.json"):  # not a ".*.tmp" being written
             if keys is not None and path.stem not in keys:
                 continue
             row = self.get(path.stem)

@@ -231,11 +231,15 @@ def _number(value: Any) -> float | None:
 def criterion_of(row: dict[str, Any]) -> tuple[float | None, float | None, str]:
     """``(2-norm, spectral radius, which)`` of the operator e_{k+1} = M e_k of the row's
     law: the law's own ``I - G_actual L`` when it has a linear update (ILC-LQR, ILC-PD),
-    eq. 47's ``I - G_actual G_nominal^-1`` for ILC-QP (whose L is G_nominal^-1), none
-    for the others (MPC does not learn; ILC-MF's step is not a fixed L)."""
+    eq. 47's ``I - G_actual G_nominal^-1`` for a law whose L is G_nominal^-1 (ILC-QP: its
+    spec says so), none for the others (MPC does not learn; ILC-MF's step is not a fixed
+    L)."""
+    from ilctrack.controllers import REGISTRY
+
     if _number(row.get("law_norm_2")) is not None:
         return _number(row["law_norm_2"]), _number(row.get("law_spectral_radius")), "law"
-    if row.get("controller") == "ilc_qp":
+    spec = REGISTRY.get(str(row.get("controller")))
+    if spec is not None and spec.operator.inverts_nominal:
         return _number(row.get("eq47_norm_2")), _number(row.get("eq47_spectral_radius")), "eq47"
     return None, None, ""
 
