@@ -142,7 +142,7 @@ def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np
     the block's first state and inputs, ``x_{bL+j} = A^j x_{bL} + sum_{i<j} A^{j-1-i} B
     u_{bL+i}`` (one matrix product for all blocks at once); only the block-start states
     run sequentially, ``x_{(b+1)L} = A^L x_{bL} + T_L u_b``. It is the same recursion
-    (rounding apart; a test holds it to the sample-by-sample loop), 31x faster than a
+    (rounding apart; a test holds it to the sample-by-sample loop), 32x faster than a
     Python loop over samples at N = 100,000 (``make bench``, bench.md). Up to ``SHORT``
     samples, the plain loop.
     """
