@@ -104,3 +104,19 @@ def shipped(name: str, *overrides: str) -> ExperimentConfig:
     for override in overrides:
         apply_override(data, override)
     return validate(data, "test")
+
+
+ROOT = CONFIGS.parent
+DOC_PAGES = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
+
+
+def page_with(marker: str) -> str:
+    """The text of the one page of README.md and docs/*.md that contains ``marker``.
+
+    Tests that hold the documentation to the program find a block or a number by what it
+    says, not by which page it sits on; a marker on no page, or on two, fails here."""
+    pages = [(path, path.read_text()) for path in DOC_PAGES]
+    found = [(path, text) for path, text in pages if marker in text]
+    names = [str(path.relative_to(ROOT)) for path, _ in found]
+    assert len(found) == 1, f"{marker!r} is on {len(found)} pages {names}, not one"
+    return found[0][1]

@@ -551,7 +551,7 @@ def test_errors_of_a_large_file_name_line_and_column(tmp_path):
 A4 = [[0, 1, 0, 0], [0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0.5]]
 
 
-# The README's examples are written for the paper's plant (4 states, 2 outputs): every
+# The --set examples of docs/usage.md are written for the paper's plant (4 states, 2 outputs): every
 # shipped config of that plant takes them; the servo, pendulum and arm configs have others.
 OTHER_PLANTS = ("servo", "pendulum", "arm")
 PAPER_PLANT_CONFIGS = [p for p in CONFIGS if not any(name in p.name for name in OTHER_PLANTS)]
@@ -573,6 +573,19 @@ def test_the_readme_examples_work_on_every_shipped_config(config):
     assert cfg.collocation.waypoints[2].position == [1.0, -1.0]
     assert cfg.collocation.waypoints[:2] == default[:2]
     assert cfg.collocation.waypoints[2].fraction == default[2].fraction
+
+
+def test_the_set_examples_are_the_documented_ones():
+    from tests.conftest import page_with
+
+    text = page_with("`--set KEY=VALUE` on every command")  # docs/usage.md
+    for example in (
+        "`--set controller.tolerance=1e-4`",
+        "`--set collocation.waypoints.2.position='[1, -1]'`",
+        "`--set 'plant.A=[[...]]'`",
+    ):
+        assert example in text, example
+    assert "configs/mpc.yaml --set controller.horizon=40" in page_with("## A short tour")
 
 
 def test_the_readme_horizon_example():

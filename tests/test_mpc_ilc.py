@@ -22,7 +22,7 @@ from ilctrack.paper.configs import paper_config
 from ilctrack.experiment.plant import SimulatedPlant
 from ilctrack.core.signals import lift
 
-# the noisy, disturbed setup of the README's comparison
+# the noisy, disturbed setup of the comparison in docs/mpc-that-copes.md
 DISTURBED = {
     "measurement_noise": {"sigma": 0.002},
     "repeating": {
@@ -296,24 +296,26 @@ def test_a_learning_session_refuses_closed_loop_laws(tmp_path):
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
 
-def readme_compare_command() -> list[str]:
+def disturbed_compare_command() -> list[str]:
     import re
     import shlex
 
-    readme = (ROOT / "README.md").read_text()
+    from tests.conftest import page_with
+
+    page = page_with("# MPC that copes with mismatch\n")  # docs/mpc-that-copes.md
     block = re.search(
-        r"```sh\n(\.venv/bin/ilctrack compare configs/mpc\.yaml .*?)```", readme, re.S
+        r"```sh\n(\.venv/bin/ilctrack compare configs/mpc\.yaml .*?)```", page, re.S
     )
-    assert block, "the README has the disturbed comparison"
+    assert block, "docs/mpc-that-copes.md has the disturbed comparison"
     return shlex.split(block.group(1).replace("\\\n", " "))[2:]
 
 
-def test_the_readme_comparison_is_the_tested_setup_and_its_table_is_generated():
-    """The README's command sets exactly DISTURBED (seed 1) on every config, and its
-    tables are docs/figures/mpc_copes.md's, whose MPC + ILC-NO floor a run reproduces."""
+def test_the_documented_comparison_is_the_tested_setup_and_its_table_is_generated():
+    """docs/mpc-that-copes.md's command sets exactly DISTURBED (seed 1) on every config, and
+    its tables are docs/figures/mpc_copes.md's, whose MPC + ILC-NO floor a run reproduces."""
     from ilctrack.config.load import load_config
 
-    args = readme_compare_command()
+    args = disturbed_compare_command()
     configs = [a for a in args if a.endswith(".yaml")]
     overrides = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
     for path in configs:
@@ -323,18 +325,20 @@ def test_the_readme_comparison_is_the_tested_setup_and_its_table_is_generated():
         ).disturbance.model_dump(exclude_none=True)
         assert cfg.seed == 1
     generated = (ROOT / "docs/figures/mpc_copes.md").read_text()
-    readme = (ROOT / "README.md").read_text()
-    readme_rows = [line for line in readme.splitlines() if line.startswith("| ")]
+    from tests.conftest import page_with
+
+    page = page_with("# MPC that copes with mismatch\n")
+    page_rows = [line for line in page.splitlines() if line.startswith("| ")]
     for table in generated.split("### ")[1:]:
         rows = [line for line in table.splitlines() if line.startswith("| ")]
         for row in rows:
             if not any(f"| `{mf}`" in row for mf in ("ilc_mf", "mpc_ilc_mf")):
-                assert row in readme, row
+                assert row in page, row
                 continue
             # model-free counts and errors move with the machine's rounding (the BB step,
             # docs/figures/reproducibility.md): only the law, config and status must agree
             head = "|".join(row.split("|")[:4]) + "|"
-            assert any(line.startswith(head) for line in readme_rows), head
+            assert any(line.startswith(head) for line in page_rows), head
     cfg = load_config(ROOT / "configs/mpc_ilc.yaml", overrides)
     floor = np.mean(ilctrack.run(cfg).noise_free_error_history[-5:])
     disturbed = generated.split("### noisy and disturbed")[1]

@@ -233,8 +233,19 @@ def test_norm_optimal_without_input_cost_is_unchanged():
 
 
 @pytest.mark.slow
-def test_the_readme_oscillator_design():
-    """README, "Will the configured law converge?": the oscillator example, number by number."""
+def test_the_documented_oscillator_design():
+    """docs/laws.md, "Will the configured law converge?": the oscillator example, number by
+    number (the page states them; the runs below derive them)."""
+    from tests.conftest import page_with
+
+    text = " ".join(page_with("## Will the configured law converge?").split())
+    for stated in (
+        "`kp: 0.8` has frequency peak 1.62 and 2-norm 1.60",
+        "its error falls to 0.017 and rises again",
+        "has frequency peak 0.39 and input-operator 2-norm 0.87 (exit 0)",
+        "falls from 1.0 to a floor of 0.0024 in 100 updates (ILC-QP, with the model: 0.00031 in 5)",
+    ):
+        assert stated in text, stated
     t = 0.01 * np.arange(1, 501)
     reference = 0.5 * (1 - np.cos(2 * np.pi * t / 5))
 

@@ -2,7 +2,9 @@
 range measured over machines' rounding. The model-based rows of Table 1 (MPC, ILC-QP,
 ILC-LQR) are deterministic to 1e-9 and are checked against a fresh run; the model-free
 counts move with rounding (the BB step amplifies it), and the README states them as the
-ranges docs/figures/reproducibility.py measured, which these tests hold it to."""
+ranges docs/figures/reproducibility.py measured, which these tests hold it to. Table 1 is in
+README.md; the model-free step table and the sweep's counts are on the docs/ pages that hold
+them now (``page_with`` finds them)."""
 
 import json
 import re
@@ -12,6 +14,7 @@ import pytest
 from typer.testing import CliRunner
 
 from ilctrack.cli.app import app
+from tests.conftest import page_with
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
@@ -67,10 +70,11 @@ def test_model_based_runs_did_not_move_with_threads_or_one_ulp():
 
 
 def test_safeguarded_and_sweep_counts_in_the_readme_are_the_measured_ranges():
+    steps = page_with("| `bb_safeguarded` |")  # docs/real-conditions.md
     low, high = measured_range("ilc_mf_safeguarded", "plant_trials")
-    assert re.search(rf"`bb_safeguarded` \| \d+ here, {low} to {high} \|", README)
+    assert re.search(rf"`bb_safeguarded` \| \d+ here, {low} to {high} \|", steps)
     low, high = measured_range("ilc_mf", "plant_trials")
-    assert re.search(rf"`bb` \| \d+ here, {low} to {high} \|", README)
+    assert re.search(rf"`bb` \| \d+ here, {low} to {high} \|", steps)
     converged = [
         sweep["statuses"].get("converged", 0)
         for threads in MEASURED.values()
@@ -78,4 +82,5 @@ def test_safeguarded_and_sweep_counts_in_the_readme_are_the_measured_ranges():
     ]
     low, high = min(converged), max(converged)
     text = f"{low} to {high}" if low != high else str(low)
-    assert f"yet it converged at {text} of them" in " ".join(README.split())
+    sweeps = page_with("`ilctrack sweep` asks where learning works")  # docs/sweeps.md
+    assert f"yet it converged at {text} of them" in " ".join(sweeps.split())

@@ -148,15 +148,14 @@ def test_going_on_after_the_run_stopped_is_an_explicit_choice():
     np.testing.assert_allclose(session.errors, [0.4, 0.08, 0.016, 0.0032], rtol=1e-9)
 
 
-def test_the_readme_session_example_runs_and_prints_what_it_says(capsys, monkeypatch):
-    from pathlib import Path
+def test_the_session_example_runs_and_prints_what_it_says(capsys, monkeypatch):
+    from tests.conftest import ROOT, page_with
 
-    root = Path(__file__).resolve().parent.parent
-    text = (root / "README.md").read_text()
-    block = text.split("### From Python: a machine driven by your own code")[1]
+    heading = "### From Python: a machine driven by your own code"  # docs/usage.md
+    block = page_with(heading).split(heading)[1]
     code = block.split("```python")[1].split("```")[0]
-    monkeypatch.chdir(root)
-    exec(compile(code, "README.md", "exec"), {})
+    monkeypatch.chdir(ROOT)
+    exec(compile(code, "docs/usage.md", "exec"), {})
     printed = capsys.readouterr().out
     status, errors = printed.split(" ", 1)
     assert status == "converged"
