@@ -303,9 +303,7 @@ def disturbed_compare_command() -> list[str]:
     from tests.conftest import page_with
 
     page = page_with("# MPC that copes with mismatch\n")  # docs/mpc-that-copes.md
-    block = re.search(
-        r"```sh\n(\.venv/bin/ilctrack compare configs/mpc\.yaml .*?)```", page, re.S
-    )
+    block = re.search(r"```sh\n(\.venv/bin/ilctrack compare configs/mpc\.yaml .*?)```", page, re.S)
     assert block, "docs/mpc-that-copes.md has the disturbed comparison"
     return shlex.split(block.group(1).replace("\\\n", " "))[2:]
 

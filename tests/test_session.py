@@ -308,6 +308,21 @@ def test_the_tutorial_runs_as_written(tmp_path):
         "# ilctrack answers:": tmp_path / "trial-000.csv",
     }
     blocks = re.findall(r"```\n(# ilctrack .*?)```", text, re.S)
+    # the data logger's layout of trial-000.csv ("Files from a data logger"): its answer line is
+    # the file's, and its rows are the file's rows under the --columns map the text gives
+    (logger,) = [block for block in blocks if "\n# logger " in block]
+    blocks.remove(logger)
+    columns = dict(
+        pair.split("=") for pair in re.search(r"--columns (\S+)`", text).group(1).split(",")
+    )
+    lines = [line for line in logger.splitlines() if line != "..."]
+    written = (tmp_path / "trial-000.csv").read_text().splitlines()
+    assert lines[0] == written[0]
+    table = [line for line in lines[1:] if not line.startswith("#")]
+    header = table[0].split(";")
+    for row, plain in zip(table[1:], written[2:], strict=False):
+        cells = dict(zip(header, row.split(";"), strict=True))
+        assert [cells[columns[name]] for name in written[1].split(",")] == plain.split(",")
     assert len(blocks) == len(shown)
     for block in blocks:
         (path,) = [p for start, p in shown.items() if block.startswith(start)]
