@@ -524,11 +524,18 @@ def test_every_learning_law_runs_the_same_in_a_session_as_in_run(tmp_path, kind,
 
 def test_a_session_stops_where_run_stops_and_issues_nothing_after(tmp_path):
     # max_iterations = 1: one update, so trial 1 is the last; a diverging plant (gain 2.5:
-    # ILC-QP's error grows by 1.5 a trial) stops as `run` does, with no further input
+    # ILC-QP's error grows by 1.5 a trial) stops as `run` does, with no further input. Its
+    # limits are lifted: the growth rule needs 10 rises, and from trial 6 on the input leaves
+    # [-5, 5], which a session holds back (`run` only warns) before the rule can stop it
     config = ROOT / "configs/ilc_qp.yaml"
     for name, overrides in {
         "max": ("controller.max_iterations=1",),
-        "diverging": ("plant.A.0.1=2.5", "plant.A.2.3=2.5", "controller.max_iterations=30"),
+        "diverging": (
+            "plant.A.0.1=2.5",
+            "plant.A.2.3=2.5",
+            "controller.max_iterations=30",
+            "input_limits=null",
+        ),
     }.items():
         expected = run_experiment(load_config(config, list(overrides)))
         session = tmp_path / name
