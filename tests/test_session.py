@@ -308,7 +308,21 @@ def test_the_tutorial_runs_as_written(tmp_path):
         "# ilctrack answers:": tmp_path / "trial-000.csv",
     }
     blocks = re.findall(r"```\n(# ilctrack .*?)```", text, re.S)
-    blocks = [b for b in blocks if "# units:" not in b]  # a logger's file, not written here
+    # the data logger's layout of trial-000.csv ("Files from a data logger"): its answer line is
+    # the file's, and its rows are the file's rows under the --columns map the text gives
+    (logger,) = [block for block in blocks if "\n# logger " in block]
+    blocks.remove(logger)
+    columns = dict(
+        pair.split("=") for pair in re.search(r"--columns (\S+)`", text).group(1).split(",")
+    )
+    lines = [line for line in logger.splitlines() if line != "..."]
+    written = (tmp_path / "trial-000.csv").read_text().splitlines()
+    assert lines[0] == written[0]
+    table = [line for line in lines[1:] if not line.startswith("#")]
+    header = table[0].split(";")
+    for row, plain in zip(table[1:], written[2:], strict=False):
+        cells = dict(zip(header, row.split(";"), strict=True))
+        assert [cells[columns[name]] for name in written[1].split(",")] == plain.split(",")
     assert len(blocks) == len(shown)
     for block in blocks:
         (path,) = [p for start, p in shown.items() if block.startswith(start)]
@@ -510,11 +524,12 @@ def test_every_learning_law_runs_the_same_in_a_session_as_in_run(tmp_path, kind,
 
 def test_a_session_stops_where_run_stops_and_issues_nothing_after(tmp_path):
     # max_iterations = 1: one update, so trial 1 is the last; a diverging plant (gain 2.5:
-    # ILC-QP's error grows by 1.5 a trial) stops as `run` does, with no further input
+    # ILC-QP's error grows by 1.5 a trial) stops as `run` does, with no further input. Its
+    # limits are lifted: the growth rule needs 10 rises, and from trial 6 on the input leaves
+    # [-5, 5], which a session holds back (`run` only warns) before the rule can stop it
     config = ROOT / "configs/ilc_qp.yaml"
     for name, overrides in {
         "max": ("controller.max_iterations=1",),
-        # no input limits: a session would hold an input past them, where run applies it
         "diverging": (
             "plant.A.0.1=2.5",
             "plant.A.2.3=2.5",
