@@ -750,12 +750,17 @@ def load_config(
 
 
 def anchor_paths(data: dict[str, Any], base: Path) -> None:
-    """Files a config names (``reference.path``, ``disturbance.repeating.file``) are relative
-    to the config's folder; made absolute here, so the resolved config (config.yaml of a
-    result) still finds them. The one place this rule lives: every reader of a config file
-    (``load_config``, a sweep's ``base``) calls it. A mapping given to the Python API has
-    no file, and its relative paths are the working directory's."""
-    for section, inner, key in (("reference", None, "path"), ("disturbance", "repeating", "file")):
+    """Files a config names (``reference.path``, ``disturbance.repeating.file``,
+    ``controller.output_bounds.file``) are relative to the config's folder; made absolute
+    here, so the resolved config (config.yaml of a result) still finds them. The one place
+    this rule lives: every reader of a config file (``load_config``, a sweep's ``base``)
+    calls it. A mapping given to the Python API has no file, and its relative paths are the
+    working directory's."""
+    for section, inner, key in (
+        ("reference", None, "path"),
+        ("disturbance", "repeating", "file"),
+        ("controller", "output_bounds", "file"),
+    ):
         node = data.get(section)
         if inner is not None and isinstance(node, dict):
             node = node.get(inner)

@@ -4,11 +4,24 @@ nominal model G::
     du_k = argmin ||e_k - G du||_Q^2 + ||du||_R^2 + ||u_k + du||_S^2
            s.t.  input_limits[0] <= u_k + du <= input_limits[1]
                  |(u_k + du)[t+1] - (u_k + du)[t]| <= rate_limit      (per sample, optional)
-                 output_limits[0] <= y_k + G du <= output_limits[1]   (optional)
+                 y_lo <= y_k + G du <= y_hi                          (optional, per sample)
     u_{k+1} = u_k + alpha du_k,   0 < alpha <= 1
 
 Q = diag(q) over every sample (one weight per output), R, S one weight per input; the
-predicted output y_k + G du is the nominal model's. u_k and u_k + du both lie in the
+predicted output y_k + G du is the nominal model's. The output bounds ``y_lo``, ``y_hi``
+``(N, noutputs)`` (lifted time-major, :mod:`ilctrack.core.signals`) come from one of
+
+* ``output_limits: [low, high]``: the same two numbers at every sample and output;
+* ``output_bounds: {band: [below, above]}``: ``r - below <= y <= r + above`` about the
+  reference r, ``below``, ``above`` >= 0 (one number, or one per output): "stay within
+  1 mm of the path";
+* ``output_bounds: {file: bounds.csv}``: any per-sample bounds, read by
+  :func:`read_bounds_file` (a header ``t,low_<o>,high_<o>,...``, one row per output
+  sample t = dt ... N dt).
+
+They bound the nominal prediction of the next trial, not the plant's output (which the
+law cannot know before it is run), and not trial 0 (the initial input). u_k and u_k + du
+both lie in the
 box, so does u_k + alpha du. Trial 0 is the law's initial input clipped to the box (the
 collocation plan is inside it already; a clipped ``init`` may break the rate limit in
 trial 0 only). With ``q_filter`` the filtered input is clipped back into the box too.
@@ -39,7 +52,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from ilctrack.core.protocol import State, Trial, Update
 
@@ -48,7 +61,7 @@ from ilctrack.core.collocation import initial_input
 from ilctrack.controllers.ilc_norm_optimal import check_levels, lifted_weights
 from ilctrack.core.operators import DenseLifted
 from ilctrack.core.problem import TrackingProblem
-from ilctrack.config.schema import LearningConfig, Levels, Number
+from ilctrack.config.schema import LearningConfig, Levels, Number, Schema
 from ilctrack.core.constrained_qp import (
     DENSE_MAX_INPUTS,
     MAX_SPARSE_VARIABLES,
@@ -58,6 +71,45 @@ from ilctrack.core.constrained_qp import (
 )
 from ilctrack.core.signals import lift, unlift
 from ilctrack.core.solve import SolverFailure, solve
+
+
+class OutputBounds(Schema):
+    """Per-sample bounds on the predicted output y_k + G du: a band about the reference,
+    or a CSV file of low and high per output and sample."""
+
+    band: tuple[Levels, Levels] | None = Field(
+        None,
+        description="[below, above]: the reference minus below to the reference plus above "
+        "at every sample, each one number for every output or one per output (>= 0).",
+    )
+    file: str | None = Field(
+        None,
+        min_length=1,
+        description="A CSV file of bounds: a header t,low_<o>,high_<o> (a pair for each "
+        "output in order, <o> any label such as its name), then one row per output sample "
+        "t = dt, 2 dt, ..., N dt; a relative path is relative to the config file.",
+    )
+
+    @field_validator("band")
+    @classmethod
+    def _holds_the_reference(cls, band):
+        if band is None:
+            return band
+        for side, levels in zip(("below", "above"), band, strict=True):
+            values = levels if isinstance(levels, list) else [levels]
+            if any(v < 0 for v in values):
+                raise ValueError(
+                    f"{side} must be >= 0 (a negative one puts the reference itself outside "
+                    f"the band), got {levels}"
+                )
+        return band
+
+    @model_validator(mode="after")
+    def _one_source(self) -> OutputBounds:
+        if (self.band is None) == (self.file is None):
+            given = "both" if self.band is not None else "neither"
+            raise ValueError(f"give one of band or file, got {given}")
+        return self
 
 
 class ILCConstrainedConfig(LearningConfig):
@@ -73,6 +125,11 @@ class ILCConstrainedConfig(LearningConfig):
     )
     output_limits: tuple[Number, Number] | None = Field(
         None, description="[min, max] on the predicted output y_k + G du, every output."
+    )
+    output_bounds: OutputBounds | None = Field(
+        None,
+        description="Per-sample bounds on the predicted output y_k + G du (instead of "
+        "output_limits): {band: [below, above]} about the reference, or {file: bounds.csv}.",
     )
     solver: Literal["auto", "daqp", "sparse", "clarabel", "osqp", "scs"] = Field(
         "auto",
@@ -92,8 +149,122 @@ class ILCConstrainedConfig(LearningConfig):
             raise ValueError(f"min must not exceed max, got [{limits[0]}, {limits[1]}]")
         return limits
 
+    @model_validator(mode="after")
+    def _one_kind_of_output_bound(self) -> ILCConstrainedConfig:
+        if self.output_limits is not None and self.output_bounds is not None:
+            raise ValueError(
+                "output_bounds: give output_limits (constant) or output_bounds (per sample), "
+                "not both"
+            )
+        return self
+
 
 Config = ILCConstrainedConfig  # the name every law module gives its config model
+
+_BOUNDS_FIELD = "controller.output_bounds"
+
+
+def read_bounds_file(path: str, N: int, dt: float, noutputs: int) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds ``(low, high)``, each ``(N, noutputs)``, of a CSV file read through
+    :mod:`ilctrack.core.csvio` (``,`` ``;`` or tab, ``#`` comments, an optional
+    ``# units:`` line). The columns::
+
+        t, low_<o1>, high_<o1>, low_<o2>, high_<o2>, ...
+
+    a header naming ``t`` first, then a pair for every output of the model in its order,
+    ``low<suffix>`` and ``high<suffix>`` with one suffix per pair (``low_x,high_x``; for one
+    output ``low,high`` will do). One row per output sample: ``t`` = dt, 2 dt, ..., N dt (the
+    times of ``y``, :mod:`ilctrack.core.signals`), to 1e-6 dt. Every value finite and
+    ``low <= high`` in every row. ValueError("controller.output_bounds.file: FILE: line L:
+    ...") otherwise."""
+    from ilctrack.core import csvio
+
+    field = f"{_BOUNDS_FIELD}.file"
+    try:
+        text = csvio.read_text(path)
+    except csvio.CsvError as exc:
+        raise ValueError(f"{field}: cannot read {exc}") from None
+    try:
+        table = csvio.parse_table(text, source=path, header=True)
+        columns = list(table.columns)
+        example = ",".join(["t"] + [f"low_{j},high_{j}" for j in range(noutputs)])
+        layout = (
+            f"expected t, then low_<o>,high_<o> for each of the {noutputs} outputs "
+            f"({2 * noutputs + 1} columns, e.g. {example})"
+        )
+        if columns[0] != "t" or len(columns) != 2 * noutputs + 1:
+            raise table.fail(table.header_line, f"columns {','.join(columns)}; {layout}")
+        for j in range(noutputs):
+            low_name, high_name = columns[1 + 2 * j], columns[2 + 2 * j]
+            if not (
+                low_name.startswith("low")
+                and high_name.startswith("high")
+                and low_name[3:] == high_name[4:]
+            ):
+                raise table.fail(
+                    table.header_line,
+                    f"columns {low_name},{high_name} for output {j}: expected a pair "
+                    f"low<suffix>,high<suffix> (such as low_{j},high_{j}); {layout}",
+                )
+        if not table.rows:
+            raise table.fail(None, f"no rows; expected N = {N}, one per output sample")
+        values = table.numbers(list(range(len(columns))), columns)
+        lines = np.array([number for number, _ in table.rows])
+        csvio.check_times(
+            table,
+            values[:, 0],
+            lines,
+            dt * np.arange(1, N + 1),
+            hint="one row per output sample, t = dt ... N dt",
+        )
+        low, high = values[:, 1::2], values[:, 2::2]
+        crossed = np.argwhere(low > high)
+        if crossed.size:
+            row, j = (int(i) for i in crossed[0])
+            raise table.fail(
+                int(lines[row]),
+                f"{columns[1 + 2 * j]} = {low[row, j]:g} > {columns[2 + 2 * j]} = "
+                f"{high[row, j]:g}: low must not exceed high",
+            )
+    except csvio.CsvError as exc:
+        raise ValueError(f"{field}: {exc}") from None
+    return low, high
+
+
+def band_bounds(band, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(r - below, r + above)``, each ``(N, noutputs)`` like the reference ``r``, for
+    ``band = [below, above]`` (each one number or one per output, >= 0 by the schema).
+    ValueError("controller.output_bounds.band: ...") for a list of the wrong length."""
+    noutputs = reference.shape[1]
+    sides = []
+    for name, levels in zip(("below", "above"), band, strict=True):
+        if isinstance(levels, list) and len(levels) != noutputs:
+            raise ValueError(
+                f"{_BOUNDS_FIELD}.band: {name} has {len(levels)} values; give one number or "
+                f"one per output ({noutputs})"
+            )
+        sides.append(np.broadcast_to(np.asarray(levels, dtype=float), (noutputs,)))
+    below, above = sides
+    return reference - below, reference + above
+
+
+def output_bound_vectors(params: Config, problem: TrackingProblem):
+    """The QP's output bounds ``(y_lo, y_hi)``, lifted ``(N noutputs,)`` time-major, from
+    ``output_limits`` (every entry the same) or ``output_bounds`` (a band about the
+    reference, or a file); None without either. ValueError naming the field for bounds
+    that cannot be used."""
+    N, p = problem.N, problem.nominal.noutputs
+    if params.output_limits is not None:
+        low, high = params.output_limits
+        return np.full(N * p, float(low)), np.full(N * p, float(high))
+    bounds = params.output_bounds
+    if bounds is None:
+        return None
+    if bounds.band is not None:
+        low, high = band_bounds(bounds.band, problem.reference)
+    else:
+        low, high = read_bounds_file(bounds.file, N, problem.dt, p)
+    return lift(low), lift(high)
 
 
 class ConstrainedLaw:
@@ -112,11 +283,13 @@ class ConstrainedLaw:
         r = np.sqrt(lifted_weights(params.R, m, N))
         s = np.sqrt(lifted_weights(params.S, m, N))
         self._q = q
+        self.output_bounds = output_bound_vectors(params, problem)
+        self.per_sample_bounds = params.output_bounds is not None  # shown as artifacts
         limits = {
             "N": N,
             "input_limits": self.limits,
             "rate_limit": params.rate_limit,
-            "output_limits": params.output_limits,
+            "output_bounds": self.output_bounds,
         }
         self._direct = None  # the QP without cvxpy (ilctrack.core.constrained_qp)
         if self.solver == "daqp":
@@ -159,9 +332,9 @@ class ConstrainedLaw:
             # time-major lifting: sample t of input i is entry t m + i
             rate = u_next[m:] - u_next[:-m]
             constraints += [rate <= params.rate_limit, rate >= -params.rate_limit]
-        if params.output_limits is not None:
+        if self.output_bounds is not None:
             y_next = self._y + dy
-            low, high = params.output_limits
+            low, high = self.output_bounds
             constraints += [y_next >= low, y_next <= high]
         self._qp = cp.Problem(cp.Minimize(cost), constraints)
 
@@ -203,8 +376,12 @@ class ConstrainedLaw:
 
 
 def _general_rows(params: Config) -> bool:
-    """Whether the QP has rows beyond the box (rate or output limits)."""
-    return params.rate_limit is not None or params.output_limits is not None
+    """Whether the QP has rows beyond the box (rate or output limits or bounds)."""
+    return (
+        params.rate_limit is not None
+        or params.output_limits is not None
+        or params.output_bounds is not None
+    )
 
 
 def check(params: Config, problem: TrackingProblem) -> None:
@@ -225,11 +402,12 @@ def check(params: Config, problem: TrackingProblem) -> None:
             )
     else:  # daqp and cvxpy hold the dense lifted G and the dense Hessian
         DenseLifted.check_dense(N, m, p, f"ilc_constrained with solver {named}")
-    if problem.input_limits is None and params.rate_limit is None and params.output_limits is None:
+    if problem.input_limits is None and not _general_rows(params):
         raise ValueError(
             "controller.kind: ilc_constrained needs a constraint: set input_limits, "
-            "controller.rate_limit or controller.output_limits"
+            "controller.rate_limit, controller.output_limits or controller.output_bounds"
         )
+    output_bound_vectors(params, problem)  # a band of the wrong width, a file that fails
 
 
 def build(params: Config, problem: TrackingProblem) -> ConstrainedLaw:
@@ -251,6 +429,16 @@ SPEC = LawSpec(
     build=build,
     check=check,
     enforces_limits=True,
+    # the per-sample output bounds (N, noutputs), for plots and checks; none for constant
+    # output_limits (their two numbers are in the config)
+    artifacts=lambda law: (
+        {
+            "output_low": unlift(law.output_bounds[0], law.problem.nominal.noutputs),
+            "output_high": unlift(law.output_bounds[1], law.problem.nominal.noutputs),
+        }
+        if law.per_sample_bounds
+        else {}
+    ),
     operator=IterationOperator(
         none_because="du is the solution of a QP with inequality constraints, a piecewise "
         "linear map of e_k: no single L, so I - G_actual L does not exist",

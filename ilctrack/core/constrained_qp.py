@@ -8,10 +8,14 @@ update solves
     min_du  ||e - G du||_Q^2 + ||du||_R^2 + ||u + du||_S^2
     s.t.    lo <= u + du <= hi                                  (input_limits)
             |(u + du)[t+1] - (u + du)[t]| <= rate                (rate_limit, per input)
-            y_lo <= y + G du <= y_hi                             (output_limits)
+            y_lo <= y + G du <= y_hi                             (output bounds)
 
 with diagonal ``Q = diag(q^2)``, ``R = diag(r^2)``, ``S = diag(s^2)`` (``q``, ``r``, ``s``
-lifted, time-major). Halved and without its constant, the cost is ``1/2 du^T H du + f^T du``,
+lifted, time-major) and per-sample output bounds ``y_lo``, ``y_hi`` ``(N p,)``, lifted
+time-major as ``y`` (:mod:`ilctrack.core.signals`: entry ``t p + j`` bounds output ``j`` at
+time ``(t + 1) dt``); constant ``output_limits`` are the case of every ``y_lo`` entry one
+number and every ``y_hi`` entry another. Halved and without its constant, the cost is
+``1/2 du^T H du + f^T du``,
 
     H = G^T Q G + R + S,   f = -G^T Q e + S u,
 
@@ -99,13 +103,31 @@ _PIQP_SETTINGS = {
 
 
 class _Limits:
-    """The constraint data shared by both formulations (``N`` samples, ``m`` inputs)."""
+    """The constraint data shared by both formulations (``N`` samples, ``m`` inputs).
 
-    def __init__(self, N, m, input_limits, rate_limit, output_limits) -> None:
+    ``output_bounds`` is None or ``(y_lo, y_hi)``, two lifted vectors ``(N p,)`` (time-major,
+    as ``y``) with ``y_lo <= y_hi`` entry by entry, finite."""
+
+    def __init__(self, N, m, input_limits, rate_limit, output_bounds) -> None:
         self.N, self.m = N, m
         self.input_limits = None if input_limits is None else tuple(map(float, input_limits))
         self.rate_limit = None if rate_limit is None or N < 2 else float(rate_limit)
-        self.output_limits = None if output_limits is None else tuple(map(float, output_limits))
+        self.output_bounds = None
+        if output_bounds is not None:
+            low, high = (np.array(b, dtype=float).reshape(-1) for b in output_bounds)
+            if low.shape != high.shape or low.size % N:
+                raise ValueError(
+                    f"output_bounds: two lifted vectors of N noutputs entries (N = {N}), "
+                    f"got {low.size} and {high.size}"
+                )
+            if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+                raise ValueError("output_bounds: every bound must be finite")
+            if np.any(low > high):
+                k = int(np.flatnonzero(low > high)[0])
+                raise ValueError(
+                    f"output_bounds: low > high at entry {k} ({low[k]:g} > {high[k]:g})"
+                )
+            self.output_bounds = (low, high)
 
     def rate_of(self, u: np.ndarray) -> np.ndarray:
         """``D u``: ``u[t+1] - u[t]`` for every input, lifted (time-major: entry t m + i)."""
@@ -131,12 +153,17 @@ class DenseConstrainedQP(_Limits):
     the product here is one BLAS triangular solve (the whole setup there: 3.2 s).
     """
 
-    def __init__(self, G, q, r, s, *, N, input_limits, rate_limit, output_limits) -> None:
+    def __init__(self, G, q, r, s, *, N, input_limits, rate_limit, output_bounds) -> None:
         import daqp
         import scipy.linalg
 
         m = G.shape[1] // N
-        super().__init__(N, m, input_limits, rate_limit, output_limits)
+        super().__init__(N, m, input_limits, rate_limit, output_bounds)
+        if self.output_bounds is not None and self.output_bounds[0].size != G.shape[0]:
+            raise ValueError(
+                f"output_bounds: {self.output_bounds[0].size} entries, expected N noutputs = "
+                f"{G.shape[0]}"
+            )
         self._q2, self._s2 = q * q, s * s
         QG = self._q2[:, None] * G
         H = G.T @ QG
@@ -154,7 +181,7 @@ class DenseConstrainedQP(_Limits):
             rows.append(np.eye(N * m))
         if self.rate_limit is not None:
             rows.append(self.rate_matrix().toarray())
-        if self.output_limits is not None:
+        if self.output_bounds is not None:
             rows.append(G)
         if rows:
             K = np.vstack(rows)
@@ -190,9 +217,9 @@ class DenseConstrainedQP(_Limits):
             rate = self.rate_of(u)
             upper.append(self.rate_limit - rate)
             lower.append(-self.rate_limit - rate)
-        if self.output_limits is not None:
-            upper.append(self.output_limits[1] - y)
-            lower.append(self.output_limits[0] - y)
+        if self.output_bounds is not None:
+            upper.append(self.output_bounds[1] - y)
+            lower.append(self.output_bounds[0] - y)
         # LAPACK's triangular solve called directly (scipy.linalg.solve_triangular's checks
         # cost 0.1 ms each at N m = 200, more than DAQP's solve; measured)
         f_v = _trtrs(self._L, f, lower=1)[0]
@@ -230,12 +257,17 @@ class SparseConstrainedQP(_Limits):
     doubled."""
 
     def __init__(
-        self, model: DiscreteStateSpace, q, r, s, *, N, input_limits, rate_limit, output_limits
+        self, model: DiscreteStateSpace, q, r, s, *, N, input_limits, rate_limit, output_bounds
     ) -> None:
         import piqp
 
         n, m, p = model.nstates, model.ninputs, model.noutputs
-        super().__init__(N, m, input_limits, rate_limit, output_limits)
+        super().__init__(N, m, input_limits, rate_limit, output_bounds)
+        if self.output_bounds is not None and self.output_bounds[0].size != N * p:
+            raise ValueError(
+                f"output_bounds: {self.output_bounds[0].size} entries, expected N noutputs = "
+                f"{N * p}"
+            )
         w = m + n
         self._w, self._n, self._p = w, n, p
         self._q2, self._s2 = q * q, s * s
@@ -261,7 +293,7 @@ class SparseConstrainedQP(_Limits):
                 (np.ones(N * m), (np.arange(N * m), self._du_cols)), shape=(N * m, N * w)
             )
             rows.append(self.rate_matrix() @ select_du)
-        if self.output_limits is not None:  # y_t = C x_{t+1}
+        if self.output_bounds is not None:  # y_t = C x_{t+1}
             rows.append(sp.kron(sp.identity(N), sp.hstack([sp.csr_matrix((p, m)), model.C])))
         G_c = sp.vstack(rows, format="csc") if rows else None
         self._solver = piqp.SparseSolver()
@@ -287,9 +319,9 @@ class SparseConstrainedQP(_Limits):
             rate = self.rate_of(u)
             low.append(-self.rate_limit - rate)
             high.append(self.rate_limit - rate)
-        if self.output_limits is not None:
-            low.append(self.output_limits[0] - y)
-            high.append(self.output_limits[1] - y)
+        if self.output_bounds is not None:
+            low.append(self.output_bounds[0] - y)
+            high.append(self.output_bounds[1] - y)
         h_l = np.concatenate(low) if low else None
         h_u = np.concatenate(high) if high else None
         return c, h_l, h_u, x_l, x_u

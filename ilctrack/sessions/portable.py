@@ -3,10 +3,10 @@ the session appears whole or not at all.
 
 :func:`start` builds the session in a hidden folder beside the one asked for
 (``.<name>.partial-<pid>``), copies the files the config names (``reference.path`` of a
-``csv`` reference, ``disturbance.repeating.file``) into its ``files/`` folder, writes the
-session there with those paths relative to the session (``files/ref.csv``: a session's
-``config.yaml`` is read relative to its own folder), and renames it to the folder asked for
-only once everything is written. A session folder can then be moved or renamed, to another
+``csv`` reference, ``disturbance.repeating.file``, ``controller.output_bounds.file``) into
+its ``files/`` folder, writes the session there with those paths relative to the session
+(``files/ref.csv``: a session's ``config.yaml`` is read relative to its own folder), and
+renames it to the folder asked for only once everything is written. A session folder can then be moved or renamed, to another
 computer too, and resumed; an init cut short (a full disk, Ctrl-C, a kill) leaves at most a
 hidden partial folder, never a folder that ``learn init`` or ``learn step`` would take for a
 session.
@@ -25,7 +25,11 @@ from ilctrack.sessions.exchange import SessionError
 from ilctrack.sessions.guard import FILES_DIR, LOCK_FILE, seal
 
 # (section, inner section or None, key): every file a config may name
-_REFERRED = (("reference", None, "path"), ("disturbance", "repeating", "file"))
+_REFERRED = (
+    ("reference", None, "path"),
+    ("disturbance", "repeating", "file"),
+    ("controller", "output_bounds", "file"),
+)
 
 
 def _node(data: dict, section: str, inner: str | None):
