@@ -6,10 +6,10 @@ the session appears whole or not at all.
 ``csv`` reference, ``disturbance.repeating.file``, ``controller.output_bounds.file``) into
 its ``files/`` folder, writes the session there with those paths relative to the session
 (``files/ref.csv``: a session's ``config.yaml`` is read relative to its own folder), and
-renames it to the folder asked for only once everything is written. A session folder can then be moved or renamed, to another
-computer too, and resumed; an init cut short (a full disk, Ctrl-C, a kill) leaves at most a
-hidden partial folder, never a folder that ``learn init`` or ``learn step`` would take for a
-session.
+renames it to the folder asked for only once everything is written. A session folder can
+then be moved or renamed, to another computer too, and resumed; an init cut short (a full
+disk, Ctrl-C, a kill) leaves at most a hidden partial folder, never a folder that ``learn
+init`` or ``learn step`` would take for a session.
 """
 
 from __future__ import annotations
