@@ -202,7 +202,7 @@ def test_a_band_on_the_papers_setup_holds_on_the_nominal_prediction_and_binds():
     # configs/constrained.yaml (box 0.9) with an input cost S = 0.1: unbanded the error
     # settles at 0.0965 (measured); a band of 0.06 about the path binds at every update
     _, free = _band_run(0.1, None)
-    assert free.error_history[-1] > 0.09
+    assert free.error_history[-1] == pytest.approx(0.0965, abs=5e-5)  # the README's figure
     cfg, result = _band_run(0.1, 0.06)
     from ilctrack.experiment.build import build_experiment
 
@@ -220,7 +220,7 @@ def test_a_band_on_the_papers_setup_holds_on_the_nominal_prediction_and_binds():
         assert binding > 0, k
     # at the fixed point du = 0 the prediction is the measured output itself: the plant's
     # error ends inside the band (measured 0.06 + 2e-14), below the unbanded 0.0965
-    assert result.error_history[-1] <= 0.06 + 1e-9
+    assert 0.0595 <= result.error_history[-1] <= 0.06 + 1e-9
 
 
 def _base_config(tmp_path: Path, controller: dict) -> Path:
@@ -400,3 +400,12 @@ def test_every_update_of_a_mismatched_run_predicts_inside_the_bounds(solver, tmp
         )
         u, state = update.plan, update.state
     assert min(binding) > 0, binding
+
+
+def test_a_band_narrower_than_the_box_allows_is_infeasible():
+    # configs/constrained.yaml settles at max|e| = 0.0237 inside its box (README): a band of
+    # 0.02 about the path cannot be met, and the run says so instead of stepping outside
+    from ilctrack.experiment.runner import run_experiment
+
+    result = run_experiment(shipped("constrained", "controller.output_bounds={band: [0.02, 0.02]}"))
+    assert result.status == "solver_failed" and result.solver_status == "infeasible"

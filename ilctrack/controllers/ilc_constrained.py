@@ -85,9 +85,10 @@ class OutputBounds(Schema):
     file: str | None = Field(
         None,
         min_length=1,
-        description="A CSV file of bounds: a header t,low_<o>,high_<o> (a pair for each "
-        "output in order, <o> any label such as its name), then one row per output sample "
-        "t = dt, 2 dt, ..., N dt; a relative path is relative to the config file.",
+        description="A CSV file of bounds: a header t,low_NAME,high_NAME,... (a pair for "
+        "each output in order, NAME any label such as the output's name), then one row per "
+        "output sample t = dt, 2 dt, ..., N dt; a relative path is relative to the config "
+        "file.",
     )
 
     @field_validator("band")
