@@ -409,3 +409,25 @@ def test_a_band_narrower_than_the_box_allows_is_infeasible():
 
     result = run_experiment(shipped("constrained", "controller.output_bounds={band: [0.02, 0.02]}"))
     assert result.status == "solver_failed" and result.solver_status == "infeasible"
+
+
+@pytest.mark.parametrize("attack", ["/dev/zero", "a FIFO without a writer", "a directory"])
+def test_the_bounds_file_is_read_within_bounds(tmp_path, monkeypatch, attack):
+    # read through ilctrack.core.csvio like every side file: refused before a byte is read
+    import os
+
+    from ilctrack.core import files
+
+    monkeypatch.setattr(files, "DEADLINE_S", 0.5)
+    if attack == "/dev/zero":
+        path = Path("/dev/zero")
+    elif attack == "a directory":
+        path = tmp_path
+    else:
+        path = tmp_path / "fifo.csv"
+        os.mkfifo(path)
+    config = _base_config(tmp_path, {"output_bounds": {"file": str(path)}})
+    result = runner.invoke(app, ["validate", str(config)])
+    assert result.exit_code == 2, result.output
+    line = result.output.strip()
+    assert "\n" not in line and line.startswith(f"error: {config}: controller.output_bounds.file: ")
