@@ -20,16 +20,19 @@ predicted output y_k + G du is the nominal model's. The output bounds ``y_lo``, 
   sample t = dt ... N dt).
 
 They bound the nominal prediction of the next trial, not the plant's output (which the
-law cannot know before it is run), and not trial 0 (the initial input). u_k and u_k + du
-both lie in the
-box, so does u_k + alpha du. Trial 0 is the law's initial input clipped to the box (the
+law cannot know before it is run), and not trial 0 (the initial input); at a fixed point
+(du = 0) the prediction is the measured y_k itself, so a run that converges ends with the
+plant's output inside them. With ``output_bounds`` the bounds are the artifacts
+``output_low``, ``output_high`` ``(N, noutputs)`` of the run (trials.npz).
+
+u_k and u_k + du both lie in the box, so does u_k + alpha du. Trial 0 is the law's initial input clipped to the box (the
 collocation plan is inside it already; a clipped ``init`` may break the rate limit in
 trial 0 only). With ``q_filter`` the filtered input is clipped back into the box too.
 
 ``solver`` picks how the QP is solved (:mod:`ilctrack.core.constrained_qp`): ``daqp``
 forms the dense Hessian once and solves each trial by DAQP's active set, warm-started;
 ``sparse`` keeps the nominal states as variables (a banded problem, memory and time linear
-in N) and calls Clarabel directly; ``auto`` (the default) takes ``daqp`` up to
+in N) and calls PIQP's sparse interior point directly; ``auto`` (the default) takes ``daqp`` up to
 ``DENSE_MAX_INPUTS`` lifted inputs and ``sparse`` above (the crossover measured in
 ``benchmarks/bench.py``, ``constrained_ilc``). ``clarabel | osqp | scs`` are the reference:
 one cvxpy problem built once with e_k, u_k and y_k as Parameters (DPP) and re-solved,
