@@ -148,7 +148,7 @@ def test_heartbeat_prints_while_a_long_trial_runs(monkeypatch, capsys):
     # A plain line at least every HEARTBEAT_S seconds, even when no trial finishes.
     import time
 
-    from ilctrack.cli import app as cli
+    from ilctrack.cli import progress as cli
     monkeypatch.setattr(cli, "HEARTBEAT_S", 0.05)
     with cli._PlainProgress("slow", 3) as progress:
         time.sleep(0.3)

@@ -141,7 +141,7 @@ def test_sigint_is_held_while_a_folder_is_published():
 def test_the_interrupt_message_matches_what_is_on_disk(tmp_path, write_config, monkeypatch):
     config = write_config(paper_config("dc"))
     results = tmp_path / "r"
-    from ilctrack.cli import app as cli
+    from ilctrack.cli import run as cli
     # Ctrl-C while printing the summary: the folder is published, and the message says so
     real = cli._summary
 
