@@ -150,9 +150,9 @@ def test_heartbeat_prints_while_a_long_trial_runs(monkeypatch, capsys):
 
     from ilctrack.cli import progress as cli
     monkeypatch.setattr(cli, "HEARTBEAT_S", 0.05)
-    with cli._PlainProgress("slow", 3) as progress:
+    with cli.PlainProgress("slow", 3) as progress:
         time.sleep(0.3)
-        progress.update(0, 0.5)
+        progress.tick(1, "error 0.5")
     err = capsys.readouterr().err.splitlines()
     beats = [x for x in err if x.startswith("slow: trial 0/3")]
     assert len(beats) >= 2, err

@@ -1,31 +1,36 @@
-"""Progress of trials and of sweep points: a rich bar on a terminal, a plain line at least
-every HEARTBEAT_S seconds off one."""
+"""Progress of a run's trials and of a sweep's points, one helper for both: a rich bar on a
+terminal, a plain line at least every HEARTBEAT_S seconds off one (a log file, CI), nothing
+with ``-q``."""
 
 from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import TYPE_CHECKING
 
+from ilctrack.cli.common import err
 from ilctrack.core.textsafe import printable
 
 if TYPE_CHECKING:
     from ilctrack.config.experiment import ExperimentConfig
-from ilctrack.cli.common import err
 
 # Off a terminal (a log file, CI), a plain progress line at least this often.
 HEARTBEAT_S = 2.0
 
+Tick = Callable[[int, str], None]  # (how many are done, what the last one said)
 
-class _PlainProgress:
-    """Progress for a log: a line when the run starts, then at least every HEARTBEAT_S
-    seconds (from a background thread, so a long trial shows the run is alive), with
-    elapsed time and an estimate of the rest."""
 
-    def __init__(self, name: str, total: int) -> None:
-        self.name, self.total = name, total
-        self.done, self.error = 0, "-"
+class PlainProgress:
+    """Progress for a log: a line when the work starts, then at least every HEARTBEAT_S
+    seconds (from a background thread, so a long trial shows the run is alive), with the
+    elapsed time and an estimate of the rest, and a line at the end. ``unit`` names what
+    is counted (``trial``, ``point``); ``detail`` is the last one's (``error 0.12``)."""
+
+    def __init__(self, name: str, total: int, unit: str = "trial") -> None:
+        self.name, self.total, self.unit = name, total, unit
+        self.done, self.detail = 0, "-"
         self.start = time.perf_counter()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._beat, daemon=True)
@@ -36,7 +41,7 @@ class _PlainProgress:
         if 0 < self.done < self.total:
             rest = f", at most {elapsed / self.done * (self.total - self.done):.0f} s left"
         return (
-            f"{self.name}: trial {self.done}/{self.total}, error {self.error}, "
+            f"{self.name}: {self.unit} {self.done}/{self.total}, {self.detail}, "
             f"{elapsed:.1f} s elapsed{rest}"
         )
 
@@ -44,11 +49,11 @@ class _PlainProgress:
         while not self._stop.wait(HEARTBEAT_S):
             err.print(self.line(), markup=False)
 
-    def update(self, k: int, error: float) -> None:
-        self.done, self.error = k + 1, f"{error:.3g}"
+    def tick(self, done: int, detail: str) -> None:
+        self.done, self.detail = done, detail
 
-    def __enter__(self):
-        err.print(f"{self.name}: started, at most {self.total} trials", markup=False)
+    def __enter__(self) -> PlainProgress:
+        err.print(f"{self.name}: started, at most {self.total} {self.unit}s", markup=False)
         self._thread.start()
         return self
 
@@ -58,22 +63,22 @@ class _PlainProgress:
         if exc[0] is None:
             elapsed = time.perf_counter() - self.start
             err.print(
-                f"{self.name}: finished after {self.done} trials, error {self.error}, "
+                f"{self.name}: finished after {self.done} {self.unit}s, {self.detail}, "
                 f"{elapsed:.1f} s",
                 markup=False,
             )
 
 
-def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
-    from ilctrack.experiment.build import build_experiment
-    from ilctrack.experiment.runner import run_experiment
-
+@contextmanager
+def progress(name: str, total: int, *, unit: str, quiet: bool) -> Iterator[Tick]:
+    """A ``tick(done, detail)`` that shows how far the work is (see the module docstring)."""
     if quiet:
-        return run_experiment(cfg)
-    total = build_experiment(cfg).max_trials
+        yield lambda done, detail: None
+        return
     if not err.is_terminal:
-        with _PlainProgress(cfg.name, total) as plain:
-            return run_experiment(cfg, on_trial=plain.update)
+        with PlainProgress(name, total, unit) as plain:
+            yield plain.tick
+        return
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -83,73 +88,14 @@ def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
         TimeRemainingColumn,
     )
 
-    columns = [
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("error {task.fields[error]}"),
-        TimeElapsedColumn(),
-        TextColumn("left"),
-        TimeRemainingColumn(),
-    ]
     # No redirection of sys.stdout/stderr around the bar: the library prints nothing, and
     # a Ctrl-C inside Progress.__enter__ left sys.stderr swapped for a buffer that was never
     # flushed, losing the "interrupted" line (seen in the kill tests).
-    progress = Progress(
-        *columns, console=err, transient=True, redirect_stdout=False, redirect_stderr=False
-    )
-    with progress:
-        task = progress.add_task(printable(cfg.name), total=total, error="-")
-        result = run_experiment(
-            cfg, on_trial=lambda k, e: progress.update(task, completed=k + 1, error=f"{e:.3g}")
-        )
-    return result
-
-
-class _PlainPointProgress:
-    """Sweep progress for a log: a line every HEARTBEAT_S seconds at most often, and at
-    the end."""
-
-    def __init__(self, name: str) -> None:
-        self.name, self.last = name, 0.0
-        self.start = time.perf_counter()
-
-    def update(self, row: dict, finished: int, total: int) -> None:
-        now = time.perf_counter()
-        if now - self.last >= HEARTBEAT_S or finished == total:
-            self.last = now
-            err.print(
-                f"{self.name}: point {finished}/{total} ({row['status']}), "
-                f"{now - self.start:.1f} s elapsed",
-                markup=False,
-            )
-
-
-@contextmanager
-def _sweep_progress(name: str, total: int, quiet: bool):
-    """A callback (row, finished, total) that shows finished points: a rich bar on a
-    terminal, a plain line off one, nothing with -q."""
-    if quiet:
-        yield None
-        return
-    if not err.is_terminal:
-        err.print(f"{name}: {total} points, starting", markup=False)
-        yield _PlainPointProgress(name).update
-        return
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    progress = Progress(
+    bar = Progress(
         TextColumn("{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
-        TextColumn("points"),
+        TextColumn("{task.fields[detail]}"),
         TimeElapsedColumn(),
         TextColumn("left"),
         TimeRemainingColumn(),
@@ -158,6 +104,25 @@ def _sweep_progress(name: str, total: int, quiet: bool):
         redirect_stdout=False,
         redirect_stderr=False,
     )
-    with progress:
-        task = progress.add_task(printable(name), total=total)
-        yield lambda row, finished, total: progress.update(task, completed=finished, total=total)
+    with bar:
+        task = bar.add_task(printable(name), total=total, detail="")
+        yield lambda done, detail: bar.update(task, completed=done, detail=detail)
+
+
+def _run_with_progress(cfg: ExperimentConfig, quiet: bool = False):
+    """``run_experiment(cfg)`` with its trials shown."""
+    from ilctrack.experiment.build import build_experiment
+    from ilctrack.experiment.runner import run_experiment
+
+    if quiet:
+        return run_experiment(cfg)
+    total = build_experiment(cfg).max_trials
+    with progress(cfg.name, total, unit="trial", quiet=quiet) as tick:
+        return run_experiment(cfg, on_trial=lambda k, e: tick(k + 1, f"error {e:.3g}"))
+
+
+@contextmanager
+def _sweep_progress(name: str, total: int, quiet: bool):
+    """A callback ``(row, finished, total)`` that shows a sweep's finished points."""
+    with progress(name, total, unit="point", quiet=quiet) as tick:
+        yield lambda row, finished, total: tick(finished, str(row["status"]))
