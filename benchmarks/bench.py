@@ -587,6 +587,8 @@ def bench_norm_optimal_update(N: int = 100_000, repeats: int = 5) -> dict[str, A
     trial = Trial(u=u, y=y, e=problem.reference - y)
     timing = measure(lambda: law.update(state, trial, ()), repeats, min_batch_s=0.0)
     return {"N": N, "setup_s": setup, **asdict(timing)}
+
+
 # --------------------------------------------------------------------------- issue 21
 
 

@@ -23,11 +23,11 @@ TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing
 if TYPE_CHECKING:
     from typing import Any
 
-    from ilctrack.results.comparison import Comparison
     from ilctrack.config.experiment import ExperimentConfig
-    from ilctrack.criterion.contraction import ContractionReport
     from ilctrack.controllers.base import LawSpec
+    from ilctrack.criterion.contraction import ContractionReport
     from ilctrack.experiment.runner import RunResult
+    from ilctrack.results.comparison import Comparison
 
 __all__ = [
     "Session",
@@ -124,8 +124,8 @@ def compare(
     config is validated again first, as by :func:`run`. The paper's own columns are added
     when ``paper`` is True, or (None) when every config is the paper's setup
     (``ilctrack.paper.configs.is_paper_setup``)."""
-    from ilctrack.results.comparison import compare as _compare
     from ilctrack.experiment.runner import run_experiment
+    from ilctrack.results.comparison import compare as _compare
 
     if isinstance(configs, str | bytes) or not isinstance(configs, list | tuple):
         raise TypeError(f"configs: must be a list of configs, got {type(configs).__name__}")

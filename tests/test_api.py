@@ -149,6 +149,7 @@ def test_heartbeat_prints_while_a_long_trial_runs(monkeypatch, capsys):
     import time
 
     from ilctrack.cli import progress as cli
+
     monkeypatch.setattr(cli, "HEARTBEAT_S", 0.05)
     with cli.PlainProgress("slow", 3) as progress:
         time.sleep(0.3)

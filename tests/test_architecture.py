@@ -80,9 +80,7 @@ def role(module: str) -> str | None:
 
 
 def test_the_folders_are_the_roles_and_no_module_sits_loose():
-    loose = [
-        m for m in modules() if m.count(".") == 1 and m.split(".")[1] not in LAYERS
-    ]
+    loose = [m for m in modules() if m.count(".") == 1 and m.split(".")[1] not in LAYERS]
     assert sorted(loose) == ["ilctrack.__main__"]
 
 

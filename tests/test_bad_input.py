@@ -21,8 +21,8 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from ilctrack.cli.app import app
-from ilctrack.criterion.contraction import require_invertible_nominal
 from ilctrack.config.load import load_config, parse_yaml, validate
+from ilctrack.criterion.contraction import require_invertible_nominal
 from ilctrack.paper.configs import CONTROLLERS, paper_config
 
 runner = CliRunner()

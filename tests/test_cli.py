@@ -9,8 +9,8 @@ import yaml
 from typer.testing import CliRunner
 
 from ilctrack.cli.app import app
-from ilctrack.paper.configs import paper_config
 from ilctrack.experiment.runner import run_experiment
+from ilctrack.paper.configs import paper_config
 from tests.conftest import make_config, velocity_gain_plant
 
 runner = CliRunner()

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from ilctrack.core.collocation import direct_collocation, waypoint_steps
-from ilctrack.experiment.runner import run_experiment
 from ilctrack.core.solve import SolverFailure, SolveStatus
+from ilctrack.experiment.runner import run_experiment
 from tests.conftest import build, make_config
 
 

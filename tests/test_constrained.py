@@ -6,9 +6,9 @@ import pytest
 import scipy.optimize
 from conftest import build, discretize, shipped
 
-from ilctrack.results.metrics import Metrics
-from ilctrack.experiment.runner import run_experiment
 from ilctrack.core.signals import lift
+from ilctrack.experiment.runner import run_experiment
+from ilctrack.results.metrics import Metrics
 
 
 def box_least_squares(cfg) -> np.ndarray:

@@ -4,9 +4,9 @@ where both fit, and at a size the dense path cannot take."""
 import numpy as np
 import pytest
 
+from ilctrack.core.operators import SimulatedLifted
 from ilctrack.criterion.contraction import check_contraction
 from ilctrack.criterion.norms import operator_criterion
-from ilctrack.core.operators import SimulatedLifted
 from tests.conftest import make_config, random_plant, velocity_gain_plant
 
 

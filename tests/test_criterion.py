@@ -8,8 +8,8 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from ilctrack.criterion.norms import CriterionFigures, operator_figures, paper_criterion
 from ilctrack.core.models import StateSpace
+from ilctrack.criterion.norms import CriterionFigures, operator_figures, paper_criterion
 
 FIGURES = ("norm_2", "norm_inf", "spectral_radius")
 

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from conftest import CONFIGS, build, discretize, make_config, shipped
 
-from ilctrack.experiment.build import build_experiment
 from ilctrack.config.load import ConfigError
-from ilctrack.results.metrics import Metrics
+from ilctrack.experiment.build import build_experiment
 from ilctrack.experiment.plant import SimulatedPlant
 from ilctrack.experiment.runner import run_experiment
+from ilctrack.results.metrics import Metrics
 
 
 def source(cfg):

@@ -7,8 +7,8 @@ import scipy.signal
 from conftest import make_config, make_law, one_update, shipped
 
 from ilctrack.core.filters import QFilter, Robust, check_filter, robust
-from ilctrack.results.metrics import Metrics
 from ilctrack.experiment.runner import run_experiment
+from ilctrack.results.metrics import Metrics
 
 
 @pytest.mark.parametrize("frequency", [0.5, 2.0, 5.0, 12.0])

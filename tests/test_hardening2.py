@@ -28,8 +28,12 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
+from ilctrack.cli.app import app
 from ilctrack.config import load
+from ilctrack.config.load import ConfigError, apply_override, load_config, parse_yaml, read_yaml
 from ilctrack.core import files
+from ilctrack.core.textsafe import printable
+from ilctrack.experiment.runner import run_experiment
 from ilctrack.results.check import (
     MISSING,
     CorruptResult,
@@ -38,10 +42,6 @@ from ilctrack.results.check import (
     read_run_folder,
     validate_tolerances,
 )
-from ilctrack.cli.app import app
-from ilctrack.config.load import ConfigError, apply_override, load_config, parse_yaml, read_yaml
-from ilctrack.experiment.runner import run_experiment
-from ilctrack.core.textsafe import printable
 
 ROOT = Path(__file__).resolve().parents[1]
 # experiment configs (a sweep file names a base config and is not one)

@@ -219,8 +219,10 @@ def _disturbance(path: Path) -> dict:
     return {"disturbance": {"repeating": {"at": "input", "kind": "samples", "file": str(path)}}}
 
 
-CONFIG_FILES = {"reference": (_reference, "reference.path"), "disturbance": (
-    _disturbance, "disturbance.repeating.file")}
+CONFIG_FILES = {
+    "reference": (_reference, "reference.path"),
+    "disturbance": (_disturbance, "disturbance.repeating.file"),
+}
 
 
 def _sparse(tmp_path: Path) -> Path:
@@ -418,9 +420,16 @@ def _tf_of_degree(degree: int, outputs: int = 1, inputs: int = 1) -> dict:
 def test_a_transfer_function_is_counted_before_it_is_realised(model, states):
     with pytest.raises(ConfigError) as info:
         ilctrack.load_config(
-            {"name": "tf", "dt": 0.1, "duration": 1.0, "nominal": model, "plant": model,
-             "reference": {"kind": "samples", "values": [[0.0] * _outputs(model)] * 10},
-             "controller": {"kind": "mpc"}, "input_limits": None}
+            {
+                "name": "tf",
+                "dt": 0.1,
+                "duration": 1.0,
+                "nominal": model,
+                "plant": model,
+                "reference": {"kind": "samples", "values": [[0.0] * _outputs(model)] * 10},
+                "controller": {"kind": "mpc"},
+                "input_limits": None,
+            }
         )
     assert f"the realisation has {states} states" in str(info.value)
     assert str(info.value).startswith("config: plant.den: ")
@@ -435,11 +444,17 @@ def test_the_counted_states_are_those_of_the_realisation():
     checked = 0
     for _ in range(100):
         p, m = rng.integers(1, 4, size=2)
-        num = [[list(rng.choice([0.0, 1.0, -2.0], size=rng.integers(1, 3))) for _ in range(m)]
-               for _ in range(p)]
+        num = [
+            [list(rng.choice([0.0, 1.0, -2.0], size=rng.integers(1, 3))) for _ in range(m)]
+            for _ in range(p)
+        ]
         den = [
-            [[0.0] * int(rng.integers(0, 2)) + [1.0] + list(rng.uniform(-2, 2, rng.integers(2, 6)))
-             for _ in range(m)]
+            [
+                [0.0] * int(rng.integers(0, 2))
+                + [1.0]
+                + list(rng.uniform(-2, 2, rng.integers(2, 6)))
+                for _ in range(m)
+            ]
             for _ in range(p)
         ]
         try:
@@ -457,9 +472,16 @@ def test_a_validate_refuses_a_huge_run_before_it_builds_the_reference(tmp_path):
     p = 100
     C = [[1.0] for _ in range(p)]
     model = {"A": [[0.0]], "B": [[1.0]], "C": C}
-    data = {"name": "big", "dt": 0.001, "duration": 1000.0, "plant": model, "nominal": model,
-            "reference": {"kind": "waypoints", "points": [[0.0] * p, [1.0] * p]},
-            "input_limits": None, "controller": {"kind": "mpc", "horizon": 2}}
+    data = {
+        "name": "big",
+        "dt": 0.001,
+        "duration": 1000.0,
+        "plant": model,
+        "nominal": model,
+        "reference": {"kind": "waypoints", "points": [[0.0] * p, [1.0] * p]},
+        "input_limits": None,
+        "controller": {"kind": "mpc", "horizon": 2},
+    }
     config = write_config(tmp_path, data)
     done = program("validate", str(config), cwd=tmp_path, memory=1536 * 2**20)
     assert done.returncode == 2, done.stderr
@@ -545,8 +567,15 @@ def test_mpc_ilc_with_an_inner_mpc_that_cannot_be_built_is_one_line(tmp_path, in
     data = small("mpc_ilc")
     data["controller"]["mpc"] = {"kind": inner, "Q": 0.0, "R": 0.0}
     config = write_config(tmp_path, data)
-    done = cli.invoke(app, [command, str(config), "-q", *(
-        ["--results-dir", str(tmp_path / "r")] if command == "run" else [])])
+    done = cli.invoke(
+        app,
+        [
+            command,
+            str(config),
+            "-q",
+            *(["--results-dir", str(tmp_path / "r")] if command == "run" else []),
+        ],
+    )
     assert done.exit_code == 2, done.output
     line = one_line(done.output)
     assert line.startswith(f"error: {config}: controller: ") and "cannot be built" in line, line
@@ -603,9 +632,12 @@ def test_a_config_changed_in_place_runs_as_it_reads(tmp_path):
     assert after.error_history != before.error_history
     np.testing.assert_array_equal(after.outputs, fresh.outputs)
     report = ilctrack.check_contraction(cfg)
-    assert report.paper.norm_2 == ilctrack.check_contraction(
-        ilctrack.load_config(config, overrides=["plant.A.0.1=2.5"])
-    ).paper.norm_2
+    assert (
+        report.paper.norm_2
+        == ilctrack.check_contraction(
+            ilctrack.load_config(config, overrides=["plant.A.0.1=2.5"])
+        ).paper.norm_2
+    )
 
 
 def test_an_invalid_change_or_copy_is_a_config_error(tmp_path):
@@ -704,8 +736,21 @@ def test_a_metrics_failure_after_the_run_keeps_the_trials(tmp_path, monkeypatch)
 
 
 @pytest.mark.parametrize(
-    "name", ["a,b", "a\nb", 'a"b', "a'b", "a`b", "a\tb", "a\x1b[2Jb", "a\u202eb", "a\x00b",
-             "a\u2028b", " a", "a "]
+    "name",
+    [
+        "a,b",
+        "a\nb",
+        'a"b',
+        "a'b",
+        "a`b",
+        "a\tb",
+        "a\x1b[2Jb",
+        "a\u202eb",
+        "a\x00b",
+        "a\u2028b",
+        " a",
+        "a ",
+    ],
 )
 @pytest.mark.parametrize("field", ["name", "unit"])
 def test_a_signal_name_is_plain_text(tmp_path, name, field):
@@ -804,8 +849,14 @@ UNIONS = _union_paths()
 
 def test_the_unions_found_include_those_issue_22_names():
     names = set(UNIONS)
-    assert {"plant", "nominal", "reference", "controller", "controller.mpc",
-            "controller.learning"} <= names, names
+    assert {
+        "plant",
+        "nominal",
+        "reference",
+        "controller",
+        "controller.mpc",
+        "controller.learning",
+    } <= names, names
 
 
 def _base_for(path: tuple) -> dict:
@@ -815,11 +866,16 @@ def _base_for(path: tuple) -> dict:
     for step in path[:-1]:
         name, kind = step if isinstance(step, tuple) else (step, None)
         if kind is not None and name == "controller":
-            node[name] = copy.deepcopy(small(kind)["controller"]) if (
-                ROOT / f"configs/{kind}.yaml").exists() else {"kind": kind}
+            node[name] = (
+                copy.deepcopy(small(kind)["controller"])
+                if (ROOT / f"configs/{kind}.yaml").exists()
+                else {"kind": kind}
+            )
         elif kind is not None:
-            node[name] = {"kind": kind, **{k: v for k, v in (node.get(name) or {}).items()
-                                           if k != "kind"}}
+            node[name] = {
+                "kind": kind,
+                **{k: v for k, v in (node.get(name) or {}).items() if k != "kind"},
+            }
         else:
             node.setdefault(name, {})
         node = node[name]
@@ -905,8 +961,13 @@ def test_every_misspelt_choice_of_every_shipped_config_is_one_line_naming_it():
             else:
                 del parent[field]
     # the sections issue 22 names are among them (the unions' kinds: the test above)
-    assert {"disturbance.repeating.kind", "controller.q_filter.padding", "controller.norm",
-            "controller.mpc.backend", "controller.learning.init"} <= seen, sorted(seen)
+    assert {
+        "disturbance.repeating.kind",
+        "controller.q_filter.padding",
+        "controller.norm",
+        "controller.mpc.backend",
+        "controller.learning.init",
+    } <= seen, sorted(seen)
 
 
 def _numeric_fields(model: type[BaseModel], data: dict, prefix: str = ""):
@@ -951,8 +1012,13 @@ def test_every_number_validate_accepts_runs(kind):
                 assert "\n" not in str(exc)
                 continue
             result = run_experiment(cfg)
-            assert result.status in ("converged", "max_iterations", "diverged", "completed",
-                                     "solver_failed"), (where, value, result.status)
+            assert result.status in (
+                "converged",
+                "max_iterations",
+                "diverged",
+                "completed",
+                "solver_failed",
+            ), (where, value, result.status)
             ran += 1
         if had:
             parent[field] = original
@@ -961,10 +1027,15 @@ def test_every_number_validate_accepts_runs(kind):
     assert ran > 0
 
 
-@pytest.mark.parametrize("field, kind", [("controller.max_iterations", "ilc_qp"),
-                                         ("controller.max_iterations", "ilc_mf"),
-                                         ("controller.iterations", "mpc"),
-                                         ("controller.iterations", "mpc_offset_free")])
+@pytest.mark.parametrize(
+    "field, kind",
+    [
+        ("controller.max_iterations", "ilc_qp"),
+        ("controller.max_iterations", "ilc_mf"),
+        ("controller.iterations", "mpc"),
+        ("controller.iterations", "mpc_offset_free"),
+    ],
+)
 def test_a_trial_count_without_end_is_refused(tmp_path, field, kind):
     # 2**63 updates passed validation (only two trials are kept) and ran without end
     config = write_config(tmp_path, small(kind))

@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from ilctrack.results import folders
 from ilctrack.cli.app import app
-from ilctrack.results.folders import AtomicFolder, sigint_held
 from ilctrack.paper.configs import paper_config
+from ilctrack.results import folders
+from ilctrack.results.folders import AtomicFolder, sigint_held
 
 runner = CliRunner()
 
@@ -142,6 +142,7 @@ def test_the_interrupt_message_matches_what_is_on_disk(tmp_path, write_config, m
     config = write_config(paper_config("dc"))
     results = tmp_path / "r"
     from ilctrack.cli import run as cli
+
     # Ctrl-C while printing the summary: the folder is published, and the message says so
     real = cli._summary
 

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from ilctrack.core.collocation import direct_collocation
 from ilctrack.controllers.ilc_lqr import lqr_gain
+from ilctrack.core.collocation import direct_collocation
 from ilctrack.core.numerics import weight_matrix
-from ilctrack.experiment.runner import run_experiment
 from ilctrack.core.signals import error_norm, lift, unlift
+from ilctrack.experiment.runner import run_experiment
 from tests.conftest import (
     build,
     discretize,
@@ -342,4 +342,3 @@ def test_lqr_gain_equals_hewers_policy_iteration():
             break
         K = K_next
     np.testing.assert_allclose(gain(cfg.controller, problem), K_next, rtol=1e-7, atol=1e-9)
-

@@ -217,8 +217,7 @@ def test_a_law_added_after_the_others_works_everywhere_with_no_edit_elsewhere(tm
     assert report is not None
     sweep_file = tmp_path / "s.yaml"
     sweep_file.write_text(
-        f"base: {Path('configs/ilc_fir.yaml').resolve()}\n"
-        "axes:\n  controller.lead: [1, 2]\n"
+        f"base: {Path('configs/ilc_fir.yaml').resolve()}\naxes:\n  controller.lead: [1, 2]\n"
     )
     sweep = load_sweep(sweep_file)
     assert len(sweep.points) == 2

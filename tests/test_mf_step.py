@@ -3,15 +3,14 @@
 from pathlib import Path
 
 import numpy as np
-
-from ilctrack.experiment.loop import one_update as update_once
 import pytest
 from conftest import build, discretize, make_config, make_law, one_update
 
+from ilctrack.core.signals import lift
 from ilctrack.experiment.build import build_experiment
+from ilctrack.experiment.loop import one_update as update_once
 from ilctrack.experiment.plant import SimulatedPlant
 from ilctrack.experiment.runner import run_experiment
-from ilctrack.core.signals import lift
 
 
 def two_norms(result):

@@ -74,6 +74,8 @@ def test_loading_configs_and_laws_does_not_import_scipy_signal():
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
+
+
 def test_zoh_of_the_paper_models_is_bit_for_bit_cont2discrete():
     """discretize repeats cont2discrete's operations without importing scipy.signal (slow to
     import): the paper's numbers keep their rounding."""

@@ -13,14 +13,14 @@ import pytest
 from typer.testing import CliRunner
 
 import ilctrack
-from ilctrack.experiment.build import build_experiment
 from ilctrack.cli.app import app
-from ilctrack.criterion.contraction import check_contraction
-from ilctrack.controllers import mpc_ilc
 from ilctrack.config.load import validate
-from ilctrack.paper.configs import paper_config
-from ilctrack.experiment.plant import SimulatedPlant
+from ilctrack.controllers import mpc_ilc
 from ilctrack.core.signals import lift
+from ilctrack.criterion.contraction import check_contraction
+from ilctrack.experiment.build import build_experiment
+from ilctrack.experiment.plant import SimulatedPlant
+from ilctrack.paper.configs import paper_config
 
 # the noisy, disturbed setup of the comparison in docs/mpc-that-copes.md
 DISTURBED = {

@@ -11,14 +11,14 @@ import pytest
 from typer.testing import CliRunner
 
 import ilctrack
-from ilctrack.experiment.build import build_experiment
 from ilctrack.cli.app import app
-from ilctrack.core.closed_loop import closed_loop
 from ilctrack.controllers import mpc as mpc_module
 from ilctrack.controllers import mpc_offset_free
+from ilctrack.core.closed_loop import closed_loop
 from ilctrack.core.observers import kalman_gain
-from ilctrack.paper.configs import NOMINAL
+from ilctrack.experiment.build import build_experiment
 from ilctrack.experiment.plant import SimulatedPlant
+from ilctrack.paper.configs import NOMINAL
 from tests.conftest import discretize, make_config, random_plant
 
 OFFSET_FREE = "controller.kind=mpc_offset_free"

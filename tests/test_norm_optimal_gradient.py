@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from conftest import build, discretize, make_config, make_law, one_update, random_plant
 
-from ilctrack.criterion.contraction import check_contraction
 from ilctrack.config.load import validate
-from ilctrack.experiment.runner import run_experiment
 from ilctrack.core.signals import lift
+from ilctrack.criterion.contraction import check_contraction
+from ilctrack.experiment.runner import run_experiment
 
 
 def config(controller: dict, *overrides, **top):

@@ -4,11 +4,11 @@ eq. 17, the block simulation against the plain recursion, and the operator path 
 import numpy as np
 import pytest
 
-from ilctrack.experiment.build import FULL_HISTORY_BYTES, build_experiment
 from ilctrack.core.models import SHORT, DiscreteStateSpace, StateSpace, propagate
 from ilctrack.core.operators import DenseLifted, SimulatedLifted, lifted_operator
-from ilctrack.experiment.runner import run_experiment
 from ilctrack.core.solve import SolverFailure
+from ilctrack.experiment.build import FULL_HISTORY_BYTES, build_experiment
+from ilctrack.experiment.runner import run_experiment
 from tests.conftest import make_config, random_plant
 
 

@@ -62,8 +62,8 @@ def test_csv_reference_relative_to_the_config_and_resampled(tmp_path):
     import yaml
 
     from ilctrack.config.load import load_config
-    from ilctrack.paper.configs import paper_config
     from ilctrack.core.reference import paper_circle
+    from ilctrack.paper.configs import paper_config
 
     exact = paper_circle(100, 0.1)
     rows = ["t,x,y"]

@@ -26,11 +26,12 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from ilctrack.results import provenance
-from ilctrack.results import run_folder as results
 from ilctrack.cli.app import app
 from ilctrack.config.load import validate
+from ilctrack.experiment.runner import run_experiment
 from ilctrack.paper.configs import paper_config
+from ilctrack.results import provenance
+from ilctrack.results import run_folder as results
 from ilctrack.results.run_folder import (
     INCOMPLETE,
     RUN_FILES,
@@ -39,7 +40,6 @@ from ilctrack.results.run_folder import (
     git_commit,
     write_run,
 )
-from ilctrack.experiment.runner import run_experiment
 
 SCRIPT = Path(sys.executable).parent / "ilctrack"
 PROGRAMS = {"script": [str(SCRIPT)], "module": [sys.executable, "-m", "ilctrack"]}

@@ -232,7 +232,9 @@ def test_issued_inputs_respect_the_limits_clipped_or_refused(tmp_path):
     result = runner.invoke(
         app, ["learn", "step", str(session), "--measured", str(tmp_path / "m0.csv")]
     )
-    assert result.exit_code == 0 and "the next input leaves input_limits [-0.5, 0.5]" in result.output
+    assert (
+        result.exit_code == 0 and "the next input leaves input_limits [-0.5, 0.5]" in result.output
+    )
     assert not (session / "input-001.csv").exists()
     status = cli("learn", "status", session)
     assert status["next"] is None and "input_limits" in status["held"]
@@ -427,7 +429,9 @@ def test_a_logger_csv_is_read_with_its_column_map_kept_in_the_session(tmp_path):
         errors.append(issued["error"])
     np.testing.assert_allclose(errors, expected[:3], rtol=1e-9)
     assert json.loads((session / "session.json").read_text())["columns"] == {
-        "t": "time", "x": "pos_x", "y": "pos_y"
+        "t": "time",
+        "x": "pos_x",
+        "y": "pos_y",
     }
     # the session's copy is the plain layout, the same outputs
     copy = np.loadtxt(session / "measured-000.csv", delimiter=",", skiprows=1)
@@ -516,7 +520,9 @@ def test_every_learning_law_runs_the_same_in_a_session_as_in_run(tmp_path, kind,
     status = cli("learn", "status", tmp_path / "s")
     assert status["status"] == expected.status.value and status["next"] is None
     if robust:  # the options changed the iteration (so the comparison above can fail)
-        data["controller"] = {k: v for k, v in controller.items() if k not in ("learning_gain", "q_filter")}
+        data["controller"] = {
+            k: v for k, v in controller.items() if k not in ("learning_gain", "q_filter")
+        }
         config.write_text(yaml.safe_dump(data))
         plain = run_experiment(load_config(config))
         assert abs(plain.error_history[1] - expected.error_history[1]) > 1e-6

@@ -87,7 +87,10 @@ def test_a_session_driven_from_python_equals_run(overrides):
 
 def test_run_with_a_source_written_apart_equals_the_simulated_plant():
     # an open-loop law and a closed-loop one (mpc_ilc: policies run on the source)
-    for cfg in (config("controller.learning_gain=0.5"), ilctrack.load_config("configs/mpc_ilc.yaml")):
+    for cfg in (
+        config("controller.learning_gain=0.5"),
+        ilctrack.load_config("configs/mpc_ilc.yaml"),
+    ):
         expected = ilctrack.run(cfg)
         result = ilctrack.run(cfg, source=Machine(0.8))
         assert result.status == expected.status

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from ilctrack.core import solve as solve_module
-from ilctrack.experiment.runner import run_experiment
 from ilctrack.core.solve import SolverFailure, SolveStatus, solve
+from ilctrack.experiment.runner import run_experiment
 from tests.conftest import make_config
 
 

@@ -18,8 +18,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ilctrack.controllers import REGISTRY  # noqa: E402
 from ilctrack.config.load import apply_override, load_config, validate  # noqa: E402
+from ilctrack.controllers import REGISTRY  # noqa: E402
 from ilctrack.experiment.runner import run_experiment  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]

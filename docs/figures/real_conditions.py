@@ -16,8 +16,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ilctrack.config.load import apply_override, load_config, validate  # noqa: E402
-from ilctrack.results.metrics import Metrics  # noqa: E402
 from ilctrack.experiment.runner import run_experiment  # noqa: E402
+from ilctrack.results.metrics import Metrics  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 OUT = ROOT / "docs" / "figures"

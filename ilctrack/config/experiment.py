@@ -24,9 +24,9 @@ from pydantic import (
     model_validator,
 )
 
+from ilctrack.config.schema import Integer, Levels, Matrix, Number, Schema
 from ilctrack.controllers import REGISTRY
 from ilctrack.core.collocation import waypoint_steps
-from ilctrack.config.schema import Integer, Levels, Matrix, Number, Schema
 from ilctrack.core.numerics import shape
 
 _Schema = Schema
@@ -484,7 +484,7 @@ class Collocation(_Schema):
 # Characters a signal name or unit may not hold: it heads a CSV column (issued inputs,
 # measured trials, exported trials), so no separator or quote, and it is printed and
 # plotted as one line of text, so no control, format (bidi) or line-separator character.
-_NOT_IN_NAMES = set(',"\'`')
+_NOT_IN_NAMES = set(",\"'`")
 
 
 def _plain_text(text: str) -> str:

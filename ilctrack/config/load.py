@@ -27,10 +27,10 @@ from pydantic import BaseModel, ValidationError
 from pydantic.fields import FieldInfo
 from pydantic_core import to_jsonable_python
 
-from ilctrack.experiment.build import build_experiment
 from ilctrack.config.experiment import ExperimentConfig
 from ilctrack.core.files import UnreadableFile, read_text
 from ilctrack.core.textsafe import printable
+from ilctrack.experiment.build import build_experiment
 
 # Bounds that keep a valid config working (a reference of 10^6 samples of 2 outputs is
 # 3 million values in some 30 MB) and stop a file from filling memory before it is used.
@@ -348,6 +348,8 @@ def kind_tag(model: type[BaseModel]) -> str | None:
     if typing.get_origin(field.annotation) is typing.Literal and len(values) == 1:
         return values[0]
     return None
+
+
 def switch_controller_kind(data: dict[str, Any], kind: Any) -> list[str]:
     """Make ``data``'s controller a ``kind`` controller: its fields that law has are kept
     (tolerance, norm, init, max_iterations, ...), the others dropped (ilc_qp's ``solver``
@@ -659,7 +661,9 @@ def check_data_size(data: Any, source: str) -> None:
         children = item.values() if isinstance(item, dict) else item
         values += len(children)  # scalars are counted here, containers when popped too
         if values > MAX_VALUES:
-            raise ConfigError(f"{source}: holds more than {MAX_VALUES} values; at most {MAX_VALUES}")
+            raise ConfigError(
+                f"{source}: holds more than {MAX_VALUES} values; at most {MAX_VALUES}"
+            )
         stack.extend((child, depth + 1) for child in children if isinstance(child, containers))
 
 
@@ -716,7 +720,9 @@ def revalidate(cfg: Any, source: str = "config") -> ExperimentConfig:
     from pydantic_core import PydanticSerializationError
 
     if not isinstance(cfg, ExperimentConfig):
-        raise TypeError(f"{source}: must be an ExperimentConfig (ilctrack.load_config), got {_kind_of(cfg)}")
+        raise TypeError(
+            f"{source}: must be an ExperimentConfig (ilctrack.load_config), got {_kind_of(cfg)}"
+        )
     try:
         with warnings.catch_warnings():
             # a changed value of the wrong type: pydantic warns, and validation says what

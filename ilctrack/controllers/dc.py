@@ -10,10 +10,10 @@ from __future__ import annotations
 
 from typing import Literal
 
+from ilctrack.config.schema import ScoredConfig
 from ilctrack.controllers.base import LawDoc, LawSpec, StaticController
 from ilctrack.core.collocation import direct_collocation
 from ilctrack.core.problem import TrackingProblem
-from ilctrack.config.schema import ScoredConfig
 
 
 class DCConfig(ScoredConfig):

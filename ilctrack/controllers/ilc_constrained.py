@@ -57,14 +57,10 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
-from ilctrack.core.protocol import State, Trial, Update
-
-from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec
-from ilctrack.core.collocation import initial_input
-from ilctrack.controllers.ilc_norm_optimal import check_levels, lifted_weights
-from ilctrack.core.operators import DenseLifted
-from ilctrack.core.problem import TrackingProblem
 from ilctrack.config.schema import LearningConfig, Levels, Number, Schema
+from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec
+from ilctrack.controllers.ilc_norm_optimal import check_levels, lifted_weights
+from ilctrack.core.collocation import initial_input
 from ilctrack.core.constrained_qp import (
     DENSE_MAX_INPUTS,
     MAX_SPARSE_VARIABLES,
@@ -72,6 +68,9 @@ from ilctrack.core.constrained_qp import (
     SparseConstrainedQP,
     formulation,
 )
+from ilctrack.core.operators import DenseLifted
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.core.protocol import State, Trial, Update
 from ilctrack.core.signals import lift, unlift
 from ilctrack.core.solve import SolverFailure, solve
 

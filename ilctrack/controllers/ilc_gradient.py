@@ -22,12 +22,11 @@ import numpy as np
 import scipy.sparse.linalg
 from pydantic import Field
 
-from ilctrack.core.protocol import State, Trial, Update
-
+from ilctrack.config.schema import LearningConfig, Number
 from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec
 from ilctrack.core.collocation import initial_input
 from ilctrack.core.problem import TrackingProblem
-from ilctrack.config.schema import LearningConfig, Number
+from ilctrack.core.protocol import State, Trial, Update
 from ilctrack.core.signals import lift, unlift
 
 

@@ -22,8 +22,7 @@ import numpy as np
 import scipy.linalg
 from pydantic import Field
 
-from ilctrack.core.protocol import State, Trial, Update
-
+from ilctrack.config.schema import LearningConfig, Weight
 from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec, LearningLaw
 from ilctrack.core.numerics import (
     INVERSE_NOT_CHECKED,
@@ -33,7 +32,7 @@ from ilctrack.core.numerics import (
     weight_matrix,
 )
 from ilctrack.core.problem import TrackingProblem
-from ilctrack.config.schema import LearningConfig, Weight
+from ilctrack.core.protocol import State, Trial, Update
 from ilctrack.core.signals import lift, unlift
 from ilctrack.core.solve import SolverFailure, SolveStatus
 

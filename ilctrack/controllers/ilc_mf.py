@@ -67,12 +67,11 @@ from typing import ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
-from ilctrack.core.protocol import Request, State, Trial, Update
-
+from ilctrack.config.schema import Integer, LearningConfig, Number
 from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec
 from ilctrack.core.collocation import initial_input
 from ilctrack.core.problem import TrackingProblem
-from ilctrack.config.schema import Integer, LearningConfig, Number
+from ilctrack.core.protocol import Request, State, Trial, Update
 from ilctrack.core.signals import error_norm, time_reverse
 
 

@@ -30,12 +30,11 @@ from typing import ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
-from ilctrack.core.protocol import State, Trial, Update
-
-from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec, LearningLaw
-from ilctrack.core.problem import TrackingProblem
 from ilctrack.config.schema import Integer, LearningConfig, ScalarOrMatrix
+from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec, LearningLaw
 from ilctrack.core.numerics import shape
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.core.protocol import State, Trial, Update
 
 
 class ILCPDConfig(LearningConfig):

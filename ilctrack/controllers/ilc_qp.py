@@ -19,14 +19,13 @@ from typing import ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
-from ilctrack.core.protocol import State, Trial, Update
-
+from ilctrack.config.schema import LearningConfig
 from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec, LearningLaw
 from ilctrack.core.collocation import initial_input
 from ilctrack.core.numerics import INVERSE_NOT_CHECKED, check_invertible_lifted
 from ilctrack.core.operators import DenseLifted, SimulatedLifted
 from ilctrack.core.problem import TrackingProblem
-from ilctrack.config.schema import LearningConfig
+from ilctrack.core.protocol import State, Trial, Update
 from ilctrack.core.signals import lift, unlift
 from ilctrack.core.solve import SolverFailure, SolveStatus, solve
 

@@ -36,14 +36,14 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from ilctrack.core.closed_loop import LinearMPC
-from ilctrack.core.protocol import Policy
+from ilctrack.config.schema import Integer, Schema, ScoredConfig, SolverName, Weight
 from ilctrack.controllers.base import LawDoc, LawSpec, StaticController
+from ilctrack.core.closed_loop import LinearMPC
 from ilctrack.core.numerics import check_weight, weight_matrix
 from ilctrack.core.observers import KalmanEstimator, covariance, kalman_gain
 from ilctrack.core.problem import TrackingProblem
+from ilctrack.core.protocol import Policy
 from ilctrack.core.qp import CondensedQP
-from ilctrack.config.schema import Integer, Schema, ScoredConfig, SolverName, Weight
 from ilctrack.core.solve import solve
 
 

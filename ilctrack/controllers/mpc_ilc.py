@@ -39,15 +39,15 @@ from typing import Annotated, Any, Literal, Union
 import numpy as np
 from pydantic import Field, SerializationInfo, field_serializer, model_validator
 
-from ilctrack.core.closed_loop import closed_loop
+from ilctrack.config.schema import LearningConfig
 from ilctrack.controllers import ilc_norm_optimal, mpc, mpc_offset_free
-from ilctrack.core.protocol import Request, State, Trial, Update
 from ilctrack.controllers.base import LawDoc, LawSpec
 from ilctrack.controllers.mpc import MPCLoop
+from ilctrack.core.closed_loop import closed_loop
 from ilctrack.core.filters import robust
 from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.problem import TrackingProblem
-from ilctrack.config.schema import LearningConfig
+from ilctrack.core.protocol import Request, State, Trial, Update
 
 FEEDBACK = (mpc, mpc_offset_free)
 # Every registered open-loop learning law, by kind: the registry binds them

@@ -38,6 +38,7 @@ import numpy as np
 import scipy.linalg
 from pydantic import Field
 
+from ilctrack.config.schema import Integer, ScoredConfig, Weight
 from ilctrack.controllers.base import LawDoc, LawSpec, StaticController
 from ilctrack.controllers.mpc import CondensedMPC, KalmanConfig, MPCLoop, kalman
 from ilctrack.controllers.mpc import check as check_mpc
@@ -46,7 +47,6 @@ from ilctrack.core.numerics import weight_matrix
 from ilctrack.core.observers import KalmanEstimator, covariance
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.core.qp import CondensedQP
-from ilctrack.config.schema import Integer, ScoredConfig, Weight
 
 
 class MPCOffsetFreeConfig(ScoredConfig):

@@ -195,7 +195,9 @@ def parse_table(
     number. ``units_row``: the first line after the header holds the units."""
     count = text.count("\n") + 1  # count first, split after
     if count > MAX_CSV_LINES:
-        raise CsvError(f"{source}: {count} lines; a CSV file of ilctrack has at most {MAX_CSV_LINES}")
+        raise CsvError(
+            f"{source}: {count} lines; a CSV file of ilctrack has at most {MAX_CSV_LINES}"
+        )
     lines = text.splitlines()
     comments: list[tuple[int, str]] = []
     separator = None

@@ -28,7 +28,6 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-
 State = dict[str, Any]
 
 
@@ -101,7 +100,6 @@ class Controller(Protocol):
     ) -> tuple[Request, ...]: ...
 
     def update(self, state: State, trial: Trial, measured: Mapping[str, np.ndarray]) -> Update: ...
-
 
 
 def save_state(path: Path, state: State) -> None:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-
 # A CSV of samples (a reference, a disturbance) is read whole: at most this many bytes,
 # and this many numbers (a 10^6 x 19 table, 160 MB as floats).
 MAX_CSV_BYTES = 256 * 2**20

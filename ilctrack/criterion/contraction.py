@@ -29,11 +29,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ilctrack.experiment.build import build_experiment
 from ilctrack.config.experiment import ExperimentConfig
-from ilctrack.criterion.frequency import FrequencyCriterion, frequency_criterion
 from ilctrack.core.collocation import initial_input
-from ilctrack.core.operators import DenseLifted
+from ilctrack.core.models import DiscreteStateSpace
+from ilctrack.core.numerics import check_invertible_lifted, finite_markov
+from ilctrack.core.operators import DenseLifted, SimulatedLifted
+from ilctrack.core.solve import SolverFailure
+from ilctrack.criterion.frequency import FrequencyCriterion, frequency_criterion
 from ilctrack.criterion.norms import (
     DEFAULT_TOLERANCE,
     EPS,
@@ -43,10 +45,7 @@ from ilctrack.criterion.norms import (
     operator_figures,
     paper_criterion,
 )
-from ilctrack.core.models import DiscreteStateSpace
-from ilctrack.core.numerics import check_invertible_lifted, finite_markov
-from ilctrack.core.operators import SimulatedLifted
-from ilctrack.core.solve import SolverFailure
+from ilctrack.experiment.build import build_experiment
 
 GUARANTEES = {
     "norm_2": "below 1: ||e||_2 falls at every trial, by at least this factor (monotonic)",
@@ -407,6 +406,8 @@ def _nominal_inverse(paper: OperatorNorms, markov_nominal: np.ndarray) -> np.nda
     if inverse is None:
         raise _NotComputable("the Markov parameters of G_nominal^-1 overflow")
     return lifted_toeplitz(inverse)
+
+
 def _nonlinear(experiment) -> bool:
     """Whether the plant or the nominal model is nonlinear (kind: ode)."""
     plant = experiment.actual_plant("check-contraction")

@@ -195,9 +195,9 @@ def _toeplitz_norm_2_estimate(markov: np.ndarray) -> float:
     T = spla.LinearOperator(
         (N * p, N * m),
         matvec=lambda v: _toeplitz_matvec(markov, np.reshape(v, (N, m))).reshape(-1),
-        rmatvec=lambda w: _toeplitz_matvec(
-            markov, np.reshape(w, (N, p)), transpose=True
-        ).reshape(-1),
+        rmatvec=lambda w: _toeplitz_matvec(markov, np.reshape(w, (N, p)), transpose=True).reshape(
+            -1
+        ),
         dtype=float,
     )
     if min(N * p, N * m) < 3:  # ARPACK needs k = 1 < min(shape): form so small a T

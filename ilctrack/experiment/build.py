@@ -31,10 +31,10 @@ from ilctrack.core.filters import QFilter, check_filter
 from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.numerics import discretize
 from ilctrack.core.operators import MAX_LIFTED, DenseLifted
-from ilctrack.experiment.plant import PlantDisturbance
 from ilctrack.core.problem import TrackingProblem
-from ilctrack.core.solve import SolverFailure
 from ilctrack.core.reference import figure_eight, paper_circle, read_csv_reference, waypoint_path
+from ilctrack.core.solve import SolverFailure
+from ilctrack.experiment.plant import PlantDisturbance
 
 if TYPE_CHECKING:  # casadi is imported only where a kind: ode model is built
     from ilctrack.core.nonlinear import DiscreteOde
@@ -360,8 +360,7 @@ def build_experiment(cfg: ExperimentConfig) -> Experiment:
         # the law's check built what the run needs (mpc_ilc: its inner MPC's QP) and a
         # solve failed: a config this law cannot run, said in one line
         raise ValueError(
-            f"controller: {spec.label_for(cfg.controller)} cannot be built for this config: "
-            f"{exc}"
+            f"controller: {spec.label_for(cfg.controller)} cannot be built for this config: {exc}"
         ) from None
     measures_state = cfg.controller.measures_state()
     if plant is not None and measures_state and plant.nstates != nominal.nstates:

@@ -53,7 +53,6 @@ from ilctrack.core.signals import NormKind, error_norm
 from ilctrack.core.solve import SolverFailure
 from ilctrack.experiment.stopping import RunStatus, stop_status
 
-
 TRIAL = "trial"  # the key and kind of a learning trial (requests have their own)
 
 
@@ -411,7 +410,13 @@ class TrialLoop:
             "held_diagnostics": (
                 None
                 if self._held_update is None
-                else dict(zip(self._held_update[2], _json_numbers(self._held_update[2].values())))
+                else dict(
+                    zip(
+                        self._held_update[2],
+                        _json_numbers(self._held_update[2].values()),
+                        strict=True,
+                    )
+                )
             ),
             "held_has_state": self._held_update is not None and self._held_update[1] is not None,
             "limits": None if self.limits is None else list(self.limits),

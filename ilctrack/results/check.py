@@ -19,10 +19,16 @@ from typing import Any
 
 import numpy as np
 
-from ilctrack.results.run_folder import PROVENANCE_KEYS, VOLATILE_KEYS, is_incomplete, metrics, run_arrays
-from ilctrack.experiment.runner import RunResult
 from ilctrack.core.files import UnreadableFile, read_bytes, read_npz
 from ilctrack.core.textsafe import printable
+from ilctrack.experiment.runner import RunResult
+from ilctrack.results.run_folder import (
+    PROVENANCE_KEYS,
+    VOLATILE_KEYS,
+    is_incomplete,
+    metrics,
+    run_arrays,
+)
 
 # metrics.json holds a few numbers per trial: a megabyte for 10^4 trials.
 MAX_METRICS_BYTES = 32 * 2**20

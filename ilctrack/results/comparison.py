@@ -5,8 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ilctrack.controllers import REGISTRY
-from ilctrack.results.metrics import Metrics, finite_or_none
 from ilctrack.experiment.runner import RunResult, RunStatus, run_experiment
+from ilctrack.results.metrics import Metrics, finite_or_none
 
 # What the paper's Table 1 says (it has no ILC-MF row; section 4.1 calls it slower).
 PAPER_TABLE = {

@@ -16,9 +16,9 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from ilctrack.results.provenance import provenance
-from ilctrack.experiment.runner import RunResult, RunStatus
 from ilctrack.core.signals import error_norm
+from ilctrack.experiment.runner import RunResult, RunStatus
+from ilctrack.results.provenance import provenance
 
 # metrics.json keys that change from one run to the next: never compared.
 VOLATILE_KEYS = ("wall_time_s", "created")

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ilctrack.core.textsafe import printable
+from ilctrack.experiment.runner import RunResult
 from ilctrack.results.folders import (
     INCOMPLETE,
     PARTIAL_SUFFIX,
@@ -30,8 +32,6 @@ from ilctrack.results.metrics import (
     metrics,
 )
 from ilctrack.results.provenance import git_commit, git_dirty, versions
-from ilctrack.core.textsafe import printable
-from ilctrack.experiment.runner import RunResult
 
 __all__ = [
     "INCOMPLETE",
@@ -102,9 +102,12 @@ def rescue_runs(results: list[RunResult]) -> Path | None:
     for i, result in enumerate(results):
         target = rescue / f"{i}-{result.config.name}"
         writers = (
-            ("config.yaml", lambda path: path.write_text(
-                yaml.safe_dump(config_dump(result.config), sort_keys=False)
-            )),
+            (
+                "config.yaml",
+                lambda path: path.write_text(
+                    yaml.safe_dump(config_dump(result.config), sort_keys=False)
+                ),
+            ),
             ("trials.npz", lambda path: np.savez_compressed(path, **run_arrays(result))),
             ("metrics.json", lambda path: write_json(path, metrics(result))),
         )

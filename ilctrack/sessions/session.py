@@ -176,9 +176,7 @@ def _commit(folder: Path, writes: list, meta: dict) -> None:
     _save_meta(folder, meta)
 
 
-def init(
-    cfg: ExperimentConfig, folder: Path, *, clip: bool = False
-) -> tuple[Issued, list[str]]:
+def init(cfg: ExperimentConfig, folder: Path, *, clip: bool = False) -> tuple[Issued, list[str]]:
     """Start a session in the new (or empty) ``folder``: write the first input to apply."""
     if folder.exists() and any(folder.iterdir()):
         raise SessionError(f"{folder}: exists and is not empty; a session starts in a new folder")
@@ -186,8 +184,7 @@ def init(
     loop = law_loop(experiment, cfg.controller, limit_action="clip" if clip else "hold")
     if loop.held is not None:
         raise SessionError(
-            f"{loop.held}: not issued (start the session with --clip to clip such inputs "
-            "instead)"
+            f"{loop.held}: not issued (start the session with --clip to clip such inputs instead)"
         )
     if loop.done:  # the initial input is not finite
         raise SessionError(f"the first input: {loop.message}")

@@ -21,8 +21,8 @@ import contextlib
 import datetime as dt
 import hashlib
 import json
-import math
 import logging
+import math
 import os
 import threading
 from collections import Counter

@@ -23,13 +23,13 @@ cluster, :mod:`ilctrack.sweeps.run`). Rows are plain JSON data, stored one file 
 from __future__ import annotations
 
 import copy
-from collections import Counter
 import functools
 import hashlib
 import itertools
 import json
 import math
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
@@ -225,6 +225,8 @@ def axis_label(key: str, spec: Any) -> str | None:
     if not isinstance(text, str) or not text.strip() or len(text) > 200:
         raise ValueError(f"{key}: label must be a short non-empty text, got {text!r}")
     return text.strip()
+
+
 def _axis_size(kind: str, value: Any) -> int:
     """How many values a grid axis has, from its spec alone (nothing allocated)."""
     if kind == "values":
@@ -712,8 +714,8 @@ def read_bounded(path: str | Path, limit: int) -> bytes:
         return read_bytes(path, limit=limit, what="sweep file", regular_only=True)
     except UnreadableFile as exc:
         if exc.why.startswith(("no such file", "cannot read")):
-            raise FileNotFoundError(exc.why) if exc.why.startswith("no such") else OSError(
-                exc.why
+            raise (
+                FileNotFoundError(exc.why) if exc.why.startswith("no such") else OSError(exc.why)
             ) from None
         raise ValueError(exc.why) from None
 
