@@ -273,7 +273,10 @@ def test_external_cluster_gives_identical_rows_and_survives_a_killed_worker(tmp_
 
 
 def test_killed_sweep_resumes_only_the_missing_points(tmp_path):
-    gains = [0.1 + 0.02 * i for i in range(10)]  # ~50 trials each: slow enough to kill
+    # ~50 trials each, and enough of them that a kill after the first stored points lands
+    # while most are still to run (points are batched per task: on an idle machine ten
+    # points could all be stored before the first look)
+    gains = [0.1 + 0.005 * i for i in range(40)]
     path = _sweep_file(tmp_path, gains)
     sweep = subprocess.Popen(
         [str(BIN / "ilctrack"), "sweep", str(path), "--workers", "2", "-q"]
@@ -290,11 +293,11 @@ def test_killed_sweep_resumes_only_the_missing_points(tmp_path):
         _stop(sweep)
     (folder,) = (tmp_path / "res").iterdir()
     stored = {p.name for p in (folder / "points").glob("[!.]*.json")}
-    assert 2 <= len(stored) < 10 and not (folder / "sweep.parquet").exists()
+    assert 2 <= len(stored) < 40 and not (folder / "sweep.parquet").exists()
     report = _run_cli("--resume", str(folder), "--workers", "2")
-    assert report["computed"] == 10 - len(stored) and report["reused"] == len(stored)
-    assert len(list((folder / "points").glob("[!.]*.json"))) == 10
-    assert len(read_table(folder)) == 10
+    assert report["computed"] == 40 - len(stored) and report["reused"] == len(stored)
+    assert len(list((folder / "points").glob("[!.]*.json"))) == 40
+    assert len(read_table(folder)) == 40
 
 
 def test_cli_refusals_are_one_line(tmp_path):
