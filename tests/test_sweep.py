@@ -373,3 +373,24 @@ def test_a_point_whose_worker_died_is_a_row_and_a_resume_runs_it_again(tmp_path)
         assert killed and died >= 1 and len(first.rows) == 4
         again = run_sweep(sweep, folder, scheduler=cluster.scheduler_address, figures=False)
     assert again.computed == died and "worker_died" not in again.statuses
+
+
+def test_a_sweep_without_the_sweep_extra_is_one_line(tmp_path, monkeypatch):
+    # distributed and pyarrow are the optional 'sweep' extra: without them, one line, exit 2
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util,
+        "find_spec",
+        lambda name, *a: None if name == "distributed" else real(name, *a),
+    )
+    from typer.testing import CliRunner
+
+    from ilctrack.cli.app import app
+
+    result = CliRunner().invoke(app, ["sweep", str(_sweep_file(tmp_path, [1.0]))])
+    assert result.exit_code == 2
+    assert result.output.strip() == (
+        "error: sweep needs distributed, the 'sweep' extra: pip install 'ilctrack[sweep]'"
+    )

@@ -75,6 +75,13 @@ def sweep(
 ) -> None:
     """Run a config over a grid or random draws of dotted keys, on Dask, into one table
     (sweep.parquet, sweep.csv), summary.md and the convergence-map figures."""
+    import importlib.util
+
+    missing = [m for m in ("distributed", "pyarrow") if importlib.util.find_spec(m) is None]
+    if missing:  # the optional extra (make installs it)
+        raise fail(
+            f"sweep needs {' and '.join(missing)}, the 'sweep' extra: pip install 'ilctrack[sweep]'"
+        )
     from ilctrack.sweeps.run import (
         ClusterFailed,
         NotASweepFolder,
