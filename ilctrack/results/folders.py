@@ -122,10 +122,13 @@ class AtomicFolder:
         for final in candidates(self.results_dir, self.name, self.now):
             tmp = partial_path(final)
             try:
-                tmp.mkdir()
+                # a Ctrl-C between the mkdir and knowing the folder is ours would leave
+                # it behind: it waits until self.tmp says so
+                with sigint_held():
+                    tmp.mkdir()
+                    self.tmp = tmp  # ours now: __enter__ removes it if anything below fails
             except FileExistsError:
                 continue  # another run is writing this name, or was killed writing it
-            self.tmp = tmp  # ours now: __enter__ removes it if anything below fails
             if os.path.lexists(final):  # finished before our mkdir, or any entry there
                 self.tmp = None
                 tmp.rmdir()
