@@ -308,13 +308,17 @@ def bench_nonlinear(repeats: int, N: int = 1000) -> dict[str, Any]:
         # each update linearises afresh: a new input every call (the cache keeps the last)
         inputs = iter(1e-9 * k * np.ones((N, 1)) for k in range(1, 10**6))
 
-        def update() -> None:
-            law.update(state, Trial(u=next(inputs), y=y, e=trial.e), ())
+        def update(law=law, state=state, inputs=inputs, y=y, trial=trial) -> None:
+            law.update(state, Trial(u=next(inputs), y=y, e=trial.e), {})
 
         timings = measure_many(
             {
-                "plant_trial": lambda: plant.simulate(u, experiment.plant_x0),
-                "linearise": lambda: problem.nominal.linearise(next(inputs), problem.x0),
+                "plant_trial": lambda plant=plant, u=u, x0=experiment.plant_x0: plant.simulate(
+                    u, x0
+                ),
+                "linearise": lambda p=problem, inputs=inputs: p.nominal.linearise(
+                    next(inputs), p.x0
+                ),
                 "ilc_qp_update": update,
             },
             repeats,
@@ -1193,8 +1197,8 @@ def report_markdown(report: dict[str, Any]) -> str:
         f"ILC-QP cvxpy / direct: {qp['ratio_cvxpy_over_direct']['median']:.3g} (median); "
         f"max |du_direct - du_solve| = {qp['max_abs_diff_du_direct']:.2e}",
         "",
-        f"`python -m ilctrack.paper.figures` (what make reproduce-paper runs): {rp['paper_s']:.2f} s "
-        f"(rc {rp['returncode']}); `ilctrack --help`: {rp['help_s']:.2f} s",
+        "`python -m ilctrack.paper.figures` (what make reproduce-paper runs): "
+        f"{rp['paper_s']:.2f} s (rc {rp['returncode']}); `ilctrack --help`: {rp['help_s']:.2f} s",
         "",
         f"load average at the end: {_load_text(report['load']['after'])}; "
         f"bench time {report['bench_wall_s']:.0f} s",

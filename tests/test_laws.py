@@ -214,7 +214,10 @@ def test_a_law_added_after_the_others_works_everywhere_with_no_edit_elsewhere(tm
         session.tell(plant.run(session.ask().plan))
     np.testing.assert_allclose(session.errors, result.error_history, rtol=1e-9)
     report = ilctrack.check_contraction(cfg)
-    assert report is not None
+    # its own operator I - G_actual L from the L its module declares, and the frequency
+    # criterion of its time-invariant filter
+    assert report.law_operator is not None and report.frequency is not None
+    assert report.verdict.status in ("guaranteed", "not_guaranteed")
     sweep_file = tmp_path / "s.yaml"
     sweep_file.write_text(
         f"base: {Path('configs/ilc_fir.yaml').resolve()}\naxes:\n  controller.lead: [1, 2]\n"

@@ -640,8 +640,8 @@ class ExperimentConfig(_Schema):
         description="Seed of the disturbance's random numbers (recorded; no randomness "
         "in the paper setup).",
     )
-    # What ilctrack.experiment.build.build_experiment made of this config, so that validation and the
-    # run share one discretisation and one built problem.
+    # What ilctrack.experiment.build.build_experiment made of this config, so that validation
+    # and the run share one discretisation and one built problem.
     _built: object = PrivateAttr(None)
 
     def __eq__(self, other: object) -> bool:

@@ -25,9 +25,10 @@ law cannot know before it is run), and not trial 0 (the initial input); at a fix
 plant's output inside them. With ``output_bounds`` the bounds are the artifacts
 ``output_low``, ``output_high`` ``(N, noutputs)`` of the run (trials.npz).
 
-u_k and u_k + du both lie in the box, so does u_k + alpha du. Trial 0 is the law's initial input clipped to the box (the
-collocation plan is inside it already; a clipped ``init`` may break the rate limit in
-trial 0 only). With ``q_filter`` the filtered input is clipped back into the box too.
+u_k and u_k + du both lie in the box, so does u_k + alpha du. Trial 0 is the law's initial
+input clipped to the box (the collocation plan is inside it already; a clipped ``init``
+may break the rate limit in trial 0 only). With ``q_filter`` the filtered input is clipped
+back into the box too.
 
 ``solver`` picks how the QP is solved (:mod:`ilctrack.core.constrained_qp`): ``daqp``
 forms the dense Hessian once and solves each trial by DAQP's active set, warm-started;

@@ -27,8 +27,7 @@ from pydantic import Field
 
 from ilctrack.config.schema import Integer, LearningConfig, ScalarOrMatrix
 from ilctrack.controllers.base import IterationOperator, LawDoc, LawSpec, LearningLaw
-from ilctrack.controllers.ilc_pd import gain_matrix, shifted
-from ilctrack.core.numerics import shape
+from ilctrack.controllers.ilc_pd import check_gain, gain_matrix, shifted
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.core.protocol import State, Trial, Update
 
@@ -84,22 +83,7 @@ class FIRLaw(LearningLaw):
 def check(params: Config, problem: TrackingProblem) -> None:
     m, p, N = problem.nominal.ninputs, problem.nominal.noutputs, problem.N
     for j, tap in enumerate(params.taps):
-        field = f"controller.taps.{j}"
-        if isinstance(tap, float | int):
-            if m != p and tap != 0:
-                raise ValueError(
-                    f"{field}: a scalar tap means that multiple of I, which needs ninputs = "
-                    f"noutputs; give an ninputs x noutputs = {m}x{p} matrix"
-                )
-            continue
-        try:
-            rows, cols = shape(tap)
-        except ValueError as exc:
-            raise ValueError(f"{field}: {exc}") from None
-        if (rows, cols) != (m, p):
-            raise ValueError(
-                f"{field}: must be a scalar or ninputs x noutputs = {m}x{p}, got {rows}x{cols}"
-            )
+        check_gain(tap, f"controller.taps.{j}", m, p, "tap means that multiple of I")
     if abs(params.lead) >= N:
         raise ValueError(
             f"controller.lead: |{params.lead}| samples is not less than the trial's N = {N}"

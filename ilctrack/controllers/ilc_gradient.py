@@ -118,7 +118,8 @@ SPEC = LawSpec(
     kind="ilc_gradient",
     doc=LawDoc(
         label="ILC-GD",
-        summary="steepest-descent ILC on the nominal model, step a fraction of the largest stable one",
+        summary="steepest-descent ILC on the nominal model, step a fraction of the largest "
+        "stable one",
         equation="u_{k+1} = u_k + beta G_nominal^T e_k,  0 < beta < 2 / sigma_max(G)^2",
         model_required="nominal model (G_nominal)",
         plant_access="one open-loop trial per update",

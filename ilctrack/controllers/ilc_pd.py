@@ -112,23 +112,30 @@ def check(params: Config, problem: TrackingProblem) -> None:
             f"{problem.N}: every input would learn from errors past the end"
         )
     for name in ("kp", "kd"):
-        gain = getattr(params, name)
-        if isinstance(gain, float | int):
-            if m != p and gain != 0:
-                raise ValueError(
-                    f"controller.{name}: a scalar gain means {name} I, which needs ninputs = "
-                    f"noutputs; give an ninputs x noutputs = {m}x{p} matrix"
-                )
-            continue
-        try:
-            rows, cols = shape(gain)
-        except ValueError as exc:
-            raise ValueError(f"controller.{name}: {exc}") from None
-        if (rows, cols) != (m, p):
+        check_gain(getattr(params, name), f"controller.{name}", m, p, f"gain means {name} I")
+
+
+def check_gain(
+    gain, field: str, m: int, p: int, scalar: str = "gain means that multiple of I"
+) -> None:
+    """ValueError naming ``field`` unless ``gain`` is a scalar (that multiple of I, which
+    needs m = p unless it is 0) or an ``m x p`` (ninputs x noutputs) matrix; shared by the
+    laws whose learning filter is made of such gains (ILC-PD, ILC-FIR)."""
+    if isinstance(gain, float | int):
+        if m != p and gain != 0:
             raise ValueError(
-                f"controller.{name}: must be a scalar or ninputs x noutputs = {m}x{p}, "
-                f"got {rows}x{cols}"
+                f"{field}: a scalar {scalar}, which needs ninputs = "
+                f"noutputs; give an ninputs x noutputs = {m}x{p} matrix"
             )
+        return
+    try:
+        rows, cols = shape(gain)
+    except ValueError as exc:
+        raise ValueError(f"{field}: {exc}") from None
+    if (rows, cols) != (m, p):
+        raise ValueError(
+            f"{field}: must be a scalar or ninputs x noutputs = {m}x{p}, got {rows}x{cols}"
+        )
 
 
 def build(params: Config, problem: TrackingProblem) -> PDLaw:

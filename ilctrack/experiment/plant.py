@@ -1,7 +1,7 @@
 """The actual plant: the one place in ilctrack where "reality" happens.
 
-:class:`SimulatedPlant` is a trial source (:class:`ilctrack.experiment.sources.TrialSource`): it runs
-inputs open loop and policies closed loop on the actual model, and counts every trial.
+:class:`SimulatedPlant` is a trial source (:class:`ilctrack.experiment.sources.TrialSource`):
+it runs inputs open loop and policies closed loop on the actual model, and counts every trial.
 Controllers see the nominal model; nothing but the trial loop holds a source.
 
 Noise and disturbances (:class:`PlantDisturbance`, the config's ``disturbance:``) live

@@ -104,12 +104,15 @@ def rescue_runs(results: list[RunResult]) -> Path | None:
         writers = (
             (
                 "config.yaml",
-                lambda path: path.write_text(
+                lambda path, result=result: path.write_text(
                     yaml.safe_dump(config_dump(result.config), sort_keys=False)
                 ),
             ),
-            ("trials.npz", lambda path: np.savez_compressed(path, **run_arrays(result))),
-            ("metrics.json", lambda path: write_json(path, metrics(result))),
+            (
+                "trials.npz",
+                lambda path, result=result: np.savez_compressed(path, **run_arrays(result)),
+            ),
+            ("metrics.json", lambda path, result=result: write_json(path, metrics(result))),
         )
         try:
             target.mkdir()
