@@ -20,6 +20,7 @@ collocation:                        # direct collocation, paper eq. 25: outputs 
     - {fraction: 0.25, position: [-1.0, 1.0]}
     - {fraction: 0.5, position: [-2.0, 0.0]}
     - {fraction: 0.75, position: [-1.0, -1.0]}   # the text prints (1, -1) once; eq. 25 says (-1, -1)
+  solver: clarabel   # ILC-MF's count is chaotic in rounding: 131 updates, 394 trials from this plan (ilctrack/paper/configs.py)
 signals:                            # names and units for plots; the outputs are a planar position
   outputs: [{name: x, unit: m}, {name: y, unit: m}]
   inputs: [{name: a_x, unit: m/s^2}, {name: a_y, unit: m/s^2}]

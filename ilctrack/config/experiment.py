@@ -476,8 +476,11 @@ class Collocation(_Schema):
     terminal_state: list[Number] | None = Field(
         None, description="x_N; default: the zero state (at rest at the origin)."
     )
-    solver: Literal["clarabel", "osqp", "scs"] = Field(
-        "clarabel", description="cvxpy solver backend."
+    solver: Literal["direct", "clarabel", "osqp", "scs"] = Field(
+        "direct",
+        description="direct: the minimum-norm KKT solve, DAQP when an input limit is active "
+        "(no cvxpy); clarabel, osqp, scs: the problem modelled in cvxpy on that backend "
+        "(the reference).",
     )
 
 

@@ -43,9 +43,20 @@ SIGNALS = {
 COMPARED = ("mpc", "ilc_qp", "ilc_lqr", "ilc_mf")
 
 
+# ILC-MF's count is chaotic in rounding (its Barzilai-Borwein step amplifies it about
+# tenfold an update, docs/paper-notes.md): its Table 1 row (184 updates, 369 trials) was
+# made from cvxpy/Clarabel's collocation input, which the direct solve (the default) meets
+# to 3.6e-15; from the direct plan it is 128 updates, 257 trials (measured, issue 21). Its
+# experiment keeps the solver its published count was made with.
+COLLOCATION_SOLVER = {"ilc_mf": "clarabel"}
+
+
 def paper_config(kind: str) -> dict[str, Any]:
     """The paper's experiment for one controller, as a new config mapping (safe to change)."""
     controller = {**CONTROLLERS[kind], "tolerance": 0.01, "norm": "inf"}
+    collocation = dict(COLLOCATION)
+    if kind in COLLOCATION_SOLVER:
+        collocation["solver"] = COLLOCATION_SOLVER[kind]
     return copy.deepcopy(
         {
             "name": kind,
@@ -56,7 +67,7 @@ def paper_config(kind: str) -> dict[str, Any]:
             "x0": [0, 0, 0, 0],
             "reference": {"kind": "paper_circle"},
             "input_limits": [-5.0, 5.0],
-            "collocation": COLLOCATION,
+            "collocation": collocation,
             "signals": SIGNALS,
             "controller": controller,
         }
