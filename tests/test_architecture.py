@@ -2,6 +2,7 @@
 circles, every module importable on its own."""
 
 import ast
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -172,3 +173,50 @@ def test_importing_the_plant_loads_no_law_and_no_pydantic():
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True
     )
     assert done.stdout.split() == ["False", "False"]
+
+
+# Modules that cost a second or more to import and that a command imports only where it
+# uses them (issue 21): cvxpy (the reference solvers), scipy.signal and scipy.stats (which
+# scipy.signal and cvxpy pull in), scipy.optimize, and pyplot (which chooses a backend).
+HEAVY = ("cvxpy", "scipy.signal", "scipy.stats", "scipy.optimize", "matplotlib.pyplot")
+
+
+def _modules_after_command(tmp_path, *args: str) -> set[str]:
+    """The modules loaded by the end of ``ilctrack <args>``, run as a user runs it (its
+    own interpreter), recorded at exit."""
+    record = tmp_path / f"modules-{len(list(tmp_path.iterdir()))}.json"
+    code = (
+        "import atexit, json, sys\n"
+        f"write = lambda: open({str(record)!r}, 'w').write(json.dumps(sorted(sys.modules)))\n"
+        "atexit.register(write)\n"
+        f"sys.argv = ['ilctrack', *{list(args)!r}]\n"
+        "from ilctrack.cli.app import main\n"
+        "main()\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    return set(json.loads(record.read_text()))
+
+
+def _heavy(modules: set[str]) -> list[str]:
+    return sorted(m for m in modules if any(m == h or m.startswith(h + ".") for h in HEAVY))
+
+
+def test_validate_loads_no_matplotlib_and_no_solver_front_end(tmp_path):
+    loaded = _modules_after_command(tmp_path, "validate", "configs/ilc_qp.yaml", "-q")
+    assert "ilctrack.config.experiment" in loaded  # it did validate
+    assert _heavy(loaded) == []
+    assert sorted(m for m in loaded if m.split(".")[0] == "matplotlib") == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["ilc_qp", "ilc_lqr", "mpc", "dc"])
+def test_run_of_a_paper_config_loads_no_cvxpy_scipy_signal_or_stats(tmp_path, kind):
+    """ILC-MF is not among them: its experiment keeps cvxpy's collocation, the plan its
+    published count was made from (ilctrack/paper/configs.py, COLLOCATION_SOLVER)."""
+    args = ("run", f"configs/{kind}.yaml", "-q", "--results-dir", str(tmp_path / "results"))
+    loaded = _modules_after_command(tmp_path, *args)
+    assert "matplotlib.figure" in loaded  # it did draw its figures
+    assert _heavy(loaded) == []
