@@ -284,15 +284,24 @@ def plot_compare(
     return fig
 
 
-def save_figure(fig: Figure, path: Path, *, tight: bool = True) -> Path:
-    """Save as PNG at 120 dpi. ``tight`` fits the margins to the labels (tight_layout: a
+# PNG deflate level for figures: 1 (zlib's fastest) rather than Pillow's 6. On the three
+# figures of the paper's ILC-QP run, 6 took 0.10 s of encoding and 1 a third of it, for files
+# 16% larger (115 KB against 134 KB; measured, issue 21).
+PNG_COMPRESS_LEVEL = 1
+# A run folder's figures are a preview: 100 dpi (700 x 350 pixels for the inputs), readable,
+# and a third fewer pixels to rasterise and encode than the paper figures' 120.
+RUN_DPI = 100
+
+
+def save_figure(fig: Figure, path: Path, *, tight: bool = True, dpi: int = 120) -> Path:
+    """Save as PNG at ``dpi``. ``tight`` fits the margins to the labels (tight_layout: a
     whole extra draw, about as costly as the save); without it the margins are fixed in
     inches (:func:`fixed_margins`), enough for the labels ilctrack's own figures carry."""
     if tight:
         fig.tight_layout()
     else:
         fixed_margins(fig)
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=dpi, pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
     return path
 
 
@@ -313,6 +322,14 @@ def fixed_margins(fig: Figure) -> None:
         top=1 - m["top"] / height,
         hspace=m["between"] * rows / max(height - m["top"] - m["bottom"], 1e-3),
     )
+    for ax in fig.axes:
+        # A title over an axes with nothing on top sits at y = 1 (plus its pad), where
+        # matplotlib's automatic placement puts it too (the same pixels; measured), without
+        # the bounding boxes of every tick label it measures at each draw to find that out
+        # (a tenth of a run figure's save). Over a second x axis on top (a model-free
+        # law's plant trials, a secondary axes) the automatic placement stays.
+        if not ax.child_axes and ax.get_title():
+            ax.set_title(ax.get_title(), y=1.0)
 
 
 # The files of a run folder, by figure name.
@@ -324,6 +341,6 @@ def save_run_figures(result: RunResult, folder: Path) -> list[Path]:
     preview; the paper's figures (:mod:`ilctrack.paper.figures`) keep tight margins."""
     figures = plot_run(result)
     return [
-        save_figure(figures[name], folder / file, tight=False)
+        save_figure(figures[name], folder / file, tight=False, dpi=RUN_DPI)
         for name, file in RUN_FIGURE_FILES.items()
     ]
