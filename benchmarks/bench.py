@@ -832,13 +832,38 @@ def _write_scale_config(folder: Path, kind: str, N: int) -> Path:
     return path
 
 
+# Import floors measured beside the commands (issue 21): what any command that needs these
+# packages pays before doing anything, so a goal can be judged against what is reachable.
+FLOORS: dict[str, str] = {
+    "floor: python -c pass": "pass",
+    "floor: import numpy": "import numpy",
+    "floor: import numpy, scipy.linalg": "import numpy, scipy.linalg",
+    "floor: import matplotlib.figure, backend_agg": (
+        "import matplotlib.figure, matplotlib.backends.backend_agg"
+    ),
+}
+
+
+def _compare_work_s(stdout: str) -> float:
+    """The work of a ``compare --json``: the sum of its runs' own ``wall_time_s`` (build and
+    trial loop), read from the run folders it wrote."""
+    document = json.loads(stdout)
+    runs = Path(document["folder"]) / "runs"
+    return sum(
+        json.loads((runs / name / "metrics.json").read_text())["wall_time_s"]
+        for name in document["runs"]
+    )
+
+
 def bench_commands(repeats: int = 5) -> dict[str, Any]:
     """Whole processes, as a user waits for them (issue 21): each command ``repeats``
     times, the commands interleaved (so load changes hit all of them), against
-    ``python -c pass`` (the interpreter's own start). Wall time by perf_counter around
-    the subprocess, CPU time (user + sys) from the children's rusage. For runs, the work
-    itself is ``wall_time_s`` of the run's metrics (``--json``: build and trial loop);
-    the rest of the process is fixed cost (imports, writing the folder, figures)."""
+    ``python -c pass`` (the interpreter's own start) and the import floors of
+    :data:`FLOORS`. Wall time by perf_counter around the subprocess, CPU time (user +
+    sys) from the children's rusage. The work itself is, for a run, ``wall_time_s`` of its
+    metrics (``--json``: build and trial loop) and, for ``compare``, the sum of its runs';
+    the rest of the process is fixed cost (imports, writing the folder, figures).
+    ``validate`` has no work to speak of (checks of milliseconds): all of it is fixed."""
     import subprocess
     import tempfile
 
@@ -848,7 +873,7 @@ def bench_commands(repeats: int = 5) -> dict[str, Any]:
         scale = _write_scale_config(folder, "ilc_pd", 100_000)
         results = str(folder / "results")
         commands: dict[str, list[str]] = {
-            "python -c pass": [python, "-c", "pass"],
+            **{name: [python, "-c", code] for name, code in FLOORS.items()},
             "ilctrack validate configs/ilc_qp.yaml": [
                 python, "-m", "ilctrack", "validate", "configs/ilc_qp.yaml", "-q",
             ],
@@ -857,7 +882,7 @@ def bench_commands(repeats: int = 5) -> dict[str, Any]:
                 "--results-dir", results,
             ],
             "ilctrack compare (the paper's four)": [
-                python, "-m", "ilctrack", "compare", "-q", "--results-dir", results,
+                python, "-m", "ilctrack", "compare", "-q", "--json", "--results-dir", results,
             ],
             "ilctrack run ilc_pd N=100,000": [
                 python, "-m", "ilctrack", "run", str(scale), "--json", "--results-dir", results,
@@ -878,9 +903,12 @@ def bench_commands(repeats: int = 5) -> dict[str, Any]:
                 samples[name]["cpu_s"].append(cpu)
                 returncodes[name].add(done.returncode)
                 if "--json" in argv and done.returncode == 0:
-                    document = json.loads(done.stdout)
-                    samples[name]["work_s"].append(document["metrics"]["wall_time_s"])
-    baseline = statistics.median(samples["python -c pass"]["wall_s"])
+                    if "compare" in argv:
+                        samples[name]["work_s"].append(_compare_work_s(done.stdout))
+                    else:
+                        document = json.loads(done.stdout)
+                        samples[name]["work_s"].append(document["metrics"]["wall_time_s"])
+    baseline = statistics.median(samples["floor: python -c pass"]["wall_s"])
     out: dict[str, Any] = {}
     for name, s in samples.items():
         row: dict[str, Any] = {
@@ -944,12 +972,12 @@ COMMAND_GOALS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
 
 
 def _command_goal(name: str, row: dict[str, Any]) -> tuple[str, str]:
-    """(the goal, whether the median wall time met it) of a whole command."""
+    """(the goal, ``met`` / ``not met`` by the median wall time) of a whole command."""
     if name not in COMMAND_GOALS or row["returncodes"] != [0]:
         return ("", "" if row["returncodes"] == [0] else f"exit {row['returncodes']}")
     text, bound = COMMAND_GOALS[name]
     limit = bound(row)
-    return f"{text} ({limit:.2f} s)", "yes" if row["wall_median_s"] <= limit else "no"
+    return f"{text} ({limit:.2f} s)", "met" if row["wall_median_s"] <= limit else "not met"
 
 
 def _load_text(load: list[float]) -> str:
@@ -972,22 +1000,31 @@ def report_markdown(report: dict[str, Any]) -> str:
         "",
         "## Whole commands (issue 21: no fixed cost above the work)",
         "",
-        "Each command run as a process, interleaved with the others and with `python -c pass`; "
-        "`work` is the run's own `wall_time_s` (build and trial loop), the rest is fixed cost.",
+        "Each command run as a process, interleaved with the others and with the import "
+        "floors (`python -c ...`); `over start` is the median wall time less `python -c "
+        "pass`'s; `work` is a run's own `wall_time_s` (build and trial loop; for `compare` "
+        "the sum of its four runs'), `fixed` the rest of the process (imports, the folder, "
+        "figures). A goal is met when the median wall time is within it.",
         "",
-        _row("command", "wall median s", "best s", "CPU median s", "work s", "goal", "met"),
-        _row(*["---"] * 7),
-    ]
+        _row(
+            "command", "wall median s", "best s", "CPU median s", "over start s", "work s",
+            "fixed s", "goal", "met",
+        ),
+        _row(*["---"] * 9),
+    ]  # fmt: skip
     for name, row in report["commands"].items():
         goal, met = _command_goal(name, row)
         work = f"{row['work_median_s']:.3f}" if "work_median_s" in row else ""
+        fixed = f"{row['fixed_cost_s']:.3f}" if "fixed_cost_s" in row else ""
         lines.append(
             _row(
                 name,
                 f"{row['wall_median_s']:.3f}",
                 f"{row['wall_best_s']:.3f}",
                 f"{row['cpu_median_s']:.3f}",
+                f"{row['over_python_start_s']:.3f}",
                 work,
+                fixed,
                 goal,
                 met,
             )
