@@ -928,6 +928,50 @@ def bench_commands(repeats: int = 5) -> dict[str, Any]:
     return out
 
 
+# The SVD ILC-LQR's gain takes (lqr_gain_svd) on the paper's G_nominal (200 x 200), timed in
+# a child process with the BLAS pool at the given thread count: the evidence for the
+# Makefile's OPENBLAS_NUM_THREADS=1 (issue 21 item 6: a claim that make bench measures).
+_SVD_TIMING = """
+import json, time
+import numpy as np, scipy.linalg
+from ilctrack.config.load import load_config
+from ilctrack.experiment.build import build_experiment
+G = build_experiment(load_config("configs/ilc_lqr.yaml")).problem.nominal.lifted(100)
+times = []
+for _ in range(7):
+    t = time.perf_counter()
+    scipy.linalg.svd(G, lapack_driver="gesdd", check_finite=False)
+    times.append(time.perf_counter() - t)
+print(json.dumps(sorted(times)))
+"""
+
+
+def bench_blas_threads(repeats: int = 3) -> dict[str, Any]:
+    """Median and worst time of ILC-LQR's SVD (the paper's G_nominal, 200 x 200) with 1 and
+    with 2 BLAS threads, each in its own process (the pool's size is fixed when it loads),
+    the two interleaved ``repeats`` times."""
+    import subprocess
+
+    samples: dict[str, list[float]] = {"1": [], "2": []}
+    for _ in range(repeats):
+        for threads in samples:
+            variables = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+            env = {**os.environ, **dict.fromkeys(variables, threads)}
+            done = subprocess.run(
+                [sys.executable, "-c", _SVD_TIMING], env=env, capture_output=True, text=True
+            )
+            if done.returncode == 0:
+                samples[threads] += json.loads(done.stdout)
+    out = {
+        threads: {"median_s": statistics.median(t), "worst_s": max(t), "samples": len(t)}
+        for threads, t in samples.items()
+        if t
+    }
+    if len(out) == 2:
+        out["ratio_median_2_over_1"] = out["2"]["median_s"] / out["1"]["median_s"]
+    return out
+
+
 def scaling_figure(scaling: dict[str, Any], path: Path) -> None:
     from matplotlib.figure import Figure
 
@@ -1033,6 +1077,26 @@ def report_markdown(report: dict[str, Any]) -> str:
         "",
         f"Load average around these commands: before {_load_text(load['commands_before'])}, "
         f"after {_load_text(load['commands_after'])}.",
+        "",
+        "## BLAS threads (why the Makefile sets OPENBLAS_NUM_THREADS=1)",
+        "",
+        "ILC-LQR's SVD of the paper's G_nominal (200 x 200, gesdd), each thread count in its "
+        "own process, interleaved:",
+        "",
+        _row("BLAS threads", "median s", "worst s", "samples"),
+        _row(*["---"] * 4),
+        *(
+            _row(t, f"{r['median_s']:.4f}", f"{r['worst_s']:.4f}", r["samples"])
+            for t, r in report.get("blas_threads", {}).items()
+            if isinstance(r, dict)
+        ),
+        "",
+        (
+            f"2 threads / 1 thread (medians): "
+            f"{report['blas_threads']['ratio_median_2_over_1']:.1f}x."
+            if "ratio_median_2_over_1" in report.get("blas_threads", {})
+            else ""
+        ),
         "",
         "## MPC step (solver + state update + bookkeeping), per backend and horizon",
         "",
@@ -1420,6 +1484,7 @@ def main(argv: list[str] | None = None) -> int:
     load["commands_before"] = list(os.getloadavg())
     report["commands"] = bench_commands(args.command_repeats)
     load["commands_after"] = list(os.getloadavg())
+    report["blas_threads"] = bench_blas_threads()
     report["models"] = bench_models(args.repeats)
     report["mpc_step"] = bench_mpc(args.repeats)
     report["mpc_backends"] = bench_mpc_backends()
