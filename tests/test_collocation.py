@@ -270,3 +270,27 @@ def test_waypoint_constraints_are_the_simulated_states(seed):
     np.testing.assert_allclose(
         E @ u.reshape(-1) - b, reached - goal, atol=1e-9 * max(1, abs(reached).max())
     )
+
+
+def test_where_daqp_cannot_decide_or_the_problem_is_large_the_reference_solves_it(monkeypatch):
+    import ilctrack.core.collocation as collocation
+
+    problem, plan = random_problem(4, 0.8)  # bounds active, feasible (DAQP solves it)
+    reference = collocation._solve_cvxpy(problem, replace(plan, solver="clarabel"))
+    backends = []
+    solve_cvxpy = collocation._solve_cvxpy
+    monkeypatch.setattr(
+        collocation, "_solve_cvxpy", lambda p, q: backends.append(q.solver) or solve_cvxpy(p, q)
+    )
+    assert_same_plan(reference, collocation._solve_direct(problem, plan))
+    assert backends == []
+    monkeypatch.setattr(collocation, "_solve_daqp", lambda *a: None)  # DAQP undecided
+    assert_same_plan(reference, collocation._solve_direct(problem, plan))
+    assert backends == [collocation.REFERENCE_BACKEND]
+    monkeypatch.undo()
+    monkeypatch.setattr(collocation, "DAQP_MAX_INPUTS", problem.N * problem.nominal.ninputs - 1)
+    monkeypatch.setattr(
+        collocation, "_solve_cvxpy", lambda p, q: backends.append(q.solver) or solve_cvxpy(p, q)
+    )
+    assert_same_plan(reference, collocation._solve_direct(problem, plan))
+    assert backends == [collocation.REFERENCE_BACKEND] * 2
