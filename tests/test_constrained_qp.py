@@ -344,3 +344,69 @@ def test_the_daqp_update_is_a_function_of_its_state_and_trial():
     assert np.array_equal(chosen.update(first.state, trial(0.9), ()).plan, again)
     cold = chosen.update(start, trial(0.9), ()).plan
     assert np.abs(cold - again).max() < 1e-8
+
+
+def test_the_sparse_paths_output_change_is_G_du():
+    # the law's predicted error on the sparse path reads G du off the solver's states
+    # (C x_{t+1}); the lifted matrix times du is the other derivation
+    problem, config, (e, u, y) = random_case(71, 4, 2, 3, 35)
+    G = problem.nominal.lifted(35)
+    chosen = law(problem, "sparse", config)
+    du = chosen._solve(e, u, G @ u, 1)
+    scale = np.abs(G @ du).max()
+    assert np.abs(chosen._direct.output_change - G @ du).max() < 1e-8 * scale
+
+
+@pytest.mark.slow
+def test_a_long_trial_on_a_random_plant_agrees_update_after_update():
+    # N = 800 samples of a random stable plant (not in the repo), the actual plant 0.85 G,
+    # box, rate and output limits all active: five updates, each solved by the sparse
+    # interior point and by DAQP's active set on the dense problem from the same trial;
+    # neither fails (an inaccurate solve raises), and they agree
+    from ilctrack.core.protocol import Trial
+
+    N = 800
+    problem, config, _ = random_case(83, 3, 1, 1, N)
+    G = problem.nominal.lifted(N)
+    low, high = problem.input_limits
+    t = np.arange(1, N + 1) / N
+    reach = np.abs(G @ np.full(N, high)).max()  # the output a held input reaches
+    # a sine and a square wave: the steps make the rate limit bind
+    reference = 0.5 * reach * (np.sin(2 * np.pi * t) + 0.4 * np.sign(np.sin(6 * np.pi * t)))
+    reference = reference[:, None]
+    spread = float(np.abs(reference).max())
+    config["output_limits"] = [-0.8 * spread, 0.9 * spread]
+    config["rate_limit"] = 0.2 * high
+    sparse, dense = law(problem, "sparse", config), law(problem, "daqp", config)
+    q2, r2, s2 = (config[k][0] for k in ("Q", "R", "S"))  # one input, one output
+
+    def cost(plan, trial):
+        du = plan.reshape(-1) - trial.u.reshape(-1)
+        e = trial.e.reshape(-1)
+        return q2 * np.sum((e - G @ du) ** 2) + r2 * np.sum(du**2) + s2 * np.sum(plan**2)
+
+    state = {"updates": 0}
+    u = np.zeros((N, 1))
+    for update in range(5):
+        y = (0.85 * G @ u.reshape(-1)).reshape(N, 1)
+        trial = Trial(u=u, y=y, e=reference - y)
+        step = sparse.update(state, trial, ())
+        check = dense.update(state, trial, ())
+        # G here has a condition number of 4e17 (R = 0.0035 keeps H definite): DAQP's du
+        # meets the optimality conditions to 2e-14, PIQP's stops 3e-10 ... 1.3e-5 from it
+        # (Clarabel's 2e-6 on the first update), the cost equal to 2e-10 relative (measured)
+        assert np.abs(step.plan - check.plan).max() < 5e-5
+        assert cost(step.plan, trial) == pytest.approx(cost(check.plan, trial), rel=1e-9)
+        nxt = check.plan.reshape(-1)
+        predicted = y.reshape(-1) + G @ (nxt - u.reshape(-1))
+        binding = {
+            "input": np.sum((nxt > high - 1e-7) | (nxt < low + 1e-7)),
+            "rate": np.sum(np.abs(np.diff(nxt)) > config["rate_limit"] - 1e-7),
+            "output": np.sum(
+                (predicted > config["output_limits"][1] - 1e-7)
+                | (predicted < config["output_limits"][0] + 1e-7)
+            ),
+        }
+        if update > 0:  # (the first update, from u = 0, stays inside the box)
+            assert all(count > 0 for count in binding.values()), binding
+        u, state = step.plan, {"updates": step.state["updates"]}

@@ -370,7 +370,11 @@ class ConstrainedLaw:
         u = trial.u + unlift(du, self._ninputs)
         if self.limits is not None:  # the solver meets the box to its tolerance; make it exact
             u = np.clip(u, *self.limits)
-        predicted = float(np.linalg.norm(self._q * (e - self.G.matvec(du / self.alpha))))
+        if self.solver == "sparse":  # G du of the solve, from its states (no dense product)
+            output_change = self._direct.output_change
+        else:
+            output_change = self.G.matvec(du / self.alpha)
+        predicted = float(np.linalg.norm(self._q * (e - output_change)))
         next_state = {"updates": count}
         if self.solver == "daqp":  # DAQP's start for the next update (plain data)
             next_state["working_set"] = self._direct.working_set.copy()

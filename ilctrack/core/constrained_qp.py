@@ -254,7 +254,13 @@ class SparseConstrainedQP(_Limits):
     :class:`DenseConstrainedQP`. The variables ``z`` ``(N (m + n),)`` hold, for sample
     ``t``, ``du_t`` then ``x_{t+1}``; PIQP takes the box on ``u + du`` as bounds on ``z``
     and the rate and output limits as two-sided rows ``h_l <= G_c z <= h_u``, so no row is
-    doubled."""
+    doubled.
+
+    After :meth:`solve`, ``output_change`` ``(N p,)`` is the predicted output change
+    ``G du`` of that solve, read off the kept states (``C x_{t+1}``, lifted time-major):
+    the law's diagnostic needs no product with the dense G (O((N m)^2), and at N = 1000 a
+    multithreaded BLAS call whose worker threads, spinning after it, took the cores from
+    the next solve: 66 ms of CPU an update instead of 29, measured)."""
 
     def __init__(
         self, model: DiscreteStateSpace, q, r, s, *, N, input_limits, rate_limit, output_bounds
@@ -270,6 +276,8 @@ class SparseConstrainedQP(_Limits):
             )
         w = m + n
         self._w, self._n, self._p = w, n, p
+        self._C = np.asarray(model.C, dtype=float)
+        self.output_change = np.zeros(N * p)
         self._q2, self._s2 = q * q, s * s
         t = np.arange(N)  # the columns of du_t and of x_{t+1} in z
         self._du_cols = (t[:, None] * w + np.arange(m)).reshape(-1)
@@ -339,4 +347,7 @@ class SparseConstrainedQP(_Limits):
         status = _PIQP_STATUS.get(flag.name, SolveStatus.ERROR)
         if status is not SolveStatus.OPTIMAL:
             raise SolverFailure(what, status, f"PIQP {flag.name}")
-        return np.asarray(self._solver.result.x)[self._du_cols]
+        z = np.asarray(self._solver.result.x)
+        states = z[self._x_cols].reshape(self.N, self._n)  # x_{t+1}, t = 0 ... N-1
+        self.output_change = (states @ self._C.T).reshape(-1)  # y_t change = C x_{t+1}
+        return z[self._du_cols]
