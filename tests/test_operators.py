@@ -62,6 +62,45 @@ def test_short_propagation_of_the_papers_plant_and_of_large_models():
             assert rel(y, loop(model.A, model.B, u, x0)[1:] @ model.C.T) <= 1e-12
 
 
+def test_short_propagation_is_the_plain_loop_bit_for_bit():
+    # up to SHORT the recursion must give the loop's very bits (ILC-MF's count of updates
+    # moves with the last bit, models.SHORT): random sizes, C- and F-ordered and transposed
+    # matrices (the adjoint runs A^T, C^T), with and without a start state
+    rng = np.random.default_rng(2026)
+    for case in range(120):
+        n, m = int(rng.integers(1, 9)), int(rng.integers(1, 5))
+        N = int(rng.integers(0, SHORT + 1))
+        A, B = 0.4 * rng.normal(size=(n, n)), rng.normal(size=(n, m))
+        if case % 3 == 1:
+            A, B = np.asfortranarray(A), np.asfortranarray(B)
+        elif case % 3 == 2:
+            A, B = A.T, rng.normal(size=(m, n)).T
+        u, x0 = rng.normal(size=(N, m)), rng.normal(size=n) * (case % 2)
+        np.testing.assert_array_equal(propagate(A, B, u, x0), loop(A, B, u, x0))
+
+
+def test_the_papers_model_free_run_is_the_plain_loops_bit_for_bit(monkeypatch):
+    # the paper's ILC-MF run (hundreds of trials, rounding amplified by its Barzilai-Borwein
+    # steps) with the simulation as it is and with the plain loop in its place: the same
+    # count, the same errors, every trial's output equal to the last bit
+    from ilctrack.config.load import validate
+    from ilctrack.core import models
+    from ilctrack.paper.configs import paper_config
+
+    cfg = validate(paper_config("ilc_mf"), "ilc_mf")
+    fast = run_experiment(cfg)
+
+    def plain(A, B, u, x):
+        for k in range(len(u)):
+            x[k + 1] = A @ x[k] + B @ u[k]
+
+    monkeypatch.setattr(models, "_recursion", plain)
+    slow = run_experiment(cfg)
+    assert fast.iterations == slow.iterations and fast.status == slow.status
+    np.testing.assert_array_equal(fast.error_history, slow.error_history)
+    np.testing.assert_array_equal(np.asarray(fast.outputs), np.asarray(slow.outputs))
+
+
 def test_markov_parameters_by_doubling_equal_the_recursion():
     model = random_model(7, 4, 2, 2)
     N = 1000

@@ -136,10 +136,16 @@ class DiscreteStateSpace:
 BLOCK = 64
 # Up to this many samples, simulation and Markov parameters use the plain recursion, the
 # same floating-point operations in the same order as ever: the paper's N = 100 runs keep
-# their numbers bit for bit. (A whole-trial lifted map, one matrix-vector product, is 12x
-# faster at N = 100 and equal to 1e-12, but ILC-MF's adaptive steps amplify such rounding
-# differences about tenfold per update: the paper's run then stops after 112 updates
-# instead of 184, docs/paper-notes.md. Measured for issue 21 and left out.)
+# their numbers bit for bit. A whole-trial lifted map, one matrix-vector product, is 12x
+# faster at N = 100 and equal to 1e-12, but not to the bit: on the paper's first ILC-MF
+# trial its y is 3.7e-15 (17 ulps of max |y| = 1.6) from the loop's, and ILC-MF's
+# Barzilai-Borwein steps amplify that: the two runs' error histories are 1e-12 apart
+# (relative) after 6 updates, 1e-6 after 14, 10% after 43 (measured, issue 21). From then
+# on they are different trajectories, and the count is decided by which near-miss first
+# dips under the tolerance 0.01: the loop's run stops at update 184 after passing at
+# 1.010 and 1.041 times the tolerance before; the map's run stops at 112. The count is a
+# property of the last bit of the simulation (docs/paper-notes.md), so the short path keeps
+# it: :func:`_recursion`.
 SHORT = 256
 
 
@@ -152,16 +158,15 @@ def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np
     run sequentially, ``x_{(b+1)L} = A^L x_{bL} + T_L u_b``. It is the same recursion
     (rounding apart; a test holds it to the sample-by-sample loop), 32x faster than a
     Python loop over samples at N = 100,000 (``make bench``, bench.md). Up to ``SHORT``
-    samples, the plain loop.
+    samples, the plain recursion, bit for bit the loop over samples (:func:`_recursion`).
     """
     u = np.asarray(u, dtype=float)
     N, m = u.shape
     n = A.shape[0]
     x = np.empty((N + 1, n))
     x[0] = x0
-    if N <= SHORT:  # short: the plain loop, the paper's rounding (see SHORT)
-        for k in range(N):
-            x[k + 1] = A @ x[k] + B @ u[k]
+    if N <= SHORT:  # short: the plain recursion, the paper's rounding (see SHORT)
+        _recursion(np.asarray(A, dtype=float), np.asarray(B, dtype=float), u, x)
         return x
     L = BLOCK
     blocks = -(-N // L)
@@ -189,6 +194,26 @@ def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np
     states = forced.reshape(blocks, L, n) + np.einsum("jkl,bl->bjk", Apow, starts[:-1])
     x[1:] = states.reshape(blocks * L, n)[:N]
     return x
+
+
+def _recursion(A: np.ndarray, B: np.ndarray, u: np.ndarray, x: np.ndarray) -> None:
+    """``x[k + 1] = A x[k] + B u[k]`` for ``k = 0 ... N-1``, in place, ``x[0]`` given.
+
+    Bit for bit the loop ``x[k + 1] = A @ x[k] + B @ u[k]`` (the paper's numbers were made
+    by it; a test holds the two equal on random plants, transposed matrices included), at
+    half its cost or less: ``B u[k]`` for every k in one stacked ``np.matmul`` (the same
+    per-sample product, numpy's matmul loop over the stack), then per sample one ``np.dot``
+    and one ``np.add`` written into the row itself, with no temporaries and no indexing.
+    Each product keeps numpy's own summation order (for 4 states ``(a0 x0 + a2 x2) +
+    (a1 x1 + a3 x3)``, for B with 2 inputs a fused multiply-add, measured): a whole-trial
+    map, or any other order, moves the last bits, and ILC-MF's count with them (SHORT)."""
+    forced = list(np.matmul(B, u[:, :, None])[:, :, 0])  # B u[k], (N, nstates)
+    rows = list(x)  # views of x's rows
+    dot, add = np.dot, np.add
+    for k in range(len(forced)):
+        nxt = rows[k + 1]
+        dot(A, rows[k], out=nxt)
+        add(nxt, forced[k], out=nxt)
 
 
 # The per-run memory a VaryingRecursion may keep for its block maps (T L n^2 doubles).
