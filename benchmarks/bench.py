@@ -695,7 +695,12 @@ def bench_constrained(repeats: int = 3) -> dict[str, Any]:
         1000: ("daqp", "sparse"),
         10_000: ("sparse",),
     }
-    out: dict[str, Any] = {"dense_max_inputs": DENSE_MAX_INPUTS, "update": {}, "runs": {}}
+    out: dict[str, Any] = {
+        "dense_max_inputs": DENSE_MAX_INPUTS,
+        "update": {},
+        "runs": {},
+        "long_runs": {},
+    }
     for name in ("constrained_rate", "constrained"):
         for N, solvers in solvers_at.items():
             # a trial with the limits active: the third of a sparse run; each law's state
@@ -722,6 +727,13 @@ def bench_constrained(repeats: int = 3) -> dict[str, Any]:
                 repeats,
                 min_batch_s=0.0,
             )
+            # CPU seconds of the same update (the load multiplies wall time, not these)
+            cpu_s = {}
+            for s, (l, st) in laws.items():
+                c0 = time.process_time()
+                for _ in range(repeats):
+                    l.update(st, trial, ())
+                cpu_s[s] = (time.process_time() - c0) / repeats
             plans = {s: l.update(st, trial, ()).plan for s, (l, st) in laws.items()}
             first = solvers[0]
             G = laws[first][0].G
@@ -730,6 +742,7 @@ def bench_constrained(repeats: int = 3) -> dict[str, Any]:
                     "setup_s": setup_s[s],
                     "update_median_s": timings[s].median_s,
                     "update_best_s": timings[s].best_s,
+                    "update_cpu_s": cpu_s[s],
                     f"max_abs_diff_u_to_{first}": float(np.abs(plans[s] - plans[first]).max()),
                     # where du is ill-determined (R = S = 0, cond(G) large) the predicted
                     # output is still determined: compare G u_next too
@@ -752,6 +765,21 @@ def bench_constrained(repeats: int = 3) -> dict[str, Any]:
                     "final_error": result.error_history[-1],
                 }
             out["runs"][f"{name} N={N}"] = row
+        # long trials on the sparse path (what auto takes there): whole runs, the status of
+        # every update (never inaccurate), wall and CPU seconds an update
+        for N, updates in ((1000, 10), (10_000, 3)):
+            cfg = _constrained_config(name, N, "sparse", updates)
+            t0, c0 = time.perf_counter(), time.process_time()
+            result = run_experiment(cfg)
+            out["long_runs"][f"{name} N={N}"] = {
+                "updates": updates,
+                "status": result.status.value,
+                "message": result.message,
+                "run_s": time.perf_counter() - t0,
+                "run_cpu_s": time.process_time() - c0,
+                "final_error": result.error_history[-1],
+                "load_average": os.getloadavg(),
+            }
     return out
 
 
@@ -1150,10 +1178,11 @@ def report_markdown(report: dict[str, Any]) -> str:
             "setup s",
             "update median ms",
             "update best ms",
+            "update CPU ms",
             "max diff u",
             "max diff G u",
         ),
-        _row(*["---"] * 7),
+        _row(*["---"] * 8),
     ]
     for case, row in con["update"].items():
         for solver, v in row.items():
@@ -1167,6 +1196,7 @@ def report_markdown(report: dict[str, Any]) -> str:
                     f"{v['setup_s']:.3f}",
                     f"{v['update_median_s'] * 1e3:.2f}",
                     f"{v['update_best_s'] * 1e3:.2f}",
+                    f"{v['update_cpu_s'] * 1e3:.2f}",
                     f"{diffs[0]:.1e}",
                     f"{diffs[1]:.1e}",
                 )
@@ -1187,6 +1217,24 @@ def report_markdown(report: dict[str, Any]) -> str:
                 f"{row['sparse']['run_s']:.3f}",
                 row["daqp"]["status"],
                 row["sparse"]["status"],
+            )
+        )
+    lines += [
+        "",
+        "Long trials, solver sparse, whole runs (trial simulation and everything else included):",
+        "",
+        _row("case", "updates", "status", "run s", "run CPU s", "load"),
+        _row(*["---"] * 6),
+    ]
+    for case, row in con.get("long_runs", {}).items():
+        lines.append(
+            _row(
+                case,
+                row["updates"],
+                row["status"],
+                f"{row['run_s']:.2f}",
+                f"{row['run_cpu_s']:.2f}",
+                f"{row['load_average'][0]:.1f}",
             )
         )
     qp, rp = report["ilc_qp_update"], report["reproduce_paper"]

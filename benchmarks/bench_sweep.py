@@ -106,12 +106,17 @@ def _throughput(workers: int, points: int, trials: int) -> dict:
                 "ilctrack.sweeps.spec",
             ):
                 client.run(importlib.import_module, module)
+            cpu_before = client.run(time.process_time)  # each worker process's CPU seconds
+            client_cpu = time.process_time()
             start = time.perf_counter()
             outcome = run_sweep(
                 sweep, Path(tmp) / "sweep", scheduler=cluster.scheduler_address, figures=False
             )
             elapsed = time.perf_counter() - start
+            client_cpu = time.process_time() - client_cpu
+            cpu_after = client.run(time.process_time)
     assert outcome.computed == points, outcome.statuses
+    worker_cpu = sorted(cpu_after[w] - cpu_before[w] for w in cpu_before)
     return {
         "workers": workers,
         "points": points,
@@ -123,6 +128,12 @@ def _throughput(workers: int, points: int, trials: int) -> dict:
             sum(row["wall_time_s"] for row in outcome.rows) / (workers * elapsed), 3
         ),
         "statuses": outcome.statuses,
+        # CPU seconds, which the machine's load changes little (wall seconds it multiplies):
+        # the workers' (the points, their tasks' overhead) and the client's (scheduling,
+        # storing rows, the table)
+        "worker_cpu_s": [round(c, 3) for c in worker_cpu],
+        "cpu_per_point_s": round(sum(worker_cpu) / points, 4),
+        "client_cpu_s": round(client_cpu, 3),
     }
 
 
@@ -156,12 +167,23 @@ def main() -> None:
                 "speedup_2_over_1_command": round(
                     command[1]["points_per_s"] / command[0]["points_per_s"], 3
                 ),
+                # on two idle cores the sweep takes the busier worker's CPU seconds: the
+                # speed-up the work and its split allow, whatever the load now
+                "speedup_2_over_1_cpu_bound": round(
+                    sum(warm[0]["worker_cpu_s"]) / max(warm[1]["worker_cpu_s"]), 3
+                ),
             }
         )
     report["load_average_after"] = round(os.getloadavg()[0], 2)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
     for grid in report["grids"]:
+        one, two = grid["warm"]
+        print(
+            f"{grid['points']} points, CPU: {one['cpu_per_point_s'] * 1e3:.0f} ms a point, "
+            f"workers {one['worker_cpu_s']} s (1) and {two['worker_cpu_s']} s (2): "
+            f"{grid['speedup_2_over_1_cpu_bound']:.2f}x on two idle cores"
+        )
         for kind in ("warm", "command"):
             one, two = grid[kind]
             print(
