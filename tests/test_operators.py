@@ -30,9 +30,10 @@ def random_model(seed, n, m, p, dt=0.05) -> DiscreteStateSpace:
     return StateSpace(A, B, C).discretize(dt)
 
 
-@pytest.mark.parametrize("N", [1, 2, 37, 100, SHORT, SHORT + 1, 1000, 3001])
+@pytest.mark.parametrize("N", [1, 2, 37, 100, SHORT, SHORT + 1, 1000, 3001, 5000, 70_000])
 def test_block_propagation_equals_the_recursion(N):
-    # up to SHORT: the plain loop itself; above: blocks
+    # up to SHORT: the plain loop itself; above: blocks, their starts in blocks again past
+    # SHORT blocks (5000: two levels, 70,000: three)
     rng = np.random.default_rng(N)
     model = random_model(N, 5, 2, 3)
     u, x0 = rng.normal(size=(N, 2)), rng.normal(size=5)

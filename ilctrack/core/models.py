@@ -132,8 +132,11 @@ class DiscreteStateSpace:
 
 
 # Samples per block of :func:`propagate`: the within-block products cost N L (n + m) n
-# flops, the sequential part N / L small products; 64 balances them for the sizes here.
-BLOCK = 64
+# flops, the block starts are a recursion of N / L steps run by propagate itself (in blocks
+# again). Measured at N = 100,000 on the paper's plant (CPU ms, one BLAS thread): L = 8:
+# 10.0, 16: 9.8, 24: 11.0, 32: 10.8, 64: 12.4 (with the starts in a Python loop, as before:
+# 19.2); 16 also at N = 1000 and 10,000.
+BLOCK = 16
 # Up to this many samples, simulation and Markov parameters use the plain recursion, the
 # same floating-point operations in the same order as ever: the paper's N = 100 runs keep
 # their numbers bit for bit. A whole-trial lifted map, one matrix-vector product, is 12x
@@ -154,11 +157,14 @@ def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np
 
     In blocks of ``L = BLOCK`` samples: within a block every state is a fixed linear map of
     the block's first state and inputs, ``x_{bL+j} = A^j x_{bL} + sum_{i<j} A^{j-1-i} B
-    u_{bL+i}`` (one matrix product for all blocks at once); only the block-start states
-    run sequentially, ``x_{(b+1)L} = A^L x_{bL} + T_L u_b``. It is the same recursion
-    (rounding apart; a test holds it to the sample-by-sample loop), 32x faster than a
-    Python loop over samples at N = 100,000 (``make bench``, bench.md). Up to ``SHORT``
-    samples, the plain recursion, bit for bit the loop over samples (:func:`_recursion`).
+    u_{bL+i}`` (one matrix product for all blocks at once); the block-start states are
+    the recursion ``x_{(b+1)L} = A^L x_{bL} + T_L u_b`` of N / L steps, run by this function
+    again (in blocks once there are more than ``SHORT`` of them). It is the same recursion
+    (rounding apart; a test holds it to the sample-by-sample loop to 1e-12), about 50x
+    faster than a Python loop over samples at N = 100,000 (``make bench``, bench.md). Up to
+    ``SHORT`` samples, the plain recursion, bit for bit the loop over samples
+    (:func:`_recursion`). The result may be the leading rows of a slightly longer array
+    (whole blocks).
     """
     u = np.asarray(u, dtype=float)
     N, m = u.shape
@@ -185,15 +191,20 @@ def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np
     lag = np.arange(L)[:, None] - np.arange(L)[None, :]
     T = impulse[np.clip(lag, 0, None)] * (lag >= 0)[:, :, None, None]  # (L, L, n, m)
     T = T.transpose(0, 2, 1, 3).reshape(L * n, L * m)
-    forced = ub.reshape(blocks, L * m) @ T.T  # (blocks, L n)
-    starts = np.empty((blocks + 1, n))
-    starts[0] = x0
-    AL, last = Apow[-1], forced[:, (L - 1) * n :]
-    for b in range(blocks):
-        starts[b + 1] = AL @ starts[b] + last[b]
-    states = forced.reshape(blocks, L, n) + np.einsum("jkl,bl->bjk", Apow, starts[:-1])
-    x[1:] = states.reshape(blocks * L, n)[:N]
-    return x
+    # the states are written where they are returned: x holds whole blocks, its first
+    # N + 1 rows are the answer
+    x = np.empty((blocks * L + 1, n))
+    x[0] = x0
+    forced = x[1:].reshape(blocks, L * n)
+    np.matmul(ub.reshape(blocks, L * m), T.T, out=forced)  # (blocks, L n)
+    # the block starts are themselves x_{b+1} = A^L x_b + f_b, a recursion of `blocks`
+    # steps: run by this same function (in blocks again past SHORT of them: at N = 100,000,
+    # 1563 block starts in 25 blocks, instead of 1563 Python steps, 4 of 19 ms measured)
+    starts = propagate(Apow[-1], np.eye(n), forced[:, (L - 1) * n :], x0)
+    # x_{bL+j+1} = forced + A^{j+1} x_{bL}: one product for every block (an einsum took
+    # ten times as long), added in place
+    forced += starts[:-1] @ Apow.reshape(L * n, n).T
+    return x[: N + 1]
 
 
 def _recursion(A: np.ndarray, B: np.ndarray, u: np.ndarray, x: np.ndarray) -> None:
