@@ -685,9 +685,10 @@ def bench_constrained(repeats: int = 3) -> dict[str, Any]:
     """Constrained ILC (configs/constrained_rate.yaml: box, rate and output limits; and
     configs/constrained.yaml: the box, R = S = 0) without collocation, at N = 100, 1000,
     10,000: one update (the QP on trial 3 of a run, limits active) by each solver, set up
-    once and interleaved, with the setup time and the largest |du| difference to the first
-    solver; and whole 10-update runs of daqp against sparse, the crossover behind
-    ``solver: auto`` (ilctrack.core.constrained_qp.DENSE_MAX_INPUTS)."""
+    once and interleaved, with the setup time, wall and CPU seconds and the largest |du|
+    difference to the first solver; whole 10-update runs of daqp against sparse, the
+    crossover behind ``solver: auto`` (ilctrack.core.constrained_qp.DENSE_MAX_INPUTS); and
+    whole sparse runs at N = 1000 and 10,000 with their status (never ``inaccurate``)."""
     from ilctrack.core.constrained_qp import DENSE_MAX_INPUTS
 
     solvers_at = {
