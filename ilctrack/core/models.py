@@ -160,7 +160,7 @@ def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np
     u_{bL+i}`` (one matrix product for all blocks at once); the block-start states are
     the recursion ``x_{(b+1)L} = A^L x_{bL} + T_L u_b`` of N / L steps, run by this function
     again (in blocks once there are more than ``SHORT`` of them). It is the same recursion
-    (rounding apart; a test holds it to the sample-by-sample loop to 1e-12), about 50x
+    (rounding apart; a test holds it to the sample-by-sample loop to 1e-12), over 100x
     faster than a Python loop over samples at N = 100,000 (``make bench``, bench.md). Up to
     ``SHORT`` samples, the plain recursion, bit for bit the loop over samples
     (:func:`_recursion`). The result may be the leading rows of a slightly longer array
@@ -169,9 +169,9 @@ def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np
     u = np.asarray(u, dtype=float)
     N, m = u.shape
     n = A.shape[0]
-    x = np.empty((N + 1, n))
-    x[0] = x0
     if N <= SHORT:  # short: the plain recursion, the paper's rounding (see SHORT)
+        x = np.empty((N + 1, n))
+        x[0] = x0
         _recursion(np.asarray(A, dtype=float), np.asarray(B, dtype=float), u, x)
         return x
     L = BLOCK
@@ -199,7 +199,8 @@ def propagate(A: np.ndarray, B: np.ndarray, u: np.ndarray, x0: np.ndarray) -> np
     np.matmul(ub.reshape(blocks, L * m), T.T, out=forced)  # (blocks, L n)
     # the block starts are themselves x_{b+1} = A^L x_b + f_b, a recursion of `blocks`
     # steps: run by this same function (in blocks again past SHORT of them: at N = 100,000,
-    # 1563 block starts in 25 blocks, instead of 1563 Python steps, 4 of 19 ms measured)
+    # 6250 block starts in 391 blocks, whose starts run in the plain recursion after one
+    # more level; a Python loop over the starts took 4 of the 19 ms with blocks of 64)
     starts = propagate(Apow[-1], np.eye(n), forced[:, (L - 1) * n :], x0)
     # x_{bL+j+1} = forced + A^{j+1} x_{bL}: one product for every block (an einsum took
     # ten times as long), added in place
