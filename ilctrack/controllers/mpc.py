@@ -19,6 +19,15 @@ inactive and binding; on the paper's setup they differ by 1e-13, so its numbers 
 ones cvxpy gave. The default is condensed so that a 1,000-step trial takes milliseconds
 and `make reproduce-paper` seconds.
 
+On a nonlinear nominal model (``kind: ode``, :mod:`ilctrack.core.nonlinear_mpc`) the same
+cost and bounds are solved with the model's RK4 step in place of ``A``, ``B``, ``C``:
+``condensed`` is then successive linearisation (each step the stages linearised along the
+previous step's prediction shifted by one, an LTV condensing, one box QP; ``passes``
+re-linearisations), ``nlp`` the nonlinear program by multiple shooting and IPOPT (the
+reference the default is tested against; on a linear model it solves the linear MPC's
+QP, a cross-check). ``cvxpy`` needs a linear model. A linear ``kind: ode`` model is a
+``DiscreteStateSpace`` by then and takes the linear path.
+
 Output feedback (``observer:``, condensed backend or cvxpy): the MPC sees only the
 measured outputs, noise included, and acts on the estimate of a steady-state Kalman filter
 on the nominal model (:mod:`ilctrack.core.observers`; the noise covariances are the config's
@@ -31,7 +40,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from functools import cached_property
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 from pydantic import Field
@@ -63,6 +72,7 @@ class KalmanConfig(Schema):
 class MPCConfig(ScoredConfig):
     """Receding-horizon MPC on the nominal model (paper eq. 19-24)."""
 
+    nonlinear_nominal: ClassVar[bool] = True  # see ScoredConfig: nonlinear MPC below
     kind: Literal["mpc"] = "mpc"
     horizon: Integer = Field(20, ge=1, description="Prediction horizon in steps.")
     iterations: Integer = Field(
@@ -71,12 +81,23 @@ class MPCConfig(ScoredConfig):
     Q: Weight = Field(10.0, description="Output-error weight (noutputs x noutputs), eq. 21.")
     R: Weight = Field(0.1, description="Input weight (ninputs x ninputs), eq. 22.")
     solver: SolverName = Field("clarabel", description="cvxpy solver (backend: cvxpy only).")
-    backend: Literal["condensed", "cvxpy"] = Field(
+    backend: Literal["condensed", "cvxpy", "nlp"] = Field(
         "condensed",
         description="condensed: the condensed QP built once, the unconstrained solution or "
         "DAQP per step (the trajectory of cvxpy's within 1e-6; its speed against cvxpy: "
-        "`make bench`, results/bench/bench.md); cvxpy: the problem through cvxpy and `solver` "
-        "(the reference).",
+        "`make bench`, results/bench/bench.md); on a nonlinear nominal model, successive "
+        "linearisation along the last prediction and one condensed QP per pass; cvxpy: the "
+        "problem through cvxpy and `solver` (the reference, linear models); nlp: the "
+        "nonlinear program by multiple shooting and IPOPT (CasADi), warm-started (the "
+        "reference on a nonlinear model; on a linear one it solves the same QP).",
+    )
+    passes: Integer = Field(
+        1,
+        ge=1,
+        le=50,
+        description="Successive-linearisation passes per step (nonlinear nominal model, "
+        "backend condensed): each re-linearises along the model's trajectory under the last "
+        "solution and solves again (Gauss-Newton); more passes approach the nlp backend.",
     )
     observer: KalmanConfig | None = Field(
         None,
@@ -150,12 +171,25 @@ class MPC:
 
 
 def check(params: Config, problem: TrackingProblem) -> None:
+    if problem.linearised and params.backend == "cvxpy":
+        raise ValueError(
+            "controller.backend: cvxpy solves the MPC of a linear model, and the nominal "
+            "model (kind: ode) is nonlinear: use condensed (successive linearisation) or nlp"
+        )
+    if params.passes > 1 and not (problem.linearised and params.backend == "condensed"):
+        raise ValueError(
+            "controller.passes: only the successive-linearisation MPC (a nonlinear nominal "
+            f"model, backend condensed) re-linearises; with backend {params.backend} on "
+            f"this {'nonlinear' if problem.linearised else 'linear'} model remove it"
+        )
     if params.horizon > problem.N:
         raise ValueError(
             f"controller.horizon: {params.horizon} steps exceeds the trial, N = {problem.N}"
         )
     check_weight(params.Q, (problem.nominal.noutputs,), "controller.Q")
     check_weight(params.R, (problem.nominal.ninputs,), "controller.R")
+    if params.observer is not None and problem.linearised:
+        raise ValueError("controller.observer: not yet on a nonlinear nominal model")
     if params.observer is not None:
         kalman(params.observer, problem.nominal, "controller.observer")
 
@@ -273,10 +307,46 @@ class MPCLoop:
         return policy
 
 
+def nonlinear_policy(params: Config, problem: TrackingProblem) -> Policy:
+    """The state-feedback MPC on the nominal model through :mod:`ilctrack.core.nonlinear_mpc`:
+    successive linearisation (backend condensed, a nonlinear model) or the NLP (backend nlp,
+    either model)."""
+    from ilctrack.core import nonlinear_mpc  # casadi: imported where it is used
+
+    model = problem.nominal
+    common = dict(
+        reference=problem.reference,
+        x0=problem.x0,
+        horizon=params.horizon,
+        Q=weight_matrix(params.Q, model.noutputs),
+        R=weight_matrix(params.R, model.ninputs),
+        input_limits=problem.input_limits,
+    )
+    if params.backend == "nlp":
+        return nonlinear_mpc.NonlinearProgramMPC(model, **common)
+    return nonlinear_mpc.SuccessiveLinearisationMPC(model, passes=params.passes, **common)
+
+
+def _no_linear_gain() -> np.ndarray:
+    raise ValueError(
+        "controller: the MPC on a nonlinear nominal model (or backend nlp) is not a linear "
+        "controller: no first-move gain K"
+    )
+
+
 def mpc_loop(params: Config, problem: TrackingProblem) -> MPCLoop:
     model = problem.nominal
     Q = weight_matrix(params.Q, model.noutputs)
     R = weight_matrix(params.R, model.ninputs)
+    if problem.linearised or params.backend == "nlp":
+        policy = nonlinear_policy(params, problem)
+        if problem.linearised and params.observer is not None:
+            raise ValueError("controller.observer: not yet on a nonlinear nominal model")
+        estimator = None
+        if params.observer is not None:
+            L = kalman(params.observer, model, "controller.observer")
+            estimator = KalmanEstimator(model.A, model.B, model.C, L, problem.x0)
+        return MPCLoop(policy, _no_linear_gain, estimator, problem.input_limits)
     if params.backend == "condensed":
         policy = CondensedMPC(problem, horizon=params.horizon, Q=Q, R=R)
         qp = policy.qp

@@ -146,3 +146,39 @@ class CondensedQP:
         if flag <= 0:
             raise SolverFailure(what, _DAQP_STATUS.get(flag, SolveStatus.ERROR), f"DAQP {flag}")
         return np.asarray(U)
+
+
+def solve_box_qp(
+    W: np.ndarray, g: np.ndarray, limits: tuple[float, float] | None, what: str = "MPC step"
+) -> tuple[np.ndarray, bool]:
+    """``argmin_U 1/2 U^T W U - g^T U`` s.t. ``lo <= U <= hi`` for a Hessian that changes
+    every call (the successive-linearisation MPC, :mod:`ilctrack.core.nonlinear_mpc`):
+    the unconstrained minimiser ``W^{-1} g`` (Cholesky) when it lies inside the bounds, else
+    DAQP set up on this ``W`` (cold: the Hessian is new). Returns ``(U, used_daqp)``;
+    SolverFailure when ``W`` is not positive definite or DAQP fails. The same fast exit and
+    solver as :class:`CondensedQP`, which keeps its factor and DAQP model across steps."""
+    W = (W + W.T) / 2
+    try:
+        L = np.linalg.cholesky(W)
+    except np.linalg.LinAlgError as exc:
+        detail = "the QP Hessian is not positive definite"
+        raise SolverFailure(what, SolveStatus.ERROR, detail) from exc
+    U = scipy.linalg.cho_solve((L, True), g, check_finite=False)
+    if limits is None:
+        return U, False
+    lo, hi = float(limits[0]), float(limits[1])
+    if lo <= _min(U) and _max(U) <= hi:  # a NaN fails both tests
+        return U, False
+    if not np.isfinite(U).all():
+        return np.full(U.shape, np.nan), False
+    import daqp
+
+    size = U.shape[0]
+    model = daqp.Model()
+    empty = np.zeros((0, size))
+    model.setup(W, -np.asarray(g, float), empty, np.full(size, hi), np.full(size, lo))
+    model.settings = {"primal_tol": 1e-10}
+    U, _, flag, _ = model.solve()
+    if flag <= 0:
+        raise SolverFailure(what, _DAQP_STATUS.get(flag, SolveStatus.ERROR), f"DAQP {flag}")
+    return np.asarray(U), True

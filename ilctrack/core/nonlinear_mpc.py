@@ -1,0 +1,329 @@
+"""MPC on a nonlinear nominal model (``kind: ode``): successive linearisation, and the NLP.
+
+The problem is the linear MPC's (paper eq. 19-22, :mod:`ilctrack.core.qp`) with the
+nominal model's discrete ZOH RK4 step ``x_{t+1} = F(x_t, u_t)`` and output
+``y_t = h(x_{t+1})`` (:class:`ilctrack.core.nonlinear.DiscreteOde`) in place of ``A``, ``B``,
+``C``. At step k, from the measured state ``x_0 = x_k``::
+
+    min_U  sum_{t=0..H-1} |r_{k+t} - h(x_{t+1})|_Q^2 + |u_t|_R^2
+    s.t.   x_{t+1} = F(x_t, u_t),  u_min <= u_t <= u_max
+
+**Successive linearisation** (:class:`SuccessiveLinearisationMPC`, the default): each stage
+is linearised at a point ``(xb_t, ub_t)`` of the previous step's prediction shifted by
+one (Diehl, Bock and Schloeder 2005, the real-time iteration's shift; Gros et al. 2020,
+"From linear to nonlinear MPC: bridging the gap via the real-time iteration", sec. 4)::
+
+    x_{t+1} ~ A_t x_t + B_t u_t + c_t,    c_t = F(xb_t, ub_t) - A_t xb_t - B_t ub_t
+    y_t     ~ C_t x_{t+1} + d_t,          d_t = h(xp_t) - C_t xp_t,  xp_t = F(xb_t, ub_t)
+
+with ``A_t = dF/dx``, ``B_t = dF/du`` at ``(xb_t, ub_t)`` and ``C_t = dh/dx`` at ``xp_t``
+(so ``C_t A_t``, ``C_t B_t`` are the exact Jacobians of ``h(F(x, u))``): the H stages are
+one mapped CasADi call (``Function.map``). Condensing the LTV model from the measured
+``x_0`` (:func:`ltv_condense`) gives ``Y = Gamma U + y_free``, and the step is the condensed
+QP of the linear MPC with a Hessian that changes every step,
+``W = Gamma^T Qbar Gamma + Rbar``, ``g = Gamma^T Qbar (r - y_free)``, solved by
+:func:`ilctrack.core.qp.solve_box_qp` (the unconstrained minimiser when inside the bounds,
+DAQP otherwise). ``passes > 1`` re-linearises along the nonlinear model's own trajectory
+under the last solution and solves again (a Gauss-Newton / SQP step each pass); its fixed
+point is a stationary point of the NLP above, so many passes reach the NLP's solution.
+At a trial's first step the linearisation is along the model's trajectory under a zero
+input. On a linear model every ``A_t, B_t, C_t`` is the model's, ``c_t = d_t = 0``, and
+the step is the linear MPC's (a test holds them to 1e-9).
+
+**The NLP** (:class:`NonlinearProgramMPC`, ``backend: nlp``, the reference): the problem
+above by multiple shooting (the states of the horizon are variables, ``F`` the shooting
+map), solved by IPOPT through CasADi's ``nlpsol`` with an exact Hessian, warm-started from
+the previous step's solution shifted by one. Built once; each step sets the parameters
+(the measured state and the reference window).
+
+Solver outcomes are data: a QP or IPOPT failure raises
+:class:`~ilctrack.core.solve.SolverFailure` (the run ends ``solver_failed`` with the trials so
+far); a non-finite measured state or a prediction that escapes to non-finite values gives a
+non-finite input (the run ends ``diverged``).
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from ilctrack.core.qp import solve_box_qp
+from ilctrack.core.solve import SolverFailure, SolveStatus
+
+
+def ltv_condense(
+    A: np.ndarray,
+    B: np.ndarray,
+    c: np.ndarray,
+    C: np.ndarray,
+    d: np.ndarray,
+    x0: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Condense the affine LTV model ``x_{t+1} = A_t x_t + B_t u_t + c_t``, ``y_t = C_t
+    x_{t+1} + d_t`` over ``H`` steps from ``x_0``.
+
+    ``A`` ``(H, n, n)``, ``B`` ``(H, n, m)``, ``c`` ``(H, n)``, ``C`` ``(H, p, n)``, ``d``
+    ``(H, p)``, ``x0`` ``(n,)``. Returns ``(Gamma, y_free, Gamma_x, x_free)`` with the lifted
+    outputs ``Y = Gamma U + y_free`` (``Gamma`` ``(H p, H m)``, ``y_free`` ``(H p,)``) and
+    states ``X = Gamma_x U + x_free`` (``X`` = ``x_1 ... x_H`` flattened, ``Gamma_x`` ``(H n,
+    H m)``), ``U`` = ``u_0 ... u_{H-1}`` flattened time-major (:mod:`ilctrack.core.signals`).
+
+    ``Gamma_x``'s block (t, i) is ``A_t ... A_{i+1} B_i`` for ``i <= t`` (zero above):
+    block row t is ``A_t`` times block row t - 1, with ``B_t`` in its diagonal block.
+    """
+    H, n, m = B.shape
+    Gx = np.zeros((H, n, H * m))
+    xf = np.empty((H, n))
+    x = x0
+    for t in range(H):  # the free response x_{t+1} = A_t x_t + c_t, and the block rows
+        x = A[t] @ x + c[t]
+        xf[t] = x
+        if t:
+            Gx[t] = A[t] @ Gx[t - 1]
+        Gx[t, :, t * m : (t + 1) * m] = B[t]
+    Gamma_x = Gx.reshape(H * n, H * m)
+    # outputs: y_t = C_t x_{t+1} + d_t, the block diagonal of C_t applied block row by row
+    Gamma = np.matmul(C, Gx).reshape(-1, H * m)
+    y_free = (np.einsum("tpn,tn->tp", C, xf) + d).reshape(-1)
+    return Gamma, y_free, Gamma_x, xf.reshape(H * n)
+
+
+class _Horizon:
+    """What both nonlinear MPCs share: the model, the reference windows of a trial (held
+    at the last sample past its end) and the weights."""
+
+    def __init__(self, model, reference, x0, horizon, Q, R, input_limits) -> None:
+        self.model, self.horizon = model, int(horizon)
+        self.Q, self.R = np.asarray(Q, float), np.asarray(R, float)
+        self.limits = input_limits
+        self.x0 = np.asarray(x0, float)
+        H = self.horizon
+        self._window = np.vstack([reference, np.repeat(reference[-1:], H, 0)])
+        self.n, self.m, self.p = model.nstates, model.ninputs, model.noutputs
+
+    def window(self, k: int) -> np.ndarray:
+        """The reference samples ``r_{k} ... r_{k+H-1}`` ``(H, p)`` the outputs of step k's
+        horizon (``y_t = h(x_{t+1})``, the sample at (k + t + 1) dt) are scored against."""
+        return self._window[k : k + self.horizon]
+
+
+def _casadi_step(model) -> tuple[ca.Function, ca.Function]:
+    """``(F, H)``: the discrete step ``(x, u) -> x_next`` and the output ``x -> y`` of a
+    :class:`~ilctrack.core.nonlinear.DiscreteOde`, or of a linear
+    :class:`~ilctrack.core.models.DiscreteStateSpace` written as CasADi Functions."""
+    if hasattr(model, "F"):
+        return model.F, model.H
+    x = ca.SX.sym("x", model.nstates)
+    u = ca.SX.sym("u", model.ninputs)
+    F = ca.Function("F", [x, u], [ca.DM(model.A) @ x + ca.DM(model.B) @ u], ["x", "u"], ["x_next"])
+    Hf = ca.Function("H", [x], [ca.DM(model.C) @ x], ["x"], ["y"])
+    return F, Hf
+
+
+class SuccessiveLinearisationMPC(_Horizon):
+    """The successive-linearisation MPC of the module docstring, as a policy
+    ``u_k = policy(k, x_k)`` (:class:`ilctrack.core.protocol.Policy`).
+
+    ``model``: the nominal :class:`~ilctrack.core.nonlinear.DiscreteOde` (or a linear
+    ``DiscreteStateSpace``); ``reference`` ``(N, p)``; ``Q`` ``(p, p)``, ``R`` ``(m, m)``;
+    ``passes``: linearisations (and QPs) per step. ``last_prediction`` holds the step's
+    predicted inputs ``(H, m)`` and states ``x_1 ... x_H`` ``(H, n)``."""
+
+    def __init__(
+        self, model, *, reference, x0, horizon, Q, R, input_limits=None, passes: int = 1
+    ) -> None:
+        super().__init__(model, reference, x0, horizon, Q, R, input_limits)
+        H, n, m = self.horizon, self.n, self.m
+        self.passes = int(passes)
+        F, Hf = _casadi_step(model)
+        x, u, z = ca.SX.sym("x", n), ca.SX.sym("u", m), ca.SX.sym("z", n)
+        output_jacobian = ca.Function("dH", [z], [Hf(z), ca.jacobian(Hf(z), z)])
+        xp = F(x, u)
+        yp, Cp = output_jacobian(xp)
+        stage = ca.Function("stage", [x, u], [xp, ca.jacobian(xp, x), ca.jacobian(xp, u), yp, Cp])
+        # the H stages in one call (outputs concatenated horizontally, block t in columns t)
+        self._stages = stage.map(H)
+        self._rollout = F.mapaccum("rollout", H)
+        self._Qbar = np.kron(np.eye(H), self.Q)
+        self._Rbar = np.kron(np.eye(H), self.R)
+        self.last_prediction: tuple[np.ndarray, np.ndarray] | None = None
+        self.qp_solves = 0  # steps that needed DAQP (a bound active)
+
+    def reset(self) -> None:
+        """A trial starts from the zero-input linearisation, not the last trial's."""
+        self.last_prediction = None
+
+    def linearisation(self, xb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``(A, B, c, C, d)`` of the stages linearised at ``xb`` ``(H, n)``, ``ub`` ``(H, m)``
+        (module docstring): one mapped CasADi call."""
+        H, n, m, p = self.horizon, self.n, self.m, self.p
+        xp, A, B, yp, C = self._stages(xb.T, ub.T)
+        xp = np.asarray(xp).T  # (H, n)
+        A = np.asarray(A).reshape(n, H, n).transpose(1, 0, 2)
+        B = np.asarray(B).reshape(n, H, m).transpose(1, 0, 2)
+        C = np.asarray(C).reshape(p, H, n).transpose(1, 0, 2)
+        c = xp - np.einsum("tij,tj->ti", A, xb) - np.einsum("tij,tj->ti", B, ub)
+        d = np.asarray(yp).T - np.einsum("tij,tj->ti", C, xp)
+        return A, B, c, C, d
+
+    def rollout(self, x0: np.ndarray, ub: np.ndarray) -> np.ndarray:
+        """The states ``x_0 ... x_{H-1}`` ``(H, n)`` of the model from ``x0`` under ``ub``."""
+        X = np.asarray(self._rollout(x0, ub.T)).T  # x_1 ... x_H
+        return np.vstack([x0[None, :], X[:-1]])
+
+    def plan(self, k: int, x0: np.ndarray) -> np.ndarray:
+        """The optimal input sequence ``(H, m)`` of step k from the state ``x0``."""
+        H, m = self.horizon, self.m
+        r = self.window(k).reshape(-1)
+        if self.last_prediction is None:
+            ub = np.zeros((H, m))
+            xb = self.rollout(x0, ub)
+        else:  # the previous step's prediction, shifted by one (the last sample repeated)
+            U_prev, X_prev = self.last_prediction
+            ub = np.vstack([U_prev[1:], U_prev[-1:]])
+            xb = np.vstack([x0[None, :], X_prev[:-1]])
+        for j in range(self.passes):
+            if j > 0:  # re-linearise along the model's own trajectory under the last U
+                ub = U.reshape(H, m)  # noqa: F821 - set by the pass before
+                xb = self.rollout(x0, ub)
+            A, B, c, C, d = self.linearisation(xb, ub)
+            Gamma, y_free, Gamma_x, x_free = ltv_condense(A, B, c, C, d, x0)
+            F = Gamma.T @ self._Qbar
+            W = F @ Gamma + self._Rbar
+            g = F @ (r - y_free)
+            U, used_daqp = solve_box_qp(W, g, self.limits, f"nonlinear MPC step {k}")
+            self.qp_solves += used_daqp
+        X = (Gamma_x @ U + x_free).reshape(H, self.n)
+        U = U.reshape(H, m)
+        self.last_prediction = (U, X)
+        return U
+
+    def __call__(self, k: int, measurement: np.ndarray) -> np.ndarray:
+        x0 = np.asarray(measurement, float)
+        if not np.all(np.isfinite(x0)):
+            return np.full(self.m, np.nan)
+        with np.errstate(all="ignore"):
+            U = self.plan(k, x0)
+        if not np.all(np.isfinite(U)):
+            self.last_prediction = None
+        return U[0]
+
+
+IPOPT_OPTIONS = {
+    "print_time": False,
+    "ipopt.print_level": 0,
+    "ipopt.sb": "yes",  # no banner
+    "ipopt.tol": 1e-10,
+    "ipopt.acceptable_tol": 1e-10,
+    "ipopt.constr_viol_tol": 1e-10,
+    "ipopt.max_iter": 500,
+    "ipopt.mu_strategy": "adaptive",
+    "expand": True,  # the MX graph as one SX expression: faster evaluations (measured)
+}
+
+
+class NonlinearProgramMPC(_Horizon):
+    """The NLP of the module docstring by multiple shooting and IPOPT, as a policy.
+
+    Variables ``w = [x_0, u_0, x_1, u_1, ..., u_{H-1}, x_H]``; parameters ``[x_k; r]``
+    (the measured state, the lifted reference window); constraints ``x_0 = x_k`` and
+    ``x_{t+1} = F(x_t, u_t)``. Built once; each step warm-starts IPOPT from the previous
+    step's primal and dual solution shifted by one. ``last_stats`` is IPOPT's last
+    ``stats()``."""
+
+    def __init__(self, model, *, reference, x0, horizon, Q, R, input_limits=None) -> None:
+        super().__init__(model, reference, x0, horizon, Q, R, input_limits)
+        H, n, m, p = self.horizon, self.n, self.m, self.p
+        F, Hf = _casadi_step(model)
+        X = [ca.MX.sym(f"x{t}", n) for t in range(H + 1)]
+        U = [ca.MX.sym(f"u{t}", m) for t in range(H)]
+        P = ca.MX.sym("p", n + H * p)
+        xk, r = P[:n], ca.reshape(P[n:], p, H)
+        Qm, Rm = ca.DM(self.Q), ca.DM(self.R)
+        cost = 0
+        gaps = [X[0] - xk]
+        for t in range(H):
+            x_next = F(X[t], U[t])
+            gaps.append(X[t + 1] - x_next)
+            e = r[:, t] - Hf(X[t + 1])
+            cost = cost + ca.bilin(Qm, e, e) + ca.bilin(Rm, U[t], U[t])
+        w = []
+        for t in range(H):
+            w += [X[t], U[t]]
+        w.append(X[H])
+        nlp = {"x": ca.vertcat(*w), "p": P, "f": cost, "g": ca.vertcat(*gaps)}
+        self._solver = ca.nlpsol("mpc_nlp", "ipopt", nlp, IPOPT_OPTIONS)
+        size = H * (n + m) + n
+        self._size = size
+        self._lbw, self._ubw = np.full(size, -np.inf), np.full(size, np.inf)
+        u_index = np.concatenate([t * (n + m) + n + np.arange(m) for t in range(H)])
+        x_index = np.setdiff1d(np.arange(size), u_index)
+        self._u_index, self._x_index = u_index, x_index
+        if input_limits is not None:
+            self._lbw[u_index], self._ubw[u_index] = input_limits
+        self._ng = (H + 1) * n
+        self._warm: dict | None = None
+        self.last_stats: dict | None = None
+
+    def reset(self) -> None:
+        self._warm = None
+
+    def _shifted(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The warm start: the previous solution shifted by one stage (the last repeated),
+        or, at a trial's first step, the model's trajectory under a zero input."""
+        n, m, H = self.n, self.m, self.horizon
+        if self._warm is None:
+            F, _ = _casadi_step(self.model)
+            w, x = np.zeros(self._size), x0
+            for t in range(H):
+                w[t * (n + m) : t * (n + m) + n] = x
+                x = np.asarray(F(x, np.zeros(m))).reshape(-1)
+            w[H * (n + m) :] = x
+            return w, np.zeros(self._size), np.zeros(self._ng)
+        w, lam_x, lam_g = (self._warm[key] for key in ("w", "lam_x", "lam_g"))
+        stage = n + m
+        w_s = np.concatenate([w[stage:], w[-stage:]])  # x_1 u_1 ... x_H, then u_{H-1} x_H
+        lx = np.concatenate([lam_x[stage:], lam_x[-stage:]])
+        lg = np.concatenate([lam_g[n:], lam_g[-n:]])
+        w_s[:n] = x0
+        return w_s, lx, lg
+
+    def plan(self, k: int, x0: np.ndarray) -> np.ndarray:
+        """The optimal input sequence ``(H, m)`` of step k from the state ``x0``;
+        SolverFailure unless IPOPT converged."""
+        w0, lam_x0, lam_g0 = self._shifted(x0)
+        params = np.concatenate([x0, self.window(k).reshape(-1)])
+        solution = self._solver(
+            x0=w0,
+            p=params,
+            lbx=self._lbw,
+            ubx=self._ubw,
+            lbg=np.zeros(self._ng),
+            ubg=np.zeros(self._ng),
+            lam_x0=lam_x0,
+            lam_g0=lam_g0,
+        )
+        stats = self._solver.stats()
+        self.last_stats = stats
+        if not stats.get("success", False):
+            self._warm = None
+            raise SolverFailure(
+                f"nonlinear MPC step {k} (IPOPT)",
+                SolveStatus.INACCURATE
+                if "Maximum" in str(stats.get("return_status"))
+                else SolveStatus.ERROR,
+                str(stats.get("return_status")),
+            )
+        w = np.asarray(solution["x"]).reshape(-1)
+        self._warm = {
+            "w": w,
+            "lam_x": np.asarray(solution["lam_x"]).reshape(-1),
+            "lam_g": np.asarray(solution["lam_g"]).reshape(-1),
+        }
+        return w[self._u_index].reshape(self.horizon, self.m)
+
+    def __call__(self, k: int, measurement: np.ndarray) -> np.ndarray:
+        x0 = np.asarray(measurement, float)
+        if not np.all(np.isfinite(x0)):
+            return np.full(self.m, np.nan)
+        return self.plan(k, x0)[0]
