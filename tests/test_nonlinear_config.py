@@ -372,7 +372,10 @@ def test_g_at_is_the_derivative_of_the_nominal_lifted_map():
 @pytest.mark.parametrize(
     "change, fragment",
     [
-        ({"controller": {"kind": "mpc"}}, "nominal: MPC needs a linear nominal model"),
+        (
+            {"controller": {"kind": "mpc_offset_free"}},
+            "nominal: Offset-free MPC needs a linear nominal model",
+        ),
         (
             {
                 "controller": {"kind": "ilc_qp", "init": "dc"},

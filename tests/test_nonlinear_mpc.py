@@ -1,0 +1,349 @@
+"""MPC on a nonlinear nominal model (ilctrack.core.nonlinear_mpc, issue 18).
+
+Each number is derived another way: the LTV condensing against a finite-difference Jacobian
+of the model's predicted outputs and against the affine recursion run step by step; the
+successive-linearisation MPC on a linear model against the linear condensed MPC; the
+successive-linearisation closed loop against the NLP backend (IPOPT) on a pendulum and a
+two-link arm that are not in the repository; the NLP on a linear model against the
+condensed QP. Bad combinations are one line and exit 2.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+import ilctrack
+from ilctrack.cli.app import app
+from ilctrack.config.load import validate
+from ilctrack.controllers.mpc import CondensedMPC
+from ilctrack.core.models import DiscreteStateSpace
+from ilctrack.core.nonlinear import OdeModel
+from ilctrack.core.nonlinear_mpc import (
+    NonlinearProgramMPC,
+    SuccessiveLinearisationMPC,
+    ltv_condense,
+)
+from ilctrack.core.problem import TrackingProblem
+from ilctrack.experiment.runner import RunStatus
+
+runner = CliRunner()
+
+# -- models not in the repository --------------------------------------------------------
+
+# a damped pendulum on a cart-free pivot with a cubic spring (Duffing-like), two inputs
+DUFFING = OdeModel.from_expressions(
+    states=["p", "v", "s"],
+    inputs=["f1", "f2"],
+    parameters={"k": 2.0, "c": 0.3, "a": 1.5, "tau": 0.2},
+    dynamics={"p": "v", "v": "f1 - k*p - a*p**3 - c*v + s", "s": "(f2 - s)/tau + 0.2*sin(p)"},
+    outputs={"pos": "p", "mix": "p + 0.5*tanh(s)"},
+    field="model",
+)
+
+
+def pendulum(parameters: dict) -> dict:
+    return {
+        "kind": "ode",
+        "states": ["theta", "omega"],
+        "inputs": ["tau"],
+        "parameters": parameters,
+        "dynamics": {
+            "theta": "omega",
+            "omega": "(tau - b*omega - m*g*l*sin(theta)) / (m*l**2)",
+        },
+        "outputs": {"angle": "theta"},
+    }
+
+
+def pendulum_mpc(controller: dict, *, limits=(-3.0, 3.0), duration=2.0) -> dict:
+    """A pendulum not in the repository (l = 0.7 m, m = 0.6 kg) under MPC on a model with
+    the mass 20 % light and the damping wrong, swinging to 1.0 rad (sin is 16 % below)."""
+    plant = {"m": 0.6, "l": 0.7, "b": 0.05, "g": 9.81}
+    return {
+        "name": "pendulum_mpc_test",
+        "dt": 0.025,
+        "duration": duration,
+        "plant": pendulum(plant),
+        "nominal": pendulum({**plant, "m": 0.48, "b": 0.08}),
+        "reference": {
+            "kind": "waypoints",
+            "points": [[0.0], [1.0], [1.0], [0.2]],
+            "times": [0.0, 0.8, 1.4, duration],
+        },
+        "input_limits": list(limits) if limits is not None else None,
+        "controller": {"kind": "mpc", "horizon": 15, "Q": 50.0, "R": 0.02, **controller},
+    }
+
+
+ARM_DEFINITIONS = {
+    "M11": "(m1 + m2)*l1**2 + m2*l2**2 + 2*m2*l1*l2*cos(q2)",
+    "M12": "m2*l2**2 + m2*l1*l2*cos(q2)",
+    "M22": "m2*l2**2",
+    "hc": "m2*l1*l2*sin(q2)",
+    "r1": "tau1 + hc*(2*w1*w2 + w2**2) - (m1 + m2)*g*l1*cos(q1) - m2*g*l2*cos(q1 + q2)"
+    " - b*w1 - fc*tanh(w1/v0)",
+    "r2": "tau2 - hc*w1**2 - m2*g*l2*cos(q1 + q2) - b*w2 - fc*tanh(w2/v0)",
+    "det": "M11*M22 - M12**2",
+}
+
+
+def arm(parameters: dict, substeps: int | None = None) -> dict:
+    model = {
+        "kind": "ode",
+        "states": ["q1", "q2", "w1", "w2"],
+        "inputs": ["tau1", "tau2"],
+        "parameters": parameters,
+        "definitions": ARM_DEFINITIONS,
+        "dynamics": {
+            "q1": "w1",
+            "q2": "w2",
+            "w1": "(M22*r1 - M12*r2) / det",
+            "w2": "(M11*r2 - M12*r1) / det",
+        },
+        "outputs": {"joint1": "q1", "joint2": "q2"},
+    }
+    if substeps is not None:
+        model["substeps"] = substeps
+    return model
+
+
+def arm_mpc(controller: dict, duration: float = 0.6) -> dict:
+    """The arm of configs/arm_ilc_qp.yaml with other links, masses and friction (not in the
+    repository), from a bent pose, the model's payload 25 % light; substeps fixed at 8 so
+    that the NLP reference stays quick."""
+    plant = {"m1": 0.8, "m2": 0.9, "l1": 0.45, "l2": 0.35, "g": 9.81}
+    plant |= {"b": 0.15, "fc": 0.2, "v0": 0.1}
+    nominal = {**plant, "m2": 0.675, "b": 0.1, "fc": 0.1}
+    return {
+        "name": "arm_mpc_test",
+        "dt": 0.01,
+        "duration": duration,
+        "plant": arm(plant, substeps=8),
+        "nominal": arm(nominal, substeps=8),
+        "x0": [-1.2, 0.3, 0.0, 0.0],
+        "reference": {
+            "kind": "waypoints",
+            "points": [[-1.2, 0.3], [-0.9, 0.6], [-0.9, 0.6]],
+            "times": [0.0, 0.35, duration],
+        },
+        "input_limits": [-12.0, 12.0],
+        "controller": {"kind": "mpc", "horizon": 12, "Q": 100.0, "R": 0.001, **controller},
+    }
+
+
+# -- the LTV condensing -------------------------------------------------------------------
+
+
+def predicted_outputs(model, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """The model's outputs over the horizon under ``U`` ``(H, m)``, flattened."""
+    return model.simulate(U, x0)[1].reshape(-1)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_condensing_is_the_jacobian_of_the_predicted_outputs(seed):
+    rng = np.random.default_rng(seed)
+    model = DUFFING.discretize(0.05, substeps=6)
+    H = 9
+    policy = SuccessiveLinearisationMPC(
+        model, reference=np.zeros((H, 2)), x0=np.zeros(3), horizon=H, Q=np.eye(2), R=np.eye(2)
+    )
+    x0 = rng.normal(scale=0.8, size=3)
+    ub = rng.normal(scale=1.5, size=(H, 2))
+    xb = policy.rollout(x0, ub)  # a consistent trajectory: the model's own from x0
+    Gamma, y_free, Gamma_x, x_free = ltv_condense(*policy.linearisation(xb, ub), x0)
+    # the affine model is exact at the point it was made
+    assert np.abs(Gamma @ ub.reshape(-1) + y_free - predicted_outputs(model, x0, ub)).max() < 1e-12
+    states = model.simulate(ub, x0)[0][1:].reshape(-1)
+    assert np.abs(Gamma_x @ ub.reshape(-1) + x_free - states).max() < 1e-12
+    # Gamma against central differences of the nonlinear prediction, column by column
+    eps = 1e-6
+    fd = np.empty_like(Gamma)
+    for j in range(H * 2):
+        step = np.zeros(H * 2)
+        step[j] = eps
+        plus = predicted_outputs(model, x0, (ub.reshape(-1) + step).reshape(H, 2))
+        minus = predicted_outputs(model, x0, (ub.reshape(-1) - step).reshape(H, 2))
+        fd[:, j] = (plus - minus) / (2 * eps)
+    assert np.abs(Gamma - fd).max() < 1e-7 * max(1.0, np.abs(Gamma).max())
+    blocks = Gamma.reshape(H, 2, H, 2)
+    assert all(np.all(blocks[t, :, i] == 0) for t in range(H) for i in range(t + 1, H))
+
+
+def test_condensing_of_a_shifted_trajectory_is_the_affine_recursion():
+    """Along a trajectory that is not the model's (the shifted prediction, measured x0
+    elsewhere), the condensed prediction is the LTV recursion with its residuals c_t, d_t
+    run step by step."""
+    rng = np.random.default_rng(7)
+    model = DUFFING.discretize(0.05, substeps=4)
+    H, n, m = 6, 3, 2
+    policy = SuccessiveLinearisationMPC(
+        model, reference=np.zeros((H, 2)), x0=np.zeros(n), horizon=H, Q=np.eye(2), R=np.eye(2)
+    )
+    xb, ub = rng.normal(size=(H, n)), rng.normal(size=(H, m))
+    A, B, c, C, d = policy.linearisation(xb, ub)
+    # each stage's residuals make it exact at its own point
+    for t in range(H):
+        x_next = model.step(xb[t], ub[t])
+        assert np.allclose(A[t] @ xb[t] + B[t] @ ub[t] + c[t], x_next, atol=1e-12)
+        assert np.allclose(C[t] @ x_next + d[t], model.output(x_next), atol=1e-12)
+    x0, U = rng.normal(size=n), rng.normal(size=(H, m))
+    Gamma, y_free, _, _ = ltv_condense(A, B, c, C, d, x0)
+    x, y = x0, []
+    for t in range(H):
+        x = A[t] @ x + B[t] @ U[t] + c[t]
+        y.append(C[t] @ x + d[t])
+    assert np.abs(Gamma @ U.reshape(-1) + y_free - np.concatenate(y)).max() < 1e-12
+
+
+# -- on a linear model: the linear MPC ------------------------------------------------------
+
+
+def linear_problem(rng, limits):
+    """A random stable continuous plant (3 states, 2 inputs, 2 outputs), ZOH at 0.1 s."""
+    from ilctrack.core.models import StateSpace
+
+    A = rng.normal(size=(3, 3))
+    A -= (np.max(np.linalg.eigvals(A).real) + 0.5) * np.eye(3)
+    model = StateSpace(A=A, B=rng.normal(size=(3, 2)), C=rng.normal(size=(2, 3))).discretize(0.1)
+    t = model.dt * np.arange(1, 61)
+    reference = np.column_stack([np.sin(t), 0.5 * np.cos(2 * t)])
+    x0 = np.array([0.4, -0.3, 0.2])
+    return TrackingProblem(nominal=model, reference=reference, x0=x0, input_limits=limits)
+
+
+def closed_loop(policy, model: DiscreteStateSpace, x0, N: int):
+    policy.reset()
+    x, inputs = np.array(x0, float), []
+    for k in range(N):
+        u = policy(k, x)
+        inputs.append(u)
+        x = model.A @ x + model.B @ u
+    return np.array(inputs)
+
+
+@pytest.mark.parametrize("limits", [None, (-0.4, 0.4)])
+@pytest.mark.parametrize("seed", [3, 4])
+def test_on_a_linear_model_successive_linearisation_is_the_linear_mpc(seed, limits):
+    rng = np.random.default_rng(seed)
+    problem = linear_problem(rng, limits)
+    Q, R = np.diag([3.0, 1.0]), np.diag([0.2, 0.05])
+    linear = CondensedMPC(problem, horizon=8, Q=Q, R=R)
+    forced = SuccessiveLinearisationMPC(
+        problem.nominal,
+        reference=problem.reference,
+        x0=problem.x0,
+        horizon=8,
+        Q=Q,
+        R=R,
+        input_limits=limits,
+    )
+    u_linear = closed_loop(linear, problem.nominal, problem.x0, problem.N)
+    u_forced = closed_loop(forced, problem.nominal, problem.x0, problem.N)
+    assert np.abs(u_forced - u_linear).max() < 1e-9
+    if limits is not None:
+        assert forced.qp_solves > 0  # the bounds did bind: DAQP was exercised
+
+
+@pytest.mark.slow
+def test_nlp_on_a_linear_model_is_the_linear_mpc():
+    rng = np.random.default_rng(5)
+    problem = linear_problem(rng, (-0.4, 0.4))
+    Q, R = np.diag([3.0, 1.0]), np.diag([0.2, 0.05])
+    linear = CondensedMPC(problem, horizon=8, Q=Q, R=R)
+    nlp = NonlinearProgramMPC(
+        problem.nominal,
+        reference=problem.reference,
+        x0=problem.x0,
+        horizon=8,
+        Q=Q,
+        R=R,
+        input_limits=problem.input_limits,
+    )
+    N = 30
+    u_linear = closed_loop(linear, problem.nominal, problem.x0, N)
+    u_nlp = closed_loop(nlp, problem.nominal, problem.x0, N)
+    assert np.abs(u_nlp - u_linear).max() < 1e-6
+
+
+# -- successive linearisation against the NLP, on plants not in the repository ----------------
+
+
+def run_both(data: dict, passes: int):
+    out = {}
+    for backend in ("nlp", "condensed"):
+        controller = {"backend": backend, "iterations": 1}
+        if backend == "condensed":
+            controller["passes"] = passes
+        cfg = validate({**data, "controller": {**data["controller"], **controller}}, "t")
+        result = ilctrack.run(cfg)
+        assert result.status == RunStatus.MAX_ITERATIONS or result.status.value == "completed"
+        out[backend] = result
+    return out["condensed"], out["nlp"]
+
+
+# Measured (this file's plants, max |y_SL - y_NLP| over the trial): the pendulum 8.9e-5 rad
+# with one pass, 6.5e-8 with two, 5.2e-10 with three; the arm (the bounds active, tanh
+# friction) 5.8e-4 rad with one pass, 1.0e-4 with three, 5.6e-7 with eight, 3.5e-10 with 20
+# (Gauss-Newton converges linearly there). Asserted with a margin (docs/nonlinear.md).
+@pytest.mark.slow
+@pytest.mark.parametrize(("passes", "tolerance"), [(1, 2e-4), (3, 1e-8)])
+def test_successive_linearisation_follows_the_nlp_on_a_pendulum(passes, tolerance):
+    sl, nlp = run_both(pendulum_mpc({}), passes)
+    assert np.abs(sl.outputs[0] - nlp.outputs[0]).max() < tolerance
+    low, high = -3.0, 3.0
+    assert nlp.inputs[0].max() > high - 1e-6  # the bound binds: the QP and IPOPT both hold it
+    assert sl.inputs[0].min() >= low - 1e-9 and sl.inputs[0].max() <= high + 1e-9
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("passes", "tolerance"), [(1, 1.5e-3), (20, 1e-8)])
+def test_successive_linearisation_follows_the_nlp_on_a_two_link_arm(passes, tolerance):
+    sl, nlp = run_both(arm_mpc({}), passes)
+    assert np.abs(sl.outputs[0] - nlp.outputs[0]).max() < tolerance
+
+
+# -- the run: statuses, the worked example, bad input -----------------------------------------
+
+
+def test_an_escaping_plant_ends_the_run_with_a_status():
+    """A plant whose state escapes under the MPC (an unstable plant the model thinks is
+    stable, the inputs unbounded): the run ends diverged with the trials so far."""
+    data = pendulum_mpc({}, limits=None)
+    data["plant"]["dynamics"]["omega"] = "40*omega + 100*theta**3 + tau"
+    result = ilctrack.run(validate(data, "t"))
+    assert result.status == RunStatus.DIVERGED
+
+
+def test_worked_example_numbers():
+    """configs/pendulum_mpc.yaml, the numbers quoted in docs/nonlinear.md."""
+    result = ilctrack.run(ilctrack.load_config("configs/pendulum_mpc.yaml"))
+    assert result.error_history[0] == pytest.approx(0.010580, abs=1e-6)
+    assert result.error_history[1] == result.error_history[0]  # MPC does not learn
+
+
+@pytest.mark.parametrize(
+    ("change", "fragment"),
+    [
+        ({"backend": "cvxpy"}, "controller.backend: cvxpy solves the MPC of a linear model"),
+        ({"passes": 3, "backend": "nlp"}, "controller.passes: only the successive"),
+    ],
+)
+def test_bad_combinations_are_one_line_and_exit_2(change, fragment, tmp_path):
+    data = pendulum_mpc(change)
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    out = runner.invoke(app, ["validate", str(path)])
+    assert out.exit_code == 2, out.output
+    lines = [line for line in out.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and fragment in lines[0], out.output
+    assert "Traceback" not in out.output
+
+
+def test_passes_on_a_linear_model_are_refused():
+    out = runner.invoke(app, ["validate", "configs/mpc.yaml", "--set", "controller.passes=2"])
+    assert out.exit_code == 2, out.output
+    assert "controller.passes: only the successive" in out.output
+    assert len(out.output.strip().splitlines()) == 1, out.output
