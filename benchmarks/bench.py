@@ -330,6 +330,86 @@ def bench_nonlinear(repeats: int, N: int = 1000) -> dict[str, Any]:
     return out
 
 
+def _arm_mpc_config(substeps: int | None, backend: str, jit: bool = False) -> ExperimentConfig:
+    """configs/arm_ilc_qp.yaml at dt 5 ms under MPC (horizon 20), the nominal model's RK4
+    substeps ``substeps`` (None: the default rule, 25 here)."""
+    import yaml
+
+    data = yaml.safe_load(Path("configs/arm_ilc_qp.yaml").read_text())
+    data["dt"] = 0.005
+    if substeps is not None:
+        data["nominal"]["substeps"] = substeps
+    data["controller"] = {"kind": "mpc", "horizon": 20, "Q": 100.0, "R": 0.001}
+    data["controller"] |= {"backend": backend, "iterations": 1}
+    if jit:
+        data["controller"]["jit"] = True
+    return validate(data, "bench:arm_mpc")
+
+
+def _settled(cfg: ExperimentConfig, steps: int):
+    """The MPC policy of ``cfg`` after ``steps`` closed-loop steps on the plant (its warm
+    start the run's), the state it stands at, and the build seconds."""
+    experiment = build_experiment(cfg)
+    start = time.perf_counter()
+    policy = make_law(cfg).start()[0]
+    built = time.perf_counter() - start
+    plant, x = experiment.plant_model, np.array(experiment.plant_x0)
+    policy.reset()
+    for k in range(steps):
+        x = plant.step(x, policy(k, x))
+    return policy, x, built, experiment.problem.nominal.substeps
+
+
+def bench_nonlinear_mpc(repeats: int = 5, settle_steps: int = 60) -> dict[str, Any]:
+    """The arm (configs/arm_ilc_qp.yaml) at dt 5 ms, horizon 20: one step of the
+    successive-linearisation MPC (and where its time goes: the mapped linearisation of the
+    20 stages, the LTV condensing, the QP) beside one step of the NLP backend (IPOPT, warm),
+    each taken after ``settle_steps`` closed-loop steps on the plant. With the default RK4
+    substeps (25), with 2, and with 2 and the linearisation compiled (jit)."""
+    from ilctrack.core.nonlinear_mpc import jit_compiler, ltv_condense
+    from ilctrack.core.qp import solve_box_qp
+
+    out: dict[str, Any] = {"dt": 0.005, "horizon": 20, "load_before": list(os.getloadavg())}
+    nlp_steps: dict[int | None, Timing] = {}
+    variants = [(None, False), (2, False)] + ([(2, True)] if jit_compiler() else [])
+    for substeps, jit in variants:
+        cfg = _arm_mpc_config(substeps, "condensed", jit)
+        sl, x, built, row_substeps = _settled(cfg, settle_steps)
+        row: dict[str, Any] = {"substeps": row_substeps, "jit": jit, "build_s": built}
+        k = settle_steps
+        U, X = sl.last_prediction
+        xb = np.vstack([x[None, :], X[:-1]])
+        ub = np.vstack([U[1:], U[-1:]])
+        parts = sl.linearisation(xb, ub)
+        Gamma, y_free, _, _ = ltv_condense(*parts, x)
+        r = sl.window(k).reshape(-1)
+
+        def qp(Gamma=Gamma, y_free=y_free, r=r, sl=sl) -> None:
+            solve_box_qp(*sl.qp_terms(Gamma, y_free, r), sl.limits)
+
+        fast = measure_many(
+            {
+                "sl_step": lambda sl=sl, x=x, k=k: sl(k, x),
+                "linearisation": lambda sl=sl, xb=xb, ub=ub: sl.linearisation(xb, ub),
+                "condensing": lambda parts=parts, x=x: ltv_condense(*parts, x),
+                "qp": qp,
+            },
+            repeats,
+        )
+        row |= {name: asdict(t) for name, t in fast.items()}
+        if substeps not in nlp_steps:
+            nlp, x_nlp, _, _ = _settled(_arm_mpc_config(substeps, "nlp"), settle_steps)
+            nlp_steps[substeps] = measure(
+                lambda nlp=nlp, x=x_nlp, k=k: nlp(k, x), repeats, warmup=False
+            )
+        row["nlp_step"] = asdict(nlp_steps[substeps])
+        row["nlp_over_sl"] = ratio(nlp_steps[substeps], fast["sl_step"])
+        name = "default" if substeps is None else f"substeps_{substeps}"
+        out[name + ("_jit" if jit else "")] = row
+    out["load_after"] = list(os.getloadavg())
+    return out
+
+
 def bench_lqr_gain(repeats: int) -> dict[str, Any]:
     cfg = paper("ilc_lqr")
     problem, _ = build(cfg)
@@ -1217,11 +1297,44 @@ def report_markdown(report: dict[str, Any]) -> str:
             for kind in ("lifted", "operator")
         ),
         "",
+        *(_nonlinear_mpc_markdown(report["nonlinear_mpc"]) if "nonlinear_mpc" in report else []),
         *([bench_session.markdown(report["learn_step"]), ""] if "learn_step" in report else []),
         f"load average at the end: {os.getloadavg()}; bench time {report['bench_wall_s']:.0f} s",
         "",
     ]
     return "\n".join(lines)
+
+
+def _nonlinear_mpc_markdown(nl: dict[str, Any]) -> list[str]:
+    def us(timing: dict[str, Any]) -> str:
+        return f"{timing['median_s'] * 1e6:.0f} us"
+
+    rows = [
+        _row(
+            f"{row['substeps']}{' (jit)' if row['jit'] else ''}",
+            *(us(row[name]) for name in ("sl_step", "linearisation", "condensing", "qp")),
+            f"{row['nlp_step']['median_s'] * 1e3:.1f} ms",
+            f"{row['nlp_over_sl']['median']:.3g}",
+        )
+        for row in nl.values()
+        if isinstance(row, dict)
+    ]
+    return [
+        f"## MPC on a nonlinear model: the arm at dt {nl['dt'] * 1e3:g} ms, "
+        f"horizon {nl['horizon']}",
+        "",
+        "Successive linearisation (one step, and its parts) against the NLP backend (IPOPT, "
+        "warm); goal: a step below 200 us.",
+        "",
+        "| RK4 substeps | SL step | linearisation (mapped) | condensing | QP | NLP step "
+        "| NLP / SL |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        f"load average before / after: {_load_text(nl['load_before'])} / "
+        f"{_load_text(nl['load_after'])}",
+        "",
+    ]
 
 
 def bench_experiments(repeats: int, budget_s: float = 10.0) -> dict[str, Any]:
@@ -1391,6 +1504,7 @@ def main(argv: list[str] | None = None) -> int:
     report["ilc_qp_update"] = bench_ilc_qp(args.repeats)
     report["lqr_gain"] = bench_lqr_gain(args.repeats)
     report["nonlinear"] = bench_nonlinear(args.repeats)
+    report["nonlinear_mpc"] = bench_nonlinear_mpc(args.repeats)
     report["lqr_svd_vs_dare"] = bench_lqr_svd_vs_dare()
     report["norm_optimal_update"] = bench_norm_optimal_update()
     report["ilc_scaling"] = bench_ilc_scaling()

@@ -24,6 +24,7 @@ from ilctrack.core.nonlinear import OdeModel
 from ilctrack.core.nonlinear_mpc import (
     NonlinearProgramMPC,
     SuccessiveLinearisationMPC,
+    jit_compiler,
     ltv_condense,
 )
 from ilctrack.core.problem import TrackingProblem
@@ -346,4 +347,20 @@ def test_passes_on_a_linear_model_are_refused():
     out = runner.invoke(app, ["validate", "configs/mpc.yaml", "--set", "controller.passes=2"])
     assert out.exit_code == 2, out.output
     assert "controller.passes: only the successive" in out.output
+    assert len(out.output.strip().splitlines()) == 1, out.output
+
+
+@pytest.mark.skipif(jit_compiler() is None, reason="no C compiler for CasADi's JIT")
+def test_the_compiled_linearisation_gives_the_same_run():
+    plain = ilctrack.run(validate(pendulum_mpc({"iterations": 1}, duration=1.6), "t"))
+    compiled = ilctrack.run(
+        validate(pendulum_mpc({"iterations": 1, "jit": True}, duration=1.6), "t")
+    )
+    assert np.abs(compiled.outputs[0] - plain.outputs[0]).max() < 1e-10
+
+
+def test_jit_on_a_linear_model_is_refused():
+    out = runner.invoke(app, ["validate", "configs/mpc.yaml", "--set", "controller.jit=true"])
+    assert out.exit_code == 2, out.output
+    assert "controller.jit: only the successive" in out.output
     assert len(out.output.strip().splitlines()) == 1, out.output

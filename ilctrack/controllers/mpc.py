@@ -99,6 +99,12 @@ class MPCConfig(ScoredConfig):
         "backend condensed): each re-linearises along the model's trajectory under the last "
         "solution and solves again (Gauss-Newton); more passes approach the nlp backend.",
     )
+    jit: bool = Field(
+        False,
+        description="Compile the linearisation of the horizon to machine code (CasADi's JIT "
+        "through the system C compiler, gcc; nonlinear nominal model, backend condensed): "
+        "about a second more at start, steps several times faster (`make bench`).",
+    )
     observer: KalmanConfig | None = Field(
         None,
         description="Output feedback: a Kalman filter on the nominal model estimates the "
@@ -182,6 +188,19 @@ def check(params: Config, problem: TrackingProblem) -> None:
             f"model, backend condensed) re-linearises; with backend {params.backend} on "
             f"this {'nonlinear' if problem.linearised else 'linear'} model remove it"
         )
+    if params.jit and not (problem.linearised and params.backend == "condensed"):
+        raise ValueError(
+            "controller.jit: only the successive-linearisation MPC (a nonlinear nominal "
+            "model, backend condensed) is compiled; remove it"
+        )
+    if params.jit:
+        from ilctrack.core.nonlinear_mpc import jit_compiler
+
+        if jit_compiler() is None:
+            raise ValueError(
+                "controller.jit: no C compiler (gcc) on this machine for CasADi's JIT; "
+                "remove jit (the steps are then evaluated by CasADi's virtual machine)"
+            )
     if params.horizon > problem.N:
         raise ValueError(
             f"controller.horizon: {params.horizon} steps exceeds the trial, N = {problem.N}"
@@ -324,7 +343,9 @@ def nonlinear_policy(params: Config, problem: TrackingProblem) -> Policy:
     )
     if params.backend == "nlp":
         return nonlinear_mpc.NonlinearProgramMPC(model, **common)
-    return nonlinear_mpc.SuccessiveLinearisationMPC(model, passes=params.passes, **common)
+    return nonlinear_mpc.SuccessiveLinearisationMPC(
+        model, passes=params.passes, jit=params.jit, **common
+    )
 
 
 def _no_linear_gain() -> np.ndarray:

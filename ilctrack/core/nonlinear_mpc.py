@@ -69,23 +69,25 @@ def ltv_condense(
     H m)``), ``U`` = ``u_0 ... u_{H-1}`` flattened time-major (:mod:`ilctrack.core.signals`).
 
     ``Gamma_x``'s block (t, i) is ``A_t ... A_{i+1} B_i`` for ``i <= t`` (zero above):
-    block row t is ``A_t`` times block row t - 1, with ``B_t`` in its diagonal block.
+    block row t is ``A_t`` times block row t - 1 (only its nonzero columns), with ``B_t``
+    in its diagonal block; the free response rides along as one more column. (Measured
+    against one block-triangular solve of the whole recursion: this is faster at H = 20.)
     """
     H, n, m = B.shape
-    Gx = np.zeros((H, n, H * m))
-    xf = np.empty((H, n))
-    x = x0
-    for t in range(H):  # the free response x_{t+1} = A_t x_t + c_t, and the block rows
-        x = A[t] @ x + c[t]
-        xf[t] = x
-        if t:
-            Gx[t] = A[t] @ Gx[t - 1]
-        Gx[t, :, t * m : (t + 1) * m] = B[t]
-    Gamma_x = Gx.reshape(H * n, H * m)
+    # Z[t] = [x_free_{t+1} | Gamma_x block row t]
+    Z = np.zeros((H, n, 1 + H * m))
+    Z[0, :, 0] = A[0] @ x0 + c[0]
+    Z[0, :, 1 : 1 + m] = B[0]
+    for t in range(1, H):
+        k = 1 + t * m  # the columns that are nonzero in row t - 1
+        np.matmul(A[t], Z[t - 1, :, :k], out=Z[t, :, :k])
+        Z[t, :, 0] += c[t]
+        Z[t, :, k : k + m] = B[t]
     # outputs: y_t = C_t x_{t+1} + d_t, the block diagonal of C_t applied block row by row
-    Gamma = np.matmul(C, Gx).reshape(-1, H * m)
-    y_free = (np.einsum("tpn,tn->tp", C, xf) + d).reshape(-1)
-    return Gamma, y_free, Gamma_x, xf.reshape(H * n)
+    CZ = np.matmul(C, Z)  # (H, p, 1 + H m)
+    Gamma = CZ[:, :, 1:].reshape(-1, H * m)
+    y_free = (CZ[:, :, 0] + d).reshape(-1)
+    return Gamma, y_free, Z[:, :, 1:].reshape(-1, H * m), Z[:, :, 0].reshape(-1)
 
 
 class _Horizon:
@@ -120,17 +122,46 @@ def _casadi_step(model) -> tuple[ca.Function, ca.Function]:
     return F, Hf
 
 
+# CasADi's JIT through the system C compiler (its "shell" compiler, gcc): the stage
+# function compiled once at build (about a second for the arm at 2 RK4 substeps), its
+# evaluation about 6x faster than CasADi's virtual machine (benchmarks/bench.py).
+JIT_OPTIONS = {
+    "jit": True,
+    "compiler": "shell",
+    "jit_cleanup": True,
+    "jit_options": {"flags": ["-O1"], "verbose": False},
+}
+
+
+def jit_compiler() -> str | None:
+    """The C compiler CasADi's JIT would call (gcc), or None when there is none."""
+    import shutil
+
+    return shutil.which("gcc")
+
+
 class SuccessiveLinearisationMPC(_Horizon):
     """The successive-linearisation MPC of the module docstring, as a policy
     ``u_k = policy(k, x_k)`` (:class:`ilctrack.core.protocol.Policy`).
 
     ``model``: the nominal :class:`~ilctrack.core.nonlinear.DiscreteOde` (or a linear
     ``DiscreteStateSpace``); ``reference`` ``(N, p)``; ``Q`` ``(p, p)``, ``R`` ``(m, m)``;
-    ``passes``: linearisations (and QPs) per step. ``last_prediction`` holds the step's
+    ``passes``: linearisations (and QPs) per step; ``jit``: compile the stage function
+    (:data:`JIT_OPTIONS`). ``last_prediction`` holds the step's
     predicted inputs ``(H, m)`` and states ``x_1 ... x_H`` ``(H, n)``."""
 
     def __init__(
-        self, model, *, reference, x0, horizon, Q, R, input_limits=None, passes: int = 1
+        self,
+        model,
+        *,
+        reference,
+        x0,
+        horizon,
+        Q,
+        R,
+        input_limits=None,
+        passes: int = 1,
+        jit: bool = False,
     ) -> None:
         super().__init__(model, reference, x0, horizon, Q, R, input_limits)
         H, n, m = self.horizon, self.n, self.m
@@ -140,11 +171,11 @@ class SuccessiveLinearisationMPC(_Horizon):
         output_jacobian = ca.Function("dH", [z], [Hf(z), ca.jacobian(Hf(z), z)])
         xp = F(x, u)
         yp, Cp = output_jacobian(xp)
-        stage = ca.Function("stage", [x, u], [xp, ca.jacobian(xp, x), ca.jacobian(xp, u), yp, Cp])
+        outputs = [xp, ca.jacobian(xp, x), ca.jacobian(xp, u), yp, Cp]
+        stage = ca.Function("stage", [x, u], outputs, JIT_OPTIONS if jit else {})
         # the H stages in one call (outputs concatenated horizontally, block t in columns t)
         self._stages = stage.map(H)
         self._rollout = F.mapaccum("rollout", H)
-        self._Qbar = np.kron(np.eye(H), self.Q)
         self._Rbar = np.kron(np.eye(H), self.R)
         self.last_prediction: tuple[np.ndarray, np.ndarray] | None = None
         self.qp_solves = 0  # steps that needed DAQP (a bound active)
@@ -165,6 +196,16 @@ class SuccessiveLinearisationMPC(_Horizon):
         c = xp - np.einsum("tij,tj->ti", A, xb) - np.einsum("tij,tj->ti", B, ub)
         d = np.asarray(yp).T - np.einsum("tij,tj->ti", C, xp)
         return A, B, c, C, d
+
+    def qp_terms(
+        self, Gamma: np.ndarray, y_free: np.ndarray, r: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(W, g)`` of the condensed QP ``1/2 U^T W U - g^T U``: ``W = Gamma^T Qbar Gamma
+        + Rbar``, ``g = Gamma^T Qbar (r - y_free)``; Qbar applied block by block (it is
+        block diagonal), not as the ``(H p, H p)`` matrix."""
+        H, p = self.horizon, self.p
+        QGamma = np.matmul(self.Q, Gamma.reshape(H, p, -1)).reshape(H * p, -1)
+        return Gamma.T @ QGamma + self._Rbar, QGamma.T @ (r - y_free)
 
     def rollout(self, x0: np.ndarray, ub: np.ndarray) -> np.ndarray:
         """The states ``x_0 ... x_{H-1}`` ``(H, n)`` of the model from ``x0`` under ``ub``."""
@@ -188,9 +229,7 @@ class SuccessiveLinearisationMPC(_Horizon):
                 xb = self.rollout(x0, ub)
             A, B, c, C, d = self.linearisation(xb, ub)
             Gamma, y_free, Gamma_x, x_free = ltv_condense(A, B, c, C, d, x0)
-            F = Gamma.T @ self._Qbar
-            W = F @ Gamma + self._Rbar
-            g = F @ (r - y_free)
+            W, g = self.qp_terms(Gamma, y_free, r)
             U, used_daqp = solve_box_qp(W, g, self.limits, f"nonlinear MPC step {k}")
             self.qp_solves += used_daqp
         X = (Gamma_x @ U + x_free).reshape(H, self.n)
