@@ -364,3 +364,82 @@ def test_jit_on_a_linear_model_is_refused():
     assert out.exit_code == 2, out.output
     assert "controller.jit: only the successive" in out.output
     assert len(out.output.strip().splitlines()) == 1, out.output
+
+
+# -- the extended Kalman filter -----------------------------------------------------------
+
+
+def test_the_extended_kalman_filter_on_a_linear_model_is_the_kalman_filter():
+    """A linear model written as equations (its RK4 step is linear: A, B constant): the EKF
+    started at the steady-state covariance gives the steady-state filter's estimates."""
+    from ilctrack.core.observers import (
+        ExtendedKalmanEstimator,
+        KalmanEstimator,
+        kalman_gain,
+    )
+
+    model = OdeModel.from_expressions(
+        states=["a", "b", "c"],
+        inputs=["u"],
+        parameters={"k": 1.3},
+        dynamics={"a": "b", "b": "-k*a - 0.4*b + c + u", "c": "-2*c + 0.5*u"},
+        outputs={"y1": "a + 0.2*c", "y2": "b"},
+        field="model",
+    ).discretize(0.1, substeps=5)
+    rng = np.random.default_rng(11)
+    A, B = (np.asarray(M) for M in model._step_jacobians(np.zeros(3), np.zeros(1)))
+    C = np.asarray(model._output_jacobian(np.zeros(3)))
+    W, V = np.diag([0.02, 0.01, 0.03]), np.diag([0.005, 0.002])
+    L, P = kalman_gain(A, C, W, V)
+    z0 = rng.normal(size=3)
+    kf = KalmanEstimator(A, B, C, L, z0)
+    # step 0 has no measurement: start from the steady-state posterior covariance
+    ekf = ExtendedKalmanEstimator(model, W, V, (np.eye(3) - L @ C) @ P, z0)
+    worst, measurement = 0.0, None
+    for _ in range(60):
+        a, b = kf.correct(measurement), ekf.correct(measurement)
+        worst = max(worst, float(np.abs(a - b).max()))
+        u = rng.normal(size=1)
+        kf.predict(a, u)
+        ekf.predict(b, u)
+        measurement = rng.normal(size=2)
+    assert worst < 1e-12
+    assert np.abs(ekf.P - P).max() < 1e-12 * np.abs(P).max()  # P stays at the fixed point
+
+
+def test_output_feedback_on_an_exact_model_is_the_state_feedback_mpc():
+    """Plant = nominal model, no noise, the estimator started at the true x0: every
+    innovation is zero, so the EKF's estimate is the state and the output-feedback MPC
+    runs the state-feedback trajectory (to rounding)."""
+    data = pendulum_mpc({"iterations": 1}, duration=1.6)
+    data["nominal"] = data["plant"]
+    state = ilctrack.run(validate(data, "t"))
+    observer = {"process_noise": 1e-3, "measurement_noise": 1e-4}
+    data["controller"] = {**data["controller"], "observer": observer}
+    output = ilctrack.run(validate(data, "t"))
+    assert np.abs(output.outputs[0] - state.outputs[0]).max() < 1e-10
+
+
+def test_output_feedback_on_an_unobservable_linearisation_is_refused(tmp_path):
+    data = pendulum_mpc({"observer": {"process_noise": 1e-3, "measurement_noise": 1e-3}})
+    for model in ("plant", "nominal"):  # y = theta^2: dh/dx = 0 at rest, hanging
+        data[model]["outputs"] = {"angle": "theta**2"}
+    path = tmp_path / "unobservable.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    out = runner.invoke(app, ["validate", str(path)])
+    assert out.exit_code == 2, out.output
+    lines = [line for line in out.output.splitlines() if line.strip()]
+    assert (
+        len(lines) == 1 and "controller.observer: the nominal model's linearisation is " in lines[0]
+    )
+    assert "unobservable" in lines[0] and "step 0" in lines[0], lines[0]
+
+
+def test_mpc_ilc_with_the_nlp_backend_is_refused():
+    out = runner.invoke(
+        app,
+        ["validate", "configs/mpc_ilc.yaml", "--set", "controller.mpc.backend=nlp"],
+    )
+    assert out.exit_code == 2, out.output
+    assert "controller.mpc.backend: mpc_ilc learns on the closed loop" in out.output
+    assert len(out.output.strip().splitlines()) == 1, out.output

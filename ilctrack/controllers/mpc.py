@@ -28,12 +28,13 @@ reference the default is tested against; on a linear model it solves the linear 
 QP, a cross-check). ``cvxpy`` needs a linear model. A linear ``kind: ode`` model is a
 ``DiscreteStateSpace`` by then and takes the linear path.
 
-Output feedback (``observer:``, condensed backend or cvxpy): the MPC sees only the
-measured outputs, noise included, and acts on the estimate of a steady-state Kalman filter
-on the nominal model (:mod:`ilctrack.core.observers`; the noise covariances are the config's
-``process_noise`` and ``measurement_noise``). The default, no observer, is the paper's
-full-state MPC. It cannot remove an offset a disturbance or a gain mismatch causes; that
-is ``mpc_offset_free``.
+Output feedback (``observer:``, every backend): the MPC sees only the measured outputs,
+noise included, and acts on the estimate of a steady-state Kalman filter on the nominal
+model (:mod:`ilctrack.core.observers`; the noise covariances are the config's
+``process_noise`` and ``measurement_noise``); on a nonlinear nominal model, of an extended
+Kalman filter (:class:`ilctrack.core.observers.ExtendedKalmanEstimator`). The default, no
+observer, is the paper's full-state MPC. It cannot remove an offset a disturbance or a
+gain mismatch causes; that is ``mpc_offset_free``.
 """
 
 from __future__ import annotations
@@ -49,7 +50,13 @@ from ilctrack.config.schema import Integer, Schema, ScoredConfig, SolverName, We
 from ilctrack.controllers.base import LawDoc, LawSpec, StaticController
 from ilctrack.core.closed_loop import LinearMPC
 from ilctrack.core.numerics import check_weight, weight_matrix
-from ilctrack.core.observers import KalmanEstimator, covariance, kalman_gain
+from ilctrack.core.observers import (
+    ExtendedKalmanEstimator,
+    KalmanEstimator,
+    covariance,
+    kalman_gain,
+    unobservable_step,
+)
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.core.protocol import Policy
 from ilctrack.core.qp import CondensedQP
@@ -177,23 +184,26 @@ class MPC:
 
 
 def check(params: Config, problem: TrackingProblem) -> None:
-    if problem.linearised and params.backend == "cvxpy":
+    # mpc_offset_free checks with this too: its config has no backend, passes or jit
+    backend = getattr(params, "backend", "condensed")
+    passes, jit = getattr(params, "passes", 1), getattr(params, "jit", False)
+    if problem.linearised and backend == "cvxpy":
         raise ValueError(
             "controller.backend: cvxpy solves the MPC of a linear model, and the nominal "
             "model (kind: ode) is nonlinear: use condensed (successive linearisation) or nlp"
         )
-    if params.passes > 1 and not (problem.linearised and params.backend == "condensed"):
+    if passes > 1 and not (problem.linearised and backend == "condensed"):
         raise ValueError(
             "controller.passes: only the successive-linearisation MPC (a nonlinear nominal "
-            f"model, backend condensed) re-linearises; with backend {params.backend} on "
+            f"model, backend condensed) re-linearises; with backend {backend} on "
             f"this {'nonlinear' if problem.linearised else 'linear'} model remove it"
         )
-    if params.jit and not (problem.linearised and params.backend == "condensed"):
+    if jit and not (problem.linearised and backend == "condensed"):
         raise ValueError(
             "controller.jit: only the successive-linearisation MPC (a nonlinear nominal "
             "model, backend condensed) is compiled; remove it"
         )
-    if params.jit:
+    if jit:
         from ilctrack.core.nonlinear_mpc import jit_compiler
 
         if jit_compiler() is None:
@@ -208,8 +218,8 @@ def check(params: Config, problem: TrackingProblem) -> None:
     check_weight(params.Q, (problem.nominal.noutputs,), "controller.Q")
     check_weight(params.R, (problem.nominal.ninputs,), "controller.R")
     if params.observer is not None and problem.linearised:
-        raise ValueError("controller.observer: not yet on a nonlinear nominal model")
-    if params.observer is not None:
+        extended_kalman(params.observer, problem)
+    elif params.observer is not None:
         kalman(params.observer, problem.nominal, "controller.observer")
 
 
@@ -220,6 +230,42 @@ def kalman(observer: KalmanConfig, model, field: str, W=None) -> np.ndarray:
         W = covariance(observer.process_noise, model.nstates, f"{field}.process_noise")
     V = covariance(observer.measurement_noise, model.noutputs, f"{field}.measurement_noise")
     return kalman_gain(model.A, model.C, W, V, field)[0]
+
+
+def extended_kalman(observer: KalmanConfig, problem: TrackingProblem) -> ExtendedKalmanEstimator:
+    """The extended Kalman filter of ``observer`` on the nonlinear nominal model, started at
+    ``x0`` with the posterior covariance of the steady-state filter of the model's
+    linearisation at ``(x0, u = 0)`` (step 0 has no measurement).
+
+    ValueError("controller.observer: ...") when that linearisation is not detectable, or
+    when the linearisation along the model's trajectory under a zero input (the trajectory
+    known before the run) has a window of ``nstates`` samples from which the state cannot
+    be recovered (:func:`ilctrack.core.observers.unobservable_step`)."""
+    model, field = problem.nominal, "controller.observer"
+    W = covariance(observer.process_noise, model.nstates, f"{field}.process_noise")
+    V = covariance(observer.measurement_noise, model.noutputs, f"{field}.measurement_noise")
+    with np.errstate(all="ignore"):
+        ltv = model.linearise(np.zeros((problem.N, model.ninputs)), problem.x0)
+    estimator = ExtendedKalmanEstimator(model, W, V, np.eye(model.nstates), problem.x0)
+    C_measured = np.stack([np.asarray(estimator._output(x)[1]) for x in ltv.states[:-1]])
+    if not (np.isfinite(ltv.A).all() and np.isfinite(C_measured).all()):
+        raise ValueError(
+            f"{field}: the nominal model's linearisation along its zero-input trajectory from "
+            "x0 is not finite: no extended Kalman filter"
+        )
+    step = unobservable_step(ltv.A, C_measured)
+    if step is not None:
+        raise ValueError(
+            f"{field}: the nominal model's linearisation is unobservable from its outputs "
+            f"along its zero-input trajectory from x0 (the {model.nstates} samples from step "
+            f"{step} do not determine the state): output feedback cannot estimate it"
+        )
+    L, P = kalman_gain(ltv.A[0], C_measured[0], W, V, field)
+    # step 0 has no measurement (observers module docstring): start from the steady-state
+    # filter's posterior covariance, so that the prior of step 1 is its prior P
+    estimator.P0 = (np.eye(model.nstates) - L @ C_measured[0]) @ P
+    estimator.reset()
+    return estimator
 
 
 class CondensedMPC:
@@ -361,10 +407,10 @@ def mpc_loop(params: Config, problem: TrackingProblem) -> MPCLoop:
     R = weight_matrix(params.R, model.ninputs)
     if problem.linearised or params.backend == "nlp":
         policy = nonlinear_policy(params, problem)
-        if problem.linearised and params.observer is not None:
-            raise ValueError("controller.observer: not yet on a nonlinear nominal model")
         estimator = None
-        if params.observer is not None:
+        if problem.linearised and params.observer is not None:
+            estimator = extended_kalman(params.observer, problem)
+        elif params.observer is not None:
             L = kalman(params.observer, model, "controller.observer")
             estimator = KalmanEstimator(model.A, model.B, model.C, L, problem.x0)
         return MPCLoop(policy, _no_linear_gain, estimator, problem.input_limits)

@@ -166,6 +166,11 @@ def _prefixed(error: ValueError, section: str) -> ValueError:
 
 
 def check(params: Config, problem: TrackingProblem) -> None:
+    if getattr(params.mpc, "backend", None) == "nlp":
+        raise ValueError(
+            "controller.mpc.backend: mpc_ilc learns on the closed loop of the MPC as a linear "
+            "controller, and the nlp backend is not one: use condensed (or cvxpy)"
+        )
     try:
         FEEDBACK_MODULES[params.mpc.kind].check(params.mpc, problem)
         loop = feedback(params, problem)

@@ -92,3 +92,83 @@ class KalmanEstimator:
 
     def predict(self, x_hat: np.ndarray, u: np.ndarray) -> None:
         self.z = self.A @ x_hat + self.B @ u
+
+
+class ExtendedKalmanEstimator:
+    """The extended Kalman filter on a nonlinear model (:class:`~ilctrack.core.nonlinear.
+    DiscreteOde`: ``x_{k+1} = F(x_k, u_k) + w_k``, ``m_k = h(x_k) + v_k``), in the current
+    form of :class:`KalmanEstimator` and with its interface (``correct``, ``predict``,
+    ``reset``). With the prior ``z_k``, ``P_k``::
+
+        C_k     = dh/dx(z_k),  L_k = P_k C_k^T (C_k P_k C_k^T + V)^{-1}
+        x^_k    = z_k + L_k (m_k - h(z_k))                       (measurement update)
+        P^_k    = (I - L_k C_k) P_k (I - L_k C_k)^T + L_k V L_k^T    (Joseph form)
+        z_{k+1} = F(x^_k, u_k),  A_k = dF/dx(x^_k, u_k)
+        P_{k+1} = A_k P^_k A_k^T + W                              (time update)
+
+    (Simon, "Optimal State Estimation", 2006, sec. 13.2, the hybrid/discrete EKF.) The mean
+    is propagated through the nonlinear model exactly; the covariance and the gain only to
+    first order (the linearisation at the current estimate), so the filter is not optimal and
+    its covariance is not the error's. ``P0`` is the covariance of ``z0``. On a linear
+    model, with ``P0`` the steady-state filter's prior ``P`` (or its posterior ``(I - L C) P``
+    when step 0 has no measurement, as in the MPC's loop) every ``L_k`` is that filter's
+    ``L``, and the estimates are its estimates (a test holds them to 1e-12).
+    """
+
+    def __init__(self, model, W: np.ndarray, V: np.ndarray, P0: np.ndarray, z0: np.ndarray):
+        import casadi as ca
+
+        self.model, self.W, self.V = model, np.asarray(W, float), np.asarray(V, float)
+        self.P0 = np.asarray(P0, float)
+        self.z0 = np.asarray(z0, dtype=float)
+        x, u = ca.SX.sym("x", model.nstates), ca.SX.sym("u", model.ninputs)
+        x_next, y = model.F(x, u), model.H(x)
+        self._step = ca.Function("ekf_step", [x, u], [x_next, ca.jacobian(x_next, x)])
+        self._output = ca.Function("ekf_output", [x], [y, ca.jacobian(y, x)])
+        self.reset()
+
+    @property
+    def nstates(self) -> int:
+        return self.model.nstates
+
+    def reset(self) -> None:
+        self.z, self.P = self.z0.copy(), self.P0.copy()
+        self._P_post = self.P
+
+    def correct(self, measurement: np.ndarray | None) -> np.ndarray:
+        if measurement is None:
+            self._P_post = self.P
+            return self.z
+        y, C = (np.asarray(v) for v in self._output(self.z))
+        S = C @ self.P @ C.T + self.V
+        try:
+            L = np.linalg.solve(S, C @ self.P).T  # P C^T S^{-1}, S symmetric
+        except np.linalg.LinAlgError:  # an estimate that escaped: the run reports it
+            return np.full(self.nstates, np.nan)
+        I_LC = np.eye(self.nstates) - L @ C
+        self._P_post = I_LC @ self.P @ I_LC.T + L @ self.V @ L.T
+        return self.z + L @ (measurement - y.reshape(-1))
+
+    def predict(self, x_hat: np.ndarray, u: np.ndarray) -> None:
+        x_next, A = (np.asarray(v) for v in self._step(x_hat, u))
+        self.z = x_next.reshape(-1)
+        P = A @ self._P_post @ A.T + self.W
+        self.P = (P + P.T) / 2
+
+
+def unobservable_step(A: np.ndarray, C: np.ndarray, rtol: float = 1e-9) -> int | None:
+    """The first step t at which the LTV model ``x_{t+1} = A_t x_t``, ``m_t = C_t x_t``
+    (``A`` ``(N, n, n)``, ``C`` ``(N, p, n)``) cannot recover ``x_t`` from the ``n``
+    measurements ``m_t ... m_{t+n-1}`` (its observability matrix ``[C_t; C_{t+1} A_t; ...]``
+    has rank below n: its n-th singular value at most ``rtol`` times the largest), or None when
+    every window of the trajectory is observable."""
+    N, n = A.shape[0], A.shape[1]
+    for t in range(max(1, N - n + 1)):
+        rows, transition = [], np.eye(n)
+        for j in range(t, min(t + n, N)):
+            rows.append(C[j] @ transition)
+            transition = A[j] @ transition
+        s = np.linalg.svd(np.vstack(rows), compute_uv=False)
+        if len(s) < n or not s[n - 1] > rtol * s[0]:
+            return t
+    return None
