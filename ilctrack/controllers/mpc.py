@@ -437,7 +437,8 @@ SPEC = LawSpec(
     doc=LawDoc(
         label="MPC",
         summary="receding-horizon MPC on the nominal model (eq. 19-24): full-state feedback, "
-        "or output feedback through a Kalman filter (observer:)",
+        "or output feedback through a Kalman filter (observer:); on a nonlinear model by "
+        "successive linearisation (an extended Kalman filter) or IPOPT (backend: nlp)",
         equation="u_k = first input of argmin sum_j |r - C x|_Q^2 + |u|_R^2 over the horizon",
         model_required="nominal model, every step",
         plant_access="closed loop: the measured state (or, with observer, output) at every step",
