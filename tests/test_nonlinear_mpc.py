@@ -443,3 +443,125 @@ def test_mpc_ilc_with_the_nlp_backend_is_refused():
     assert out.exit_code == 2, out.output
     assert "controller.mpc.backend: mpc_ilc learns on the closed loop" in out.output
     assert len(out.output.strip().splitlines()) == 1, out.output
+
+
+# -- mpc_ilc on a nonlinear nominal model: the closed loop's linearisation ---------------------
+
+
+def mpc_ilc_pendulum(learning: dict, duration: float = 2.0, **mpc) -> dict:
+    data = pendulum_mpc({}, limits=(-6.0, 6.0), duration=duration)
+    inner = {"kind": "mpc", "horizon": 15, "Q": 50.0, "R": 0.02, **mpc}
+    data["controller"] = {
+        "kind": "mpc_ilc",
+        "mpc": inner,
+        "learning": learning,
+        "max_iterations": 6,
+        "tolerance": 1e-5,
+    }
+    return data
+
+
+def closed_loop_problem(data: dict):
+    from ilctrack.controllers import mpc_ilc
+    from ilctrack.experiment.build import build_experiment
+
+    cfg = validate(data, "t")
+    experiment = build_experiment(cfg)
+    loop = mpc_ilc.feedback(cfg.controller, experiment.problem)
+    return mpc_ilc.learned_problem(experiment.problem, loop), experiment.problem
+
+
+def test_closed_loop_linearisation_on_a_linear_model_is_the_linear_closed_loop():
+    """A linear model as a DiscreteOde under the successive-linearisation MPC: its
+    closed loop's LTV model is the LTI closed loop of the MPC's first-move gain
+    (ilctrack.core.closed_loop), whatever the feedforward (no bound active)."""
+    from ilctrack.core.closed_loop import LinearMPC
+    from ilctrack.core.closed_loop import closed_loop as lti_closed_loop
+    from ilctrack.core.nonlinear_mpc import ClosedLoopModel
+    from ilctrack.core.qp import CondensedQP
+
+    model = OdeModel.from_expressions(
+        states=["a", "b"],
+        inputs=["u"],
+        parameters={"k": 2.0},
+        dynamics={"a": "b", "b": "-k*a - 0.3*b + u"},
+        outputs={"y": "a"},
+        field="model",
+    ).discretize(0.05, substeps=4)
+    A, B = (np.asarray(M) for M in model._step_jacobians(np.zeros(2), np.zeros(1)))
+    C = np.asarray(model._output_jacobian(np.zeros(2)))
+    lti = DiscreteStateSpace(A=A, B=B, C=C, dt=0.05)
+    N, H = 40, 10
+    Q, R = np.array([[20.0]]), np.array([[0.1]])
+    reference = np.sin(np.linspace(0, 3, N))[:, None]
+    policy = SuccessiveLinearisationMPC(
+        model, reference=reference, x0=np.zeros(2), horizon=H, Q=Q, R=R
+    )
+    cl = ClosedLoopModel(model, policy)
+    rng = np.random.default_rng(2)
+    ltv = cl.linearise(rng.normal(size=(N, 1)), np.array([0.3, -0.1]))
+    K = CondensedQP(lti, H, Q, R, None).gains(1)[1]
+    expected = lti_closed_loop(lti, LinearMPC(K))
+    assert np.abs(ltv.A - expected.A).max() < 1e-9
+    assert np.abs(ltv.B - expected.B).max() < 1e-12
+    assert np.abs(ltv.C - expected.C).max() < 1e-12
+
+
+@pytest.mark.slow
+def test_closed_loop_linearisation_is_near_the_finite_difference_jacobian():
+    """On the nonlinear pendulum the closed loop's lifted LTV operator is a first-order
+    model (the MPC's linearisation point, which moves with the past states, is held fixed):
+    measured 0.22 % from central differences of the closed-loop simulation in the 2-norm."""
+    from ilctrack.core.ltv import ltv_lifted_operator
+
+    inner, _ = closed_loop_problem(mpc_ilc_pendulum({"kind": "ilc_norm_optimal"}, 1.6))
+    model, N = inner.nominal, inner.N
+    f = 0.3 * np.random.default_rng(0).normal(size=(N, 1))
+    G = ltv_lifted_operator(model.linearise(f, inner.x0), "lifted").matrix
+    eps, fd = 1e-6, np.empty((N, N))
+    for j in range(N):
+        step = np.zeros((N, 1))
+        step[j] = eps
+        plus = model.simulate(f + step, inner.x0)[1]
+        minus = model.simulate(f - step, inner.x0)[1]
+        fd[:, j] = ((plus - minus) / (2 * eps)).reshape(-1)
+    assert np.linalg.norm(G - fd, 2) < 0.01 * np.linalg.norm(fd, 2)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("learning", ["ilc_qp", "ilc_norm_optimal"])
+def test_mpc_ilc_on_a_nonlinear_model_learns_below_plain_mpc(learning):
+    """Measured: MPC alone 0.0294 rad; ILC-QP 0.0026, 4.4e-4, 9.4e-5, 1.9e-5, 4.0e-6
+    (converged at 1e-5), norm-optimal to 3.0e-5 in 6 updates."""
+    result = ilctrack.run(validate(mpc_ilc_pendulum({"kind": learning}), "t"))
+    errors = result.error_history
+    assert errors[0] == pytest.approx(0.029441, abs=1e-5)  # trial 0: plain MPC
+    assert errors[-1] < 5e-5
+    assert all(b < a for a, b in zip(errors, errors[1:], strict=False)), errors
+
+
+@pytest.mark.parametrize(
+    ("change", "fragment"),
+    [
+        ({"observer": {"process_noise": 1e-3}}, "controller.mpc.observer: mpc_ilc on a"),
+        ({"backend": "nlp"}, "controller.mpc.backend: mpc_ilc learns on the closed loop"),
+    ],
+)
+def test_what_mpc_ilc_on_a_nonlinear_model_refuses(change, fragment, tmp_path):
+    data = mpc_ilc_pendulum({"kind": "ilc_norm_optimal"}, **change)
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    out = runner.invoke(app, ["validate", str(path)])
+    assert out.exit_code == 2, out.output
+    lines = [line for line in out.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and fragment in lines[0], out.output
+
+
+def test_mpc_ilc_on_a_nonlinear_model_refuses_a_law_that_needs_a_linear_one(tmp_path):
+    data = mpc_ilc_pendulum({"kind": "ilc_lqr"})
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    out = runner.invoke(app, ["validate", str(path)])
+    assert out.exit_code == 2, out.output
+    assert "controller.learning.kind: ILC-LQR needs a linear model" in out.output, out.output
+    assert len(out.output.strip().splitlines()) == 1, out.output

@@ -34,7 +34,7 @@ direction (the same convergence on the noise-free paper setup: below 1e-3 in 3 u
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, ClassVar, Literal, Union
 
 import numpy as np
 from pydantic import Field, SerializationInfo, field_serializer, model_validator
@@ -68,6 +68,8 @@ InnerMPC = Annotated[
 class MPCILCConfig(LearningConfig):
     """MPC with a feedforward learned trial to trial on the closed loop."""
 
+    # on a nonlinear nominal model: the closed loop's linearisations (check_nonlinear)
+    nonlinear_nominal: ClassVar[bool] = True
     kind: Literal["mpc_ilc"] = "mpc_ilc"
     init: Literal["zeros"] = Field(
         "zeros", description="Trial 0 is plain MPC: a zero feedforward (the only choice)."
@@ -146,7 +148,21 @@ def feedback(params: Config, problem: TrackingProblem) -> MPCLoop:
 
 def learned_problem(problem: TrackingProblem, loop: MPCLoop) -> TrackingProblem:
     """What the learning law sees: the nominal closed loop under the MPC as its model
-    (input: the feedforward), the same reference, driven by it even at f = 0."""
+    (input: the feedforward), the same reference, driven by it even at f = 0. On a
+    nonlinear nominal model that closed loop is nonlinear
+    (:class:`ilctrack.core.nonlinear_mpc.ClosedLoopModel`, from the model's x0), and the law
+    learns on its linearisations (``G_at``) as on any nonlinear model."""
+    if problem.linearised:
+        from ilctrack.core.nonlinear_mpc import ClosedLoopModel
+
+        return TrackingProblem(
+            nominal=ClosedLoopModel(problem.nominal, loop.state_policy, problem.input_limits),
+            reference=problem.reference,
+            x0=problem.x0,
+            input_limits=None,
+            representation=problem.representation,
+            driven=True,
+        )
     model = closed_loop(problem.nominal, loop.linear)
     return TrackingProblem(
         nominal=model,
@@ -171,13 +187,16 @@ def check(params: Config, problem: TrackingProblem) -> None:
             "controller.mpc.backend: mpc_ilc learns on the closed loop of the MPC as a linear "
             "controller, and the nlp backend is not one: use condensed (or cvxpy)"
         )
+    if problem.linearised:
+        check_nonlinear(params)
     try:
         FEEDBACK_MODULES[params.mpc.kind].check(params.mpc, problem)
         loop = feedback(params, problem)
     except ValueError as exc:
         raise _prefixed(exc, "mpc") from None
     inner = learned_problem(problem, loop)
-    radius = float(np.abs(np.linalg.eigvals(inner.nominal.A)).max())
+    # (a nonlinear closed loop has no spectral radius; its run reports divergence)
+    radius = 0.0 if problem.linearised else float(np.abs(np.linalg.eigvals(inner.nominal.A)).max())
     if not radius < 1:
         raise ValueError(
             f"controller.mpc: the MPC does not stabilise the nominal model (closed-loop "
@@ -188,6 +207,31 @@ def check(params: Config, problem: TrackingProblem) -> None:
         LEARNER_SPECS[params.learning.kind].check(learner_params(params), inner)
     except ValueError as exc:
         raise _prefixed(exc, "learning") from None
+
+
+def check_nonlinear(params: Config) -> None:
+    """ValueError unless mpc_ilc can run on a nonlinear nominal model with ``params``: the
+    state-feedback successive-linearisation ``mpc`` and a learning law that learns on
+    linearisations (its config's ``nonlinear_nominal``)."""
+    inner = params.mpc
+    if inner.kind != "mpc":
+        raise ValueError(
+            f"controller.mpc.kind: on a nonlinear nominal model mpc_ilc runs the mpc law "
+            f"(successive linearisation), not {inner.kind}"
+        )
+    if inner.observer is not None:
+        raise ValueError(
+            "controller.mpc.observer: mpc_ilc on a nonlinear nominal model learns on the "
+            "state-feedback closed loop; output feedback (the extended Kalman filter) is not "
+            "modelled in it: remove the observer"
+        )
+    if not params.learning.nonlinear_nominal:
+        able = [k for k, s in LEARNER_SPECS.items() if s.config.nonlinear_nominal]
+        raise ValueError(
+            f"controller.learning.kind: {LEARNER_SPECS[params.learning.kind].label} needs a "
+            "linear model of the closed loop, and on a nonlinear nominal model it is "
+            f"nonlinear; learn with {', '.join(able)}"
+        )
 
 
 class MPCILC:

@@ -232,10 +232,36 @@ class SuccessiveLinearisationMPC(_Horizon):
             W, g = self.qp_terms(Gamma, y_free, r)
             U, used_daqp = solve_box_qp(W, g, self.limits, f"nonlinear MPC step {k}")
             self.qp_solves += used_daqp
+        self._last_qp = (A, C, Gamma, W, U)
         X = (Gamma_x @ U + x_free).reshape(H, self.n)
         U = U.reshape(H, m)
         self.last_prediction = (U, X)
         return U
+
+    def first_move_gain(self, active_tolerance: float = 1e-9) -> np.ndarray:
+        """``du_0/dx_0`` ``(m, n)`` of the last step's plan: the derivative of its first move
+        with respect to the measured state, the linearisation point held fixed. The QP's
+        minimiser moves with ``g = Gamma^T Qbar (r - y_free(x_0))``, ``dy_free/dx_0`` the
+        LTV free response ``[C_0 A_0; C_1 A_1 A_0; ...]``; inputs at a bound (within
+        ``active_tolerance``) stay there, the others solve ``W_FF dU_F = dg_F``. It ignores
+        how the linearisation point (the shifted prediction) moves with the past states:
+        the derivative of the step's QP, not of the whole policy, which has memory."""
+        A, C, Gamma, W, U = self._last_qp
+        H, n, m, p = self.horizon, self.n, self.m, self.p
+        transition, free = np.eye(n), np.empty((H, p, n))
+        for t in range(H):
+            transition = A[t] @ transition
+            free[t] = C[t] @ transition
+        QGamma = np.matmul(self.Q, Gamma.reshape(H, p, -1)).reshape(H * p, -1)
+        dg = -QGamma.T @ free.reshape(H * p, n)  # (H m, n)
+        inactive = np.ones(U.shape[0], bool)
+        if self.limits is not None:
+            lo, hi = self.limits
+            inactive = (U > lo + active_tolerance) & (U < hi - active_tolerance)
+        dU = np.zeros((U.shape[0], n))
+        if inactive.any():
+            dU[inactive] = np.linalg.solve(W[np.ix_(inactive, inactive)], dg[inactive])
+        return dU[:m]
 
     def __call__(self, k: int, measurement: np.ndarray) -> np.ndarray:
         x0 = np.asarray(measurement, float)
@@ -366,3 +392,66 @@ class NonlinearProgramMPC(_Horizon):
         if not np.all(np.isfinite(x0)):
             return np.full(self.m, np.nan)
         return self.plan(k, x0)[0]
+
+
+class ClosedLoopModel:
+    """The nominal model under the successive-linearisation MPC with an additive
+    feedforward ``f``, as a nonlinear model from ``f`` ``(N, m)`` to ``y`` ``(N, p)``:
+    ``u_k = clip(MPC(k, x_k) + f_k)``, ``x_{k+1} = F(x_k, u_k)``, ``y[k] = h(x_{k+1})``
+    (``mpc_ilc``'s closed loop, :class:`ilctrack.controllers.mpc.Feedforward`). It has the
+    interface :class:`ilctrack.core.problem.TrackingProblem` asks of a nonlinear nominal
+    model (``simulate``, ``linearise``), so a learning law learns ``f`` on it through
+    ``G_at`` as on any nonlinear model.
+
+    :meth:`linearise` gives the LTV model along the closed-loop trajectory::
+
+        dx_{t+1} = (A_t - B_t D_t K_t) dx_t + B_t D_t df_t,   dy[t] = C_t dx_{t+1}
+
+    with ``A_t``, ``B_t``, ``C_t`` the model's Jacobians, ``K_t = -du_0/dx_0`` the MPC's
+    first-move gain at step t (:meth:`SuccessiveLinearisationMPC.first_move_gain`) and
+    ``D_t`` zero on the inputs the clip holds at a limit. It is exact for a linear model (the
+    MPC is then a fixed linear controller where no bound is active) and a first-order
+    approximation otherwise: the MPC's linearisation point moves with the past states too,
+    which ``K_t`` leaves out (docs/nonlinear.md states the measured difference)."""
+
+    def __init__(self, model, policy: SuccessiveLinearisationMPC, limits=None) -> None:
+        self.model, self.policy, self.limits = model, policy, limits
+        self.dt = model.dt
+        self.nstates, self.ninputs, self.noutputs = model.nstates, model.ninputs, model.noutputs
+
+    def _run(self, f: np.ndarray, x0: np.ndarray, gains: bool):
+        f = np.asarray(f, float).reshape(-1, self.ninputs)
+        N, n, m = f.shape[0], self.nstates, self.ninputs
+        policy = self.policy
+        policy.reset()
+        x = np.empty((N + 1, n))
+        x[0] = x0
+        u = np.empty((N, m))
+        held = np.zeros((N, m), bool)
+        K = np.zeros((N, m, n))
+        with np.errstate(all="ignore"):
+            for k in range(N):
+                v = policy(k, x[k]) + f[k]
+                if self.limits is not None:
+                    held[k] = (v < self.limits[0]) | (v > self.limits[1])
+                    v = np.clip(v, *self.limits)
+                u[k] = v
+                if gains and np.all(np.isfinite(x[k])):
+                    K[k] = -policy.first_move_gain()
+                x[k + 1] = self.model.step(x[k], v)
+        return x, u, held, K
+
+    def simulate(self, f: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States ``(N + 1, n)`` and outputs ``(N, p)`` of the closed loop under ``f``."""
+        x, _, _, _ = self._run(f, x0, gains=False)
+        return x, self.model.outputs(x[1:])
+
+    def linearise(self, f: np.ndarray, x0: np.ndarray):
+        """The closed loop's LTV model along its trajectory under ``f`` (class docstring)."""
+        from ilctrack.core.ltv import LTVModel
+
+        x, u, held, K = self._run(f, x0, gains=True)
+        ltv = self.model.linearise(u, x0)  # A_t, B_t at (x_t, u_t), C_t at x_{t+1}
+        B = ltv.B * (~held)[:, None, :]  # D_t: a clipped input does not move
+        A = ltv.A - np.matmul(B, K)
+        return LTVModel(A=A, B=B, C=ltv.C, states=x, outputs=ltv.outputs)
