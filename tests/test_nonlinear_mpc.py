@@ -309,13 +309,17 @@ def test_successive_linearisation_follows_the_nlp_on_a_two_link_arm(passes, tole
 # -- the run: statuses, the worked example, bad input -----------------------------------------
 
 
-def test_an_escaping_plant_ends_the_run_with_a_status():
+@pytest.mark.parametrize("backend", ["condensed", "nlp"])
+def test_an_escaping_plant_ends_the_run_with_a_status(backend):
     """A plant whose state escapes under the MPC (an unstable plant the model thinks is
-    stable, the inputs unbounded): the run ends diverged with the trials so far."""
-    data = pendulum_mpc({}, limits=None)
+    stable): the run ends with a status (diverged; or solver_failed, if IPOPT fails first
+    on the escaping state) and the trials so far, never a traceback."""
+    data = pendulum_mpc({"backend": backend}, limits=None)
     data["plant"]["dynamics"]["omega"] = "40*omega + 100*theta**3 + tau"
     result = ilctrack.run(validate(data, "t"))
-    assert result.status == RunStatus.DIVERGED
+    assert result.status in (RunStatus.DIVERGED, RunStatus.SOLVER_FAILED)
+    if backend == "condensed":
+        assert result.status == RunStatus.DIVERGED
 
 
 def test_worked_example_numbers():
@@ -545,6 +549,7 @@ def test_mpc_ilc_on_a_nonlinear_model_learns_below_plain_mpc(learning):
     [
         ({"observer": {"process_noise": 1e-3}}, "controller.mpc.observer: mpc_ilc on a"),
         ({"backend": "nlp"}, "controller.mpc.backend: mpc_ilc learns on the closed loop"),
+        ({"kind": "mpc_offset_free"}, "controller.mpc.kind: on a nonlinear nominal model"),
     ],
 )
 def test_what_mpc_ilc_on_a_nonlinear_model_refuses(change, fragment, tmp_path):
