@@ -283,7 +283,6 @@ IPOPT_OPTIONS = {
     "ipopt.constr_viol_tol": 1e-10,
     "ipopt.max_iter": 500,
     "ipopt.mu_strategy": "adaptive",
-    "expand": True,  # the MX graph as one SX expression: faster evaluations (measured)
 }
 
 
