@@ -373,8 +373,8 @@ def test_g_at_is_the_derivative_of_the_nominal_lifted_map():
     "change, fragment",
     [
         (
-            {"controller": {"kind": "mpc_offset_free"}},
-            "nominal: Offset-free MPC needs a linear nominal model",
+            {"controller": {"kind": "ilc_lqr", "init": "zeros"}},
+            "nominal: ILC-LQR needs a linear nominal model",
         ),
         (
             {

@@ -570,3 +570,76 @@ def test_mpc_ilc_on_a_nonlinear_model_refuses_a_law_that_needs_a_linear_one(tmp_
     assert out.exit_code == 2, out.output
     assert "controller.learning.kind: ILC-LQR needs a linear model" in out.output, out.output
     assert len(out.output.strip().splitlines()) == 1, out.output
+
+
+# -- offset-free MPC on a nonlinear nominal model ------------------------------------------------
+
+
+def test_nonlinear_offset_free_on_a_linear_model_is_the_linear_offset_free_mpc():
+    """A linear model as a DiscreteOde, forced through the nonlinear path (EKF on the
+    input-disturbance model, Newton targets, successive linearisation) against the linear
+    mpc_offset_free (steady-state Kalman filter, pinv targets, the condensed QP with an
+    input target), on a plant with a constant input disturbance: the same inputs."""
+    from ilctrack.controllers import mpc_offset_free
+
+    model = OdeModel.from_expressions(
+        states=["a", "b"],
+        inputs=["u"],
+        parameters={"k": 2.0},
+        dynamics={"a": "b", "b": "-k*a - 0.3*b + u"},
+        outputs={"y": "a"},
+        field="model",
+    ).discretize(0.05, substeps=4)
+    A, B = (np.asarray(M) for M in model._step_jacobians(np.zeros(2), np.zeros(1)))
+    C = np.asarray(model._output_jacobian(np.zeros(2)))
+    lti = DiscreteStateSpace(A=A, B=B, C=C, dt=0.05)
+    N = 60
+    reference = np.where(np.arange(N) < 20, 0.2, 0.5)[:, None]
+    x0 = np.array([0.1, 0.0])
+    params = mpc_offset_free.Config(horizon=8, Q=20.0, R=0.1)
+    inputs = []
+    for nominal in (model, lti):
+        problem = TrackingProblem(nominal=nominal, reference=reference, x0=x0, input_limits=None)
+        policy = mpc_offset_free.mpc_loop(params, problem).policy()
+        policy.reset()
+        x, measurement, u = x0.copy(), None, []
+        for k in range(N):
+            u.append(policy(k, measurement))
+            x = A @ x + B @ (u[-1] + 0.3)  # the plant: a constant input disturbance
+            measurement = C @ x
+        inputs.append(np.array(u))
+    assert np.abs(inputs[0] - inputs[1]).max() < 1e-9
+
+
+def offset_free_pendulum(kind: str) -> dict:
+    data = pendulum_mpc({"iterations": 1, "kind": kind}, limits=(-6.0, 6.0), duration=4.0)
+    data["reference"] = {
+        "kind": "waypoints",
+        "points": [[0.0], [0.8], [0.8]],
+        "times": [0.0, 1.0, 4.0],
+    }
+    if kind == "mpc_offset_free":
+        data["controller"]["observer"] = {"process_noise": 1e-4, "measurement_noise": 1e-4}
+    return data
+
+
+@pytest.mark.slow
+def test_nonlinear_offset_free_mpc_removes_the_offset_of_a_wrong_mass():
+    """The pendulum held at 0.8 rad with the model's mass 20 % light: plain MPC keeps an
+    offset (measured 0.0142 rad), offset-free MPC's estimated input disturbance removes it
+    (measured 1.1e-6 rad at the end, 3 s after the move)."""
+    plain = ilctrack.run(validate(offset_free_pendulum("mpc"), "t"))
+    free = ilctrack.run(validate(offset_free_pendulum("mpc_offset_free"), "t"))
+    assert abs(plain.outputs[0][-1, 0] - 0.8) > 1e-2
+    assert abs(free.outputs[0][-1, 0] - 0.8) < 1e-5
+
+
+def test_nonlinear_offset_free_refuses_an_output_disturbance(tmp_path):
+    data = offset_free_pendulum("mpc_offset_free")
+    data["controller"]["disturbance_model"] = "output"
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    out = runner.invoke(app, ["validate", str(path)])
+    assert out.exit_code == 2, out.output
+    assert "controller.disturbance_model: on a nonlinear nominal model" in out.output
+    assert len(out.output.strip().splitlines()) == 1, out.output

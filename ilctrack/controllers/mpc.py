@@ -394,7 +394,7 @@ def nonlinear_policy(params: Config, problem: TrackingProblem) -> Policy:
     )
 
 
-def _no_linear_gain() -> np.ndarray:
+def no_linear_gain() -> np.ndarray:
     raise ValueError(
         "controller: the MPC on a nonlinear nominal model (or backend nlp) is not a linear "
         "controller: no first-move gain K"
@@ -413,7 +413,7 @@ def mpc_loop(params: Config, problem: TrackingProblem) -> MPCLoop:
         elif params.observer is not None:
             L = kalman(params.observer, model, "controller.observer")
             estimator = KalmanEstimator(model.A, model.B, model.C, L, problem.x0)
-        return MPCLoop(policy, _no_linear_gain, estimator, problem.input_limits)
+        return MPCLoop(policy, no_linear_gain, estimator, problem.input_limits)
     if params.backend == "condensed":
         policy = CondensedMPC(problem, horizon=params.horizon, Q=Q, R=R)
         qp = policy.qp

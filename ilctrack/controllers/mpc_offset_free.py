@@ -32,7 +32,7 @@ disturbance that repeats every trial is learning's job (``mpc_ilc``).
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import scipy.linalg
@@ -40,11 +40,16 @@ from pydantic import Field
 
 from ilctrack.config.schema import Integer, ScoredConfig, Weight
 from ilctrack.controllers.base import LawDoc, LawSpec, StaticController
-from ilctrack.controllers.mpc import CondensedMPC, KalmanConfig, MPCLoop, kalman
+from ilctrack.controllers.mpc import CondensedMPC, KalmanConfig, MPCLoop, no_linear_gain, kalman
 from ilctrack.controllers.mpc import check as check_mpc
 from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.numerics import weight_matrix
-from ilctrack.core.observers import KalmanEstimator, covariance
+from ilctrack.core.observers import (
+    ExtendedKalmanEstimator,
+    KalmanEstimator,
+    covariance,
+    kalman_gain,
+)
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.core.qp import CondensedQP
 
@@ -52,6 +57,7 @@ from ilctrack.core.qp import CondensedQP
 class MPCOffsetFreeConfig(ScoredConfig):
     """MPC with a disturbance model, an observer and steady-state targets (no offset)."""
 
+    nonlinear_nominal: ClassVar[bool] = True  # see ScoredConfig: an input disturbance, below
     kind: Literal["mpc_offset_free"] = "mpc_offset_free"
     horizon: Integer = Field(20, ge=1, description="Prediction horizon in steps.")
     iterations: Integer = Field(
@@ -102,6 +108,9 @@ def _full_rank(M: np.ndarray, rank: int) -> bool:
 
 def check(params: Config, problem: TrackingProblem) -> None:
     check_mpc(params, problem)
+    if problem.linearised:
+        nonlinear_loop(params, problem)  # the targets and the filter exist
+        return
     model = problem.nominal
     n, m, p = model.nstates, model.ninputs, model.noutputs
     if params.disturbance_model == "input" and m != p:
@@ -158,7 +167,79 @@ def target_terms(
     return S_r, S_x
 
 
+def nonlinear_loop(params: Config, problem: TrackingProblem) -> MPCLoop:
+    """Offset-free MPC on a nonlinear nominal model (:mod:`ilctrack.core.nonlinear_mpc`):
+    an input disturbance ``x_{k+1} = F(x_k, u_k + d_k)``, estimated with ``x`` by an
+    extended Kalman filter (started from the steady-state filter of the augmented model's
+    linearisation at x0, its posterior covariance); the successive-linearisation MPC
+    predicts with ``d^`` and takes the input cost from ``u_s = ubar(r) - d^``, ``ubar`` the
+    model's steady inputs of the reference, computed once (Newton). ValueError naming the
+    field: an output disturbance model, a reference with no steady state, a filter that
+    does not exist."""
+    from ilctrack.core import nonlinear_mpc
+
+    model = problem.nominal
+    n, m, p = model.nstates, model.ninputs, model.noutputs
+    if params.disturbance_model != "input":
+        raise ValueError(
+            "controller.disturbance_model: on a nonlinear nominal model offset-free MPC "
+            "models an input disturbance (its steady states are then the model's own, "
+            "computed once for the reference): use input"
+        )
+    if m != p:
+        raise ValueError(
+            f"controller.disturbance_model: an input disturbance model has one disturbance "
+            f"per input ({m}) and offset-free tracking needs one per output ({p})"
+        )
+    _, steady_inputs = nonlinear_mpc.steady_states(model, problem.reference, problem.x0)
+    aug = nonlinear_mpc.InputDisturbanceModel(model)
+    W = scipy.linalg.block_diag(
+        covariance(params.observer.process_noise, n, "controller.observer.process_noise"),
+        covariance(params.disturbance_noise, p, "controller.disturbance_noise"),
+    )
+    V = covariance(params.observer.measurement_noise, p, "controller.observer.measurement_noise")
+    z0 = np.concatenate([problem.x0, np.zeros(m)])
+    estimator = ExtendedKalmanEstimator(aug, W, V, np.eye(n + m), z0)
+    A0 = np.asarray(ca_jacobian_of_step(aug, z0))
+    C0 = np.asarray(ca_jacobian_of_output(aug, z0))
+    L, P = kalman_gain(A0, C0, W, V, "controller.observer")
+    estimator.P0 = (np.eye(n + m) - L @ C0) @ P  # step 0 has no measurement (mpc.py)
+    estimator.reset()
+    Q = weight_matrix(params.Q, p)
+    R = weight_matrix(params.R, m)
+    policy = nonlinear_mpc.SuccessiveLinearisationMPC(
+        model,
+        reference=problem.reference,
+        x0=problem.x0,
+        horizon=params.horizon,
+        Q=Q,
+        R=R,
+        input_limits=problem.input_limits,
+    )
+    state_policy = nonlinear_mpc.OffsetFreeMPC(policy, steady_inputs)
+    return MPCLoop(state_policy, no_linear_gain, estimator, problem.input_limits)
+
+
+def ca_jacobian_of_step(model, z: np.ndarray) -> np.ndarray:
+    """``dF/dz`` of ``model.F`` at ``(z, u = 0)``."""
+    import casadi as ca
+
+    zs, us = ca.SX.sym("z", model.nstates), ca.SX.sym("u", model.ninputs)
+    jac = ca.Function("dF", [zs, us], [ca.jacobian(model.F(zs, us), zs)])
+    return np.asarray(jac(z, np.zeros(model.ninputs)))
+
+
+def ca_jacobian_of_output(model, z: np.ndarray) -> np.ndarray:
+    """``dH/dz`` of ``model.H`` at ``z``."""
+    import casadi as ca
+
+    zs = ca.SX.sym("z", model.nstates)
+    return np.asarray(ca.Function("dH", [zs], [ca.jacobian(model.H(zs), zs)])(z))
+
+
 def mpc_loop(params: Config, problem: TrackingProblem) -> MPCLoop:
+    if problem.linearised:
+        return nonlinear_loop(params, problem)
     model = problem.nominal
     Q = weight_matrix(params.Q, model.noutputs)
     R = weight_matrix(params.R, model.ninputs)

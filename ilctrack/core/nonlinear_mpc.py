@@ -184,11 +184,14 @@ class SuccessiveLinearisationMPC(_Horizon):
         """A trial starts from the zero-input linearisation, not the last trial's."""
         self.last_prediction = None
 
-    def linearisation(self, xb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, ...]:
+    def linearisation(
+        self, xb: np.ndarray, ub: np.ndarray, input_offset: np.ndarray | float = 0.0
+    ) -> tuple[np.ndarray, ...]:
         """``(A, B, c, C, d)`` of the stages linearised at ``xb`` ``(H, n)``, ``ub`` ``(H, m)``
-        (module docstring): one mapped CasADi call."""
+        (module docstring): one mapped CasADi call. With ``input_offset`` the stage is
+        ``F(x, u + input_offset)``, linear in ``u`` with the same ``B_t``."""
         H, n, m, p = self.horizon, self.n, self.m, self.p
-        xp, A, B, yp, C = self._stages(xb.T, ub.T)
+        xp, A, B, yp, C = self._stages(xb.T, (ub + input_offset).T)
         xp = np.asarray(xp).T  # (H, n)
         A = np.asarray(A).reshape(n, H, n).transpose(1, 0, 2)
         B = np.asarray(B).reshape(n, H, m).transpose(1, 0, 2)
@@ -212,13 +215,25 @@ class SuccessiveLinearisationMPC(_Horizon):
         X = np.asarray(self._rollout(x0, ub.T)).T  # x_1 ... x_H
         return np.vstack([x0[None, :], X[:-1]])
 
-    def plan(self, k: int, x0: np.ndarray) -> np.ndarray:
-        """The optimal input sequence ``(H, m)`` of step k from the state ``x0``."""
+    def plan(
+        self,
+        k: int,
+        x0: np.ndarray,
+        input_offset: np.ndarray | None = None,
+        input_target: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """The optimal input sequence ``(H, m)`` of step k from the state ``x0``.
+
+        ``input_offset`` ``(m,)``: the model is predicted with ``F(x, u + input_offset)``
+        (offset-free MPC's estimated input disturbance); ``input_target`` ``(H, m)``: the
+        input cost is ``|u - u_s|_R^2`` (its steady-state inputs), which adds ``Rbar U_s`` to
+        ``g``."""
         H, m = self.horizon, self.m
         r = self.window(k).reshape(-1)
+        offset = np.zeros(m) if input_offset is None else np.asarray(input_offset, float)
         if self.last_prediction is None:
             ub = np.zeros((H, m))
-            xb = self.rollout(x0, ub)
+            xb = self.rollout(x0, ub + offset)
         else:  # the previous step's prediction, shifted by one (the last sample repeated)
             U_prev, X_prev = self.last_prediction
             ub = np.vstack([U_prev[1:], U_prev[-1:]])
@@ -226,10 +241,12 @@ class SuccessiveLinearisationMPC(_Horizon):
         for j in range(self.passes):
             if j > 0:  # re-linearise along the model's own trajectory under the last U
                 ub = U.reshape(H, m)  # noqa: F821 - set by the pass before
-                xb = self.rollout(x0, ub)
-            A, B, c, C, d = self.linearisation(xb, ub)
+                xb = self.rollout(x0, ub + offset)
+            A, B, c, C, d = self.linearisation(xb, ub, offset)
             Gamma, y_free, Gamma_x, x_free = ltv_condense(A, B, c, C, d, x0)
             W, g = self.qp_terms(Gamma, y_free, r)
+            if input_target is not None:
+                g = g + self._Rbar @ np.asarray(input_target, float).reshape(-1)
             U, used_daqp = solve_box_qp(W, g, self.limits, f"nonlinear MPC step {k}")
             self.qp_solves += used_daqp
         self._last_qp = (A, C, Gamma, W, U)
@@ -454,3 +471,90 @@ class ClosedLoopModel:
         B = ltv.B * (~held)[:, None, :]  # D_t: a clipped input does not move
         A = ltv.A - np.matmul(B, K)
         return LTVModel(A=A, B=B, C=ltv.C, states=x, outputs=ltv.outputs)
+
+
+def steady_states(
+    model, reference: np.ndarray, x_start: np.ndarray, *, tol: float = 1e-12, max_steps: int = 50
+) -> tuple[np.ndarray, np.ndarray]:
+    """The steady states ``x_s`` ``(N, n)`` and inputs ``u_s`` ``(N, m)`` of the discrete model
+    for every reference sample ``r_k`` (``reference`` ``(N, p)``, ``p = m``):
+    ``F(x_s, u_s) = x_s``, ``h(x_s) = r_k``, by Newton's method on those ``n + p`` equations
+    in ``n + m`` unknowns, each sample started from the last one's solution (the first from
+    ``x_start``, ``u = 0``). ValueError naming the sample where Newton does not reach
+    ``tol`` (max-norm residual) in ``max_steps`` steps or its Jacobian is singular."""
+    n, m, p = model.nstates, model.ninputs, model.noutputs
+    x, u, r = ca.SX.sym("x", n), ca.SX.sym("u", m), ca.SX.sym("r", p)
+    F, Hf = _casadi_step(model)
+    residual = ca.vertcat(F(x, u) - x, Hf(x) - r)
+    xu = ca.vertcat(x, u)
+    newton = ca.Function("steady", [xu, r], [residual, ca.jacobian(residual, xu)])
+    N = reference.shape[0]
+    out = np.empty((N, n + m))
+    z = np.concatenate([np.asarray(x_start, float), np.zeros(m)])
+    for k in range(N):
+        for _ in range(max_steps):
+            res, J = (np.asarray(v) for v in newton(z, reference[k]))
+            res = res.reshape(-1)
+            if np.abs(res).max() <= tol * max(1.0, float(np.abs(reference[k]).max())):
+                break
+            try:
+                z = z - np.linalg.solve(J, res)
+            except np.linalg.LinAlgError:
+                raise ValueError(
+                    f"reference: the nominal model has no isolated steady state at the "
+                    f"reference sample {k} (r = {reference[k].tolist()}): its steady-state "
+                    "equations are singular there"
+                ) from None
+        else:
+            raise ValueError(
+                f"reference: no steady state of the nominal model reaches the reference "
+                f"sample {k} (r = {reference[k].tolist()}; Newton's residual "
+                f"{np.abs(res).max():.3g} after {max_steps} steps)"
+            )
+        out[k] = z
+    return out[:, :n], out[:, n:]
+
+
+class InputDisturbanceModel:
+    """The nominal model with a constant input disturbance ``d`` as extra states, for the
+    extended Kalman filter of nonlinear offset-free MPC: ``[x; d]_{k+1} = [F(x_k, u_k +
+    d_k); d_k]``, ``y = h(x)`` (``F``, ``H`` CasADi Functions, as a DiscreteOde has)."""
+
+    def __init__(self, model) -> None:
+        n, m = model.nstates, model.ninputs
+        self.nstates, self.ninputs, self.noutputs = n + m, m, model.noutputs
+        self.dt = model.dt
+        Fm, Hm = _casadi_step(model)
+        z, u = ca.SX.sym("z", n + m), ca.SX.sym("u", m)
+        x, d = z[:n], z[n:]
+        self.F = ca.Function("F_aug", [z, u], [ca.vertcat(Fm(x, u + d), d)], ["x", "u"], ["x_next"])
+        self.H = ca.Function("H_aug", [z], [Hm(x)], ["x"], ["y"])
+
+
+class OffsetFreeMPC:
+    """Nonlinear offset-free MPC as a policy on the augmented estimate ``[x^; d^]``: the
+    successive-linearisation MPC predicting with ``F(x, u + d^)`` and the input cost
+    ``|u - u_s|_R^2``, ``u_s = ubar(r) - d^`` (``ubar`` the model's steady input of each
+    reference sample, :func:`steady_states`: with an input disturbance the steady state of
+    a reference does not depend on ``d``, only its input does)."""
+
+    def __init__(self, policy: SuccessiveLinearisationMPC, steady_inputs: np.ndarray) -> None:
+        self.policy = policy
+        H = policy.horizon
+        self._ubar = np.vstack([steady_inputs, np.repeat(steady_inputs[-1:], H, 0)])
+        self.n = policy.n
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def __call__(self, k: int, estimate: np.ndarray) -> np.ndarray:
+        estimate = np.asarray(estimate, float)
+        if not np.all(np.isfinite(estimate)):
+            return np.full(self.policy.m, np.nan)
+        x, d = estimate[: self.n], estimate[self.n :]
+        target = self._ubar[k : k + self.policy.horizon] - d
+        with np.errstate(all="ignore"):
+            U = self.policy.plan(k, x, input_offset=d, input_target=target)
+        if not np.all(np.isfinite(U)):
+            self.policy.last_prediction = None
+        return U[0]
