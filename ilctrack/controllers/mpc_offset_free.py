@@ -40,7 +40,7 @@ from pydantic import Field
 
 from ilctrack.config.schema import Integer, ScoredConfig, Weight
 from ilctrack.controllers.base import LawDoc, LawSpec, StaticController
-from ilctrack.controllers.mpc import CondensedMPC, KalmanConfig, MPCLoop, no_linear_gain, kalman
+from ilctrack.controllers.mpc import CondensedMPC, KalmanConfig, MPCLoop, kalman, no_linear_gain
 from ilctrack.controllers.mpc import check as check_mpc
 from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.numerics import weight_matrix
