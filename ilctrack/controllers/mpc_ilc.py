@@ -24,6 +24,11 @@ model; the clip keeps every input applied within the limits. ``q_filter`` and
 ``learning_gain`` act on the feedforward. The feedforward of the last trial is the run's
 artifact ``feedforward`` (``trials.npz``), ready to be applied.
 
+On a nonlinear nominal model (``kind: ode``) the closed loop under the
+successive-linearisation MPC is itself nonlinear: the law learns on its linearisations
+(:class:`ilctrack.core.nonlinear_mpc.ClosedLoopModel`, through ``G_at``), as any law on any
+nonlinear model (:func:`check_nonlinear` says what is refused there).
+
 The default learning law is norm-optimal ILC, not ILC-QP: ILC-QP applies ``T^{-1}``, and
 ``T`` of the paper's closed loop has condition number 5e3, so under measurement noise its
 feedforward is mostly amplified noise (2 mm of noise gives inputs of 29 m/s^2 and, clipped

@@ -28,6 +28,12 @@ the "disturbance" the estimator sees is the mismatch times a changing input, whi
 tracks only with the observer's lag, so the circle of the paper still lags (less than
 plain MPC's); zero-mean noise and trial-varying disturbances stay in the error. A
 disturbance that repeats every trial is learning's job (``mpc_ilc``).
+
+On a nonlinear nominal model (``kind: ode``, :func:`nonlinear_loop`) the disturbance is at
+the input, ``x_{k+1} = F(x_k, u_k + d_k)``, estimated by an extended Kalman filter, and the
+successive-linearisation MPC of :mod:`ilctrack.core.nonlinear_mpc` predicts with ``d^`` and
+takes the input cost from ``u_s = ubar(r) - d^`` (``ubar``: the model's steady inputs of the
+reference, computed once).
 """
 
 from __future__ import annotations
