@@ -643,3 +643,18 @@ def test_nonlinear_offset_free_refuses_an_output_disturbance(tmp_path):
     assert out.exit_code == 2, out.output
     assert "controller.disturbance_model: on a nonlinear nominal model" in out.output
     assert len(out.output.strip().splitlines()) == 1, out.output
+
+
+def test_check_contraction_of_mpc_on_a_nonlinear_model_is_not_applicable():
+    out = runner.invoke(app, ["check-contraction", "configs/pendulum_mpc.yaml"])
+    assert out.exit_code == 4, out.output
+    assert "Traceback" not in out.output
+
+
+def test_check_contraction_of_mpc_ilc_on_a_nonlinear_model_is_one_line(tmp_path):
+    path = tmp_path / "mpc_ilc.yaml"
+    path.write_text(yaml.safe_dump(mpc_ilc_pendulum({"kind": "ilc_norm_optimal"})))
+    out = runner.invoke(app, ["check-contraction", str(path)])
+    assert out.exit_code == 2, out.output
+    assert "check-contraction of mpc_ilc learns on the closed loop" in out.output
+    assert len(out.output.strip().splitlines()) == 1, out.output

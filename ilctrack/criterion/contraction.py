@@ -296,6 +296,10 @@ def require_computable(cfg: ExperimentConfig) -> None:
         require_invertible_nominal(cfg)
         return
     experiment = build_experiment(cfg)
+    if _nonlinear(experiment):  # a kind: ode plant has no Markov parameters
+        if experiment.spec.learns_on is not None:  # mpc_ilc: refused in one line
+            _require_local(cfg, experiment)
+        return
     finite_markov(experiment.actual_plant("check-contraction"), experiment.problem.N, "plant")
 
 
