@@ -19,19 +19,29 @@ inactive and binding; on the paper's setup they differ by 1e-13, so its numbers 
 ones cvxpy gave. The default is condensed so that a 1,000-step trial takes milliseconds
 and `make reproduce-paper` seconds.
 
-Output feedback (``observer:``, condensed backend or cvxpy): the MPC sees only the
-measured outputs, noise included, and acts on the estimate of a steady-state Kalman filter
-on the nominal model (:mod:`ilctrack.core.observers`; the noise covariances are the config's
-``process_noise`` and ``measurement_noise``). The default, no observer, is the paper's
-full-state MPC. It cannot remove an offset a disturbance or a gain mismatch causes; that
-is ``mpc_offset_free``.
+On a nonlinear nominal model (``kind: ode``, :mod:`ilctrack.core.nonlinear_mpc`) the same
+cost and bounds are solved with the model's RK4 step in place of ``A``, ``B``, ``C``:
+``condensed`` is then successive linearisation (each step the stages linearised along the
+previous step's prediction shifted by one, an LTV condensing, one box QP; ``passes``
+re-linearisations), ``nlp`` the nonlinear program by multiple shooting and IPOPT (the
+reference the default is tested against; on a linear model it solves the linear MPC's
+QP, a cross-check). ``cvxpy`` needs a linear model. A linear ``kind: ode`` model is a
+``DiscreteStateSpace`` by then and takes the linear path.
+
+Output feedback (``observer:``, every backend): the MPC sees only the measured outputs,
+noise included, and acts on the estimate of a steady-state Kalman filter on the nominal
+model (:mod:`ilctrack.core.observers`; the noise covariances are the config's
+``process_noise`` and ``measurement_noise``); on a nonlinear nominal model, of an extended
+Kalman filter (:class:`ilctrack.core.observers.ExtendedKalmanEstimator`). The default, no
+observer, is the paper's full-state MPC. It cannot remove an offset a disturbance or a
+gain mismatch causes; that is ``mpc_offset_free``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from functools import cached_property
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 from pydantic import Field
@@ -40,7 +50,13 @@ from ilctrack.config.schema import Integer, Schema, ScoredConfig, SolverName, We
 from ilctrack.controllers.base import LawDoc, LawSpec, StaticController
 from ilctrack.core.closed_loop import LinearMPC
 from ilctrack.core.numerics import check_weight, weight_matrix
-from ilctrack.core.observers import KalmanEstimator, covariance, kalman_gain
+from ilctrack.core.observers import (
+    ExtendedKalmanEstimator,
+    KalmanEstimator,
+    covariance,
+    kalman_gain,
+    unobservable_step,
+)
 from ilctrack.core.problem import TrackingProblem
 from ilctrack.core.protocol import Policy
 from ilctrack.core.qp import CondensedQP
@@ -63,6 +79,7 @@ class KalmanConfig(Schema):
 class MPCConfig(ScoredConfig):
     """Receding-horizon MPC on the nominal model (paper eq. 19-24)."""
 
+    nonlinear_nominal: ClassVar[bool] = True  # see ScoredConfig: nonlinear MPC below
     kind: Literal["mpc"] = "mpc"
     horizon: Integer = Field(20, ge=1, description="Prediction horizon in steps.")
     iterations: Integer = Field(
@@ -71,12 +88,29 @@ class MPCConfig(ScoredConfig):
     Q: Weight = Field(10.0, description="Output-error weight (noutputs x noutputs), eq. 21.")
     R: Weight = Field(0.1, description="Input weight (ninputs x ninputs), eq. 22.")
     solver: SolverName = Field("clarabel", description="cvxpy solver (backend: cvxpy only).")
-    backend: Literal["condensed", "cvxpy"] = Field(
+    backend: Literal["condensed", "cvxpy", "nlp"] = Field(
         "condensed",
         description="condensed: the condensed QP built once, the unconstrained solution or "
         "DAQP per step (the trajectory of cvxpy's within 1e-6; its speed against cvxpy: "
-        "`make bench`, results/bench/bench.md); cvxpy: the problem through cvxpy and `solver` "
-        "(the reference).",
+        "`make bench`, results/bench/bench.md); on a nonlinear nominal model, successive "
+        "linearisation along the last prediction and one condensed QP per pass; cvxpy: the "
+        "problem through cvxpy and `solver` (the reference, linear models); nlp: the "
+        "nonlinear program by multiple shooting and IPOPT (CasADi), warm-started (the "
+        "reference on a nonlinear model; on a linear one it solves the same QP).",
+    )
+    passes: Integer = Field(
+        1,
+        ge=1,
+        le=50,
+        description="Successive-linearisation passes per step (nonlinear nominal model, "
+        "backend condensed): each re-linearises along the model's trajectory under the last "
+        "solution and solves again (Gauss-Newton); more passes approach the nlp backend.",
+    )
+    jit: bool = Field(
+        False,
+        description="Compile the linearisation of the horizon to machine code (CasADi's JIT "
+        "through the system C compiler, gcc; nonlinear nominal model, backend condensed): "
+        "about a second more at start, steps several times faster (`make bench`).",
     )
     observer: KalmanConfig | None = Field(
         None,
@@ -150,13 +184,42 @@ class MPC:
 
 
 def check(params: Config, problem: TrackingProblem) -> None:
+    # mpc_offset_free checks with this too: its config has no backend, passes or jit
+    backend = getattr(params, "backend", "condensed")
+    passes, jit = getattr(params, "passes", 1), getattr(params, "jit", False)
+    if problem.linearised and backend == "cvxpy":
+        raise ValueError(
+            "controller.backend: cvxpy solves the MPC of a linear model, and the nominal "
+            "model (kind: ode) is nonlinear: use condensed (successive linearisation) or nlp"
+        )
+    if passes > 1 and not (problem.linearised and backend == "condensed"):
+        raise ValueError(
+            "controller.passes: only the successive-linearisation MPC (a nonlinear nominal "
+            f"model, backend condensed) re-linearises; with backend {backend} on "
+            f"this {'nonlinear' if problem.linearised else 'linear'} model remove it"
+        )
+    if jit and not (problem.linearised and backend == "condensed"):
+        raise ValueError(
+            "controller.jit: only the successive-linearisation MPC (a nonlinear nominal "
+            "model, backend condensed) is compiled; remove it"
+        )
+    if jit:
+        from ilctrack.core.nonlinear_mpc import jit_compiler
+
+        if jit_compiler() is None:
+            raise ValueError(
+                "controller.jit: no C compiler (gcc) on this machine for CasADi's JIT; "
+                "remove jit (the steps are then evaluated by CasADi's virtual machine)"
+            )
     if params.horizon > problem.N:
         raise ValueError(
             f"controller.horizon: {params.horizon} steps exceeds the trial, N = {problem.N}"
         )
     check_weight(params.Q, (problem.nominal.noutputs,), "controller.Q")
     check_weight(params.R, (problem.nominal.ninputs,), "controller.R")
-    if params.observer is not None:
+    if params.observer is not None and problem.linearised:
+        extended_kalman(params.observer, problem)
+    elif params.observer is not None:
         kalman(params.observer, problem.nominal, "controller.observer")
 
 
@@ -167,6 +230,42 @@ def kalman(observer: KalmanConfig, model, field: str, W=None) -> np.ndarray:
         W = covariance(observer.process_noise, model.nstates, f"{field}.process_noise")
     V = covariance(observer.measurement_noise, model.noutputs, f"{field}.measurement_noise")
     return kalman_gain(model.A, model.C, W, V, field)[0]
+
+
+def extended_kalman(observer: KalmanConfig, problem: TrackingProblem) -> ExtendedKalmanEstimator:
+    """The extended Kalman filter of ``observer`` on the nonlinear nominal model, started at
+    ``x0`` with the posterior covariance of the steady-state filter of the model's
+    linearisation at ``(x0, u = 0)`` (step 0 has no measurement).
+
+    ValueError("controller.observer: ...") when that linearisation is not detectable, or
+    when the linearisation along the model's trajectory under a zero input (the trajectory
+    known before the run) has a window of ``nstates`` samples from which the state cannot
+    be recovered (:func:`ilctrack.core.observers.unobservable_step`)."""
+    model, field = problem.nominal, "controller.observer"
+    W = covariance(observer.process_noise, model.nstates, f"{field}.process_noise")
+    V = covariance(observer.measurement_noise, model.noutputs, f"{field}.measurement_noise")
+    with np.errstate(all="ignore"):
+        ltv = model.linearise(np.zeros((problem.N, model.ninputs)), problem.x0)
+    estimator = ExtendedKalmanEstimator(model, W, V, np.eye(model.nstates), problem.x0)
+    C_measured = np.stack([np.asarray(estimator._output(x)[1]) for x in ltv.states[:-1]])
+    if not (np.isfinite(ltv.A).all() and np.isfinite(C_measured).all()):
+        raise ValueError(
+            f"{field}: the nominal model's linearisation along its zero-input trajectory from "
+            "x0 is not finite: no extended Kalman filter"
+        )
+    step = unobservable_step(ltv.A, C_measured)
+    if step is not None:
+        raise ValueError(
+            f"{field}: the nominal model's linearisation is unobservable from its outputs "
+            f"along its zero-input trajectory from x0 (the {model.nstates} samples from step "
+            f"{step} do not determine the state): output feedback cannot estimate it"
+        )
+    L, P = kalman_gain(ltv.A[0], C_measured[0], W, V, field)
+    # step 0 has no measurement (observers module docstring): start from the steady-state
+    # filter's posterior covariance, so that the prior of step 1 is its prior P
+    estimator.P0 = (np.eye(model.nstates) - L @ C_measured[0]) @ P
+    estimator.reset()
+    return estimator
 
 
 class CondensedMPC:
@@ -273,10 +372,48 @@ class MPCLoop:
         return policy
 
 
+def nonlinear_policy(params: Config, problem: TrackingProblem) -> Policy:
+    """The state-feedback MPC on the nominal model through :mod:`ilctrack.core.nonlinear_mpc`:
+    successive linearisation (backend condensed, a nonlinear model) or the NLP (backend nlp,
+    either model)."""
+    from ilctrack.core import nonlinear_mpc  # casadi: imported where it is used
+
+    model = problem.nominal
+    common = dict(
+        reference=problem.reference,
+        x0=problem.x0,
+        horizon=params.horizon,
+        Q=weight_matrix(params.Q, model.noutputs),
+        R=weight_matrix(params.R, model.ninputs),
+        input_limits=problem.input_limits,
+    )
+    if params.backend == "nlp":
+        return nonlinear_mpc.NonlinearProgramMPC(model, **common)
+    return nonlinear_mpc.SuccessiveLinearisationMPC(
+        model, passes=params.passes, jit=params.jit, **common
+    )
+
+
+def no_linear_gain() -> np.ndarray:
+    raise ValueError(
+        "controller: the MPC on a nonlinear nominal model (or backend nlp) is not a linear "
+        "controller: no first-move gain K"
+    )
+
+
 def mpc_loop(params: Config, problem: TrackingProblem) -> MPCLoop:
     model = problem.nominal
     Q = weight_matrix(params.Q, model.noutputs)
     R = weight_matrix(params.R, model.ninputs)
+    if problem.linearised or params.backend == "nlp":
+        policy = nonlinear_policy(params, problem)
+        estimator = None
+        if problem.linearised and params.observer is not None:
+            estimator = extended_kalman(params.observer, problem)
+        elif params.observer is not None:
+            L = kalman(params.observer, model, "controller.observer")
+            estimator = KalmanEstimator(model.A, model.B, model.C, L, problem.x0)
+        return MPCLoop(policy, no_linear_gain, estimator, problem.input_limits)
     if params.backend == "condensed":
         policy = CondensedMPC(problem, horizon=params.horizon, Q=Q, R=R)
         qp = policy.qp
@@ -300,7 +437,8 @@ SPEC = LawSpec(
     doc=LawDoc(
         label="MPC",
         summary="receding-horizon MPC on the nominal model (eq. 19-24): full-state feedback, "
-        "or output feedback through a Kalman filter (observer:)",
+        "or output feedback through a Kalman filter (observer:); on a nonlinear model by "
+        "successive linearisation (an extended Kalman filter) or IPOPT (backend: nlp)",
         equation="u_k = first input of argmin sum_j |r - C x|_Q^2 + |u|_R^2 over the horizon",
         model_required="nominal model, every step",
         plant_access="closed loop: the measured state (or, with observer, output) at every step",
