@@ -320,6 +320,18 @@ def test_an_escaping_plant_ends_the_run_with_a_status(backend):
     assert result.status in (RunStatus.DIVERGED, RunStatus.SOLVER_FAILED)
     if backend == "condensed":
         assert result.status == RunStatus.DIVERGED
+    # its figures draw without a warning (no finite error to scale the log axis on)
+    import warnings
+
+    from matplotlib.figure import Figure
+
+    from ilctrack.plots.runs import plot_run
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for figure in plot_run(result).values():
+            assert isinstance(figure, Figure)
+            figure.canvas.draw()
 
 
 def test_worked_example_numbers():

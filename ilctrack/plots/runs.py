@@ -80,6 +80,10 @@ def _trial_axis(result: RunResult, against: str) -> np.ndarray:
     return np.arange(len(result.error_history), dtype=float)
 
 
+def _trials_text(count: int) -> str:
+    return f"{count} trial" if count == 1 else f"{count} trials"
+
+
 def _runs_extra_experiments(result: RunResult) -> bool:
     at = result.plant_trials_at
     return bool(at) and at != list(range(1, len(at) + 1))
@@ -205,7 +209,21 @@ def plot_error_history(
     x = _trial_axis(result, against)
     if not _no_trials(ax, result):
         errors = np.asarray(result.error_history, dtype=float)
-        ax.semilogy(x, errors, "o-", ms=3, label=label(params.kind))
+        finite = np.isfinite(errors)  # a diverged trial's error may be nan or inf
+        ax.semilogy(x[finite], errors[finite], "o-", ms=3, label=label(params.kind))
+        if not finite.any():  # nothing to scale the axis on but the tolerance
+            ax.set_ylim(params.tolerance / 10, params.tolerance * 10)
+            ax.set_xlim(-0.5, x[-1] + 0.5 if len(x) else 0.5)
+        if not finite.all():
+            ax.text(
+                0.98,
+                0.02,
+                _trials_text(int((~finite).sum())) + " with no finite error",
+                ha="right",
+                va="bottom",
+                fontsize=8,
+                transform=ax.transAxes,
+            )
         ax.axhline(
             params.tolerance, color="k", ls=":", lw=1, label=f"tolerance {params.tolerance:g}"
         )
