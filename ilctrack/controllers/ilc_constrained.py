@@ -49,11 +49,22 @@ S = 0, the box-constrained least-squares optimum of the actual plant. In general
 that optimum only when G^T Q G_actual is a positive multiple of G_actual^T Q G_actual.
 Diagnostics per update: ``step`` max |alpha du| and ``predicted_error`` the nominal
 model's ||e_k - G du||_Q.
+
+On a nonlinear nominal model (``kind: ode``) each update's QP is built on G_k, the dense
+lifted LTV operator of the model linearised along the trajectory it predicts for u_k
+(:meth:`~ilctrack.core.problem.TrackingProblem.G_at`; solver ``daqp`` or a cvxpy one:
+the banded ``sparse`` formulation holds an LTI model and is refused), and its Hessian is
+factored afresh. The linearisation is affine: ``y_n(u_k + du) = y_n(u_k) + G_k du +
+O(|du|^2)``. The predicted output the bounds hold is ``y_k + G_k du``, that first-order
+prediction of the nonlinear model plus the model's error on the trial just measured,
+``y_k - y_n(u_k)`` (the same correction the cost's e_k carries): on an exact model it is
+the nonlinear model's own output to first order, and at a fixed point it is the measured
+output, as for an LTI model.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
@@ -120,6 +131,7 @@ class ILCConstrainedConfig(LearningConfig):
     """Constrained ILC: a QP on the nominal model per trial, inside input_limits."""
 
     kind: Literal["ilc_constrained"] = "ilc_constrained"
+    nonlinear_nominal: ClassVar[bool] = True  # see ScoredConfig: a QP per linearisation
     Q: Levels = Field(1.0, description="Error weight: one number or one per output (> 0).")
     R: Levels = Field(0.0, description="Input-change weight: one or one per input (>= 0).")
     S: Levels = Field(0.0, description="Input weight on u_k + du: one or one per input (>= 0).")
@@ -295,13 +307,15 @@ class ConstrainedLaw:
             "rate_limit": params.rate_limit,
             "output_bounds": self.output_bounds,
         }
+        self._limits = limits
+        self._weights = (q, r, s)
         self._direct = None  # the QP without cvxpy (ilctrack.core.constrained_qp)
         if self.solver == "daqp":
-            G = self.G.matrix if problem.dense else model.lifted(N)
+            G = self._dense_G()
             try:
                 self._direct = DenseConstrainedQP(G, q, r, s, **limits)
             except SolverFailure:  # G^T Q G + R + S singular (R = S = 0, G of low rank)
-                if params.solver != "auto":
+                if params.solver != "auto" or problem.linearised:
                     raise
                 self.solver = "sparse"  # the interior point copes with a singular Hessian
         if self.solver == "sparse":
@@ -315,7 +329,6 @@ class ConstrainedLaw:
 
         problem = self.problem
         N, m, p = problem.N, problem.nominal.ninputs, problem.nominal.noutputs
-        G = self.G.matrix if problem.dense else problem.nominal.lifted(N)
         self._e = cp.Parameter(N * p, name="e")
         self._u = cp.Parameter(N * m, name="u")
         self._y = cp.Parameter(N * p, name="y")
@@ -324,7 +337,11 @@ class ConstrainedLaw:
         # the problem once, not in the cost and the output bounds (N = 470: 20x faster)
         dy = cp.Variable(N * p, name="dy")
         u_next = self._u + self._du
-        constraints = [dy == G @ self._du]
+        if problem.linearised:  # G_k changes every update: a Parameter (still DPP)
+            self._G = cp.Parameter((N * p, N * m), name="G", value=self._dense_G())
+            constraints = [dy == self._G @ self._du]
+        else:
+            constraints = [dy == self._dense_G() @ self._du]
         cost = cp.sum_squares(cp.multiply(q, self._e - dy))
         if np.any(r):
             cost += cp.sum_squares(cp.multiply(r, self._du))
@@ -341,6 +358,24 @@ class ConstrainedLaw:
             low, high = self.output_bounds
             constraints += [y_next >= low, y_next <= high]
         self._qp = cp.Problem(cp.Minimize(cost), constraints)
+
+    def _dense_G(self) -> np.ndarray:
+        """The dense G the QP holds: G_k's matrix on a nonlinear model (module docstring)."""
+        if self.problem.linearised:
+            return self.G.matrix if isinstance(self.G, DenseLifted) else self.G.model.lifted()
+        return self.G.matrix if self.problem.dense else self.problem.nominal.lifted(self.problem.N)
+
+    def _relinearise(self, u: np.ndarray) -> None:
+        """The QP on G_k of the nonlinear model's linearisation along ``u`` (module
+        docstring): the dense Hessian factored again, or cvxpy's G Parameter set."""
+        G = self.problem.G_at(u)
+        if G is self.G:
+            return
+        self.G = G
+        if self.solver == "daqp":
+            self._direct = DenseConstrainedQP(self._dense_G(), *self._weights, **self._limits)
+        elif self._direct is None:
+            self._G.value = self._dense_G()
 
     def start(self):
         u = initial_input(self.problem, self.init)
@@ -364,6 +399,8 @@ class ConstrainedLaw:
     def update(self, state: State, trial: Trial, measured) -> Update:
         count = int(state["updates"]) + 1
         e = lift(trial.e)
+        if self.problem.linearised:
+            self._relinearise(trial.u)
         du = self.alpha * self._solve(
             e, lift(trial.u), lift(trial.y), count, state.get("working_set")
         )
@@ -406,6 +443,13 @@ def check(params: Config, problem: TrackingProblem) -> None:
             )
     else:  # daqp and cvxpy hold the dense lifted G and the dense Hessian
         DenseLifted.check_dense(N, m, p, f"ilc_constrained with solver {named}")
+    if problem.linearised and solver == "sparse":
+        raise ValueError(
+            f"controller.solver: ilc_constrained with solver {named} keeps the states of an "
+            "LTI nominal model in a banded QP; on a nonlinear nominal model each update's QP "
+            "is on its LTV linearisation: use solver daqp (or clarabel, osqp, scs) within "
+            f"the dense size (N ninputs <= {DENSE_MAX_INPUTS['general']})"
+        )
     if problem.input_limits is None and not _general_rows(params):
         raise ValueError(
             "controller.kind: ilc_constrained needs a constraint: set input_limits, "

@@ -12,11 +12,20 @@ solver: with A = I the Riccati equation decouples along the singular vectors of 
 scaling by the weights' Cholesky factors) into one scalar equation per singular value. It
 equals scipy's ``solve_discrete_are`` gain (:func:`lqr_gain`, kept as the reference) to
 1e-8 (a test), and takes one (N p)^3 SVD instead of a Riccati solve on (N p)^2 unknowns.
+
+On a nonlinear nominal model (``kind: ode``) G_nominal depends on the input: before each
+update the law takes G_k, the lifted LTV operator of the model linearised along the
+trajectory it predicts for u_k (:meth:`~ilctrack.core.problem.TrackingProblem.G_at`),
+and recomputes K_k = dlqr(I, -G_k, Q, R) from it; Q and R are held fixed. The cost is one
+dense (N p)^3 SVD per update (N p = 150: about 5 ms; 1000: about 1 s here), the price of
+a gain that is the LQR gain of the linearisation the update is made on rather than of the
+one along trial 0 (which would be wrong by the same first-order terms the linearisation
+changes by).
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import scipy.linalg
@@ -46,6 +55,7 @@ class ILCLQRConfig(LearningConfig):
     """ILC with du = -K e_k, K the LQR gain of A = I, B = -G_nominal (paper eq. 32-36)."""
 
     kind: Literal["ilc_lqr"] = "ilc_lqr"
+    nonlinear_nominal: ClassVar[bool] = True  # see ScoredConfig: K of each linearisation
     Q: Weight = Field(
         10.0, description="Error weight: scalar, per sample (p x p) or lifted (Np x Np)."
     )
@@ -127,23 +137,47 @@ def _weight(weight, block: int, N: int) -> np.ndarray | float:
     return weight_matrix(weight, block, N)
 
 
-def gain(params: Config, problem: TrackingProblem) -> np.ndarray:
+def dense_G(problem: TrackingProblem, u: np.ndarray | None = None) -> np.ndarray:
+    """G_nominal as a dense matrix (check keeps N p within MAX_LQR): for a nonlinear model,
+    of its linearisation along the trajectory it predicts for ``u`` (default zeros)."""
+    if problem.linearised:
+        u = np.zeros((problem.N, problem.nominal.ninputs)) if u is None else u
+        G = problem.G_at(u)
+        return G.matrix if problem.dense else G.model.lifted()
+    return problem.G.matrix if problem.dense else problem.nominal.lifted(problem.N)
+
+
+def gain(params: Config, problem: TrackingProblem, u: np.ndarray | None = None) -> np.ndarray:
+    """K of eq. 35-36 for G_nominal (at ``u``, for a nonlinear model: :func:`dense_G`)."""
     model, N = problem.nominal, problem.N
     Q = _weight(params.Q, model.noutputs, N)
     R = _weight(params.R, model.ninputs, N)
-    # the gain is dense whatever holds G (check keeps N p within MAX_LQR)
-    G = problem.G.matrix if problem.dense else problem.nominal.lifted(N)
-    return lqr_gain_svd(G, Q, R)
+    return lqr_gain_svd(dense_G(problem, u), Q, R)
 
 
 class LQRLaw(LearningLaw):
-    def __init__(self, problem: TrackingProblem, K: np.ndarray, *, init: str, max_iterations: int):
+    def __init__(
+        self,
+        problem: TrackingProblem,
+        K: np.ndarray,
+        *,
+        init: str,
+        max_iterations: int,
+        params: Config | None = None,
+    ):
         self.problem = problem
         self.K = K
+        self.params = params  # the weights, for a gain per linearisation
+        self._gain_at = np.zeros((problem.N, problem.nominal.ninputs)).tobytes()  # K's input
         self.init = init
         self.max_trials = max_iterations + 1
 
     def update(self, state: State, trial: Trial, measured) -> Update:
+        key = np.ascontiguousarray(trial.u, dtype=float).tobytes()
+        if self.problem.linearised and key != self._gain_at:
+            # K_k of the linearisation along u_k (module docstring)
+            self.K = gain(self.params, self.problem, trial.u)
+            self._gain_at = key
         # paper eq. 32: du = -K e_k
         du = -self.K @ lift(trial.e)
         return Update(trial.u + unlift(du, self.problem.nominal.ninputs), state)
@@ -161,7 +195,15 @@ def check(params: Config, problem: TrackingProblem) -> None:
             "controller.Q: ILC-LQR needs Q positive definite: its Riccati equation "
             "(eq. 33-36, A = I) has no stabilising solution otherwise"
         )
-    check_invertible_lifted(model, N, "ilc_lqr", square=True)
+    if problem.linearised:  # the linearisation along the zero input must be invertible
+        if m != p:
+            raise ValueError(
+                f"controller.kind: ilc_lqr needs G_nominal square, ninputs = noutputs, "
+                f"got {m} inputs and {p} outputs"
+            )
+        problem.G.model.markov_check()
+    else:
+        check_invertible_lifted(model, N, "ilc_lqr", square=True)
     if N * p > MAX_LQR:
         raise ValueError(
             f"duration: ilc_lqr forms a dense gain of size (N noutputs)^2 = {N * p}^2 "
@@ -173,7 +215,11 @@ def check(params: Config, problem: TrackingProblem) -> None:
 
 def build(params: Config, problem: TrackingProblem) -> LQRLaw:
     return LQRLaw(
-        problem, gain(params, problem), init=params.init, max_iterations=params.max_iterations
+        problem,
+        gain(params, problem),
+        init=params.init,
+        max_iterations=params.max_iterations,
+        params=params,
     )
 
 

@@ -296,6 +296,9 @@ def require_computable(cfg: ExperimentConfig) -> None:
         require_invertible_nominal(cfg)
         return
     experiment = build_experiment(cfg)
+    if _nonlinear(experiment):  # the local criterion: linearisations, no Markov parameters
+        _require_local(cfg, experiment)
+        return
     finite_markov(experiment.actual_plant("check-contraction"), experiment.problem.N, "plant")
 
 
