@@ -216,3 +216,91 @@ def test_ilc_constrained_sparse_is_refused_on_a_nonlinear_model():
     with pytest.raises(ValueError, match="controller.solver: ilc_constrained with solver sparse"):
         validate(data, "p")
 
+
+# -- the per-update local criterion (metrics.json local_contraction) ----------------------
+
+
+def chain_config(controller: dict) -> dict:
+    """The linear chain as ``kind: ode`` (the plant's force 20 % weaker than the model's)."""
+    chain = {
+        "kind": "ode",
+        "states": ["p1", "v1", "p2", "v2"],
+        "inputs": ["f"],
+        "dynamics": {
+            "p1": "v1",
+            "v1": "(a*f - k*(p1 - p2) - c*v1) / m",
+            "p2": "v2",
+            "v2": "(k*(p1 - p2) - c*v2) / m",
+        },
+        "outputs": {"y": "p1 + 0.5*p2"},
+    }
+    values = {"k": 3.0, "c": 0.4, "m": 0.7}
+    return {
+        "name": "chain",
+        "dt": 0.05,
+        "duration": 2.0,
+        "plant": {**chain, "parameters": {**values, "a": 0.8}},
+        "nominal": {**chain, "parameters": {**values, "a": 1.0}},
+        "reference": {
+            "kind": "waypoints",
+            "points": [[0.0], [0.3], [0.3], [0.0]],
+            "times": [0.0, 0.7, 1.3, 2.0],
+        },
+        "controller": {"init": "zeros", "max_iterations": 5, "tolerance": 1e-9, **controller},
+    }
+
+
+@pytest.mark.parametrize("kind", ["ilc_qp", "ilc_norm_optimal", "ilc_lqr"])
+def test_per_update_criterion_of_a_linear_ode_is_check_contractions_figure(kind):
+    from ilctrack.results.metrics import metrics
+
+    cfg = validate(chain_config({"kind": kind}), "chain")
+    figure = ilctrack.check_contraction(cfg).paper.norm_2
+    assert figure == pytest.approx(0.2, abs=1e-9)  # G_actual = 0.8 G_nominal exactly
+    result = ilctrack.run(cfg)
+    record = metrics(result)["local_contraction"]
+    assert len(record["norm_2"]) == len(result.error_history) - 1 == 5
+    assert np.abs(np.array(record["norm_2"]) - figure).max() < 1e-9
+    assert "linearised along each update's trial input" in record["basis"]
+
+
+def test_per_update_criterion_on_the_pendulum_is_finite_and_follows_the_trials():
+    from ilctrack.criterion.contraction import local_contraction
+    from ilctrack.results.metrics import metrics
+
+    cfg = validate(pendulum_config({"kind": "ilc_qp", "max_iterations": 6}), "p")
+    result = ilctrack.run(cfg)
+    values = metrics(result)["local_contraction"]["norm_2"]
+    assert len(values) == len(result.error_history) - 1
+    assert all(v is not None and np.isfinite(v) for v in values)
+    assert max(values) - min(values) > 1e-3  # the linearisations move with the swing
+    # update 0 is along trial 0's input: check-contraction's local figure
+    assert values[0] == pytest.approx(ilctrack.check_contraction(cfg).paper.norm_2, abs=1e-9)
+    # update k's figure, independently: eq. 47 on the dense linearisations along u_k
+    from ilctrack.experiment.build import build_experiment
+
+    experiment = build_experiment(cfg)
+    u = result.inputs[3]
+    Ga = experiment.plant_model.linearise(u, experiment.plant_x0).lifted()
+    Gn = experiment.problem.nominal.linearise(u, experiment.problem.x0).lifted()
+    M = np.eye(Ga.shape[0]) - Ga @ np.linalg.inv(Gn)
+    assert values[3] == pytest.approx(np.linalg.norm(np.tril(M), 2), rel=1e-9)
+    # no plant model (learning on a machine): not computed, and it says why
+    data = pendulum_config({"kind": "ilc_qp"})
+    del data["plant"]
+    found = local_contraction(validate(data, "p"), result.inputs)
+    assert found.norm_2 == [None] * (len(result.inputs) - 1)
+    assert "no plant model" in found.basis
+
+
+def test_check_contraction_mentions_the_per_update_record(tmp_path):
+    import yaml
+    from typer.testing import CliRunner
+
+    from ilctrack.cli.app import app
+
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump(pendulum_config({"kind": "ilc_qp"})))
+    out = CliRunner().invoke(app, ["check-contraction", str(path)])
+    assert out.exit_code == 0, out.output
+    assert "metrics.json as local_contraction.norm_2" in " ".join(out.output.split())

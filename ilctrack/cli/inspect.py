@@ -76,7 +76,7 @@ def _print_contraction(report) -> None:
     """The law's verdict and figures, then the paper's eq. 47 figures beside them."""
     from rich.table import Table
 
-    from ilctrack.criterion.contraction import GUARANTEES
+    from ilctrack.criterion.contraction import GUARANTEES, PER_UPDATE_NOTE
 
     closed = report.system == "closed_loop"
     name = report.law if report.learner is None else f"{report.law} ({report.learner})"
@@ -117,7 +117,8 @@ def _print_contraction(report) -> None:
     if report.system == "linearisation":
         out.print(
             "G: the plant and the nominal model linearised along trial 0's input (a "
-            "nonlinear model): a local statement, for small errors near that trajectory",
+            "nonlinear model): a local statement, for small errors near that trajectory; "
+            f"{PER_UPDATE_NOTE}",
             markup=False,
         )
     if report.frequency is not None:

@@ -217,6 +217,8 @@ class ContractionReport:
         }
         if self.learner is not None:
             out["learner"] = self.learner
+        if self.system == "linearisation":
+            out["per_update"] = PER_UPDATE_NOTE
         if self.law_operator is not None:
             law = self.law_operator
             out["law_operator"] = {
@@ -517,6 +519,87 @@ def _local_report(cfg: ExperimentConfig, experiment) -> ContractionReport:
             f"{cfg.controller.kind}'s own operator is not formed on the linearisations of a "
             "nonlinear model; the local eq. 47 figures (ILC-QP's operator) are beside it"
         ),
+    )
+
+
+# What a run records beside check-contraction's local figure (metrics.json)
+PER_UPDATE_NOTE = (
+    "a run records the same 2-norm for every update, on the linearisations along that "
+    "update's trial input, in metrics.json as local_contraction.norm_2"
+)
+
+
+@dataclass(frozen=True)
+class LocalContraction:
+    """The local eq. 47 of each update of a run: ``norm_2[k]`` is ||I - G_a,k G_n,k^-1||_2
+    for update k (from trial k to k + 1), with ``G_n,k`` the nominal model linearised
+    along the trajectory it predicts for trial k's input ``u_k`` (the G the update learns
+    with) and ``G_a,k`` the actual plant's model linearised along its own trajectory under
+    ``u_k`` (the trial just measured; an LTI model's G as it is), each from its x0.
+    ``basis`` says what was linearised, or why a figure is None."""
+
+    norm_2: list[float | None]
+    basis: str
+
+
+def _local_norm_2(G_actual: np.ndarray, G_nominal: np.ndarray, N: int, m: int) -> float | None:
+    """||I - G_a G_n^-1||_2 with the exact zeros of a causal operator above the diagonal
+    blocks (as :func:`_local_report`); None when it is not finite."""
+    with np.errstate(all="ignore"):
+        M = paper_operator(G_actual, G_nominal)
+        blocks = M.reshape(N, m, N, m)
+        blocks.transpose(0, 2, 1, 3)[np.triu_indices(N, 1)] = 0.0
+        if not np.all(np.isfinite(M)):
+            return None
+        return float(np.linalg.norm(M, 2))
+
+
+def local_contraction(cfg: ExperimentConfig, inputs: np.ndarray) -> LocalContraction | None:
+    """:class:`LocalContraction` of a run of ``cfg`` whose trial inputs are ``inputs``
+    ``(K, N, ninputs)`` (every trial: the figure of update k needs ``u_k``); None when it
+    does not apply: neither model is ``kind: ode``, or the law does not learn on the
+    nominal model's G (model-free laws, closed-loop laws, static plans). On a linear
+    ``kind: ode`` every figure is check-contraction's (the linearisations are the models).
+    Without a plant model (a session on a machine) only the nominal model's linearisation
+    is known, and eq. 47 needs both: the figures are None and ``basis`` says so."""
+    from ilctrack.controllers import REGISTRY
+
+    spec = REGISTRY[cfg.controller.kind]
+    odes = [m for m in (cfg.plant, cfg.nominal) if m is not None and m.kind == "ode"]
+    model_based = spec.doc.model_required.startswith("nominal model")
+    if not odes or not spec.learning or spec.closed_loop or not model_based:
+        return None
+    updates = max(len(inputs) - 1, 0)
+    experiment = build_experiment(cfg)
+    problem, plant = experiment.problem, experiment.plant_model
+    N, m, p = problem.N, problem.nominal.ninputs, problem.nominal.noutputs
+    why = None
+    if plant is None:
+        why = (
+            "not computed: no plant model (learning on a machine), so only the nominal "
+            "model's linearisation is known and eq. 47 needs the plant's too"
+        )
+    elif m != p or not DenseLifted.fits(N, m, p):
+        why = f"not computed: needs a square G within the dense size, got {N * p}x{N * m}"
+    if why is not None:
+        return LocalContraction([None] * updates, why)
+    figures: list[float | None] = []
+    for u in inputs[:updates]:
+        try:
+            G_nominal = problem.G_at(u).matrix
+        except SolverFailure:  # the model escapes under this input
+            figures.append(None)
+            continue
+        with np.errstate(all="ignore"):
+            if isinstance(plant, DiscreteStateSpace):
+                G_actual = plant.lifted(N)
+            else:
+                G_actual = plant.linearise(u, experiment.plant_x0).lifted()
+        figures.append(_local_norm_2(G_actual, G_nominal, N, m))
+    return LocalContraction(
+        figures,
+        "plant and nominal model linearised along each update's trial input (local: for "
+        "small errors near that trajectory)",
     )
 
 

@@ -78,6 +78,16 @@ def limit_violation(inputs: np.ndarray, limits) -> float:
     return float(max(worst, 0.0)) if math.isfinite(worst) else math.inf
 
 
+class LocalContractionRecord(BaseModel):
+    """The local eq. 47 of every update (ilctrack.criterion.contraction.local_contraction):
+    a nonlinear (``kind: ode``) plant or model under a law that learns on G."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    norm_2: list[float | None]  # ||I - G_a,k G_n,k^-1||_2 of update k's linearisations
+    basis: str
+
+
 class Metrics(BaseModel):
     """One run's metrics; the field order is metrics.json's key order."""
 
@@ -108,6 +118,7 @@ class Metrics(BaseModel):
     noise_free_error_history: list[float | None] | None
     noise_free_error_floor: ErrorFloor | None
     diagnostics: dict[str, list[float | None]]
+    local_contraction: LocalContractionRecord | None = None
     message: str
     solver_status: str | None
     seed: int
@@ -163,6 +174,7 @@ class Metrics(BaseModel):
                 name: [finite_or_none(v) for v in values]
                 for name, values in sorted(result.diagnostics.items())
             },
+            local_contraction=_local_contraction(result),
             message=result.message,
             solver_status=result.solver_status,
             seed=cfg.seed,
@@ -175,6 +187,22 @@ class Metrics(BaseModel):
     def to_json(self) -> dict:
         """The mapping written to metrics.json (and compared by ``run --check``)."""
         return self.model_dump(mode="json")
+
+
+def _local_contraction(result: RunResult) -> LocalContractionRecord | None:
+    """The per-update local criterion of a run on a nonlinear model (None otherwise, or
+    when the run kept only its first and last trials, so most u_k are gone)."""
+    from ilctrack.criterion.contraction import local_contraction
+
+    if result.trials_kept is not None:
+        return None
+    found = local_contraction(result.config, result.inputs)
+    if found is None:
+        return None
+    return LocalContractionRecord(
+        norm_2=[None if v is None else finite_or_none(v) for v in found.norm_2],
+        basis=found.basis,
+    )
 
 
 def metrics(result: RunResult, created: dt.datetime | None = None) -> dict:
