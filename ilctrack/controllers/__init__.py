@@ -23,6 +23,7 @@ MODULES = (
     "ilc_constrained",
     "ilc_norm_optimal",
     "ilc_gradient",
+    "ilc_nlp",
     "ilc_fir",
     "mpc_offset_free",
     "mpc_ilc",
