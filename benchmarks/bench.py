@@ -327,7 +327,67 @@ def bench_nonlinear(repeats: int, N: int = 1000) -> dict[str, Any]:
             "substeps": plant.substeps,
             **{name: asdict(t) for name, t in timings.items()},
         }
+    out["arm"] = bench_nonlinear_arm(repeats)
     return out
+
+
+ARM_N = 1000  # issue 18's speed target: the arm at N = 1000, dt = 5 ms
+
+
+def bench_nonlinear_arm(repeats: int, updates_before_late: int = 4) -> dict[str, Any]:
+    """configs/arm_ilc_qp.yaml at N = 1000 (dt = 5 ms, the move's times stretched to 5 s):
+    a plant trial, the nominal model's linearisation along it (one mapaccum call that also
+    simulates), and an ILC-QP update including its linearisations, twice: the first update
+    from rest (a large error: the chord-Newton inversion re-linearises several times) and
+    a late one, after ``updates_before_late`` real updates (a small error). Target: an
+    update below 50 ms."""
+    overrides = ["dt=0.005", "duration=5.0", "reference.times=[0.0, 1.75, 3.25, 5.0]"]
+    cfg = ilctrack.load_config("configs/arm_ilc_qp.yaml", overrides=overrides)
+    experiment = build_experiment(cfg)
+    problem, plant = experiment.problem, experiment.plant_model
+    N, m = problem.N, problem.nominal.ninputs
+    law = make_law(cfg)
+    state = law.start()[1]
+    rest = np.zeros((N, m))
+    late_cfg = ilctrack.load_config(
+        "configs/arm_ilc_qp.yaml",
+        overrides=[*overrides, f"controller.max_iterations={updates_before_late}"],
+    )
+    late_run = ilctrack.run(late_cfg)
+    late_u = late_run.inputs[-1]
+    offsets = iter(1e-9 * k for k in range(1, 10**6))  # a new input every call (no cache)
+
+    def update(u: np.ndarray) -> Callable[[], Any]:
+        y = plant.simulate(u, experiment.plant_x0)[1]
+        e = problem.reference - y
+        return lambda: law.update(state, Trial(u=u + next(offsets), y=y, e=e), {})
+
+    first, late = update(rest), update(late_u)
+    steps = {
+        name: law.update(state, Trial(u=u, y=y, e=problem.reference - y), {}).diagnostics
+        for name, u in (("first", rest), ("late", late_u))
+        for y in [plant.simulate(u, experiment.plant_x0)[1]]
+    }
+    timings = measure_many(
+        {
+            "plant_trial": lambda: plant.simulate(rest, experiment.plant_x0),
+            "linearise": lambda: problem.nominal.linearise(rest + next(offsets), problem.x0),
+            "ilc_qp_first_update": first,
+            "ilc_qp_late_update": late,
+        },
+        repeats,
+        warmup=False,
+        budget_s=60.0,
+    )
+    return {
+        "N": N,
+        "dt": cfg.dt,
+        "substeps": problem.nominal.substeps,
+        "late_error": late_run.error_history[-1],
+        "newton": steps,
+        "target_update_s": 0.05,
+        **{name: asdict(t) for name, t in timings.items()},
+    }
 
 
 def bench_lqr_gain(repeats: int) -> dict[str, Any]:
@@ -1217,6 +1277,7 @@ def report_markdown(report: dict[str, Any]) -> str:
             for kind in ("lifted", "operator")
         ),
         "",
+        *_arm_lines(report["nonlinear"].get("arm")),
         *([bench_session.markdown(report["learn_step"]), ""] if "learn_step" in report else []),
         f"load average at the end: {os.getloadavg()}; bench time {report['bench_wall_s']:.0f} s",
         "",
@@ -1364,6 +1425,33 @@ def table(report: dict[str, Any]) -> str:
     if "learn_step" in report:
         lines += ["", bench_session.markdown(report["learn_step"])]
     return "\n".join(lines)
+
+
+def _arm_lines(arm: dict[str, Any] | None) -> list[str]:
+    if arm is None:
+        return []
+    ms = {k: arm[k]["median_s"] * 1e3 for k in ("plant_trial", "linearise")}
+    first, late = (arm[k]["median_s"] * 1e3 for k in ("ilc_qp_first_update", "ilc_qp_late_update"))
+    newton = arm["newton"]
+    return [
+        f"## The arm (configs/arm_ilc_qp.yaml) at N = {arm['N']}, dt = {arm['dt']:g} s, "
+        f"{arm['substeps']} RK4 substeps",
+        "",
+        "| plant trial | linearisation | ILC-QP update from rest | ILC-QP update, late |",
+        "|---|---|---|---|",
+        _row(
+            f"{ms['plant_trial']:.1f} ms",
+            f"{ms['linearise']:.1f} ms",
+            f"{first:.0f} ms ({newton['first']['model_newton_steps']:.0f} Newton steps, "
+            f"{newton['first']['model_linearisations']:.0f} linearisations)",
+            f"{late:.0f} ms ({newton['late']['model_newton_steps']:.0f} steps, "
+            f"{newton['late']['model_linearisations']:.0f} linearisations)",
+        ),
+        "",
+        f"target: an update below {arm['target_update_s'] * 1e3:.0f} ms "
+        f"({'met' if late <= arm['target_update_s'] * 1e3 else 'not met'})",
+        "",
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:

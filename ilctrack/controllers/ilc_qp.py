@@ -108,13 +108,18 @@ class QPLaw(LearningLaw):
         e = lift(trial.e)
         count = int(state["updates"]) + 1
         if self.problem.linearised:  # a nonlinear model: eq. 45 on the model itself
-            self.G = self.problem.G_at(trial.u)
-            self._check_conditioning(count)
-            du, residual, steps = self.problem.invert_nominal(trial.u, trial.e)
+            # no dense G and condition estimate here (an LU of (N p)^2 every update): the
+            # inversion's own residual on the nonlinear model, which rounding in an
+            # ill-conditioned inverse would spoil, is checked to rtol by invert_nominal
+            du, residual, steps, linearisations = self.problem.model_inversion(trial.u, trial.e)
             return Update(
                 trial.u + du,
                 {"updates": count},
-                {"constraint_residual": residual, "model_newton_steps": float(steps)},
+                {
+                    "constraint_residual": residual,
+                    "model_newton_steps": float(steps),
+                    "model_linearisations": float(linearisations),
+                },
             )
         du = self.delta(e, count)
         scale = max(float(np.abs(e).max()), np.finfo(float).tiny)

@@ -302,6 +302,21 @@ class DiscreteOde:
         return ca.Function("dF", [x, u], [ca.jacobian(x_next, x), ca.jacobian(x_next, u)])
 
     @cached_property
+    def _linearisation_step(self) -> ca.Function:
+        """``(x_t, u_t) -> (x_{t+1}, A_t, B_t, C_t, y[t])`` in one Function (the step, its
+        Jacobians and the output and its Jacobian at ``x_{t+1}``), for ``mapaccum``: a
+        linearisation along a trial is then one CasADi call that also simulates it."""
+        x, u, _, _ = self.model._symbols
+        x_next = self.F(x, u)
+        y_next = self.H(x_next)
+        jac_h = self._output_jacobian(x_next)
+        return ca.Function(
+            "linearisation_step",
+            [x, u],
+            [x_next, ca.jacobian(x_next, x), ca.jacobian(x_next, u), jac_h, y_next],
+        )
+
+    @cached_property
     def _output_jacobian(self) -> ca.Function:
         x, _, _, y = self.model._symbols
         return ca.Function("dH", [x], [ca.jacobian(y, x)])
@@ -347,13 +362,25 @@ class DiscreteOde:
         ``C_t = dh/dx(x_{t+1})`` ``(N, p, n)``, with the trajectory's states and outputs."""
         u = np.asarray(u, float).reshape(-1, self.ninputs)
         N = u.shape[0]
-        x, y = self.simulate(u, x0)
         n, m, p = self.nstates, self.ninputs, self.noutputs
-        jac = self._mapped("dF", N, lambda K: self._step_jacobians.map(K))
-        A, B = jac(x[:-1].T, u.T)
-        out = self._mapped("dH", N, lambda K: self._output_jacobian.map(K))
-        C = out(x[1:].T)
-        # map concatenates the N blocks horizontally: (rows, N cols) -> (N, rows, cols)
+        x = np.empty((N + 1, n))
+        x[0] = x0
+        if N == 0:
+            empty = np.zeros
+            return LTVModel(
+                A=empty((0, n, n)),
+                B=empty((0, n, m)),
+                C=empty((0, p, n)),
+                states=x,
+                outputs=empty((0, p)),
+            )
+        # one mapaccum call: the trajectory and every Jacobian along it (speed: the
+        # simulation is not run a second time)
+        run = self._mapped("linearise", N, lambda K: self._linearisation_step.mapaccum(K))
+        states, A, B, C, y = run(np.asarray(x0, float), u.T)
+        x[1:] = np.array(states).T.reshape(N, n)
+        y = np.array(y).T.reshape(N, p)
+        # mapaccum concatenates the N blocks horizontally: (rows, N cols) -> (N, rows, cols)
         A = np.array(A).reshape(n, N, n).transpose(1, 0, 2)
         B = np.array(B).reshape(n, N, m).transpose(1, 0, 2)
         C = np.array(C).reshape(p, N, n).transpose(1, 0, 2)

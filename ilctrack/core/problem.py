@@ -105,16 +105,37 @@ class TrackingProblem:
     def invert_nominal(
         self, u: np.ndarray, e: np.ndarray, *, max_steps: int = 30, rtol: float = 1e-10
     ) -> tuple[np.ndarray, float, int]:
+        """:meth:`model_inversion` without the count of linearisations: ``(du, residual,
+        steps)``."""
+        du, residual, steps, _ = self.model_inversion(u, e, max_steps=max_steps, rtol=rtol)
+        return du, residual, steps
+
+    def model_inversion(
+        self,
+        u: np.ndarray,
+        e: np.ndarray,
+        *,
+        max_steps: int = 30,
+        rtol: float = 1e-10,
+        relinearise_above: float = 0.5,
+    ) -> tuple[np.ndarray, float, int, int]:
         """``du`` with ``y_n(u + du) = y_n(u) + e`` on a nonlinear nominal model ``y_n``:
         the constraint of ILC-QP (paper eq. 45, ``G du = e``) on the model itself rather
         than on its linearisation at ``u``. Newton's method on the model, so no plant trial:
-        each step solves ``G_at(v) s = target - y_n(v)`` (the LTV linearisation at the
-        current iterate ``v``, by its inverse system: O(N nstates^2), whatever the
-        representation) and halves ``s`` until the residual's max-norm falls (backtracking).
-        Stops when the residual is at most ``rtol`` max|e|, or after ``max_steps``; a step
-        that no halving makes reduce the residual is a SolverFailure. For an LTI model the
+        each step solves ``G s = target - y_n(v)`` by the inverse LTV system of a
+        linearisation (O(N nstates^2), whatever the representation) and halves ``s`` until
+        the residual's max-norm falls (backtracking).
+
+        Which linearisation: the one along ``u`` (the input just run) first, kept while it
+        works (the chord, or simplified Newton, method: each further step costs one
+        simulation, not a linearisation, the expensive part), and taken afresh at the
+        current iterate ``v`` when a step reduces the residual by less than the factor
+        ``relinearise_above`` or needed halving (Newton's own step then: quadratic
+        convergence where the chord's is linear). Stops when the residual is at most
+        ``rtol`` max|e|, or after ``max_steps``; a step that no halving makes reduce the
+        residual, even on a fresh linearisation, is a SolverFailure. For an LTI model the
         first step is exact. Returns ``du`` ``(N, ninputs)``, the residual relative to
-        max|e| and the number of Newton steps."""
+        max|e|, the number of Newton steps and of linearisations."""
         m = self.nominal.ninputs
         u = np.asarray(u, dtype=float)
         with np.errstate(all="ignore"):
@@ -123,12 +144,16 @@ class TrackingProblem:
         size = max(float(np.abs(e).max()), np.finfo(float).tiny)
         v, residual = u.copy(), np.asarray(e, dtype=float)
         error = float(np.abs(residual).max())
-        steps = 0
+        steps = linearisations = 0
+        step_operator, fresh = None, False
         while steps < max_steps and error > rtol * size:
-            if self.linearised:
-                step_operator = SimulatedLTVLifted(self._linearisation(v)[0])
-            else:
-                step_operator = self.G
+            if step_operator is None:
+                if self.linearised:
+                    step_operator = SimulatedLTVLifted(self._linearisation(v)[0])
+                    linearisations += 1
+                else:
+                    step_operator = self.G
+                fresh = True
             direction = step_operator.solve(residual.reshape(-1)).reshape(-1, m)
             fraction = 1.0
             while True:
@@ -140,15 +165,24 @@ class TrackingProblem:
                     break
                 fraction /= 2
                 if fraction < 1e-6:
-                    raise SolverFailure(
-                        "nonlinear model inversion",
-                        SolveStatus.INACCURATE,
-                        f"after {steps} Newton steps no step along the linearisation reduces "
-                        f"the model's residual ({error / size:.2e} of max|e_k|)",
-                    )
+                    break
+            if not trial_error < error:
+                if not fresh:  # the kept linearisation no longer helps: a fresh one
+                    step_operator = None
+                    continue
+                raise SolverFailure(
+                    "nonlinear model inversion",
+                    SolveStatus.INACCURATE,
+                    f"after {steps} Newton steps no step along the linearisation reduces "
+                    f"the model's residual ({error / size:.2e} of max|e_k|)",
+                )
+            slow = fraction < 1.0 or trial_error > relinearise_above * error
             v, residual, error = candidate, trial, trial_error
             steps += 1
-        return v - u, error / size, steps
+            fresh = False
+            if slow and self.linearised:
+                step_operator = None
+        return v - u, error / size, steps, linearisations
 
     @property
     def dense(self) -> bool:
@@ -162,8 +196,9 @@ class TrackingProblem:
 
     def lifted_for(self, use: str) -> DenseLifted | SimulatedLifted:
         """G_nominal as held for ``use``: ``G`` itself when the choice is the same, else the
-        other representation (built once per use)."""
-        if self.dense_for(use) == self.dense:
+        other representation (built once per use). A nonlinear model's G depends on the
+        input (:meth:`G_at`): ``G``, its linearisation along the zero input."""
+        if self.linearised or self.dense_for(use) == self.dense:
             return self.G
         cache = self.__dict__.setdefault("_operators", {})
         if use not in cache:
