@@ -150,3 +150,39 @@ def test_shipped_config_validates_and_compares():
     assert cfg.controller.kind == "ilc_nlp"
     table = ilctrack.compare([cfg])
     assert "ILC-NLP" in table.markdown()
+
+
+@pytest.mark.slow
+def test_a_sweep_runs_ilc_nlp_beside_ilc_qp(tmp_path):
+    """`ilctrack sweep` over the plant's mass with ilc_nlp and ilc_qp: each point ends as
+    a run of its config does, and the two laws' final errors agree (the same updates)."""
+    import csv
+
+    import yaml
+    from typer.testing import CliRunner
+
+    from ilctrack.cli.app import app
+    from tests.conftest import CONFIGS
+
+    controllers = [
+        {"kind": kind, "init": "zeros", "max_iterations": 3, "tolerance": 1e-3}
+        for kind in ("ilc_nlp", "ilc_qp")
+    ]
+    sweep = {
+        "base": str(CONFIGS / "pendulum_ilc_nlp.yaml"),
+        "axes": {"plant.parameters.m": {"values": [1.1, 1.3]}, "controller": controllers},
+        "random": {"draws": 0, "seed": 1},
+    }
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump(sweep))
+    out = CliRunner().invoke(
+        app, ["sweep", str(path), "--workers", "1", "--results-dir", str(tmp_path / "out")]
+    )
+    assert out.exit_code == 0, out.output
+    (table,) = (tmp_path / "out").glob("*/sweep.csv")
+    rows = list(csv.DictReader(table.open()))
+    assert len(rows) == 4
+    final = {(r["controller"], r["plant.parameters.m"]): float(r["final_error"]) for r in rows}
+    for m in ("1.1", "1.3"):
+        # IPOPT's tolerance against Newton's on the model: 1.3e-6 relative measured
+        assert final["ilc_nlp", m] == pytest.approx(final["ilc_qp", m], rel=1e-4)

@@ -1,7 +1,7 @@
 """``ilc_nlp``: two-step nonlinear ILC (Volckaert, Diehl and Swevers 2013, "Generalization
 of norm optimal ILC for nonlinear systems with constraints", the approach of KU Leuven's
 gILC). Each update solves two CasADi NLPs on the nominal model ``y_n`` (a ``kind: ode``
-model's RK4 ZOH map, or an LTI model), single shooting over the trial::
+model's RK4 ZOH map, or an LTI model), the control NLP by multiple shooting::
 
     (a) estimation:  alpha_k = argmin ||y_k - y_n(u_k) - alpha||^2 + w_alpha ||alpha||^2
                                       + w_smooth ||alpha[t+1] - alpha[t]||^2
@@ -39,8 +39,10 @@ correction: with ``w_smooth = 0`` the fixed point has ``e = w_alpha / (1 + w_alp
 Both NLPs are built once (``nlpsol`` with the trial data as parameters) and warm-started
 from the last input; the objective of each is divided by a scale of its data (max|y_k|,
 max|e_k|) so that IPOPT's tolerance (``NLP_TOLERANCE``) is relative to it. The control
-NLP's Hessian is the Gauss-Newton one. A solve that ends neither ``Solve_Succeeded`` nor
-``Solved_To_Acceptable_Level`` (the rounding floor) stops the run ``solver_failed``.
+NLP keeps the states as variables (multiple shooting: the step ``F`` mapped over the trial
+as equality constraints, a block-banded Jacobian) and its Hessian is the Gauss-Newton one.
+A solve that ends neither ``Solve_Succeeded`` nor ``Solved_To_Acceptable_Level`` (the
+rounding floor) stops the run ``solver_failed``.
 Diagnostics per update: ``estimation_residual`` max|y_k - y_n(u_k) - alpha_k| /
 max|y_k|, ``predicted_error`` max|r - y_n(u_{k+1}) - alpha_k| (what the corrected model
 predicts for the next trial) and the IPOPT iteration counts ``estimation_iterations``,
@@ -67,8 +69,9 @@ from ilctrack.core.solve import SolverFailure, SolveStatus
 # model's outputs, about 1e-16 max|y|, is reached first (errors near 1e-9 of the outputs)
 NLP_TOLERANCE = 1e-11
 ACCEPTABLE_TOLERANCE = 1e-8
-# single shooting holds the trial's N ninputs inputs as variables and a dense Hessian
-MAX_NLP_INPUTS = 4_000
+# the control NLP has N (nstates + ninputs) variables; IPOPT's sparse KKT solve (MUMPS) is
+# linear in N for this banded structure, measured up to the numbers in docs/nonlinear.md
+MAX_NLP_VARIABLES = 100_000
 
 
 class ILCNLPConfig(LearningConfig):
@@ -146,7 +149,7 @@ class NLPLaw:
         import casadi as ca
 
         model, N = problem.nominal, problem.N
-        m, p = model.ninputs, model.noutputs
+        n, m, p = model.nstates, model.ninputs, model.noutputs
         self.problem = problem
         self.params = params
         self.init = params.init
@@ -170,46 +173,58 @@ class NLPLaw:
             options,
         )
 
-        # (b) control: u (m N) given r - alpha_k (p N) and u_k (m N), single shooting
+        # (b) control, multiple shooting: the states x_1 ... x_N (n N) and the inputs u
+        # (m N) are the variables, x_{t+1} = F(x_t, u_t) equality constraints (from x0):
+        # their Jacobian is block-banded, one mapped step Jacobian per sample, so a
+        # solve costs O(N), where single shooting's dense dy/du costs O(N^2) sweeps
+        # through the trial (the arm at N = 200: 30 s an update, measured)
+        X = ca.MX.sym("x", n, N)
         u = ca.MX.sym("u", m, N)
         target = ca.MX.sym("target", p, N)
         u_last = ca.MX.sym("u_last", m, N)
         shift = ca.MX.sym("alpha", p, N)
         scale_c = ca.MX.sym("scale")
         x0 = ca.DM(np.asarray(problem.x0, float))
-        y = outputs(trial(x0, u))  # (p, N): y[k] = h(x_{k+1})
+        previous = ca.horzcat(x0, X[:, :-1])
+        defects = X - F.map(N)(previous, u)  # x_{t+1} - F(x_t, u_t), t = 0 ... N-1
+        y = outputs(X)  # (p, N): y[k] = h(x_{k+1})
         cost = ca.sumsqr(target - y)
         if params.w_du:
             cost += params.w_du * ca.sumsqr(u - u_last)
         if params.w_u:
             cost += params.w_u * ca.sumsqr(u)
-        nlp = {
-            "x": ca.vec(u),
-            "p": ca.vertcat(ca.vec(target), ca.vec(u_last), ca.vec(shift), scale_c),
-            "f": cost / scale_c,
-        }
+        w = ca.vertcat(ca.vec(X), ca.vec(u))
+        constraints = [ca.vec(defects)]
         self._bounded_outputs = params.output_limits is not None
         if self._bounded_outputs:
-            nlp["g"] = ca.vec(y + shift)  # the corrected prediction
-        # Gauss-Newton Hessian of the least-squares cost, 2 J^T J / scale + the weights, J =
-        # dy/du (one reverse sweep of the mapped step per output sample, no second
-        # derivatives of the RK4 map; the output constraints' curvature is left out): 5x
-        # faster per IPOPT iteration than the exact Hessian at N = 80, and the same
-        # solution (the optimality conditions use the exact gradient)
-        J = ca.jacobian(ca.vec(y), ca.vec(u))
-        weight = params.w_du + params.w_u
-        gauss_newton = 2 * ca.mtimes(J.T, J) / scale_c + 2 * weight / scale_c * ca.MX.eye(N * m)
+            constraints.append(ca.vec(y + shift))  # the corrected prediction
+        nlp = {
+            "x": w,
+            "p": ca.vertcat(ca.vec(target), ca.vec(u_last), ca.vec(shift), scale_c),
+            "f": cost / scale_c,
+            "g": ca.vertcat(*constraints),
+        }
+        # Gauss-Newton Hessian of the Lagrangian: the cost's 2 J^T J / scale (J = dy/dx,
+        # block diagonal) and the weights, without the curvature of the dynamics and the
+        # output constraints (no second derivatives of the RK4 map): constrained
+        # Gauss-Newton, whose neglected terms vanish with the multipliers at a solution
+        # that meets the reference. The optimality conditions use exact first derivatives.
+        J = ca.jacobian(ca.vec(y), w)
+        weight = ca.vertcat(ca.DM.zeros(n * N), ca.DM.ones(m * N) * (params.w_du + params.w_u))
+        gauss_newton = 2 * (ca.mtimes(J.T, J) + ca.diag(weight)) / scale_c
         sigma = ca.MX.sym("lam_f")
-        lam_g = ca.MX.sym("lam_g", nlp["g"].shape[0] if self._bounded_outputs else 0)
+        lam_g = ca.MX.sym("lam_g", nlp["g"].shape[0])
         hessian = ca.Function(
             "gauss_newton",
-            [nlp["x"], nlp["p"], sigma, lam_g],
+            [w, nlp["p"], sigma, lam_g],
             [ca.triu(sigma * gauss_newton)],
             ["x", "p", "lam_f", "lam_g"],
             ["triu_hess_gamma_x_x"],
         )
         self._control = ca.nlpsol("control", "ipopt", nlp, {**options, "hess_lag": hessian})
-        self._model_outputs = ca.Function("y_n", [u], [y])
+        self._nstates = n
+        u_only = ca.MX.sym("u", m, N)
+        self._model_outputs = ca.Function("y_n", [u_only], [outputs(trial(x0, u_only))])
 
     def start(self):
         return initial_input(self.problem, self.init), {"updates": 0}
@@ -253,20 +268,33 @@ class NLPLaw:
         reference = self.problem.reference
         scale = max(float(np.abs(e).max()), np.finfo(float).tiny)
         data = np.r_[(reference - alpha).reshape(-1), u.reshape(-1), alpha.reshape(-1), scale]
-        bounds = {}
+        n = self._nstates
         limits = self.problem.input_limits
-        if limits is not None:
-            bounds.update(lbx=np.full(N * m, limits[0]), ubx=np.full(N * m, limits[1]))
+        low_u, high_u = (-np.inf, np.inf) if limits is None else limits
+        bounds = {
+            "lbx": np.r_[np.full(N * n, -np.inf), np.full(N * m, low_u)],
+            "ubx": np.r_[np.full(N * n, np.inf), np.full(N * m, high_u)],
+            "lbg": np.zeros(N * n),
+            "ubg": np.zeros(N * n),
+        }
         if self._bounded_outputs:
             low, high = self.params.output_limits
-            bounds.update(lbg=np.full(N * p, low), ubg=np.full(N * p, high))
+            bounds["lbg"] = np.r_[bounds["lbg"], np.full(N * p, low)]
+            bounds["ubg"] = np.r_[bounds["ubg"], np.full(N * p, high)]
         start = u if limits is None else np.clip(u, *limits)
-        solution = self._control(x0=start.reshape(-1), p=data, **bounds)
+        with np.errstate(all="ignore"):  # the start's states: the model under u_k
+            states = self._simulate_states(start)
+        guess = np.r_[states.reshape(-1), start.reshape(-1)]
+        solution = self._control(x0=guess, p=data, **bounds)
         steps = self._checked(self._control, f"{what}, control NLP")
-        u_next = np.array(solution["x"]).reshape(N, m)
+        u_next = np.array(solution["x"])[N * n :].reshape(N, m)
         if limits is not None:  # IPOPT meets its bounds to its tolerance; make them exact
             u_next = np.clip(u_next, *limits)
         return u_next, steps
+
+    def _simulate_states(self, u: np.ndarray) -> np.ndarray:
+        """x_1 ... x_N ``(N, nstates)`` of the nominal model under ``u`` from x0."""
+        return self.problem.nominal.simulate(u, self.problem.x0)[0][1:]
 
     def update(self, state: State, trial: Trial, measured) -> Update:
         count = int(state["updates"]) + 1
@@ -291,11 +319,12 @@ class NLPLaw:
 def check(params: Config, problem: TrackingProblem) -> None:
     model, N = problem.nominal, problem.N
     m = model.ninputs
-    if N * m > MAX_NLP_INPUTS:
+    variables = N * (model.nstates + m)
+    if variables > MAX_NLP_VARIABLES:
         raise ValueError(
-            f"duration: ilc_nlp's control NLP has N ninputs = {N * m} variables (single "
-            f"shooting, a dense Hessian); at most {MAX_NLP_INPUTS}: shorten duration or "
-            "lengthen dt"
+            f"duration: ilc_nlp's control NLP has N (nstates + ninputs) = {variables} "
+            f"variables (multiple shooting); at most {MAX_NLP_VARIABLES}: shorten duration "
+            "or lengthen dt"
         )
     if problem.driven and (params.w_alpha or params.w_smooth or params.w_u):
         # inside mpc_ilc the correction also carries the closed loop's response to the
