@@ -186,3 +186,30 @@ def test_a_sweep_runs_ilc_nlp_beside_ilc_qp(tmp_path):
     for m in ("1.1", "1.3"):
         # IPOPT's tolerance against Newton's on the model: 1.3e-6 relative measured
         assert final["ilc_nlp", m] == pytest.approx(final["ilc_qp", m], rel=1e-4)
+
+
+@pytest.mark.slow
+def test_on_the_arm_two_inputs_two_outputs_ilc_nlp_makes_ilc_qps_trials():
+    """The shipped arm (2 torques, 2 angles, nonlinear): ILC-NLP's trials are ILC-QP's
+    (0.2, 0.079, ..., 9.5e-4, measured), a check of the multichannel layout of both NLPs
+    on a nonlinear model. Its plant and masses are the shipped config's; a shorter move
+    (0.12 rad) keeps it new and the run short."""
+    overrides = [
+        "reference.points=[[-1.5707963267948966, 0.0], [-1.4507963267948966, 0.1], "
+        "[-1.4507963267948966, 0.1], [-1.5707963267948966, 0.0]]",
+        "controller.max_iterations=4",
+        "duration=1.0",
+        "reference.times=[0.0, 0.35, 0.65, 1.0]",
+    ]
+    runs = {
+        kind: ilctrack.run(
+            ilctrack.load_config(
+                "configs/arm_ilc_qp.yaml", overrides=[*overrides, f"controller.kind={kind}"]
+            )
+        )
+        for kind in ("ilc_qp", "ilc_nlp")
+    }
+    qp, nlp = (np.array(runs[k].error_history) for k in ("ilc_qp", "ilc_nlp"))
+    assert len(qp) == len(nlp) == 5
+    assert qp[-1] < 0.1 * qp[0]
+    assert np.abs(qp - nlp).max() < 1e-6 * qp[0], (qp, nlp)

@@ -138,8 +138,11 @@ class TrackingProblem:
         max|e|, the number of Newton steps and of linearisations."""
         m = self.nominal.ninputs
         u = np.asarray(u, dtype=float)
-        with np.errstate(all="ignore"):
-            y_u = self.nominal.simulate(u, self.x0)[1]
+        if self.linearised:  # the first linearisation simulates u anyway: its outputs
+            y_u = self._linearisation(u)[0].outputs
+        else:
+            with np.errstate(all="ignore"):
+                y_u = self.nominal.simulate(u, self.x0)[1]
         target = y_u + e
         size = max(float(np.abs(e).max()), np.finfo(float).tiny)
         v, residual = u.copy(), np.asarray(e, dtype=float)
