@@ -304,3 +304,28 @@ def test_check_contraction_mentions_the_per_update_record(tmp_path):
     out = CliRunner().invoke(app, ["check-contraction", str(path)])
     assert out.exit_code == 0, out.output
     assert "metrics.json as local_contraction.norm_2" in " ".join(out.output.split())
+
+
+def test_per_update_norm_above_the_exact_svd_size_is_the_full_svds():
+    """Above EXACT_SVD_ROWS the 2-norm comes from ARPACK (the largest singular value
+    alone): on a random causal pair of 2 x 2 blocks it equals the full SVD's to 1e-10, and
+    it is the same number on every call (a fixed start)."""
+    from ilctrack.criterion.contraction import EXACT_SVD_ROWS, _local_norm_2
+
+    rng = np.random.default_rng(4)
+    N, m = EXACT_SVD_ROWS // 2 + 50, 2
+
+    def causal() -> np.ndarray:
+        blocks = np.tril(np.ones((N, N)))[:, None, :, None] * rng.normal(0, 0.02, (N, m, N, m))
+        G = blocks.reshape(N * m, N * m)
+        return G + 2 * np.eye(N * m)
+
+    Ga, Gn = causal(), causal()
+    M = np.eye(N * m) - Ga @ np.linalg.inv(Gn)
+    blocks = M.reshape(N, m, N, m).copy()
+    blocks.transpose(0, 2, 1, 3)[np.triu_indices(N, 1)] = 0.0
+    exact = np.linalg.norm(blocks.reshape(N * m, N * m), 2)
+    found = _local_norm_2(Ga, Gn, N, m)
+    assert N * m > EXACT_SVD_ROWS
+    assert found == pytest.approx(exact, rel=1e-10)
+    assert _local_norm_2(Ga, Gn, N, m) == found

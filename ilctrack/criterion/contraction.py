@@ -542,6 +542,10 @@ class LocalContraction:
     basis: str
 
 
+# rows up to which the per-update 2-norm comes from the full SVD (check-contraction's way)
+EXACT_SVD_ROWS = 500
+
+
 def _local_norm_2(G_actual: np.ndarray, G_nominal: np.ndarray, N: int, m: int) -> float | None:
     """||I - G_a G_n^-1||_2 with the exact zeros of a causal operator above the diagonal
     blocks (as :func:`_local_report`); None when it is not finite."""
@@ -551,7 +555,15 @@ def _local_norm_2(G_actual: np.ndarray, G_nominal: np.ndarray, N: int, m: int) -
         blocks.transpose(0, 2, 1, 3)[np.triu_indices(N, 1)] = 0.0
         if not np.all(np.isfinite(M)):
             return None
-        return float(np.linalg.norm(M, 2))
+        if M.shape[0] <= EXACT_SVD_ROWS:
+            return float(np.linalg.norm(M, 2))
+    # the largest singular value alone, by ARPACK from a fixed start (metrics.json stays a
+    # function of the config): 0.7 s against 33 s for the full SVD at 2000 rows (measured)
+    import scipy.sparse.linalg as spla
+
+    start = np.ones(M.shape[0]) / np.sqrt(M.shape[0])
+    sigma = spla.svds(M, k=1, tol=1e-12, v0=start, return_singular_vectors=False)
+    return float(sigma[0])
 
 
 def local_contraction(cfg: ExperimentConfig, inputs: np.ndarray) -> LocalContraction | None:
