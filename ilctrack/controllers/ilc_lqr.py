@@ -17,10 +17,10 @@ On a nonlinear nominal model (``kind: ode``) G_nominal depends on the input: bef
 update the law takes G_k, the lifted LTV operator of the model linearised along the
 trajectory it predicts for u_k (:meth:`~ilctrack.core.problem.TrackingProblem.G_at`),
 and recomputes K_k = dlqr(I, -G_k, Q, R) from it; Q and R are held fixed. The cost is one
-dense (N p)^3 SVD per update (N p = 150: about 5 ms; 1000: about 1 s here), the price of
-a gain that is the LQR gain of the linearisation the update is made on rather than of the
-one along trial 0 (which would be wrong by the same first-order terms the linearisation
-changes by).
+dense (N p)^3 SVD per update (N p = 150: 30 ms at best, up to 0.8 s under a load of 5;
+1000: about 1 s), the price of a gain that is the LQR gain of the linearisation the
+update is made on rather than of the one along trial 0 (which would be wrong by the same
+first-order terms the linearisation changes by).
 """
 
 from __future__ import annotations
