@@ -108,9 +108,13 @@ class QPLaw(LearningLaw):
         e = lift(trial.e)
         count = int(state["updates"]) + 1
         if self.problem.linearised:  # a nonlinear model: eq. 45 on the model itself
-            # no dense G and condition estimate here (an LU of (N p)^2 every update): the
-            # inversion's own residual on the nonlinear model, which rounding in an
-            # ill-conditioned inverse would spoil, is checked to rtol by invert_nominal
+            # the dense G_k's condition estimate where the LTI path would hold G dense for
+            # solving (AUTO_DENSE_ROWS, cheap there); above it no (N p)^2 LU every update
+            # (0.5 s at 2000 rows): the inversion's residual on the nonlinear model, which
+            # rounding in an ill-conditioned inverse would spoil, is checked to rtol
+            if self.problem.dense_for("solve"):
+                self.G = self.problem.G_at(trial.u)
+                self._check_conditioning(count)
             du, residual, steps, linearisations = self.problem.model_inversion(trial.u, trial.e)
             return Update(
                 trial.u + du,
