@@ -108,13 +108,22 @@ class QPLaw(LearningLaw):
         e = lift(trial.e)
         count = int(state["updates"]) + 1
         if self.problem.linearised:  # a nonlinear model: eq. 45 on the model itself
-            self.G = self.problem.G_at(trial.u)
-            self._check_conditioning(count)
-            du, residual, steps = self.problem.invert_nominal(trial.u, trial.e)
+            # the dense G_k's condition estimate where the LTI path would hold G dense for
+            # solving (AUTO_DENSE_ROWS, cheap there); above it no (N p)^2 LU every update
+            # (0.5 s at 2000 rows): the inversion's residual on the nonlinear model, which
+            # rounding in an ill-conditioned inverse would spoil, is checked to rtol
+            if self.problem.dense_for("solve"):
+                self.G = self.problem.G_at(trial.u)
+                self._check_conditioning(count)
+            du, residual, steps, linearisations = self.problem.model_inversion(trial.u, trial.e)
             return Update(
                 trial.u + du,
                 {"updates": count},
-                {"constraint_residual": residual, "model_newton_steps": float(steps)},
+                {
+                    "constraint_residual": residual,
+                    "model_newton_steps": float(steps),
+                    "model_linearisations": float(linearisations),
+                },
             )
         du = self.delta(e, count)
         scale = max(float(np.abs(e).max()), np.finfo(float).tiny)
