@@ -373,10 +373,6 @@ def test_g_at_is_the_derivative_of_the_nominal_lifted_map():
     "change, fragment",
     [
         (
-            {"controller": {"kind": "ilc_lqr", "init": "zeros"}},
-            "nominal: ILC-LQR needs a linear nominal model",
-        ),
-        (
             {
                 "controller": {"kind": "ilc_qp", "init": "dc"},
                 "collocation": {"waypoints": [{"fraction": 0.5, "position": [0.7]}]},

@@ -574,14 +574,14 @@ def test_what_mpc_ilc_on_a_nonlinear_model_refuses(change, fragment, tmp_path):
     assert len(lines) == 1 and fragment in lines[0], out.output
 
 
-def test_mpc_ilc_on_a_nonlinear_model_refuses_a_law_that_needs_a_linear_one(tmp_path):
-    data = mpc_ilc_pendulum({"kind": "ilc_lqr"})
-    path = tmp_path / "bad.yaml"
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    out = runner.invoke(app, ["validate", str(path)])
-    assert out.exit_code == 2, out.output
-    assert "controller.learning.kind: ILC-LQR needs a linear model" in out.output, out.output
-    assert len(out.output.strip().splitlines()) == 1, out.output
+def test_mpc_ilc_on_a_nonlinear_model_learns_with_ilc_lqr_on_the_linearisation():
+    """ILC-LQR recomputes its gain from each update's linearisation (of the closed loop
+    under the successive-linearisation MPC here): every trial's error below the one
+    before, from MPC alone's 0.029 rad."""
+    result = ilctrack.run(validate(mpc_ilc_pendulum({"kind": "ilc_lqr"}), "t"))
+    errors = np.asarray(result.error_history)
+    assert errors[0] == pytest.approx(0.0294, abs=1e-4)
+    assert np.all(np.diff(errors) < 0), errors
 
 
 # -- offset-free MPC on a nonlinear nominal model ------------------------------------------------
