@@ -373,13 +373,7 @@ def test_g_at_is_the_derivative_of_the_nominal_lifted_map():
     "change, fragment",
     [
         ({"controller": {"kind": "mpc"}}, "nominal: MPC needs a linear nominal model"),
-        (
-            {
-                "controller": {"kind": "ilc_qp", "init": "dc"},
-                "collocation": {"waypoints": [{"fraction": 0.5, "position": [0.7]}]},
-            },
-            "controller.init: ILC-QP with init: dc",
-        ),
+        # init: dc on a nonlinear model is the collocation NLP (tests/test_nonlinear_collocation.py)
         (
             {"controller": {"kind": "ilc_qp", "init": "zeros", "solver": "osqp"}},
             "controller.solver: ILC-QP on a nonlinear nominal model",

@@ -8,7 +8,7 @@ nominal model is kept as the artifact ``planned_y``.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 from ilctrack.config.schema import ScoredConfig
 from ilctrack.controllers.base import LawDoc, LawSpec, StaticController
@@ -20,6 +20,8 @@ class DCConfig(ScoredConfig):
     """Direct collocation alone, run once open loop on the plant (paper eq. 25)."""
 
     kind: Literal["dc"] = "dc"
+    # a nonlinear nominal model has the collocation NLP (ilctrack.core.collocation_nlp)
+    nonlinear_nominal: ClassVar[bool] = True
 
     def collocation_use(self) -> str:
         return "the dc controller"
@@ -32,7 +34,10 @@ class Collocation(StaticController):
     def __init__(self, problem: TrackingProblem) -> None:
         assert problem.collocation is not None
         u, x = direct_collocation(problem, problem.collocation)
-        self.planned_outputs = x[1:] @ problem.nominal.C.T
+        if problem.linearised:  # a kind: ode model: y = h(x)
+            self.planned_outputs = problem.nominal.outputs(x[1:])
+        else:
+            self.planned_outputs = x[1:] @ problem.nominal.C.T
         super().__init__(u, max_trials=1)
 
 

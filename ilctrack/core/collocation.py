@@ -44,7 +44,14 @@ def direct_collocation(
     last problems solved in this process (``compare`` and the paper solve the same one
     for ILC-QP, ILC-LQR and ILC-MF's trial 0) and handed out as copies: the very arrays
     the solver returned, bit for bit.
+
+    A nonlinear nominal model (``kind: ode``) has its own NLP, the RK4 step as the
+    transition: :func:`ilctrack.core.collocation_nlp.nonlinear_collocation`.
     """
+    if problem.linearised:
+        from ilctrack.core.collocation_nlp import nonlinear_collocation
+
+        return nonlinear_collocation(problem, plan)
     key = _problem_key(problem, plan)
     kept = _SOLVED.get(key)
     if kept is None:

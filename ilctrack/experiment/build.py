@@ -285,7 +285,8 @@ def check_nonlinear_nominal(cfg: ExperimentConfig, spec: LawSpec) -> None:
     """ValueError("nominal: ...") unless the law can run on a nonlinear nominal model: the
     model-based laws that learn on its linearisation along the trajectory it predicts for
     the current input (TrackingProblem.G_at) and the model-free ones, which use only its
-    dimensions, declare so (their config's ``nonlinear_nominal``)."""
+    dimensions, declare so (their config's ``nonlinear_nominal``). ``dc`` and ``init: dc``
+    solve the collocation NLP on the model (ilctrack.core.collocation_nlp)."""
     from ilctrack.controllers import REGISTRY
 
     label = spec.label_for(cfg.controller)
@@ -294,11 +295,6 @@ def check_nonlinear_nominal(cfg: ExperimentConfig, spec: LawSpec) -> None:
         raise ValueError(
             f"nominal: {label} needs a linear nominal model, and this one (kind: ode) is "
             f"nonlinear; on a nonlinear model ilctrack runs {', '.join(able)}"
-        )
-    if cfg.controller.collocation_use() is not None:
-        raise ValueError(
-            f"controller.init: {label} with init: dc plans by direct collocation on a linear "
-            "model, and the nominal model (kind: ode) is nonlinear: use init: zeros"
         )
 
 
