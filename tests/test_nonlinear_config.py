@@ -409,6 +409,7 @@ def arm_rhs(parameters: dict):
     m1, m2, l1, l2, g, b, fc, v0 = (
         parameters[k] for k in ("m1", "m2", "l1", "l2", "g", "b", "fc", "v0")
     )
+    kp1, kd1, kp2, kd2, qh = (parameters.get(k, 0.0) for k in ("kp1", "kd1", "kp2", "kd2", "qh"))
 
     def rhs(s, tau):
         q1, q2, w1, w2 = s
@@ -426,7 +427,11 @@ def arm_rhs(parameters: dict):
              m2 * g * l2 * np.cos(q1 + q2)]
         )  # fmt: skip
         friction = b * np.array([w1, w2]) + fc * np.tanh(np.array([w1, w2]) / v0)
-        acc = np.linalg.solve(M, tau - coriolis - gravity - friction)
+        # the joint servo (PD about the hanging pose qh, elbow straight), when the arm has one
+        servo = np.array(
+            [-kp1 * (q1 - qh) - kd1 * w1, -kp2 * q2 - kd2 * w2]
+        )  # fmt: skip
+        acc = np.linalg.solve(M, tau + servo - coriolis - gravity - friction)
         return [w1, w2, acc[0], acc[1]]
 
     return rhs

@@ -1,0 +1,137 @@
+"""The worked nonlinear examples (issue 18), their numbers, and each run's recorded outputs
+against an integration of the plant written apart from ilctrack.
+
+* The two-link arm (``configs/arm_*.yaml``): a 1 rad shoulder and 0.8 rad elbow move with a
+  30 % payload and friction mismatch. ILC-QP and norm-optimal ILC on the linearisation
+  reach 1e-3 rad in 6 updates (7 trials, the issue asks at most 10); model-free ILC is far
+  slower. Every trial's recorded outputs equal a numpy rewrite of the arm's equations
+  integrated by ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-10) under the recorded
+  inputs held over each sample, to 1e-6.
+* Why the servo: the same arm without its joint servo, on the same move, does not converge.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import yaml
+from scipy.integrate import solve_ivp
+
+import ilctrack
+from ilctrack.config.load import load_config, validate
+
+
+def arm_rhs(p: dict):
+    """The arm of configs/arm_*.yaml in numpy: M(q) qdd = tau + servo - c - gravity - friction,
+    point masses m1 at the elbow and m2 at the tip, angles from the horizontal (q2 relative
+    to link 1), PD servo about the hanging pose; a textbook two-link manipulator
+    (Spong, Hutchinson and Vidyasagar, Robot Modeling and Control, sec. 7.4)."""
+
+    def rhs(_t, s, tau):
+        q1, q2, w1, w2 = s
+        m1, m2, l1, l2, g = p["m1"], p["m2"], p["l1"], p["l2"], p["g"]
+        # positions of the elbow and tip masses, and the Lagrangian's terms written out
+        a = m2 * l1 * l2
+        M = np.array(
+            [[(m1 + m2) * l1**2 + m2 * l2**2 + 2 * a * np.cos(q2), m2 * l2**2 + a * np.cos(q2)],
+             [m2 * l2**2 + a * np.cos(q2), m2 * l2**2]]
+        )  # fmt: skip
+        coriolis = a * np.sin(q2) * np.array([-(2 * w1 * w2 + w2**2), w1**2])
+        gravity = g * np.array(
+            [(m1 + m2) * l1 * np.cos(q1) + m2 * l2 * np.cos(q1 + q2), m2 * l2 * np.cos(q1 + q2)]
+        )
+        w = np.array([w1, w2])
+        friction = p["b"] * w + p["fc"] * np.tanh(w / p["v0"])
+        servo = np.array(
+            [-p.get("kp1", 0) * (q1 - p.get("qh", 0)) - p.get("kd1", 0) * w1,
+             -p.get("kp2", 0) * q2 - p.get("kd2", 0) * w2]
+        )  # fmt: skip
+        qdd = np.linalg.solve(M, np.asarray(tau) + servo - coriolis - gravity - friction)
+        return [w1, w2, qdd[0], qdd[1]]
+
+    return rhs
+
+
+def integrate_apart(rhs, u: np.ndarray, x0, dt: float) -> np.ndarray:
+    """States x_1 .. x_N under the ZOH input u, sample by sample, DOP853 at rtol 1e-10."""
+    x, states = np.asarray(x0, float), []
+    for k, u_k in enumerate(u):
+        piece = solve_ivp(
+            rhs, (k * dt, (k + 1) * dt), x, args=(u_k,), method="DOP853", rtol=1e-10, atol=1e-12
+        )
+        x = piece.y[:, -1]
+        states.append(x)
+    return np.array(states)
+
+
+def assert_outputs_are_the_plant(result, rhs, outputs, trials=None) -> None:
+    cfg = result.config
+    for k in range(len(result.inputs)) if trials is None else trials:
+        states = integrate_apart(rhs, result.inputs[k], cfg.x0, cfg.dt)
+        gap = np.abs(result.outputs[k] - outputs(states)).max()
+        assert gap < 1e-6, (k, gap)
+
+
+def arm_angles(states: np.ndarray) -> np.ndarray:
+    return states[:, :2]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["arm_ilc_qp", "arm_ilc_norm_optimal"])
+def test_the_arm_learns_a_1_rad_move_below_1e_3_rad_in_6_updates(name):
+    cfg = load_config(f"configs/{name}.yaml")
+    move = np.ptp(cfg.reference.points, axis=0)
+    assert move == pytest.approx([1.0, 0.8])  # a move a robot user cares about
+    result = ilctrack.run(cfg)
+    errors = result.error_history
+    # measured: ILC-QP 1, 0.10, 0.011, 0.0045, 0.0026, 0.0013, 6.6e-4;
+    # norm-optimal 1, 0.28, 0.027, 0.0037, 0.0027, 0.0013, 6.6e-4
+    assert result.converged and result.iterations == 6, errors
+    assert errors[-1] < 1e-3 and result.plant_trials <= 10
+    assert errors[1] < 0.3 and errors[3] < 0.005, errors
+    assert_outputs_are_the_plant(result, arm_rhs(cfg.plant.parameters), arm_angles)
+
+
+@pytest.mark.slow
+def test_model_free_ilc_is_far_slower_on_the_arm():
+    cfg = load_config("configs/arm_ilc_mf.yaml")
+    result = ilctrack.run(cfg)
+    errors = result.error_history
+    qp = ilctrack.run(load_config("configs/arm_ilc_qp.yaml"))
+    # measured: 0.076 after 10 updates, below 0.01 first at update 77, 0.0025 after 300
+    # (602 plant trials); the rounding-sensitive Barzilai-Borwein step (README) moves these
+    assert not result.converged and len(errors) == 301
+    assert errors[10] > 10 * qp.error_history[-1] and errors[10] > 0.01
+    assert 1e-3 < errors[-1] < 0.01
+    assert result.plant_trials > 20 * qp.plant_trials
+    assert_outputs_are_the_plant(result, arm_rhs(cfg.plant.parameters), arm_angles, [0, 300])
+
+
+@pytest.mark.slow
+def test_without_the_joint_servo_the_1_rad_move_does_not_converge():
+    data = yaml.safe_load(open("configs/arm_ilc_qp.yaml"))
+    for part in ("plant", "nominal"):
+        data[part]["parameters"].update(kp1=0.0, kd1=0.0, kp2=0.0, kd2=0.0)
+    data["controller"]["max_iterations"] = (
+        6  # measured: 1, 0.76, 1.6, 8.8, 2.9, 2.1, 6.4 (to 12: 19, 8.3, ..., 5.5)
+    )
+    result = ilctrack.run(validate(data, "arm without servo"))
+    assert not result.converged
+    assert min(result.error_history[1:]) > 0.01, result.error_history
+    servo = validate(yaml.safe_load(open("configs/arm_ilc_qp.yaml")), "arm")
+    assert ilctrack.check_contraction(servo).paper.spectral_radius < 0.3
+
+
+def test_the_three_arm_configs_are_one_arm():
+    """Only the name, the comments and the controller differ."""
+    arms = [
+        yaml.safe_load(open(f"configs/arm_{n}.yaml"))
+        for n in ("ilc_qp", "ilc_norm_optimal", "ilc_mf")
+    ]
+    for arm in arms[1:]:
+        a, b = copy.deepcopy(arms[0]), copy.deepcopy(arm)
+        for d in (a, b):
+            d.pop("name"), d.pop("controller")
+        assert a == b
