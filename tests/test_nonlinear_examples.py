@@ -8,6 +8,12 @@ against an integration of the plant written apart from ilctrack.
   integrated by ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-10) under the recorded
   inputs held over each sample, to 1e-6.
 * Why the servo: the same arm without its joint servo, on the same move, does not converge.
+* The vehicle (``configs/vehicle_*.yaml``): a unicycle on the paper's circle with the paper's
+  0.8 speed mismatch and a steering 10 % strong, from the collocation NLP's plan: ILC-QP
+  below 1e-3 m in 10 updates, norm-optimal in 9; with the speed mismatch alone ILC-QP
+  contracts by the paper's 0.2 per update. The outputs against solve_ivp of a numpy
+  unicycle to 1e-6. The axle's centre as output is refused by ILC-QP (C_t B_t singular)
+  and learnt by norm-optimal ILC.
 """
 
 from __future__ import annotations
@@ -135,3 +141,101 @@ def test_the_three_arm_configs_are_one_arm():
         for d in (a, b):
             d.pop("name"), d.pop("controller")
         assert a == b
+
+
+# -- the vehicle (configs/vehicle_*.yaml): a unicycle on the paper's circle ---------------
+
+
+def unicycle_rhs(p: dict):
+    """The unicycle in numpy: axle centre (px, py) moving along the heading at the wheels'
+    speed, the heading turning at the steering's rate."""
+
+    def rhs(_t, s, u):
+        heading = s[2]
+        speed, steer = u
+        return [
+            p["speed_gain"] * speed * np.cos(heading),
+            p["speed_gain"] * speed * np.sin(heading),
+            p["steer_gain"] * steer,
+        ]
+
+    return rhs
+
+
+def look_ahead(d: float):
+    return lambda states: (
+        states[:, :2] + d * np.column_stack([np.cos(states[:, 2]), np.sin(states[:, 2])])
+    )
+
+
+@pytest.mark.slow
+def test_the_vehicle_follows_the_paper_circle_under_ilc_qp_from_the_collocation_plan():
+    cfg = load_config("configs/vehicle_ilc_qp.yaml")
+    result = ilctrack.run(cfg)
+    errors = result.error_history
+    # measured: 0.76, 0.33, 0.2, 0.11, 0.051, 0.02, 0.014, 0.0055, 0.0026, 0.0017, 6.2e-4
+    assert result.converged and result.iterations == 10, errors
+    np.testing.assert_allclose(result.reference, ilctrack_circle(cfg), atol=0)
+    # trial 0 is the collocation NLP's plan on the nominal vehicle, forward all the way
+    assert result.inputs[0][:, 0].min() > -1e-6
+    p = cfg.plant.parameters
+    assert_outputs_are_the_plant(result, unicycle_rhs(p), look_ahead(p["d"]))
+
+
+def ilctrack_circle(cfg):
+    """Paper eq. 1-3 computed here: theta = 2 pi (3 s^2 - 2 s^3), s = t / 10."""
+    t = cfg.dt * np.arange(1, cfg.steps + 1)
+    s = t / cfg.duration
+    theta = 2 * np.pi * (3 * s**2 - 2 * s**3)
+    return np.column_stack([np.cos(theta) - 1, np.sin(theta)])
+
+
+@pytest.mark.slow
+def test_norm_optimal_ilc_on_the_vehicle():
+    result = ilctrack.run(load_config("configs/vehicle_ilc_norm_optimal.yaml"))
+    # measured: 0.76, 0.2, 0.12, 0.054, 0.026, 0.0098, 0.0071, 0.0028, 0.0013, 8.7e-4
+    assert result.converged and result.iterations == 9, result.error_history
+
+
+def test_with_the_speed_mismatch_alone_the_vehicle_contracts_as_the_paper_does():
+    """Speed at 0.8 of the command leaves the heading's history unchanged, so the plant is
+    the model with its speed input scaled by 0.8 and the linearisations agree: ILC-QP's
+    error shrinks by 0.2 per update, as Table 1's double integrator's does."""
+    cfg = load_config("configs/vehicle_ilc_qp.yaml", overrides=["plant.parameters.steer_gain=1.0"])
+    errors = ilctrack.run(cfg).error_history
+    ratios = np.divide(errors[1:], errors[:-1])
+    assert errors[0] == pytest.approx(0.4, abs=0.01)
+    assert np.all(np.abs(ratios - 0.2) < 0.02), ratios
+
+
+def axle_centre(data: dict) -> dict:
+    data = copy.deepcopy(data)
+    for part in ("plant", "nominal"):
+        data[part]["outputs"] = {"x": "px", "y": "py"}
+    data["x0"] = [0.0, 0.0, np.pi / 2]
+    data["collocation"]["terminal_state"] = [0.0, 0.0, np.pi / 2 + 2 * np.pi]
+    return data
+
+
+@pytest.mark.slow
+def test_ilc_qp_refuses_the_axle_centre_as_output_and_norm_optimal_learns_on_it(tmp_path):
+    from typer.testing import CliRunner
+
+    from ilctrack.cli.app import app
+
+    data = axle_centre(yaml.safe_load(open("configs/vehicle_ilc_qp.yaml")))
+    path = tmp_path / "axle.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = CliRunner().invoke(app, ["validate", str(path)])
+    assert out.exit_code == 2, out.output
+    assert len(out.output.strip().splitlines()) == 1, out.output
+    assert "C_t B_t is singular" in out.output
+    data["controller"] = {"kind": "ilc_norm_optimal", "init": "dc", "max_iterations": 12}
+    data["controller"]["tolerance"] = 1e-3
+    result = ilctrack.run(validate(data, "axle centre"))
+    # measured: 0.73, 0.19, 0.085, 0.048, 0.02, 0.01, 0.0056, 0.0023, 0.0013, 6.7e-4
+    assert result.converged and result.iterations <= 10, result.error_history
+    p = data["plant"]["parameters"]
+    assert_outputs_are_the_plant(
+        result, unicycle_rhs(p), lambda s: s[:, :2], [0, len(result.inputs) - 1]
+    )
