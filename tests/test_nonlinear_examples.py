@@ -239,3 +239,164 @@ def test_ilc_qp_refuses_the_axle_centre_as_output_and_norm_optimal_learns_on_it(
     assert_outputs_are_the_plant(
         result, unicycle_rhs(p), lambda s: s[:, :2], [0, len(result.inputs) - 1]
     )
+
+
+# -- everything else, on nonlinear configs unchanged ---------------------------------------
+
+
+class ArmMachine:
+    """The arm as a lab machine, apart from ilctrack: the numpy equations above integrated
+    by solve_ivp (DOP853, rtol 1e-10), the input held over each sample."""
+
+    def __init__(self, parameters: dict, x0, dt: float) -> None:
+        self.rhs, self.x0, self.dt = arm_rhs(parameters), np.asarray(x0, float), dt
+        self.ninputs, self.noutputs, self.trials = 2, 2, 0
+
+    def run(self, u):
+        self.trials += 1
+        return arm_angles(integrate_apart(self.rhs, np.asarray(u, float), self.x0, self.dt))
+
+
+@pytest.mark.slow
+def test_a_session_on_the_arm_with_a_machine_written_apart_gives_the_run():
+    cfg = load_config("configs/arm_ilc_qp.yaml")
+    expected = ilctrack.run(cfg)
+    session = ilctrack.Session(cfg)
+    machine = ArmMachine(cfg.plant.parameters, cfg.x0, cfg.dt)
+    while not session.done:
+        session.tell(machine.run(session.ask().plan))
+    assert session.status == expected.status.value == "converged"
+    # the machine integrates to 1e-10, the simulated plant by RK4 (1e-9 apart, measured)
+    np.testing.assert_allclose(session.errors, expected.error_history, atol=1e-6)
+    result = session.result()
+    assert result.plant_trials == expected.plant_trials == machine.trials
+    np.testing.assert_allclose(result.inputs[-1], expected.inputs[-1], atol=1e-5)
+    # the same machine as a source of ilctrack.run
+    sourced = ilctrack.run(cfg, source=ArmMachine(cfg.plant.parameters, cfg.x0, cfg.dt))
+    np.testing.assert_allclose(sourced.error_history, expected.error_history, atol=1e-6)
+
+
+class TracedSource:
+    """A plant written in Python with ilctrack.ode_model (traced once by CasADi), run as a
+    trial source."""
+
+    def __init__(self, model, dt: float, x0) -> None:
+        self.discrete = model.discretize(dt, substeps=10)
+        self.x0 = np.asarray(x0, float)
+        self.ninputs, self.noutputs, self.trials = model.ninputs, model.noutputs, 0
+
+    def run(self, u):
+        self.trials += 1
+        return self.discrete.simulate(u, self.x0)[1]
+
+
+def traced_arm(parameters: dict):
+    def f(x, u, p):
+        a = p.m2 * p.l1 * p.l2
+        c2, s2 = np.cos(x.q2), np.sin(x.q2)
+        M11 = (p.m1 + p.m2) * p.l1**2 + p.m2 * p.l2**2 + 2 * a * c2
+        M12 = p.m2 * p.l2**2 + a * c2
+        M22 = p.m2 * p.l2**2
+        r1 = (
+            u.tau1 - p.kp1 * (x.q1 - p.qh) - p.kd1 * x.w1 + a * s2 * (2 * x.w1 * x.w2 + x.w2**2)
+            - (p.m1 + p.m2) * p.g * p.l1 * np.cos(x.q1) - p.m2 * p.g * p.l2 * np.cos(x.q1 + x.q2)
+            - p.b * x.w1 - p.fc * np.tanh(x.w1 / p.v0)
+        )  # fmt: skip
+        r2 = (
+            u.tau2 - p.kp2 * x.q2 - p.kd2 * x.w2 - a * s2 * x.w1**2
+            - p.m2 * p.g * p.l2 * np.cos(x.q1 + x.q2) - p.b * x.w2 - p.fc * np.tanh(x.w2 / p.v0)
+        )  # fmt: skip
+        det = M11 * M22 - M12**2
+        return [x.w1, x.w2, (M22 * r1 - M12 * r2) / det, (M11 * r2 - M12 * r1) / det]
+
+    return ilctrack.ode_model(
+        f,
+        lambda x, p: [x.q1, x.q2],
+        states=["q1", "q2", "w1", "w2"],
+        inputs=["tau1", "tau2"],
+        parameters=parameters,
+    )
+
+
+@pytest.mark.slow
+def test_run_with_a_traced_ode_model_plant_as_the_source_is_the_config_plant():
+    cfg = load_config("configs/arm_ilc_norm_optimal.yaml")
+    expected = ilctrack.run(cfg)
+    source = TracedSource(traced_arm(cfg.plant.parameters), cfg.dt, cfg.x0)
+    result = ilctrack.run(cfg, source=source)
+    np.testing.assert_allclose(result.error_history, expected.error_history, rtol=1e-9)
+    np.testing.assert_allclose(result.outputs, expected.outputs, atol=1e-10)
+    assert source.trials == expected.plant_trials
+
+
+@pytest.mark.slow
+def test_a_sweep_over_the_pendulum_mass_is_each_run(tmp_path):
+    from ilctrack.sweeps.spec import parse_sweep, run_point, tasks
+
+    text = (
+        "base: configs/pendulum_ilc_qp.yaml\n"
+        "axes:\n  plant.parameters.m: [0.9, 1.2, 2.5]\n"
+        "  controller.max_iterations: [6]\n"
+    )
+    sweep = parse_sweep(text, "sweep.yaml")
+    rows = {}
+    for task in tasks(sweep):
+        m = task.values["plant.parameters.m"]
+        row = run_point(task.config)
+        single = ilctrack.run(
+            load_config(
+                "configs/pendulum_ilc_qp.yaml",
+                overrides=[f"plant.parameters.m={m}", "controller.max_iterations=6"],
+            )
+        )
+        assert row["status"] == single.status.value
+        assert row["final_error"] == single.error_history[-1]
+        rows[m] = row
+    # the model says m = 1.0, b = 0.1: at m = 1.2 the plant is the model with its input gain
+    # 1 / (m l^2) scaled by 1 / 1.2 (b / m equal too), so the local criterion is exactly
+    # 1 - 1 / 1.2 (docs/nonlinear.md); elsewhere the damping differs a little (b / m)
+    assert rows[1.2]["eq47_spectral_radius"] == pytest.approx(1 / 6, abs=1e-9)
+    for m, row in rows.items():
+        assert row["eq47_spectral_radius"] == pytest.approx(abs(1 - 1.0 / m), abs=0.01)
+    assert rows[1.2]["final_error"] < rows[2.5]["final_error"]
+
+
+@pytest.mark.slow
+def test_the_cli_sweeps_compares_and_exports_nonlinear_configs(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from ilctrack.cli.app import app
+
+    cli = CliRunner()
+    sweep = tmp_path / "sweep.yaml"
+    base = "configs/pendulum_ilc_qp.yaml"
+    sweep.write_text(
+        f"base: {base}\naxes:\n  plant.parameters.m: [1.1, 1.3]\n  controller.max_iterations: [4]\n"
+    )
+    out = cli.invoke(
+        app, ["sweep", str(sweep), "--workers", "1", "--results-dir", str(tmp_path), "--json"]
+    )
+    assert out.exit_code == 0, out.output
+    assert json.loads(out.stdout)["statuses"] == {"max_iterations": 2}, out.stdout
+    out = cli.invoke(
+        app,
+        ["compare", "configs/arm_ilc_qp.yaml", "configs/arm_ilc_norm_optimal.yaml", "--json"],
+    )
+    assert out.exit_code == 0, out.output
+    rows = json.loads(out.stdout)["rows"]
+    assert [row["iterations"] for row in rows] == [6, 6], rows
+    out = cli.invoke(
+        app,
+        ["run", "configs/vehicle_ilc_qp.yaml", "-q", "--json", "--results-dir", str(tmp_path)],
+    )
+    assert out.exit_code == 0, out.output
+    folder = json.loads(out.stdout)["folder"]
+    out = cli.invoke(app, ["export", folder, "-q", "--out", str(tmp_path / "csv")])
+    assert out.exit_code == 0, out.output
+    result = ilctrack.run(load_config("configs/vehicle_ilc_qp.yaml"))
+    last = np.genfromtxt(tmp_path / "csv" / f"trial-{len(result.inputs) - 1:03d}.csv",
+                         delimiter=",", names=True)  # fmt: skip
+    np.testing.assert_allclose(last["x"], result.outputs[-1][:, 0], atol=1e-12)
+    np.testing.assert_allclose(last["steer"], result.inputs[-1][:, 1], atol=1e-12)
