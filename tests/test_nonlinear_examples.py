@@ -400,3 +400,50 @@ def test_the_cli_sweeps_compares_and_exports_nonlinear_configs(tmp_path):
                          delimiter=",", names=True)  # fmt: skip
     np.testing.assert_allclose(last["x"], result.outputs[-1][:, 0], atol=1e-12)
     np.testing.assert_allclose(last["steer"], result.inputs[-1][:, 1], atol=1e-12)
+
+
+def answer_as_the_arm(config: dict, issued, measured) -> None:
+    """The arm as a lab machine behind `ilctrack learn`: read the issued CSV, run it on the
+    numpy arm (solve_ivp), write the measured CSV in the format of
+    examples/simulated_machine.py (its first line answers the issued file's name and hash)."""
+    lines = open(issued).read().splitlines()
+    name, digest = lines[0].split("issued:")[1].split()
+    table = np.array([[float(v) for v in line.split(",")] for line in lines[2:]])
+    t, u = table[:, 0], table[:, 1:]
+    dt = float(config["dt"])
+    angles = arm_angles(
+        integrate_apart(arm_rhs(config["plant"]["parameters"]), u, config["x0"], dt)
+    )
+    names = [s["name"] for s in config["signals"]["outputs"]]
+    rows = [f"# ilctrack answers: {name} {digest}", ",".join(["t", *names])]
+    rows += [
+        ",".join(repr(float(v)) for v in (tk + dt, *yk)) for tk, yk in zip(t, angles, strict=True)
+    ]
+    open(measured, "w").write("\n".join(rows) + "\n")
+
+
+@pytest.mark.slow
+def test_a_learn_session_on_the_arm_with_a_machine_written_apart_gives_the_run(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from ilctrack.cli.app import app
+
+    def cli(*args):
+        out = CliRunner().invoke(app, [*map(str, args), "--json"])
+        assert out.exit_code == 0, out.output
+        return json.loads(out.stdout)
+
+    expected = ilctrack.run(load_config("configs/arm_ilc_qp.yaml"))
+    session = tmp_path / "arm"
+    issued = cli("learn", "init", "configs/arm_ilc_qp.yaml", "--session", session)
+    config = yaml.safe_load((session / "config.yaml").read_text())
+    errors = []
+    for k in range(len(expected.error_history)):
+        measured = tmp_path / f"measured-{k}.csv"
+        answer_as_the_arm(config, issued["next"], measured)
+        issued = cli("learn", "step", session, "--measured", measured)
+        errors.append(issued["error"])
+    np.testing.assert_allclose(errors, expected.error_history, atol=1e-6)
+    assert cli("learn", "status", session)["status"] == "converged"
