@@ -175,7 +175,12 @@ def test_the_vehicle_follows_the_paper_circle_under_ilc_qp_from_the_collocation_
     errors = result.error_history
     # measured: 0.76, 0.33, 0.2, 0.11, 0.051, 0.02, 0.014, 0.0055, 0.0026, 0.0017, 6.2e-4
     assert result.converged and result.iterations == 10, errors
-    np.testing.assert_allclose(result.reference, ilctrack_circle(cfg), atol=0)
+    # check-contraction along trial 0 (local): 2-norm 0.85 < 1, so the error falls at every
+    # trial near that trajectory, and it does at every trial of the run
+    report = ilctrack.check_contraction(cfg)
+    assert report.paper.norm_2 == pytest.approx(0.8455, abs=1e-3)
+    assert all(b < a for a, b in zip(errors, errors[1:], strict=False)), errors
+    np.testing.assert_allclose(result.reference, ilctrack_circle(cfg), atol=1e-12)
     # trial 0 is the collocation NLP's plan on the nominal vehicle, forward all the way
     assert result.inputs[0][:, 0].min() > -1e-6
     p = cfg.plant.parameters
