@@ -214,3 +214,31 @@ def test_a_run_whose_collocation_is_infeasible_says_so_and_runs_no_trial():
     assert result.status == "solver_failed" and result.solver_status == "infeasible"
     assert "infeasible" in result.message
     assert result.plant_trials == 0 and result.error_history == []
+
+
+def test_the_same_problem_from_another_config_is_solved_once(monkeypatch):
+    import ilctrack.core.collocation_nlp as nlp
+
+    calls = []
+    solve_once = nlp._solve
+    monkeypatch.setattr(nlp, "_solve", lambda *a: calls.append(1) or solve_once(*a))
+    monkeypatch.setattr(nlp, "_SOLVED", {})
+    from ilctrack.experiment.build import build_experiment
+
+    problems = [
+        build_experiment(validate(pendulum_config(controller), "p")).problem
+        for controller in ({"kind": "dc"}, {"kind": "ilc_qp", "init": "dc"})
+    ]
+    assert problems[0].nominal is not problems[1].nominal
+    u1, x1 = direct_collocation(problems[0], problems[0].collocation)
+    first = u1.copy()
+    u1[0, 0] += 1.0  # the caller's copy: the kept answer stays
+    u2, x2 = direct_collocation(problems[1], problems[1].collocation)
+    assert len(calls) == 1
+    np.testing.assert_array_equal(u2, first)
+    # another parameter value is another problem
+    other = pendulum_config({"kind": "dc"})
+    other["nominal"]["parameters"] = {**PENDULUM, "b": 0.06}
+    problem = build_experiment(validate(other, "p")).problem
+    u3, _ = direct_collocation(problem, problem.collocation)
+    assert len(calls) == 2 and np.abs(u3 - u2).max() > 1e-6

@@ -61,12 +61,18 @@ def nonlinear_collocation(
     (``x_0 ... x_N``), whose outputs are ``nominal.outputs(x[1:])``. Raises SolverFailure
     ("direct collocation", status) unless IPOPT solved it (the statuses above).
 
-    Kept per model for the last problems solved, like the linear path's answers, and
-    handed out as copies."""
+    Kept for the few last problems solved in this process, like the linear path's answers
+    (``compare`` of configs with the same model solves it once), and handed out as
+    copies: the key is everything the NLP is built from, the model's CasADi functions
+    (serialised), its parameter values, dt and substeps included."""
     model = problem.nominal
     limits = None if problem.input_limits is None else tuple(map(float, problem.input_limits))
     key = (
-        "collocation_nlp",
+        model.model.f.serialize(),
+        model.model.h.serialize(),
+        model.model.parameter_values.tobytes(),
+        model.dt,
+        model.substeps,
         np.ascontiguousarray(problem.x0, dtype=float).tobytes(),
         problem.N,
         tuple(plan.steps),
@@ -74,11 +80,17 @@ def nonlinear_collocation(
         np.ascontiguousarray(plan.terminal_state, dtype=float).tobytes(),
         limits,
     )
-    kept = model._cache.get(key)
+    kept = _SOLVED.get(key)
     if kept is None:
         kept = _solve(problem, plan)
-        model._cache[key] = kept
+        if len(_SOLVED) >= _SOLVED_KEPT:
+            _SOLVED.pop(next(iter(_SOLVED)))  # the oldest
+        _SOLVED[key] = kept
     return kept[0].copy(), kept[1].copy()
+
+
+_SOLVED: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+_SOLVED_KEPT = 8
 
 
 def _solve(problem: TrackingProblem, plan: CollocationPlan) -> tuple[np.ndarray, np.ndarray]:
