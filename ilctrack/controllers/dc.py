@@ -2,8 +2,10 @@
 
     u = argmin sum_k u_k^T u_k  through the waypoints, on the nominal model
 
-See :func:`ilctrack.core.collocation.direct_collocation`. Its planned path on the
-nominal model is kept as the artifact ``planned_y``.
+See :func:`ilctrack.core.collocation.direct_collocation` (a QP on an LTI model; on a
+nonlinear ``kind: ode`` model the NLP of :mod:`ilctrack.core.collocation_nlp`, the RK4
+step as the transition). Its planned path on the nominal model is kept as the artifact
+``planned_y``.
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ SPEC = LawSpec(
         label="DC",
         summary="direct collocation through waypoints, run once (paper eq. 25)",
         equation="u = argmin sum_k |u_k|^2  s.t. nominal dynamics, input limits, waypoints",
-        model_required="nominal model, once",
+        model_required="nominal model, once (a nonlinear one: an IPOPT NLP)",
         plant_access="one open-loop trial",
     ),
     config=Config,
