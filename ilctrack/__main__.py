@@ -13,6 +13,23 @@ from ilctrack.cli.codes import INTERRUPTED, INTERRUPTED_MESSAGE
 
 
 def main() -> None:
+    """The program. ``learn step`` goes first to the session's step server (``learn serve``)
+    when one serves it, before anything beyond the standard library is imported."""
+    if sys.argv[1:3] == ["learn", "step"]:
+        try:
+            from ilctrack.sessions.served import step_if_served
+
+            code = step_if_served(sys.argv[1:])
+        except KeyboardInterrupt:  # before the step was sent: nothing was run
+            sys.stderr.write(INTERRUPTED_MESSAGE + "\n")
+            raise SystemExit(INTERRUPTED) from None
+        if code is not None:
+            raise SystemExit(code)
+    cold_main()
+
+
+def cold_main() -> None:
+    """The program run in this process (what ``learn serve`` runs for each step, too)."""
     try:
         from ilctrack.cli.app import main as cli_main
     except KeyboardInterrupt:

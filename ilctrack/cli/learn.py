@@ -132,6 +132,67 @@ def learn_step(
     _say_next(issued, as_json, quiet, {"error": size, "status": None})
 
 
+@learn_app.command("serve")
+def learn_serve(
+    session: Annotated[Path, typer.Argument(help="The session folder.")],
+    idle_timeout: Annotated[
+        float,
+        typer.Option("--idle-timeout", help="Stop after this many seconds without a step.", min=0),
+    ] = 3600.0,
+    quiet: Quiet = False,
+) -> None:
+    """Serve `learn step` for this session from a warm process, in the foreground (run it in
+    a terminal beside the machine's script; Ctrl-C stops it). Each step is the very program a
+    cold `learn step` runs, with the same output and exit code, everything written before it
+    answers; without a server, `learn step` runs on its own as ever."""
+    from ilctrack.sessions import guard, server
+    from ilctrack.sessions import session as sessions
+
+    def say(line: str) -> None:
+        if not quiet:
+            out.print(f"learn serve: {printable(line)}", markup=False, highlight=False)
+
+    with _exit_on_interrupt():
+        try:
+            _, meta = sessions.load(session)
+            guard.verify(session, meta)
+            sessions.warm(session)  # the problem and law, built once for every step
+            # what a step imports lazily, imported once here (forked steps find it loaded)
+            import ilctrack.core.csvio  # noqa: F401
+            import ilctrack.sessions.exchange  # noqa: F401
+        except (sessions.SessionError, OSError) as exc:
+            raise fail(str(exc)) from None
+    try:
+        reason = server.serve(session, run_step=_served_step, idle_timeout=idle_timeout, say=say)
+    except (sessions.SessionError, OSError) as exc:
+        raise fail(str(exc)) from None
+    say(f"stopped: {reason}")
+
+
+def _served_step(argv: list[str]) -> int:
+    """A step in the process ``learn serve`` forked: the program a cold step runs, on
+    ``argv``. The command line's own modules are imported afresh, so that its consoles look
+    at this step's terminal (the client's), not the server's."""
+    import sys
+
+    for name in [n for n in sys.modules if n == "ilctrack.cli" or n.startswith("ilctrack.cli.")]:
+        del sys.modules[name]
+    sys.modules.pop("ilctrack.__main__", None)
+    sys.argv = ["ilctrack", *argv]
+    from ilctrack.__main__ import cold_main
+
+    try:
+        cold_main()
+    except SystemExit as exc:
+        if exc.code is None:
+            return 0
+        if isinstance(exc.code, int):
+            return exc.code
+        sys.stderr.write(f"{exc.code}\n")
+        return 1
+    return 0
+
+
 def _say_stopped(folder: Path, meta: dict, as_json: bool, quiet: bool, extra: dict) -> None:
     """A session that issues nothing more: it stopped (converged, diverged, ...) or holds
     its next input back at the input limits."""
@@ -223,6 +284,10 @@ def learn_status(
         save_figure(sessions.progress_figure(cfg, session, meta), session / "progress.png")
     except (sessions.SessionError, OSError) as exc:
         raise fail(str(exc)) from None
+    from ilctrack.sessions.served import probe
+
+    hello = probe(str(session))
+    served = None if hello is None else hello.get("pid")
     pending = meta.get("pending")
     files = sessions.session_files(session, meta)
     data = {
@@ -240,6 +305,7 @@ def learn_status(
         "final_input": None if final is None else final.file,
         "final_trial": None if final is None else final.trial,
         "progress": str(session / "progress.png"),
+        "served": served,  # learn serve's pid, or None: steps run on their own
     }
     if as_json:
         _emit_json(data)
@@ -271,6 +337,12 @@ def learn_status(
             soft_wrap=True,
         )
     out.print(f"drawn: {printable(data['progress'])}", markup=False)
+    out.print(
+        f"served: by learn serve (pid {served})"
+        if served is not None
+        else "served: no (each learn step runs on its own; learn serve keeps one warm)",
+        markup=False,
+    )
 
 
 def _listed(names: list[str]) -> str:

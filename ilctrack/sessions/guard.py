@@ -28,10 +28,19 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from ilctrack.sessions.exchange import SessionError
+from ilctrack.sessions.served import SERVE_LOCK_FILE, SOCKET_FILE
 
 LOCK_FILE = ".lock"
 # written by the session but not relied on, or rewritten by design
-_UNRECORDED = {"session.json", "progress.png", "final-input.csv", LOCK_FILE}
+# (and the step server's socket and lock, sessions.served, there while `learn serve` runs)
+_UNRECORDED = {
+    "session.json",
+    "progress.png",
+    "final-input.csv",
+    LOCK_FILE,
+    SOCKET_FILE,
+    SERVE_LOCK_FILE,
+}
 
 
 @contextlib.contextmanager

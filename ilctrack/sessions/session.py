@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import io
 import json
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -118,9 +119,35 @@ def _save_loop(folder: Path, step: int, loop: TrialLoop) -> tuple[str, dict, byt
     return name, loop_meta, buffer.getvalue()
 
 
-def _restore_loop(folder: Path, cfg: ExperimentConfig, meta: dict) -> tuple[Any, TrialLoop]:
+# The experiment and law a session's config builds, built once by `learn serve`
+# (ilctrack.sessions.server) before it forks a process per step: a forked step finds them
+# here as a cold step would build them, untouched (each step's process has its own copy).
+# Keyed by the config as it was validated and the recorded hashes of the files it refers
+# to; a cold step finds this empty.
+_WARM: dict[str, tuple[Any, Any]] = {}
+
+
+def _warm_key(cfg: ExperimentConfig, meta: dict) -> str:
+    copied = sorted((n, h) for n, h in meta.get("files", {}).items() if n.startswith("files/"))
+    return json.dumps([config_dump(cfg), copied], sort_keys=True, default=str)
+
+
+def warm(folder: Path) -> None:
+    """Build the experiment and law of the session in ``folder`` once, for every step of
+    this process and of the processes it forks (``learn serve``); SessionError as a step
+    would raise it."""
+    cfg, meta = load(folder)
     experiment = _experiment(cfg)
-    law = law_of(experiment, cfg.controller)
+    _WARM[_warm_key(cfg, meta)] = (experiment, law_of(experiment, cfg.controller))
+
+
+def _restore_loop(folder: Path, cfg: ExperimentConfig, meta: dict) -> tuple[Any, TrialLoop]:
+    built = _WARM.get(_warm_key(cfg, meta)) if _WARM else None
+    if built is not None:
+        experiment, law = built
+    else:
+        experiment = _experiment(cfg)
+        law = law_of(experiment, cfg.controller)
     try:
         with np.load(folder / meta["loop"], allow_pickle=False) as data:
             arrays = {name: np.array(data[name]) for name in data.files}
@@ -189,7 +216,13 @@ def init(cfg: ExperimentConfig, folder: Path, *, clip: bool = False) -> tuple[Is
     if loop.done:  # the initial input is not finite
         raise SessionError(f"the first input: {loop.message}")
     folder.mkdir(parents=True, exist_ok=True)
-    meta: dict = {"format": FORMAT, "law": cfg.controller.kind, "step": 0, "notes": []}
+    meta: dict = {
+        "format": FORMAT,
+        "id": uuid.uuid4().hex,  # which session a step server serves (sessions.served)
+        "law": cfg.controller.kind,
+        "step": 0,
+        "notes": [],
+    }
     writes: list = [
         (folder / "config.yaml", yaml.safe_dump(config_dump(cfg), sort_keys=False)),
     ]
