@@ -29,22 +29,13 @@ def main() -> None:
 
 
 def cold_main() -> None:
-    """The program run in this process (what ``learn serve`` runs for each step, too)."""
+    """The program run in this process."""
     try:
-        from ilctrack.cli.app import main as cli_main
+        from ilctrack.cli.app import program
     except KeyboardInterrupt:
         sys.stderr.write(INTERRUPTED_MESSAGE + "\n")
         raise SystemExit(INTERRUPTED) from None
-    try:
-        cli_main()
-    except KeyboardInterrupt:  # between cli_main's own guards (its clean-up, say)
-        folders = sys.modules.get("ilctrack.results.folders")
-        folder = folders.last_folder() if folders is not None else None
-        if folder is not None and folder.state == "published":
-            sys.stderr.write(f"interrupted: the result was written: {folder.final}\n")
-        else:
-            sys.stderr.write(INTERRUPTED_MESSAGE + "\n")
-        raise SystemExit(INTERRUPTED) from None
+    program()
 
 
 if __name__ == "__main__":

@@ -24,6 +24,48 @@ from ilctrack.cli import (
 from ilctrack.cli.common import _REPORTED, _interrupted, app, err
 
 
+def program() -> None:
+    """The program (``ilctrack.__main__`` once this module is imported; a step of ``learn
+    serve`` too): :func:`main`, and a Ctrl-C between its own guards (its clean-up, say) said
+    in one line naming what was written."""
+    try:
+        main()
+    except KeyboardInterrupt:
+        folders = sys.modules.get("ilctrack.results.folders")
+        folder = folders.last_folder() if folders is not None else None
+        if folder is not None and folder.state == "published":
+            sys.stderr.write(f"interrupted: the result was written: {folder.final}\n")
+        else:
+            sys.stderr.write(INTERRUPTED_MESSAGE + "\n")
+        raise SystemExit(INTERRUPTED) from None
+
+
+def served_step(argv: list[str]) -> int:
+    """A step in the process ``learn serve`` forked (:mod:`ilctrack.sessions.server`): the
+    program a cold ``ilctrack learn step`` runs, on ``argv``, and its exit code. The command
+    line's modules are imported afresh, as a cold start imports them, so that their consoles
+    look at this step's terminal (the client's), not the server's."""
+    for name in [n for n in sys.modules if n == "ilctrack.cli" or n.startswith("ilctrack.cli.")]:
+        del sys.modules[name]
+    sys.argv = ["ilctrack", *argv]
+    try:
+        try:
+            from ilctrack.cli import app as fresh
+        except KeyboardInterrupt:
+            sys.stderr.write(INTERRUPTED_MESSAGE + "\n")
+            return INTERRUPTED
+        fresh.program()
+    except SystemExit as exc:
+        if exc.code is None or isinstance(exc.code, int):
+            return exc.code or 0
+        sys.stderr.write(f"{exc.code}\n")
+        return 1
+    return 0
+
+
+learn.served_program = served_step  # what `learn serve` runs for each step
+
+
 def main() -> None:
     """The program: Typer's own usage errors (an unknown option, a missing argument) get
     the same one line and exit code 2 as a bad config, not a boxed panel."""

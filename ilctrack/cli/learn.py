@@ -29,6 +29,10 @@ learn_app = typer.Typer(
 
 app.add_typer(learn_app, name="learn")
 
+# The program a step of `learn serve` runs (ilctrack.cli.app.served_step): set by the app,
+# which composes the program, so that this module need not import it back.
+served_program = None
+
 
 _REQUEST_TEXT = {
     "trial": "the next learning trial",
@@ -163,34 +167,10 @@ def learn_serve(
         except (sessions.SessionError, OSError) as exc:
             raise fail(str(exc)) from None
     try:
-        reason = server.serve(session, run_step=_served_step, idle_timeout=idle_timeout, say=say)
+        reason = server.serve(session, run_step=served_program, idle_timeout=idle_timeout, say=say)
     except (sessions.SessionError, OSError) as exc:
         raise fail(str(exc)) from None
     say(f"stopped: {reason}")
-
-
-def _served_step(argv: list[str]) -> int:
-    """A step in the process ``learn serve`` forked: the program a cold step runs, on
-    ``argv``. The command line's own modules are imported afresh, so that its consoles look
-    at this step's terminal (the client's), not the server's."""
-    import sys
-
-    for name in [n for n in sys.modules if n == "ilctrack.cli" or n.startswith("ilctrack.cli.")]:
-        del sys.modules[name]
-    sys.modules.pop("ilctrack.__main__", None)
-    sys.argv = ["ilctrack", *argv]
-    from ilctrack.__main__ import cold_main
-
-    try:
-        cold_main()
-    except SystemExit as exc:
-        if exc.code is None:
-            return 0
-        if isinstance(exc.code, int):
-            return exc.code
-        sys.stderr.write(f"{exc.code}\n")
-        return 1
-    return 0
 
 
 def _say_stopped(folder: Path, meta: dict, as_json: bool, quiet: bool, extra: dict) -> None:
