@@ -4,8 +4,10 @@ for it between two trials, beside the update alone, at N = 10,000 (dt = 1 ms, 10
     python benchmarks/bench_session.py [--repeats 5]
 
 Each repeat steps a fresh copy of one session (the same step every time) in a subprocess
-(``python -m ilctrack learn step``), timed from start to exit (wall) and by the CPU time the
-child used; ``python -c "import numpy, scipy.linalg"`` is the floor any Python step pays.
+(``python -m ilctrack learn step``, no step server), timed from start to exit (wall) and by
+the CPU time the child used; ``python -c "import numpy, scipy.linalg"`` is the floor any cold
+step pays. The served step is the same command with ``ilctrack learn serve`` running on the
+session: the client process's wall and CPU time, over successive trials of one session.
 The update alone is the trial loop told the same measurement, in this process, warm. Called by
 ``benchmarks/bench.py`` (``make bench``) into bench.json and bench.md.
 """
@@ -15,8 +17,10 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import os
 import resource
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
@@ -36,11 +40,16 @@ def _machine():
     return module
 
 
-def _timed(command: list[str]) -> tuple[float, float]:
-    """Wall and child CPU seconds of one subprocess run."""
+def _timed(command: list[str], *, cold: bool = True) -> tuple[float, float]:
+    """Wall and child CPU seconds of one subprocess run (``cold``: with no step server,
+    ``ILCTRACK_NO_SERVE=1``)."""
+    env = dict(os.environ)
+    env.pop("ILCTRACK_NO_SERVE", None)
+    if cold:
+        env["ILCTRACK_NO_SERVE"] = "1"
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    done = subprocess.run(command, capture_output=True, text=True, check=False)
+    done = subprocess.run(command, capture_output=True, text=True, check=False, env=env)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode != 0:
@@ -49,16 +58,58 @@ def _timed(command: list[str]) -> tuple[float, float]:
     return wall, cpu
 
 
+def _stats(samples: list[float]) -> dict:
+    return {"median": statistics.median(samples), "best": min(samples), "samples": samples}
+
+
+def _served_steps(machine, config: Path, folder: Path, repeats: int) -> tuple[list, list]:
+    """Wall and CPU of the client process of ``repeats`` successive served steps of the
+    session in ``folder``, with ``learn serve`` running on it (started and stopped here)."""
+    log = folder.parent / "serve.log"
+    with open(log, "w") as handle:
+        server = subprocess.Popen(
+            [sys.executable, "-m", "ilctrack", "learn", "serve", str(folder), "-q"],
+            stdout=handle,
+            stderr=subprocess.STDOUT,
+        )
+        try:
+            end = time.monotonic() + 300
+            while not (folder / ".serve.sock").exists():
+                if server.poll() is not None or time.monotonic() > end:
+                    raise RuntimeError(f"learn serve did not start: {log.read_text()}")
+                time.sleep(0.05)
+            time.sleep(0.2)  # listening once the socket is bound; a moment for listen()
+            walls, cpus = [], []
+            for k in range(repeats + 1):
+                pending = json.loads((folder / "session.json").read_text())["pending"]["file"]
+                measured = folder.parent / f"served-{k}.csv"
+                machine.answer(config, folder / pending, measured)
+                wall, cpu = _timed(
+                    [sys.executable, "-m", "ilctrack", "learn", "step", str(folder)]
+                    + ["--measured", str(measured), "-q"],
+                    cold=False,
+                )
+                if k:  # the first step after the start pays for the server's first fork
+                    walls.append(wall)
+                    cpus.append(cpu)
+        finally:
+            server.send_signal(signal.SIGTERM)
+            server.wait(timeout=60)
+    return walls, cpus
+
+
 def bench_learn_step(N: int = 10_000, repeats: int = 5) -> dict:
     from ilctrack.config.load import load_config
     from ilctrack.sessions import portable, session
 
     machine = _machine()
+    load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         data = yaml.safe_load((ROOT / "configs/ilc_qp.yaml").read_text())
+        # many trials: the served steps go on trial after trial
         data.update(dt=10.0 / N, duration=10.0, input_limits=None)
-        data["controller"]["init"] = "zeros"
+        data["controller"].update(init="zeros", tolerance=1e-12, max_iterations=100)
         data.pop("collocation", None)
         config = tmp / "machine.yaml"
         config.write_text(yaml.safe_dump(data))
@@ -67,6 +118,7 @@ def bench_learn_step(N: int = 10_000, repeats: int = 5) -> dict:
         machine.answer(config, issued.path, tmp / "m0.csv")
         session.step(tmp / "s", tmp / "m0.csv")  # a second step: a state with history
         machine.answer(config, tmp / "s" / "input-001.csv", tmp / "m1.csv")
+        shutil.copytree(tmp / "s", tmp / "served" / "s")
         command = [sys.executable, "-m", "ilctrack", "learn", "step"]
         walls, cpus = [], []
         for k in range(repeats):
@@ -76,6 +128,8 @@ def bench_learn_step(N: int = 10_000, repeats: int = 5) -> dict:
             )
             walls.append(wall)
             cpus.append(cpu)
+        served_walls, served_cpus = _served_steps(machine, config, tmp / "served" / "s", repeats)
+        bare = [_timed([sys.executable, "-c", "pass"]) for _ in range(repeats)]
         floor = [
             _timed([sys.executable, "-c", "import numpy, scipy.linalg"]) for _ in range(repeats)
         ]
@@ -94,37 +148,57 @@ def bench_learn_step(N: int = 10_000, repeats: int = 5) -> dict:
             updates.append(time.perf_counter() - t0)
         updates = updates[1:]  # the first call warms caches
     step = statistics.median(walls)
+    served = statistics.median(served_walls)
     update = statistics.median(updates)
     return {
         "N": N,
         "law": "ilc_qp",
-        "step_wall_s": {"median": step, "best": min(walls), "samples": walls},
-        "step_cpu_s": {"median": statistics.median(cpus), "best": min(cpus), "samples": cpus},
+        "step_wall_s": _stats(walls),
+        "step_cpu_s": _stats(cpus),
+        "served_wall_s": _stats(served_walls),
+        "served_client_cpu_s": _stats(served_cpus),
+        "python_bare_wall_s": statistics.median(b[0] for b in bare),
         "python_floor_wall_s": statistics.median(f[0] for f in floor),
         "python_floor_cpu_s": statistics.median(f[1] for f in floor),
         "update_s": {"median": update, "best": min(updates)},
         "ratio_step_over_update": step / update,
+        "ratio_served_over_update": served / update,
+        "ratio_cold_over_served": step / served,
         "target_step_s": 0.3,
+        "target_met_served": served < 0.3,
+        "target_met_cold": step < 0.3,
+        "load": {"before": list(load_before), "after": list(os.getloadavg())},
     }
 
 
 def markdown(result: dict) -> str:
     s, c = result["step_wall_s"], result["step_cpu_s"]
+    v, vc = result["served_wall_s"], result["served_client_cpu_s"]
+    met = "met" if result["target_met_served"] else "NOT met"
+    load = result["load"]
     return "\n".join(
         [
             f"### `learn step` at N = {result['N']:,} ({result['law']})",
             "",
             "| | median | best |",
             "|---|---|---|",
-            f"| whole process, wall | {s['median']:.3f} s | {s['best']:.3f} s |",
-            f"| whole process, CPU | {c['median']:.3f} s | {c['best']:.3f} s |",
+            f"| cold step (whole process), wall | {s['median']:.3f} s | {s['best']:.3f} s |",
+            f"| cold step (whole process), CPU | {c['median']:.3f} s | {c['best']:.3f} s |",
+            f"| served step (`learn serve` running), client wall | {v['median']:.3f} s | "
+            f"{v['best']:.3f} s |",
+            f"| served step, client CPU | {vc['median']:.3f} s | {vc['best']:.3f} s |",
+            f"| `python -c pass`, wall | {result['python_bare_wall_s']:.3f} s | |",
             f"| `python -c 'import numpy, scipy.linalg'`, wall / CPU | "
             f"{result['python_floor_wall_s']:.3f} s | {result['python_floor_cpu_s']:.3f} s |",
             f"| the update alone | {result['update_s']['median'] * 1e3:.1f} ms | "
             f"{result['update_s']['best'] * 1e3:.1f} ms |",
             "",
-            f"step / update: {result['ratio_step_over_update']:.0f}x (target: the whole step "
-            f"under {result['target_step_s']} s)",
+            f"cold / served: {result['ratio_cold_over_served']:.1f}x; cold step / update: "
+            f"{result['ratio_step_over_update']:.0f}x; served step / update: "
+            f"{result['ratio_served_over_update']:.0f}x. Target, the whole step under "
+            f"{result['target_step_s']} s: {met} served (cold: "
+            f"{'met' if result['target_met_cold'] else 'not met'}). Load average "
+            f"{load['before'][0]:.1f} before, {load['after'][0]:.1f} after.",
         ]
     )
 

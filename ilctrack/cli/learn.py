@@ -154,7 +154,9 @@ def learn_serve(
 
     def say(line: str) -> None:
         if not quiet:
-            out.print(f"learn serve: {printable(line)}", markup=False, highlight=False)
+            out.print(
+                f"learn serve: {printable(line)}", markup=False, highlight=False, soft_wrap=True
+            )
 
     with _exit_on_interrupt():
         try:
