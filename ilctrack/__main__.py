@@ -31,6 +31,9 @@ def main() -> None:
 def cold_main() -> None:
     """The program run in this process."""
     try:
+        import ilctrack.cli
+
+        ilctrack.cli.LEARN_ONLY = sys.argv[1:2] == ["learn"]  # the other commands: not needed
         from ilctrack.cli.app import program
     except KeyboardInterrupt:
         sys.stderr.write(INTERRUPTED_MESSAGE + "\n")

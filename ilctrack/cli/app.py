@@ -15,13 +15,19 @@ try:  # Typer >= 0.25 carries its own copy of click
     from typer._click.exceptions import UsageError
 except ImportError:  # older Typer depends on click
     from click.exceptions import UsageError
-from ilctrack.cli import (
-    inspect,  # noqa: F401 - registers its commands
-    learn,  # noqa: F401 - registers its commands
-    run,  # noqa: F401 - registers its commands
-    sweep,  # noqa: F401 - registers its commands
-)
+import ilctrack.cli
+from ilctrack.cli import learn  # registers its commands
 from ilctrack.cli.common import _REPORTED, _interrupted, app, err
+
+# The program started as `ilctrack learn ...` (ilctrack.cli.LEARN_ONLY, set by the program's
+# start) needs no other command group: a step, which a machine waits for between two
+# trials, does not import them. Every other use registers them all.
+if not ilctrack.cli.LEARN_ONLY:
+    from ilctrack.cli import (
+        inspect,  # noqa: F401 - registers its commands
+        run,  # noqa: F401 - registers its commands
+        sweep,  # noqa: F401 - registers its commands
+    )
 
 
 def program() -> None:
@@ -50,6 +56,9 @@ def served_step(argv: list[str]) -> int:
     sys.argv = ["ilctrack", *argv]
     try:
         try:
+            import ilctrack.cli
+
+            ilctrack.cli.LEARN_ONLY = True  # as the program's start sets it for `learn`
             from ilctrack.cli import app as fresh
         except KeyboardInterrupt:
             sys.stderr.write(INTERRUPTED_MESSAGE + "\n")
