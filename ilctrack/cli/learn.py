@@ -121,7 +121,7 @@ def learn_step(
                 issued, size, warnings = sessions.step(
                     session, measured, resample=resample, columns=column_map, units_row=units_row
                 )
-                _, meta = sessions.load(session)
+                meta = sessions.last_meta(session)
         except sessions.SessionError as exc:
             raise fail(guard.explain_answered(session, exc)) from None
         except OSError as exc:

@@ -101,12 +101,21 @@ def load(folder: Path) -> tuple[ExperimentConfig, dict]:
     meta_path = folder / SESSION_FILE
     if not meta_path.exists():
         raise SessionError(f"{folder}: not a learning session (no {SESSION_FILE})")
-    meta = guard.read_meta(meta_path, FORMAT)
-    try:
-        cfg = load_config(folder / "config.yaml")
-    except ConfigError as exc:
-        raise SessionError(str(exc)) from None
+    meta = guard.read_meta(meta_path, FORMAT)  # config.yaml checked against its hash
+    key = (str(Path(folder).resolve()), meta["files"].get("config.yaml"))
+    cfg = _WARM_CONFIGS.get(key) if _WARM_CONFIGS else None
+    if cfg is None:
+        try:
+            cfg = load_config(folder / "config.yaml")
+        except ConfigError as exc:
+            raise SessionError(str(exc)) from None
     return cfg, meta
+
+
+def last_meta(folder: Path) -> dict:
+    """``session.json`` as the step that holds the session's lock has just written it (no
+    second check of what that step checked and sealed)."""
+    return json.loads((folder / SESSION_FILE).read_text(encoding="utf-8"))
 
 
 def _save_loop(folder: Path, step: int, loop: TrialLoop) -> tuple[str, dict, bytes]:
@@ -125,6 +134,9 @@ def _save_loop(folder: Path, step: int, loop: TrialLoop) -> tuple[str, dict, byt
 # Keyed by the config as it was validated and the recorded hashes of the files it refers
 # to; a cold step finds this empty.
 _WARM: dict[str, tuple[Any, Any]] = {}
+# and the validated config of a session's config.yaml: (absolute folder, the file's recorded
+# hash; read_meta has checked the file against it) -> ExperimentConfig
+_WARM_CONFIGS: dict[tuple[str, str | None], ExperimentConfig] = {}
 
 
 def _warm_key(cfg: ExperimentConfig, meta: dict) -> str:
@@ -133,12 +145,14 @@ def _warm_key(cfg: ExperimentConfig, meta: dict) -> str:
 
 
 def warm(folder: Path) -> None:
-    """Build the experiment and law of the session in ``folder`` once, for every step of
+    """Validate the config and build the experiment and law of the session in ``folder``
+    once, for every step of
     this process and of the processes it forks (``learn serve``); SessionError as a step
     would raise it."""
     cfg, meta = load(folder)
     experiment = _experiment(cfg)
     _WARM[_warm_key(cfg, meta)] = (experiment, law_of(experiment, cfg.controller))
+    _WARM_CONFIGS[(str(Path(folder).resolve()), meta["files"].get("config.yaml"))] = cfg
 
 
 def _restore_loop(folder: Path, cfg: ExperimentConfig, meta: dict) -> tuple[Any, TrialLoop]:
