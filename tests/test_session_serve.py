@@ -324,3 +324,38 @@ def test_no_server_no_socket_and_another_platform(tmp_path, monkeypatch):
     monkeypatch.setattr(server, "available", lambda: False)
     with pytest.raises(SessionError, match="needs Unix domain sockets and fork"):
         server.serve(tmp_path, run_step=lambda argv: 0)
+
+
+@pytest.mark.slow
+def test_a_ctrl_c_of_the_client_is_passed_on_to_the_served_step(tmp_path, servers):
+    config = lab_config(
+        tmp_path, gain=0.7, law={"kind": "ilc_qp", "norm": "2"}, limits=None, N=10_000
+    )
+    done = ilctrack("learn", "init", config, "--session", "s", cwd=tmp_path, cold=True)
+    assert done.returncode == 0, done.stderr
+    folder = tmp_path / "s"
+    measured = answer(folder, config, 0)
+    before = (folder / "session.json").read_bytes()
+    serving = servers(folder)
+    env = {k: v for k, v in os.environ.items() if k != "ILCTRACK_NO_SERVE"}
+    client = subprocess.Popen(
+        [sys.executable, "-m", "ilctrack", "learn", "step", "s", "--measured", str(measured)],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    serving.wait_for("step: process")  # the step runs in the server's forked process
+    client.send_signal(signal.SIGINT)
+    out, err = client.communicate(timeout=120)
+    after = (folder / "session.json").read_bytes()
+    again = ilctrack("learn", "step", "s", "--measured", measured, cwd=tmp_path, cold=True)
+    if client.returncode == 130:  # stopped as a cold step is: nothing written, one line
+        assert (out, err) == ("", "interrupted: no result written\n")
+        assert after == before
+        assert again.returncode == 0 and "measured trial 0" in again.stdout, again.stderr
+    else:  # the step had finished before the Ctrl-C arrived: a retry says so
+        assert client.returncode == 0 and "measured trial 0" in out
+        assert again.returncode == 2 and "already answered" in again.stderr
+    assert serving.stop() == 0
