@@ -62,13 +62,14 @@ def _stats(samples: list[float]) -> dict:
     return {"median": statistics.median(samples), "best": min(samples), "samples": samples}
 
 
-def _served_steps(machine, config: Path, folder: Path, repeats: int) -> tuple[list, list]:
+def _served_steps(machine, config: Path, folder: Path, repeats: int) -> tuple[list, list, list]:
     """Wall and CPU of the client process of ``repeats`` successive served steps of the
-    session in ``folder``, with ``learn serve`` running on it (started and stopped here)."""
+    session in ``folder``, with ``learn serve`` running on it (started and stopped here), and
+    the CPU of the server's process that ran each step (from its log)."""
     log = folder.parent / "serve.log"
     with open(log, "w") as handle:
         server = subprocess.Popen(
-            [sys.executable, "-m", "ilctrack", "learn", "serve", str(folder), "-q"],
+            [sys.executable, "-m", "ilctrack", "learn", "serve", str(folder)],
             stdout=handle,
             stderr=subprocess.STDOUT,
         )
@@ -93,9 +94,14 @@ def _served_steps(machine, config: Path, folder: Path, repeats: int) -> tuple[li
                     walls.append(wall)
                     cpus.append(cpu)
         finally:
-            server.send_signal(signal.SIGTERM)
+            server.send_signal(signal.SIGTERM)  # it waits for its steps, and says their CPU
             server.wait(timeout=60)
-    return walls, cpus
+    steps_cpu = [
+        float(line.rsplit(", ", 1)[1].split()[0])
+        for line in log.read_text().splitlines()
+        if line.startswith("learn serve: step done:")
+    ][1:]
+    return walls, cpus, steps_cpu
 
 
 def bench_learn_step(N: int = 10_000, repeats: int = 5) -> dict:
@@ -128,7 +134,9 @@ def bench_learn_step(N: int = 10_000, repeats: int = 5) -> dict:
             )
             walls.append(wall)
             cpus.append(cpu)
-        served_walls, served_cpus = _served_steps(machine, config, tmp / "served" / "s", repeats)
+        served_walls, served_cpus, step_cpus = _served_steps(
+            machine, config, tmp / "served" / "s", repeats
+        )
         bare = [_timed([sys.executable, "-c", "pass"]) for _ in range(repeats)]
         floor = [
             _timed([sys.executable, "-c", "import numpy, scipy.linalg"]) for _ in range(repeats)
@@ -157,6 +165,8 @@ def bench_learn_step(N: int = 10_000, repeats: int = 5) -> dict:
         "step_cpu_s": _stats(cpus),
         "served_wall_s": _stats(served_walls),
         "served_client_cpu_s": _stats(served_cpus),
+        "served_step_process_cpu_s": _stats(step_cpus),  # the server's forked process
+        "served_total_cpu_s": _stats([a + b for a, b in zip(served_cpus, step_cpus, strict=True)]),
         "python_bare_wall_s": statistics.median(b[0] for b in bare),
         "python_floor_wall_s": statistics.median(f[0] for f in floor),
         "python_floor_cpu_s": statistics.median(f[1] for f in floor),
@@ -167,6 +177,12 @@ def bench_learn_step(N: int = 10_000, repeats: int = 5) -> dict:
         "target_step_s": 0.3,
         "target_met_served": served < 0.3,
         "target_met_cold": step < 0.3,
+        # a served step is one chain (client, then the step's process, then the client): on
+        # an idle machine its wall time is its CPU time in all
+        "target_met_served_cpu": statistics.median(
+            a + b for a, b in zip(served_cpus, step_cpus, strict=True)
+        )
+        < 0.3,
         "load": {"before": list(load_before), "after": list(os.getloadavg())},
     }
 
@@ -174,6 +190,7 @@ def bench_learn_step(N: int = 10_000, repeats: int = 5) -> dict:
 def markdown(result: dict) -> str:
     s, c = result["step_wall_s"], result["step_cpu_s"]
     v, vc = result["served_wall_s"], result["served_client_cpu_s"]
+    vs, vt = result["served_step_process_cpu_s"], result["served_total_cpu_s"]
     met = "met" if result["target_met_served"] else "NOT met"
     load = result["load"]
     return "\n".join(
@@ -187,17 +204,24 @@ def markdown(result: dict) -> str:
             f"| served step (`learn serve` running), client wall | {v['median']:.3f} s | "
             f"{v['best']:.3f} s |",
             f"| served step, client CPU | {vc['median']:.3f} s | {vc['best']:.3f} s |",
+            f"| served step, CPU of the server's step process | {vs['median']:.3f} s | "
+            f"{vs['best']:.3f} s |",
+            f"| served step, CPU in all (client + step process) | {vt['median']:.3f} s | "
+            f"{vt['best']:.3f} s |",
             f"| `python -c pass`, wall | {result['python_bare_wall_s']:.3f} s | |",
             f"| `python -c 'import numpy, scipy.linalg'`, wall / CPU | "
             f"{result['python_floor_wall_s']:.3f} s | {result['python_floor_cpu_s']:.3f} s |",
             f"| the update alone | {result['update_s']['median'] * 1e3:.1f} ms | "
             f"{result['update_s']['best'] * 1e3:.1f} ms |",
             "",
-            f"cold / served: {result['ratio_cold_over_served']:.1f}x; cold step / update: "
+            f"cold / served: {result['ratio_cold_over_served']:.1f}x wall, "
+            f"{c['median'] / vt['median']:.1f}x CPU; cold step / update: "
             f"{result['ratio_step_over_update']:.0f}x; served step / update: "
             f"{result['ratio_served_over_update']:.0f}x. Target, the whole step under "
             f"{result['target_step_s']} s: {met} served (cold: "
-            f"{'met' if result['target_met_cold'] else 'not met'}). Load average "
+            f"{'met' if result['target_met_cold'] else 'not met'}); the served step's CPU in "
+            f"all under it: {'met' if result['target_met_served_cpu'] else 'NOT met'}. "
+            "Load average "
             f"{load['before'][0]:.1f} before, {load['after'][0]:.1f} after.",
         ]
     )

@@ -164,8 +164,8 @@ def _loop(listener, lock_fd, hello, run_step, idle_timeout, sock_path, bound, sa
                         children[child] = time.monotonic()
                         say(f"step: process {child}")
                     last = time.monotonic()
-                for pid, code in _reap(children):
-                    say(f"step done: process {pid}, exit {code}")
+                for pid, code, cpu in _reap(children):
+                    say(f"step done: process {pid}, exit {code}, {cpu:.3f} s CPU")
                     last = time.monotonic()
                 if _inode(sock_path) != bound:
                     reason = f"{sock_path}: gone (the session was moved or removed)"
@@ -184,29 +184,32 @@ def _loop(listener, lock_fd, hello, run_step, idle_timeout, sock_path, bound, sa
                 os.unlink(sock_path)
         while children:
             try:
-                pid, status = os.waitpid(-1, 0)
+                pid, status, usage = os.wait4(-1, 0)
             except KeyboardInterrupt:
                 continue  # a step under way writes its session; it finishes
             except ChildProcessError:
                 break
             if pid in children:
                 del children[pid]
-                say(f"step done: process {pid}, exit {os.waitstatus_to_exitcode(status)}")
+                code, cpu = os.waitstatus_to_exitcode(status), usage.ru_utime + usage.ru_stime
+                say(f"step done: process {pid}, exit {code}, {cpu:.3f} s CPU")
         return reason
     finally:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _reap(children: dict[int, float]) -> list[tuple[int, int]]:
+def _reap(children: dict[int, float]) -> list[tuple[int, int, float]]:
+    """The steps that have ended: (pid, exit code, CPU seconds the step's process used)."""
     done = []
     for pid in list(children):
         try:
-            finished, status = os.waitpid(pid, os.WNOHANG)
+            finished, status, usage = os.wait4(pid, os.WNOHANG)
         except ChildProcessError:
-            finished, status = pid, 0
+            finished, status, usage = pid, 0, None
         if finished:
             del children[pid]
-            done.append((pid, os.waitstatus_to_exitcode(status)))
+            cpu = 0.0 if usage is None else usage.ru_utime + usage.ru_stime
+            done.append((pid, os.waitstatus_to_exitcode(status), cpu))
     return done
 
 
