@@ -50,6 +50,9 @@ TICK_S = 1.0  # how often the server looks at its clock, its children and its so
 REQUEST_TIMEOUT_S = 5.0  # a client that connects and says nothing is dropped after this
 
 
+_STOPPING = {signal.SIGINT, signal.SIGTERM}
+
+
 class _Stop(Exception):
     """SIGTERM: stop serving."""
 
@@ -159,9 +162,15 @@ def _loop(listener, lock_fd, hello, run_step, idle_timeout, sock_path, bound, sa
                 ready, _, _ = select.select([listener], [], [], TICK_S)
                 if ready:
                     conn, _ = listener.accept()
-                    child = _answer(conn, listener, lock_fd, hello, run_step)
+                    # no Ctrl-C or SIGTERM between a fork and the step's being waited for
+                    signal.pthread_sigmask(signal.SIG_BLOCK, _STOPPING)
+                    try:
+                        child = _answer(conn, listener, lock_fd, hello, run_step)
+                        if child is not None:
+                            children[child] = time.monotonic()
+                    finally:
+                        signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOPPING)
                     if child is not None:
-                        children[child] = time.monotonic()
                         say(f"step: process {child}")
                     last = time.monotonic()
                 for pid, code, cpu in _reap(children):
@@ -258,7 +267,10 @@ def _answer(conn, listener, lock_fd, hello, run_step) -> int | None:
         sys.stderr.flush()
         pid = os.fork()
         if pid == 0:  # the step's own process: never returns
-            _child(conn, fds, request, listener, lock_fd, run_step)
+            try:
+                _child(conn, fds, request, listener, lock_fd, run_step)
+            finally:
+                os._exit(1)
         return pid
     except OSError:
         return None
@@ -306,6 +318,7 @@ def _child(conn, fds, request, listener, lock_fd, run_step) -> None:
         os.setpgid(0, 0)  # a Ctrl-C in the server's terminal is not this step's
         signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOPPING)  # blocked by the server's fork
         listener.close()
         os.close(lock_fd)  # the server's lock stays the server's
         for target, fd in enumerate(fds):
@@ -321,6 +334,7 @@ def _child(conn, fds, request, listener, lock_fd, run_step) -> None:
         with contextlib.suppress(BaseException):
             sys.stderr.write(f"error: the served step failed: {type(exc).__name__}: {exc}\n")
     finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a late Ctrl-C: the step has ended
         for stream in (sys.stdout, sys.stderr):
             with contextlib.suppress(BaseException):
                 stream.flush()
