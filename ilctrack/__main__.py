@@ -13,21 +13,32 @@ from ilctrack.cli.codes import INTERRUPTED, INTERRUPTED_MESSAGE
 
 
 def main() -> None:
+    """The program. ``learn step`` goes first to the session's step server (``learn serve``)
+    when one serves it, before anything beyond the standard library is imported."""
+    if sys.argv[1:3] == ["learn", "step"]:
+        try:
+            from ilctrack.sessions.served import step_if_served
+
+            code = step_if_served(sys.argv[1:])
+        except KeyboardInterrupt:  # before the step was sent: nothing was run
+            sys.stderr.write(INTERRUPTED_MESSAGE + "\n")
+            raise SystemExit(INTERRUPTED) from None
+        if code is not None:
+            raise SystemExit(code)
+    cold_main()
+
+
+def cold_main() -> None:
+    """The program run in this process."""
     try:
-        from ilctrack.cli.app import main as cli_main
+        import ilctrack.cli
+
+        ilctrack.cli.LEARN_ONLY = sys.argv[1:2] == ["learn"]  # the other commands: not needed
+        from ilctrack.cli.app import program
     except KeyboardInterrupt:
         sys.stderr.write(INTERRUPTED_MESSAGE + "\n")
         raise SystemExit(INTERRUPTED) from None
-    try:
-        cli_main()
-    except KeyboardInterrupt:  # between cli_main's own guards (its clean-up, say)
-        folders = sys.modules.get("ilctrack.results.folders")
-        folder = folders.last_folder() if folders is not None else None
-        if folder is not None and folder.state == "published":
-            sys.stderr.write(f"interrupted: the result was written: {folder.final}\n")
-        else:
-            sys.stderr.write(INTERRUPTED_MESSAGE + "\n")
-        raise SystemExit(INTERRUPTED) from None
+    program()
 
 
 if __name__ == "__main__":
