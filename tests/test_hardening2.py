@@ -551,10 +551,17 @@ def test_errors_of_a_large_file_name_line_and_column(tmp_path):
 A4 = [[0, 1, 0, 0], [0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0.5]]
 
 
-# The --set examples of docs/usage.md are written for the paper's plant (4 states, 2 outputs): every
-# shipped config of that plant takes them; the servo, pendulum and arm configs have others.
-OTHER_PLANTS = ("servo", "pendulum", "arm")
-PAPER_PLANT_CONFIGS = [p for p in CONFIGS if not any(name in p.name for name in OTHER_PLANTS)]
+# The --set examples of docs/usage.md are written for the paper's plant (4 states as a matrix,
+# three collocation waypoints): every shipped config of that plant takes them; the servo and
+# the kind: ode configs (pendulum, arm, vehicle) have others. Chosen by content, not by name.
+def _paper_plant(path: Path) -> bool:
+    data = yaml.safe_load(path.read_text())
+    plant = data.get("plant") or {}
+    waypoints = (data.get("collocation") or {}).get("waypoints") or []
+    return "A" in plant and len(plant["A"]) == 4 and len(waypoints) >= 3
+
+
+PAPER_PLANT_CONFIGS = [p for p in CONFIGS if _paper_plant(p)]
 
 
 @pytest.mark.parametrize("config", PAPER_PLANT_CONFIGS, ids=lambda p: p.name)

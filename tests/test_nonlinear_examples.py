@@ -130,11 +130,34 @@ def test_without_the_joint_servo_the_1_rad_move_does_not_converge():
     assert ilctrack.check_contraction(servo).paper.spectral_radius < 0.3
 
 
-def test_the_three_arm_configs_are_one_arm():
+@pytest.mark.slow
+def test_mpc_alone_leaves_a_steady_error_on_the_arm_and_mpc_with_ilc_goes_below_it():
+    """configs/arm_mpc.yaml: the successive-linearisation MPC on the wrong arm does not
+    learn (the same error every trial, well above the tolerance); configs/arm_mpc_ilc.yaml:
+    the same MPC with norm-optimal ILC on the linearised closed loop goes below 1e-3 rad.
+    The recorded outputs are the arm's (an integration written apart) under the recorded
+    inputs, the MPC's torques included."""
+    alone = ilctrack.run(load_config("configs/arm_mpc.yaml"))
+    errors = alone.error_history
+    # measured: 0.0046 rad every trial
+    assert errors[0] == errors[1] and 3e-3 < errors[0] < 1e-2, errors
+    assert not alone.converged
+    learned = ilctrack.run(load_config("configs/arm_mpc_ilc.yaml"))
+    errors = learned.error_history
+    # measured: 0.0046, 0.0027, 0.0017, 0.0012, 9.4e-4
+    assert errors[0] == pytest.approx(alone.error_history[0], rel=1e-9)
+    assert learned.converged and learned.iterations <= 6 and errors[-1] < 1e-3, errors
+    assert np.all(np.diff(errors) < 0), errors
+    for result in (alone, learned):
+        rhs = arm_rhs(result.config.plant.parameters)
+        assert_outputs_are_the_plant(result, rhs, arm_angles, [0, len(result.inputs) - 1])
+
+
+def test_the_arm_configs_are_one_arm():
     """Only the name, the comments and the controller differ."""
     arms = [
         yaml.safe_load(open(f"configs/arm_{n}.yaml"))
-        for n in ("ilc_qp", "ilc_norm_optimal", "ilc_mf")
+        for n in ("ilc_qp", "ilc_norm_optimal", "ilc_mf", "mpc", "mpc_ilc")
     ]
     for arm in arms[1:]:
         a, b = copy.deepcopy(arms[0]), copy.deepcopy(arm)
