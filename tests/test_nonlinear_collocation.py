@@ -217,12 +217,13 @@ def test_a_run_whose_collocation_is_infeasible_says_so_and_runs_no_trial():
 
 
 def test_the_same_problem_from_another_config_is_solved_once(monkeypatch):
+    import ilctrack.core.collocation as collocation
     import ilctrack.core.collocation_nlp as nlp
 
     calls = []
     solve_once = nlp._solve
     monkeypatch.setattr(nlp, "_solve", lambda *a: calls.append(1) or solve_once(*a))
-    monkeypatch.setattr(nlp, "_SOLVED", {})
+    monkeypatch.setattr(collocation, "_SOLVED", {})
     from ilctrack.experiment.build import build_experiment
 
     problems = [

@@ -50,16 +50,19 @@ def direct_collocation(
     the solver returned, bit for bit.
 
     A nonlinear nominal model (``kind: ode``) has its own NLP, the RK4 step as the
-    transition: :func:`ilctrack.core.collocation_nlp.nonlinear_collocation`.
+    transition (:func:`ilctrack.core.collocation_nlp.nonlinear_collocation`), its answers
+    kept alike.
     """
     if problem.linearised:
-        from ilctrack.core.collocation_nlp import nonlinear_collocation
+        from ilctrack.core import collocation_nlp
 
-        return nonlinear_collocation(problem, plan)
-    key = _problem_key(problem, plan)
+        key = collocation_nlp.problem_key(problem, plan)
+        solve_plan = collocation_nlp.nonlinear_collocation
+    else:
+        key, solve_plan = _problem_key(problem, plan), _solve_collocation
     kept = _SOLVED.get(key)
     if kept is None:
-        kept = _solve_collocation(problem, plan)
+        kept = solve_plan(problem, plan)
         if len(_SOLVED) >= _SOLVED_KEPT:
             _SOLVED.pop(next(iter(_SOLVED)))  # the oldest
         _SOLVED[key] = kept

@@ -53,21 +53,15 @@ _IPOPT_STATUS = {
 }
 
 
-def nonlinear_collocation(
-    problem: TrackingProblem, plan: CollocationPlan
-) -> tuple[np.ndarray, np.ndarray]:
-    """The minimum-energy input through the waypoints on the nonlinear nominal model
-    (module docstring): ``u`` ``(N, ninputs)`` and the planned states ``(N + 1, nstates)``
-    (``x_0 ... x_N``), whose outputs are ``nominal.outputs(x[1:])``. Raises SolverFailure
-    ("direct collocation", status) unless IPOPT solved it (the statuses above).
-
-    Kept for the few last problems solved in this process, like the linear path's answers
-    (``compare`` of configs with the same model solves it once), and handed out as
-    copies: the key is everything the NLP is built from, the model's CasADi functions
-    (serialised), its parameter values, dt and substeps included."""
+def problem_key(problem: TrackingProblem, plan: CollocationPlan) -> tuple:
+    """Everything the NLP is built from, for :func:`ilctrack.core.collocation.
+    direct_collocation`'s kept answers (``compare`` of configs with the same model solves
+    it once): the model's CasADi functions (serialised), its parameter values, dt and
+    substeps, x0, N, the plan and the input limits."""
     model = problem.nominal
     limits = None if problem.input_limits is None else tuple(map(float, problem.input_limits))
-    key = (
+    return (
+        "nlp",
         model.model.f.serialize(),
         model.model.h.serialize(),
         model.model.parameter_values.tobytes(),
@@ -80,17 +74,16 @@ def nonlinear_collocation(
         np.ascontiguousarray(plan.terminal_state, dtype=float).tobytes(),
         limits,
     )
-    kept = _SOLVED.get(key)
-    if kept is None:
-        kept = _solve(problem, plan)
-        if len(_SOLVED) >= _SOLVED_KEPT:
-            _SOLVED.pop(next(iter(_SOLVED)))  # the oldest
-        _SOLVED[key] = kept
-    return kept[0].copy(), kept[1].copy()
 
 
-_SOLVED: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
-_SOLVED_KEPT = 8
+def nonlinear_collocation(
+    problem: TrackingProblem, plan: CollocationPlan
+) -> tuple[np.ndarray, np.ndarray]:
+    """The minimum-energy input through the waypoints on the nonlinear nominal model
+    (module docstring): ``u`` ``(N, ninputs)`` and the planned states ``(N + 1, nstates)``
+    (``x_0 ... x_N``), whose outputs are ``nominal.outputs(x[1:])``. Raises SolverFailure
+    ("direct collocation", status) unless IPOPT solved it (the statuses above)."""
+    return _solve(problem, plan)
 
 
 def _solve(problem: TrackingProblem, plan: CollocationPlan) -> tuple[np.ndarray, np.ndarray]:
