@@ -359,3 +359,22 @@ def test_a_ctrl_c_of_the_client_is_passed_on_to_the_served_step(tmp_path, server
         assert client.returncode == 0 and "measured trial 0" in out
         assert again.returncode == 2 and "already answered" in again.stderr
     assert serving.stop() == 0
+
+
+def test_the_client_knows_every_option_of_learn_step_and_no_other():
+    """served._VALUED and _FLAGS are a copy of `learn step`'s options (the client may not
+    import typer): an option added to the command and not here would step cold (safe, but
+    slow); one here and not in the command would be sent to a server that refuses it."""
+    import typer.main
+
+    from ilctrack.cli.app import app
+
+    command = typer.main.get_command(app).commands["learn"].commands["step"]
+    valued, flags = set(), set()
+    for param in command.params:
+        if param.param_type_name == "option":
+            names = set(param.opts) | set(param.secondary_opts)
+            (flags if param.is_flag else valued).update(names)
+    flags.discard("--help")
+    assert valued == served._VALUED
+    assert flags == served._FLAGS
