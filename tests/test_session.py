@@ -462,7 +462,7 @@ def test_the_hash_in_the_file_name_answers_as_the_docs_say(tmp_path, started):
     columns = ("--columns", "t=time,x=pos_x,y=pos_y")
     issued = cli("learn", "step", session, "--measured", named, *columns)
     assert issued["error"] == pytest.approx(0.4)
-    assert "input-000-df2f0f5bacd5.csv" in (ROOT / "docs/learn-on-your-machine.md").read_text()
+    assert named.name in (ROOT / "docs/learn-on-your-machine.md").read_text()  # its example
 
 
 @pytest.mark.parametrize(
