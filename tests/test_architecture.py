@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -204,11 +205,57 @@ def _heavy(modules: set[str]) -> list[str]:
     return sorted(m for m in modules if any(m == h or m.startswith(h + ".") for h in HEAVY))
 
 
+# What checking an LTI config needs of scipy is scipy.linalg (the ZOH's expm); the rest,
+# and the front ends of the solvers and of CasADi, only the laws' updates or a nonlinear
+# model use (issue 21: scipy.sparse alone, through LinearOperator, cost 0.3 s).
+NOT_FOR_VALIDATE = ("scipy.sparse", "casadi", "daqp", "piqp", "matplotlib")
+
+
+def _loaded(modules: set[str], names: tuple[str, ...]) -> list[str]:
+    return sorted(m for m in modules if any(m == n or m.startswith(n + ".") for n in names))
+
+
 def test_validate_loads_no_matplotlib_and_no_solver_front_end(tmp_path):
     loaded = _modules_after_command(tmp_path, "validate", "configs/ilc_qp.yaml", "-q")
     assert "ilctrack.config.experiment" in loaded  # it did validate
     assert _heavy(loaded) == []
-    assert sorted(m for m in loaded if m.split(".")[0] == "matplotlib") == []
+    assert _loaded(loaded, NOT_FOR_VALIDATE) == []
+
+
+@pytest.mark.slow
+def test_validate_of_every_lti_law_loads_no_scipy_sparse_casadi_or_solver(tmp_path):
+    """Every law on a plant not in the repo (3 states, 2 inputs, 2 outputs, random, its
+    C B_d invertible), each config validated in its own interpreter; the laws themselves
+    are all imported by the registry either way, so this holds their checks too."""
+    import yaml
+
+    rng = np.random.default_rng(2026)
+    A = rng.normal(size=(3, 3)) * 0.3 - np.eye(3)
+    B = rng.normal(size=(3, 2))
+    C = rng.normal(size=(2, 3))
+    plant = {"A": A.tolist(), "B": B.tolist(), "C": C.tolist()}
+    base = yaml.safe_load((ROOT / "configs" / "ilc_qp.yaml").read_text())
+    base["nominal"] = plant
+    base["plant"] = {"A": A.tolist(), "B": (0.9 * B).tolist(), "C": C.tolist()}
+    base["x0"] = [0.0, 0.0, 0.0]
+    settings = {  # each law's required parameters
+        "ilc_qp": [],
+        "ilc_lqr": [],
+        "ilc_pd": ["controller.kp=0.5", "controller.kd=2.0"],
+        "ilc_gradient": [],
+        "ilc_norm_optimal": [],
+        "ilc_constrained": [],
+        "mpc": [],
+    }
+    for kind, extra in settings.items():
+        path = tmp_path / f"{kind}.yaml"
+        path.write_text(yaml.safe_dump(base))
+        args = ["validate", str(path), "-q", "--set", f"controller.kind={kind}"]
+        for setting in extra:
+            args += ["--set", setting]
+        loaded = _modules_after_command(tmp_path, *args)
+        assert "ilctrack.config.experiment" in loaded, kind
+        assert _heavy(loaded) == [] and _loaded(loaded, NOT_FOR_VALIDATE) == [], kind
 
 
 @pytest.mark.slow

@@ -197,10 +197,11 @@ def test_long_runs_keep_the_first_and_last_trial():
     assert short.trials_kept is None and len(short.inputs) == len(short.error_history)
 
 
-def test_the_lifted_operators_are_scipy_linear_operators():
+def test_the_lifted_operators_work_as_scipy_linear_operators():
     # G @ u, G.T @ v, svds(G) and scipy's solvers take every lifted G as it is, dense,
-    # simulated or LTV (here an LTV model that does not vary, so its G is the LTI one);
-    # checked against the dense lifted matrix of a random plant
+    # simulated or LTV (here an LTV model that does not vary, so its G is the LTI one), and
+    # G.as_linear_operator() is a scipy LinearOperator with the same products; checked
+    # against the dense lifted matrix of a random plant
     import scipy.sparse.linalg as spla
 
     from ilctrack.core.ltv import LTVModel, SimulatedLTVLifted
@@ -221,11 +222,20 @@ def test_the_lifted_operators_are_scipy_linear_operators():
         C=np.repeat(model.C[None], N, 0),
     )
     for op in (DenseLifted(model, N), SimulatedLifted(model, N), SimulatedLTVLifted(ltv)):
-        assert isinstance(op, spla.LinearOperator) and op.shape == G.shape
-        np.testing.assert_allclose(op @ u, G @ u, rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(op.T @ v, G.T @ v, rtol=1e-10, atol=1e-12)
-        sigma = spla.svds(op, k=1, return_singular_vectors=False)[0]
-        assert sigma == pytest.approx(np.linalg.norm(G, 2), rel=1e-8)
+        linear = op.as_linear_operator()
+        assert isinstance(linear, spla.LinearOperator) and linear.shape == op.shape == G.shape
+        U = rng.normal(size=(G.shape[1], 3))
+        for product in (op @ u, linear @ u, linear.matvec(u)):
+            np.testing.assert_allclose(product, G @ u, rtol=1e-10, atol=1e-12)
+        for product in (op.T @ v, linear.T @ v, linear.rmatvec(v)):
+            np.testing.assert_allclose(product, G.T @ v, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(op @ U, G @ U, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(linear.H @ (G @ U), G.T @ (G @ U), rtol=1e-10, atol=1e-12)
+        for taken in (op, linear):  # svds wraps op itself (shape, matvec, rmatvec)
+            sigma = spla.svds(taken, k=1, return_singular_vectors=False)[0]
+            assert sigma == pytest.approx(np.linalg.norm(G, 2), rel=1e-8)
+        du = spla.lsqr(op, G @ u, atol=1e-14, btol=1e-14)[0]
+        np.testing.assert_allclose(G @ du, G @ u, rtol=1e-8, atol=1e-10)
 
 
 def test_the_toeplitz_norm_estimate_is_the_largest_singular_value():

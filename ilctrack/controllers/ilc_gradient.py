@@ -19,7 +19,6 @@ from __future__ import annotations
 from typing import ClassVar, Literal
 
 import numpy as np
-import scipy.sparse.linalg
 from pydantic import Field
 
 from ilctrack.config.schema import LearningConfig, Number
@@ -49,6 +48,8 @@ Config = ILCGradientConfig  # the name every law module gives its config model
 
 def largest_singular_value(G) -> float:
     """sigma_max of the operator G (matvec, rmatvec), by ARPACK on G as a LinearOperator."""
+    import scipy.sparse.linalg
+
     rows, cols = G.shape
     if min(rows, cols) < 3:  # ARPACK needs k < min(shape); tiny cases are exact
         dense = np.column_stack([G.matvec(col) for col in np.eye(cols)])

@@ -28,7 +28,6 @@ from __future__ import annotations
 from typing import ClassVar, Literal
 
 import numpy as np
-import scipy.linalg
 from pydantic import Field
 
 from ilctrack.config.schema import LearningConfig, Weight
@@ -71,6 +70,8 @@ def lqr_gain(G: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
     P solves the Riccati equation P = P - P G (R + G^T P G)^{-1} G^T P + Q (scipy), and
     K = (R + B^T P B)^{-1} B^T P A = -(R + G^T P G)^{-1} G^T P, as MATLAB's dlqr returns.
     """
+    import scipy.linalg
+
     I = np.eye(G.shape[0])
     try:
         P = scipy.linalg.solve_discrete_are(I, -G, Q, R)
@@ -96,6 +97,8 @@ def lqr_gain_svd(G: np.ndarray, Q: np.ndarray | float, R: np.ndarray | float) ->
     variables K = L_r^{-T} K' L_q^T. Closed loop: e'_{k+1} = U diag(1 - s_i k_i) U^T e'_k,
     every factor in [0, 1): the stabilising solution.
     """
+    import scipy.linalg
+
     n, scalar = G.shape[0], np.ndim(Q) == 0 and np.ndim(R) == 0
     try:
         if scalar:

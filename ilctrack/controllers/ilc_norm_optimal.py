@@ -36,7 +36,6 @@ from __future__ import annotations
 from typing import ClassVar, Literal
 
 import numpy as np
-import scipy.linalg
 from pydantic import Field
 
 from ilctrack.config.schema import LearningConfig, Levels
@@ -85,6 +84,8 @@ def _dense_gain(G: np.ndarray, q: np.ndarray, r: np.ndarray, s: np.ndarray):
     """(G^T Q G + R + S) factored once; ``apply(e, u)`` returns du = H^{-1} (G^T Q e - S u).
     Dense: G is a matrix here (to move to an operator path, solve with conjugate gradients).
     ``q``, ``r``, ``s`` are the lifted diagonal weights."""
+    import scipy.linalg
+
     H = G.T @ (q[:, None] * G)
     H[np.diag_indices_from(H)] += r + s
     try:

@@ -41,7 +41,6 @@ from __future__ import annotations
 from typing import ClassVar, Literal
 
 import numpy as np
-import scipy.linalg
 from pydantic import Field
 
 from ilctrack.config.schema import Integer, ScoredConfig, Weight
@@ -143,6 +142,8 @@ def check(params: Config, problem: TrackingProblem) -> None:
 
 
 def observer(params: Config, problem: TrackingProblem) -> KalmanEstimator:
+    import scipy.linalg
+
     model = problem.nominal
     B_d, C_d = disturbance_matrices(params, model)
     aug = augmented(model, B_d, C_d)
@@ -182,6 +183,8 @@ def nonlinear_loop(params: Config, problem: TrackingProblem) -> MPCLoop:
     model's steady inputs of the reference, computed once (Newton). ValueError naming the
     field: an output disturbance model, a reference with no steady state, a filter that
     does not exist."""
+    import scipy.linalg
+
     from ilctrack.core import nonlinear_mpc
 
     model = problem.nominal

@@ -40,14 +40,17 @@ reference (tests hold them to 1e-6 on random plants, limits and weights).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.sparse as sp
-from scipy.linalg.lapack import dtrtrs as _trtrs
 
 from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.operators import MAX_LIFTED
 from ilctrack.core.qp import _DAQP_STATUS
 from ilctrack.core.solve import SolverFailure, SolveStatus
+
+if TYPE_CHECKING:  # scipy.sparse is imported where it is used: checking a config needs none
+    import scipy.sparse as sp
 
 # solver "auto": DAQP while N ninputs is at most this, the sparse formulation above. Measured
 # on this 2-core machine (benchmarks/bench.py, constrained_ilc "runs": whole 10-update runs
@@ -135,6 +138,8 @@ class _Limits:
 
     def rate_matrix(self) -> sp.csr_matrix:
         """``D`` ``(m (N-1), N m)`` of :meth:`rate_of`."""
+        import scipy.sparse as sp
+
         n = self.N * self.m
         return sp.eye(n - self.m, n, k=self.m, format="csr") - sp.eye(n - self.m, n, format="csr")
 
@@ -156,6 +161,7 @@ class DenseConstrainedQP(_Limits):
     def __init__(self, G, q, r, s, *, N, input_limits, rate_limit, output_bounds) -> None:
         import daqp
         import scipy.linalg
+        from scipy.linalg.lapack import dtrtrs
 
         m = G.shape[1] // N
         super().__init__(N, m, input_limits, rate_limit, output_bounds)
@@ -174,6 +180,7 @@ class DenseConstrainedQP(_Limits):
             detail = f"the Hessian G^T Q G + R + S cannot be factored: {str(exc).splitlines()[0]}"
             raise SolverFailure("ILC-constrained QP", SolveStatus.ERROR, detail) from exc
         self._L = L
+        self._trtrs = dtrtrs  # LAPACK's triangular solve, for every solve (see solve)
         self._GtQ = QG.T  # f = -G^T Q e + S u
         # the constraint rows K du, as L^{-1} K^T (column j: row j of K L^{-T})
         rows = []
@@ -222,7 +229,7 @@ class DenseConstrainedQP(_Limits):
             lower.append(self.output_bounds[0] - y)
         # LAPACK's triangular solve called directly (scipy.linalg.solve_triangular's checks
         # cost 0.1 ms each at N m = 200, more than DAQP's solve; measured)
-        f_v = _trtrs(self._L, f, lower=1)[0]
+        f_v = self._trtrs(self._L, f, lower=1)[0]
         # The start is the working set handed in (the last trial's, kept in the law's
         # state), never DAQP's memory of its last call: the update is then a function of
         # the trial and the state alone, so a session that restores the law between trials
@@ -243,7 +250,7 @@ class DenseConstrainedQP(_Limits):
         # an active lower one (lam < 0), 0 inactive
         lam = np.asarray(info["lam"])
         self.working_set = np.where(lam > 0, 1, np.where(lam < 0, 3, 0)).astype(np.int32)
-        return _trtrs(self._L, np.asarray(v), lower=1, trans=1)[0]  # du = L^{-T} v
+        return self._trtrs(self._L, np.asarray(v), lower=1, trans=1)[0]  # du = L^{-T} v
 
 
 class SparseConstrainedQP(_Limits):
@@ -266,6 +273,7 @@ class SparseConstrainedQP(_Limits):
         self, model: DiscreteStateSpace, q, r, s, *, N, input_limits, rate_limit, output_bounds
     ) -> None:
         import piqp
+        import scipy.sparse as sp
 
         n, m, p = model.nstates, model.ninputs, model.noutputs
         super().__init__(N, m, input_limits, rate_limit, output_bounds)

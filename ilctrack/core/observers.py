@@ -27,7 +27,6 @@ loop uses only samples that are recorded.
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 from ilctrack.core.numerics import check_weight, weight_matrix
 
@@ -39,6 +38,8 @@ def kalman_gain(
     Kalman filter (module docstring). ValueError naming ``field`` when the filter DARE has
     no stabilising solution (``(A, C)`` not detectable, or ``(A, W^{1/2})`` with an
     uncontrollable mode on the unit circle)."""
+    import scipy.linalg
+
     try:
         with np.errstate(all="ignore"):
             P = scipy.linalg.solve_discrete_are(A.T, C.T, W, V)

@@ -30,8 +30,6 @@ import math
 from functools import cached_property
 
 import numpy as np
-import scipy.linalg
-from scipy.sparse.linalg import LinearOperator
 
 from ilctrack.core.models import DiscreteStateSpace, propagate
 from ilctrack.core.solve import SolverFailure, SolveStatus
@@ -43,26 +41,40 @@ MAX_LIFTED = 4_000
 MAX_OPERATOR = 10_000_000
 
 
-class LiftedOperator(LinearOperator):
-    """A lifted G as a :class:`scipy.sparse.linalg.LinearOperator`: ``G @ u``, ``G.T``,
-    ``svds(G)`` and scipy's iterative solvers take it as it is. A subclass sets ``shape``,
-    ``N``, ``ninputs``, ``noutputs`` and defines ``matvec(u)`` (G u) and ``rmatvec(v)``
-    (G^T v) on lifted vectors (:mod:`ilctrack.core.signals`); scipy's machinery reaches them
-    through ``_matvec`` and ``_rmatvec``."""
+class LiftedOperator:
+    """A lifted G with scipy's ``LinearOperator`` conventions, not its class: a subclass sets
+    ``shape``, ``N``, ``ninputs``, ``noutputs`` and defines ``matvec(u)`` (G u) and
+    ``rmatvec(v)`` (G^T v) on lifted vectors (:mod:`ilctrack.core.signals`). ``G @ u``,
+    ``G @ X`` and ``G.T`` work as on a ``LinearOperator``; :meth:`as_linear_operator` is the
+    :class:`scipy.sparse.linalg.LinearOperator` itself, for ``svds`` and scipy's iterative
+    solvers (which also take ``G`` as it is: ``aslinearoperator`` wraps any object with
+    ``shape`` and ``matvec``). Not a subclass so that importing the laws, and so checking a
+    config, imports no scipy.sparse (0.3 s; issue 21)."""
 
     dtype = np.dtype(float)
 
-    def _matvec(self, u: np.ndarray) -> np.ndarray:
-        return self.matvec(np.ravel(u))
+    def as_linear_operator(self):
+        """This G as a :class:`scipy.sparse.linalg.LinearOperator` (its ``matvec``,
+        ``rmatvec`` on flattened vectors; matrices column by column)."""
+        import scipy.sparse.linalg as spla
 
-    def _rmatvec(self, v: np.ndarray) -> np.ndarray:
-        return self.rmatvec(np.ravel(v))
+        return spla.LinearOperator(
+            self.shape,
+            matvec=lambda u: self.matvec(np.ravel(u)),
+            rmatvec=lambda v: self.rmatvec(np.ravel(v)),
+            matmat=lambda X: np.column_stack([self.matvec(np.ravel(x)) for x in X.T]),
+            rmatmat=lambda X: np.column_stack([self.rmatvec(np.ravel(x)) for x in X.T]),
+            dtype=self.dtype,
+        )
 
-    def _matmat(self, X: np.ndarray) -> np.ndarray:
-        return np.column_stack([self.matvec(np.ravel(x)) for x in X.T])
+    def __matmul__(self, x):
+        """``G @ u`` (a lifted vector) or ``G @ X`` (columns), as ``LinearOperator.dot``."""
+        return self.as_linear_operator() @ x
 
-    def _rmatmat(self, X: np.ndarray) -> np.ndarray:
-        return np.column_stack([self.rmatvec(np.ravel(x)) for x in X.T])
+    @property
+    def T(self):
+        """G^T as a :class:`scipy.sparse.linalg.LinearOperator`."""
+        return self.as_linear_operator().T
 
     def condition_estimate(self) -> float | None:
         """An estimate of G's condition number where it comes cheaply (the dense G's
@@ -115,6 +127,8 @@ class DenseLifted(LiftedOperator):
 
     @cached_property
     def _factor(self):
+        import scipy.linalg
+
         G = self.matrix
         if G.shape[0] == G.shape[1]:
             return "lu", scipy.linalg.lu_factor(G, check_finite=False)
@@ -127,6 +141,8 @@ class DenseLifted(LiftedOperator):
         """An estimate of the 1-norm condition number of G (square: LAPACK's gecon on the
         LU factors; wide: trcon on R of G^T = Q R), O(n^2) once the factors exist; inf
         when G is singular to working precision."""
+        import scipy.linalg.lapack
+
         how, factor = self._factor
         with np.errstate(all="ignore"):
             if how == "lu":
@@ -140,6 +156,8 @@ class DenseLifted(LiftedOperator):
     def solve(self, e: np.ndarray) -> np.ndarray:
         """The minimum-norm du with G du = e (G^{-1} e for a square G), from a
         factorisation made on the first call."""
+        import scipy.linalg
+
         how, factor = self._factor
         if how == "lu":
             return scipy.linalg.lu_solve(factor, e, check_finite=False)
@@ -148,6 +166,8 @@ class DenseLifted(LiftedOperator):
 
     def normal_solve(self, v: np.ndarray, *, q: float = 1.0, r: float = 0.0) -> np.ndarray:
         """``(q G^T G + r I)^{-1} v`` by a Cholesky factorisation (made on every call)."""
+        import scipy.linalg
+
         G = self.matrix
         W = q * (G.T @ G) + r * np.eye(G.shape[1])
         try:

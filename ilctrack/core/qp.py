@@ -29,7 +29,6 @@ per-step times of daqp, proxsuite and OSQP called directly.
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 from ilctrack.core.models import DiscreteStateSpace
 from ilctrack.core.solve import SolverFailure, SolveStatus
@@ -77,6 +76,8 @@ class CondensedQP:
         input_limits: tuple[float, float] | None,
         input_target: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
+        import scipy.linalg
+
         Psi, Gamma = prediction_matrices(model, horizon)
         Qbar = np.kron(np.eye(horizon), Q)
         Rbar = np.kron(np.eye(horizon), R)
@@ -157,6 +158,8 @@ def solve_box_qp(
     DAQP set up on this ``W`` (cold: the Hessian is new). Returns ``(U, used_daqp)``;
     SolverFailure when ``W`` is not positive definite or DAQP fails. The same fast exit and
     solver as :class:`CondensedQP`, which keeps its factor and DAQP model across steps."""
+    import scipy.linalg
+
     W = (W + W.T) / 2
     try:
         L = np.linalg.cholesky(W)

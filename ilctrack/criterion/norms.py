@@ -52,7 +52,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 EPS = float(np.finfo(float).eps)
 DEFAULT_TOLERANCE = 1e-4  # stated accuracy a figure must reach to be returned as a number
@@ -144,6 +143,8 @@ def _norm_2(X: np.ndarray) -> float:
     ``n eps ||X||^2``, i.e. ``n eps / 2`` relative in ``||X||_2``, the same order as a
     dense SVD, at a quarter of the cost (measured: 0.8 s against 3.3 s at n = 1000).
     """
+    import scipy.linalg
+
     if X.size == 0 or not np.any(X):
         return 0.0
     exponent = _scale_exponent(X)
@@ -268,6 +269,8 @@ def _eigen_error(T: np.ndarray, perturbation: float) -> tuple[float, float]:
     ``(2 ||T|| + perturbation)^(1 - 1/n) perturbation^(1/n)``, which holds for any matrix.
     Raises LinAlgError if LAPACK fails.
     """
+    import scipy.linalg
+
     n = T.shape[0]
     w, vl, vr = scipy.linalg.eig(T, left=True, right=True, check_finite=False)
     rho = float(np.max(np.abs(w)))
@@ -358,6 +361,8 @@ def _paper_spectral_radius(
     perturbation of ``(D_n - D_a) D_n^{-1}`` under relative errors ``u`` of both D, which
     the solve's backward error is also within.
     """
+    import scipy.linalg
+
     with np.errstate(over="ignore", invalid="ignore"):
         m_0 = scipy.linalg.solve(D_n.T, (D_n - D_a).T, check_finite=False).T
     if not np.all(np.isfinite(m_0)):
