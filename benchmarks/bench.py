@@ -1005,6 +1005,11 @@ FLOORS: dict[str, str] = {
     "floor: python -c pass": "pass",
     "floor: import numpy": "import numpy",
     "floor: import numpy, scipy.linalg": "import numpy, scipy.linalg",
+    # what validate cannot do without: the ZOH's expm (scipy.linalg), the schema
+    # (pydantic), YAML, the CLI (typer, rich)
+    "floor: validate's libraries": (
+        "import numpy, scipy.linalg, pydantic, yaml, typer, rich.console"
+    ),
     "floor: import matplotlib.figure, backend_agg": (
         "import matplotlib.figure, matplotlib.backends.backend_agg"
     ),
@@ -1030,11 +1035,17 @@ def bench_commands(repeats: int = 5) -> dict[str, Any]:
     sys) from the children's rusage. The work itself is, for a run, ``wall_time_s`` of its
     metrics (``--json``: build and trial loop) and, for ``compare``, the sum of its runs';
     the rest of the process is fixed cost (imports, writing the folder, figures).
-    ``validate`` has no work to speak of (checks of milliseconds): all of it is fixed."""
+    ``validate`` has no work to speak of (checks of milliseconds): all of it is fixed.
+
+    The children run with bytecode caching on, as an installed ilctrack runs: with
+    PYTHONDONTWRITEBYTECODE set (some sandboxes set it) every run compiled ilctrack's
+    modules from source, 60-80 ms of each command that no user pays (measured)."""
+    import os
     import subprocess
     import tempfile
 
     python = sys.executable
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         scale = _write_scale_config(folder, "ilc_pd", 100_000)
@@ -1060,11 +1071,11 @@ def bench_commands(repeats: int = 5) -> dict[str, Any]:
         }
         returncodes: dict[str, set[int]] = {name: set() for name in commands}
         for argv in commands.values():  # warm-up: disk caches, .pyc files
-            subprocess.run(argv, capture_output=True, check=False)
+            subprocess.run(argv, capture_output=True, check=False, env=env)
         for _ in range(repeats):
             for name, argv in commands.items():
                 cpu0, t0 = _child_cpu_s(), time.perf_counter()
-                done = subprocess.run(argv, capture_output=True, text=True, check=False)
+                done = subprocess.run(argv, capture_output=True, text=True, check=False, env=env)
                 wall, cpu = time.perf_counter() - t0, _child_cpu_s() - cpu0
                 samples[name]["wall_s"].append(wall)
                 samples[name]["cpu_s"].append(cpu)
