@@ -267,3 +267,5 @@ def test_run_of_a_paper_config_loads_no_cvxpy_scipy_signal_or_stats(tmp_path, ki
     loaded = _modules_after_command(tmp_path, *args)
     assert "matplotlib.figure" in loaded  # it did draw its figures
     assert _heavy(loaded) == []
+    # their laws use scipy.linalg's factorisations, not scipy.sparse, CasADi or PIQP
+    assert _loaded(loaded, ("scipy.sparse", "casadi", "piqp")) == []
