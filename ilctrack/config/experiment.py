@@ -283,6 +283,15 @@ class OdeEquations(_Schema):
         description="RK4 substeps per sample; default: enough that |df/dx| dt / substeps "
         "<= 0.02 at x0.",
     )
+    compile: bool = Field(
+        False,
+        description="Compile the model's single RK4 step, its Jacobians and the outputs to "
+        "native code (CasADi's C code generator and gcc; a trial calls the compiled step N "
+        "times) for faster simulation and linearisation, with results equal to the "
+        "interpreted ones to rounding. The library is cached under $XDG_CACHE_HOME/ilctrack "
+        "(or ~/.cache/ilctrack; $ILCTRACK_CACHE_DIR overrides), so only the first run "
+        "compiles (seconds). Needs gcc. Ignored for a linear model (discretised exactly).",
+    )
     _model: object = PrivateAttr(None)  # the parsed OdeModel, made by _parses
 
     def __eq__(self, other: object) -> bool:
@@ -302,6 +311,12 @@ class OdeEquations(_Schema):
         for part, names in (("inputs", self.inputs), ("outputs", list(self.outputs))):
             if len(names) > MAX_SIGNALS:
                 raise ValueError(f"{part}: has {len(names)}; ilctrack takes at most {MAX_SIGNALS}")
+        if self.compile:
+            from ilctrack.core.nonlinear import NO_COMPILER
+            from ilctrack.core.nonlinear_mpc import jit_compiler
+
+            if jit_compiler() is None:
+                raise ValueError(NO_COMPILER)
         self._model = OdeModel.from_expressions(
             states=self.states,
             inputs=self.inputs,

@@ -24,15 +24,32 @@ Linearisation along a trajectory (:meth:`DiscreteOde.linearise`) gives the LTV m
 :mod:`ilctrack.core.ltv`: ``A_t = dF/dx(x_t, u_t)``, ``B_t = dF/du(x_t, u_t)`` and
 ``C_t = dh/dx(x_{t+1})``, so that ``dy[t] = C_t dx_{t+1}``, ``dx_{t+1} = A_t dx_t + B_t
 du_t`` to first order.
+
+Compiled evaluation (``compiled=True``, the config's ``compile: true``): the single-step
+functions (the RK4 step ``F``, the output ``H`` and the linearisation step with its
+Jacobians) are written out as C by CasADi's code generator, compiled by gcc into a shared
+library and loaded with ``casadi.external``; ``map`` / ``mapaccum`` then call the compiled
+step ``N`` times, so the compile covers one step, not a trial. The libraries are cached
+on disk (:func:`compiled_function`). The symbolic ``F`` and ``H`` stay as they are (the
+MPC and the NLP differentiate them); only numbers pass through the compiled ones, and the
+arithmetic is the same sequence of IEEE operations, so results agree with the
+interpreted path to rounding (tests/test_nonlinear_compiled.py: 1e-12).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import os
+import platform
+import subprocess
+import tempfile
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -40,11 +57,21 @@ import numpy as np
 from ilctrack.core.expressions import did_you_mean, parse_expression
 from ilctrack.core.ltv import LTVModel
 from ilctrack.core.models import StateSpace
+from ilctrack.core.nonlinear_mpc import jit_compiler
 
 # |df/dx| dt / M at most this for the default number of RK4 substeps (module docstring)
 RK4_STEP_SCALE = 0.02
 MIN_SUBSTEPS = 4
 MAX_SUBSTEPS = 1000
+
+# compiled single steps (module docstring): gcc flags, part of the cache key. -O1 as for
+# the MPC's JIT (nonlinear_mpc.JIT_OPTIONS): no -ffast-math, so gcc keeps CasADi's order
+# of IEEE operations and the compiled step equals the interpreted one to rounding.
+COMPILE_FLAGS = ("-O1", "-fPIC", "-shared")
+NO_COMPILER = (
+    "compile: no C compiler (gcc) on this machine to compile the model; remove compile "
+    "(the model is then evaluated by CasADi's virtual machine)"
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -207,15 +234,24 @@ class OdeModel:
         return int(min(MAX_SUBSTEPS, max(MIN_SUBSTEPS, math.ceil(scale / RK4_STEP_SCALE))))
 
     def discretize(
-        self, dt: float, *, substeps: int | None = None, x0: np.ndarray | None = None
+        self,
+        dt: float,
+        *,
+        substeps: int | None = None,
+        x0: np.ndarray | None = None,
+        compiled: bool = False,
     ) -> DiscreteOde:
         """The ZOH RK4 discretisation at ``dt`` (module docstring); ``substeps`` default
-        from :meth:`default_substeps` at ``x0`` (default zeros)."""
+        from :meth:`default_substeps` at ``x0`` (default zeros); ``compiled``: evaluate
+        through gcc-compiled single steps (module docstring; ValueError("compile: ...")
+        without a C compiler)."""
         x0 = np.zeros(self.nstates) if x0 is None else np.asarray(x0, float)
         M = self.default_substeps(dt, x0) if substeps is None else int(substeps)
         if M < 1:
             raise ValueError(f"substeps: must be at least 1, got {M}")
-        return DiscreteOde(model=self, dt=float(dt), substeps=M)
+        if compiled and jit_compiler() is None:
+            raise ValueError(NO_COMPILER)
+        return DiscreteOde(model=self, dt=float(dt), substeps=M, compiled=bool(compiled))
 
 
 def _declare(states, inputs, parameters, field: str, definitions=()) -> list[str]:
@@ -254,11 +290,13 @@ def _declare(states, inputs, parameters, field: str, definitions=()) -> list[str
 @dataclass(frozen=True, eq=False)
 class DiscreteOde:
     """The ZOH discretisation of an :class:`OdeModel` at ``dt`` by RK4 with ``substeps``
-    equal substeps (module docstring): ``x_{k+1} = F(x_k, u_k)``, ``y[k] = h(x_{k+1})``."""
+    equal substeps (module docstring): ``x_{k+1} = F(x_k, u_k)``, ``y[k] = h(x_{k+1})``;
+    ``compiled``: numbers pass through gcc-compiled single steps (module docstring)."""
 
     model: OdeModel
     dt: float
     substeps: int
+    compiled: bool = False
     _cache: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -327,20 +365,32 @@ class DiscreteOde:
             self._cache[key] = build(N)
         return self._cache[key]
 
+    def _numeric(self, name: str) -> ca.Function:
+        """The single-step Function ``name`` (``F``, ``H`` or ``_linearisation_step``) that
+        numbers pass through: itself, or its compiled library when ``compiled``."""
+        function = getattr(self, name)
+        if not self.compiled:
+            return function
+        key = ("compiled", name)
+        if key not in self._cache:
+            self._cache[key] = compiled_function(function)
+        return self._cache[key]
+
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One step: ``x_{k+1} = F(x_k, u_k)``, a flat ``(nstates,)`` array."""
-        return np.array(self.F(np.asarray(x, float), np.asarray(u, float))).reshape(-1)
+        F = self._numeric("F")
+        return np.array(F(np.asarray(x, float), np.asarray(u, float))).reshape(-1)
 
     def output(self, x: np.ndarray) -> np.ndarray:
         """``h(x)``, a flat ``(noutputs,)`` array."""
-        return np.array(self.H(np.asarray(x, float))).reshape(-1)
+        return np.array(self._numeric("H")(np.asarray(x, float))).reshape(-1)
 
     def outputs(self, states: np.ndarray) -> np.ndarray:
         """``h`` of every row of ``states`` ``(K, nstates)``: ``(K, noutputs)``."""
         states = np.asarray(states, float)
         if states.shape[0] == 0:
             return np.zeros((0, self.noutputs))
-        H = self._mapped("H", states.shape[0], lambda K: self.H.map(K))
+        H = self._mapped("H", states.shape[0], lambda K: self._numeric("H").map(K))
         return np.array(H(states.T)).T.reshape(states.shape[0], self.noutputs)
 
     def simulate(self, u: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -352,7 +402,7 @@ class DiscreteOde:
         x = np.empty((N + 1, self.nstates))
         x[0] = x0
         if N:
-            run = self._mapped("F", N, lambda K: self.F.mapaccum("trial", K))
+            run = self._mapped("F", N, lambda K: self._numeric("F").mapaccum("trial", K))
             x[1:] = np.array(run(np.asarray(x0, float), u.T)).T.reshape(N, self.nstates)
         return x, self.outputs(x[1:])
 
@@ -376,7 +426,9 @@ class DiscreteOde:
             )
         # one mapaccum call: the trajectory and every Jacobian along it (speed: the
         # simulation is not run a second time)
-        run = self._mapped("linearise", N, lambda K: self._linearisation_step.mapaccum(K))
+        run = self._mapped(
+            "linearise", N, lambda K: self._numeric("_linearisation_step").mapaccum(K)
+        )
         states, A, B, C, y = run(np.asarray(x0, float), u.T)
         x[1:] = np.array(states).T.reshape(N, n)
         y = np.array(y).T.reshape(N, p)
@@ -486,3 +538,156 @@ def ode_model(
         f=ca.Function("f", [x, u, p], [xdot], ["x", "u", "p"], ["xdot"]),
         h=ca.Function("h", [x, p], [y], ["x", "p"], ["y"]),
     )
+
+
+# -- compiled single steps, cached on disk ---------------------------------------------
+
+
+def compile_cache_dir() -> Path:
+    """Where compiled models are kept: ``$ILCTRACK_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/ilctrack/compiled``, else ``~/.cache/ilctrack/compiled``."""
+    if os.environ.get("ILCTRACK_CACHE_DIR"):
+        return Path(os.environ["ILCTRACK_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "ilctrack" / "compiled"
+
+
+def _compile_key(function: ca.Function, compiler: str) -> str:
+    """sha256 of everything the library depends on: the Function's serialisation (its
+    expression graph), the CasADi version, the compiler (its path and ``--version``
+    line), the flags and the machine."""
+    version = subprocess.run(
+        [compiler, "--version"], capture_output=True, text=True, check=False
+    ).stdout.splitlines()[:1]
+    parts = [
+        function.serialize(),
+        ca.__version__,
+        compiler,
+        *version,
+        *COMPILE_FLAGS,
+        platform.machine(),
+        platform.system(),
+    ]
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()
+
+
+def _file_digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _check_point(function: ca.Function) -> list[np.ndarray]:
+    """Deterministic inputs in [-1, 1] for comparing a compiled Function with itself."""
+    rng = np.random.default_rng(20261216)
+    return [rng.uniform(-1.0, 1.0, function.size_in(i)) for i in range(function.n_in())]
+
+
+def _agrees(compiled: ca.Function, function: ca.Function) -> bool:
+    """Whether the loaded library computes ``function`` (same sizes, equal values at
+    :func:`_check_point` to 1e-12 relative): a foreign library is not trusted blindly."""
+    if compiled.n_in() != function.n_in() or compiled.n_out() != function.n_out():
+        return False
+    for i in range(function.n_in()):
+        if compiled.size_in(i) != function.size_in(i):
+            return False
+    point = _check_point(function)
+    for got, want in zip(compiled.call(point), function.call(point), strict=True):
+        got, want = np.array(got, float), np.array(want, float)
+        if got.shape != want.shape or not np.array_equal(np.isnan(got), np.isnan(want)):
+            return False
+        finite = np.isfinite(want)
+        scale = max(1.0, float(np.max(np.abs(want[finite]), initial=0.0)))
+        if not np.all(np.abs(got[finite] - want[finite]) <= 1e-12 * scale):
+            return False
+    return True
+
+
+def _load(meta: Path, key: str, function: ca.Function) -> ca.Function | None:
+    """The cached library if its record names ``key`` and the library file's digest, and
+    it loads and agrees with ``function``; None otherwise (missing, corrupt, foreign)."""
+    try:
+        record = json.loads(meta.read_text())
+        library = meta.parent / str(record.get("library"))
+        if (
+            record.get("key") != key
+            or Path(str(record.get("library"))).name != record.get("library")
+            or record.get("sha256") != _file_digest(library)
+        ):
+            return None
+        compiled = ca.external(function.name(), str(library))
+    except (OSError, ValueError, RuntimeError, AttributeError):
+        return None
+    return compiled if _agrees(compiled, function) else None
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    """``data`` into ``path`` by a temporary file in the same folder and a rename, so a
+    reader sees the old file or the whole new one, never a half-written one."""
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(handle, "wb") as out:
+            out.write(data)
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def compiled_function(function: ca.Function, *, cache_dir: Path | None = None) -> ca.Function:
+    """``function`` compiled to C by CasADi's code generator and gcc (:data:`COMPILE_FLAGS`),
+    loaded by ``casadi.external``: the same inputs and outputs, evaluated natively.
+
+    Cached in ``cache_dir`` (default :func:`compile_cache_dir`) as ``<name>_<key>.json``,
+    ``key`` from :func:`_compile_key`, a record naming the library
+    ``<name>_<key>_<its sha256>.so`` (a rebuilt library gets a new file name: the dynamic
+    loader keeps a loaded one by its name); a second process loads it without compiling.
+    A cached entry is used only when its record names the key and the library's sha256,
+    it loads, and it agrees with
+    ``function`` at a check point (:func:`_agrees`); otherwise it is rebuilt. Both files
+    are written atomically (a temporary file and a rename). ValueError(NO_COMPILER)
+    without gcc; RuntimeError naming gcc's first error line if it fails."""
+    compiler = jit_compiler()
+    if compiler is None:
+        raise ValueError(NO_COMPILER)
+    folder = compile_cache_dir() if cache_dir is None else Path(cache_dir)
+    key = _compile_key(function, compiler)
+    stem = f"{function.name()}_{key[:32]}"
+    meta = folder / f"{stem}.json"
+    cached = _load(meta, key, function)
+    if cached is not None:
+        return cached
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="ilctrack-compile-") as work:
+        source = Path(work) / f"{stem}.c"
+        generator = ca.CodeGenerator(source.name, {"with_header": False})
+        generator.add(function)
+        generator.generate(f"{work}{os.sep}")
+        built = Path(work) / f"{stem}.so"
+        result = subprocess.run(
+            [compiler, *COMPILE_FLAGS, str(source), "-o", str(built), "-lm"],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        if result.returncode != 0:
+            first = next((line for line in result.stderr.splitlines() if line.strip()), "")
+            raise RuntimeError(f"compile: gcc failed on the model {function.name()}: {first}")
+        data = built.read_bytes()
+    digest = hashlib.sha256(data).hexdigest()
+    library = folder / f"{stem}_{digest[:16]}.so"
+    _write_atomically(library, data)
+    record = {
+        "key": key,
+        "function": function.name(),
+        "library": library.name,
+        "sha256": digest,
+        "casadi": ca.__version__,
+        "compiler": compiler,
+        "flags": list(COMPILE_FLAGS),
+    }
+    _write_atomically(meta, json.dumps(record, indent=1).encode())
+    compiled = ca.external(function.name(), str(library))
+    if not _agrees(compiled, function):  # a compiler that changes the arithmetic
+        raise RuntimeError(
+            f"compile: the compiled {function.name()} differs from CasADi's evaluation"
+        )
+    return compiled

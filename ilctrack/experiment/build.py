@@ -172,7 +172,7 @@ def ode_discrete_model(
     if ode.is_linear:
         linear = ode.state_space()
         return discretize(linear.A, linear.B, linear.C, dt, field)
-    return ode.discretize(dt, substeps=model.substeps, x0=x0)
+    return ode.discretize(dt, substeps=model.substeps, x0=x0, compiled=model.compile)
 
 
 def discrete_model(model, dt: float, field: str, x0: np.ndarray | None = None):
