@@ -409,30 +409,61 @@ def bench_nonlinear_mpc(repeats: int = 5, settle_steps: int = 60) -> dict[str, A
         out[name + ("_jit" if jit else "")] = row
     out["load_after"] = list(os.getloadavg())
     return out
+
+
 ARM_N = 1000  # issue 18's speed target: the arm at N = 1000, dt = 5 ms
 
 
-def bench_nonlinear_arm(repeats: int, updates_before_late: int = 4) -> dict[str, Any]:
-    """configs/arm_ilc_qp.yaml at N = 1000 (dt = 5 ms, the move's times stretched to 5 s):
-    a plant trial, the nominal model's linearisation along it (one mapaccum call that also
-    simulates), and an ILC-QP update including its linearisations, twice: the first update
-    from rest (a large error: the chord-Newton inversion re-linearises several times) and
-    a late one, after ``updates_before_late`` real updates (a small error). Target: an
-    update below 50 ms."""
-    overrides = ["dt=0.005", "duration=5.0", "reference.times=[0.0, 1.75, 3.25, 5.0]"]
-    cfg = ilctrack.load_config("configs/arm_ilc_qp.yaml", overrides=overrides)
+ARM_OVERRIDES = ["dt=0.005", "duration=5.0", "reference.times=[0.0, 1.75, 3.25, 5.0]"]
+
+# A fresh process that builds the arm with compiled models and makes its first plant trial
+# and linearisation: the wall time a run pays before its first update (compile or cache).
+_ARM_FIRST_CALLS = """
+import json, sys, time
+t0 = time.perf_counter()
+import numpy as np, ilctrack
+from ilctrack.experiment.build import build_experiment
+overrides = json.loads(sys.argv[1])
+experiment = build_experiment(ilctrack.load_config("configs/arm_ilc_qp.yaml", overrides=overrides))
+t1 = time.perf_counter()
+u = np.zeros((experiment.problem.N, experiment.problem.nominal.ninputs))
+experiment.plant_model.simulate(u, experiment.plant_x0)
+experiment.problem.nominal.linearise(u, experiment.problem.x0)
+print(json.dumps({"build_s": t1 - t0, "first_calls_s": time.perf_counter() - t1}))
+"""
+
+
+def _arm_overrides(substeps: int, compiled: bool) -> list[str]:
+    both = [f"{part}.substeps={substeps}" for part in ("plant", "nominal")]
+    flags = [f"{part}.compile=true" for part in ("plant", "nominal")] if compiled else []
+    return [*ARM_OVERRIDES, *both, *flags]
+
+
+def _arm_first_process(overrides: list[str], cache: Path) -> dict[str, float]:
+    import subprocess
+
+    env = {**os.environ, "ILCTRACK_CACHE_DIR": str(cache)}
+    out = subprocess.run(
+        [sys.executable, "-c", _ARM_FIRST_CALLS, json.dumps(overrides)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return json.loads(out.stdout)
+
+
+def _arm_row(repeats: int, substeps: int, compiled: bool, late_u: np.ndarray) -> dict[str, Any]:
+    """The timings of one (substeps, compiled) variant of the arm (bench_nonlinear_arm)."""
+    cfg = ilctrack.load_config(
+        "configs/arm_ilc_qp.yaml", overrides=_arm_overrides(substeps, compiled)
+    )
     experiment = build_experiment(cfg)
     problem, plant = experiment.problem, experiment.plant_model
     N, m = problem.N, problem.nominal.ninputs
     law = make_law(cfg)
     state = law.start()[1]
     rest = np.zeros((N, m))
-    late_cfg = ilctrack.load_config(
-        "configs/arm_ilc_qp.yaml",
-        overrides=[*overrides, f"controller.max_iterations={updates_before_late}"],
-    )
-    late_run = ilctrack.run(late_cfg)
-    late_u = late_run.inputs[-1]
     offsets = iter(1e-9 * k for k in range(1, 10**6))  # a new input every call (no cache)
 
     def update(u: np.ndarray) -> Callable[[], Any]:
@@ -455,17 +486,64 @@ def bench_nonlinear_arm(repeats: int, updates_before_late: int = 4) -> dict[str,
         },
         repeats,
         warmup=False,
-        budget_s=60.0,
+        budget_s=30.0,
     )
     return {
-        "N": N,
-        "dt": cfg.dt,
         "substeps": problem.nominal.substeps,
-        "late_error": late_run.error_history[-1],
+        "compiled": compiled,
         "newton": steps,
-        "target_update_s": 0.05,
         **{name: asdict(t) for name, t in timings.items()},
     }
+
+
+def bench_nonlinear_arm(repeats: int, updates_before_late: int = 4) -> dict[str, Any]:
+    """configs/arm_ilc_qp.yaml at N = 1000 (dt = 5 ms, the move's times stretched to 5 s):
+    a plant trial, the nominal model's linearisation along it (one mapaccum call that also
+    simulates), and an ILC-QP update including its linearisations, twice: the first update
+    from rest (a large error: the chord-Newton inversion re-linearises several times) and
+    a late one, after ``updates_before_late`` real updates (a small error). Target: an
+    update below 50 ms.
+
+    Rows: RK4 substeps 10 (the config's number, kept at dt 5 ms: 0.5 ms substeps, what
+    this bench measured before compiled models) and 5 (the config's 1 ms substeps at dt
+    5 ms), each interpreted (CasADi's virtual machine) and compiled (``compile: true`` on
+    plant and nominal, gcc). For the compiled rows, ``processes``: two fresh processes
+    that build the arm and make a plant trial and a linearisation, the first with an
+    empty cache (it compiles), the second from the cache the first left."""
+    import tempfile
+
+    from ilctrack.core.nonlinear_mpc import jit_compiler
+
+    variants = [(10, False), (5, False)]
+    if jit_compiler() is not None:
+        variants += [(10, True), (5, True)]
+    out: dict[str, Any] = {"N": None, "dt": 0.005, "target_update_s": 0.05, "rows": []}
+    late_inputs: dict[int, tuple[np.ndarray, float]] = {}
+    with tempfile.TemporaryDirectory(prefix="ilctrack-bench-cache-") as cache:
+        for substeps, compiled in variants:
+            overrides = _arm_overrides(substeps, compiled)
+            row: dict[str, Any] = {}
+            if compiled:
+                row["processes"] = {
+                    "first_with_compile": _arm_first_process(overrides, Path(cache)),
+                    "second_from_cache": _arm_first_process(overrides, Path(cache)),
+                }
+                os.environ["ILCTRACK_CACHE_DIR"] = cache  # this process: from the cache
+            if substeps not in late_inputs:
+                late_cfg = ilctrack.load_config(
+                    "configs/arm_ilc_qp.yaml",
+                    overrides=[*overrides, f"controller.max_iterations={updates_before_late}"],
+                )
+                late_run = ilctrack.run(late_cfg)
+                late_inputs[substeps] = (late_run.inputs[-1], late_run.error_history[-1])
+            late_u, late_error = late_inputs[substeps]
+            row |= _arm_row(repeats, substeps, compiled, late_u)
+            row["late_error"] = late_error
+            out["N"] = late_u.shape[0]
+            out["rows"].append(row)
+        os.environ.pop("ILCTRACK_CACHE_DIR", None)
+    out["load_after"] = list(os.getloadavg())
+    return out
 
 
 def bench_lqr_gain(repeats: int) -> dict[str, Any]:
@@ -1689,30 +1767,53 @@ def table(report: dict[str, Any]) -> str:
 
 
 def _arm_lines(arm: dict[str, Any] | None) -> list[str]:
-    if arm is None:
+    if arm is None or "rows" not in arm:
         return []
-    ms = {k: arm[k]["median_s"] * 1e3 for k in ("plant_trial", "linearise")}
-    first, late = (arm[k]["median_s"] * 1e3 for k in ("ilc_qp_first_update", "ilc_qp_late_update"))
-    newton = arm["newton"]
-    return [
-        f"## The arm (configs/arm_ilc_qp.yaml) at N = {arm['N']}, dt = {arm['dt']:g} s, "
-        f"{arm['substeps']} RK4 substeps",
+    target_ms = arm["target_update_s"] * 1e3
+    lines = [
+        f"## The arm (configs/arm_ilc_qp.yaml) at N = {arm['N']}, dt = {arm['dt']:g} s",
         "",
-        "| plant trial | linearisation | ILC-QP update from rest | ILC-QP update, late |",
-        "|---|---|---|---|",
-        _row(
-            f"{ms['plant_trial']:.1f} ms",
-            f"{ms['linearise']:.1f} ms",
-            f"{first:.0f} ms ({newton['first']['model_newton_steps']:.0f} Newton steps, "
-            f"{newton['first']['model_linearisations']:.0f} linearisations)",
-            f"{late:.0f} ms ({newton['late']['model_newton_steps']:.0f} steps, "
-            f"{newton['late']['model_linearisations']:.0f} linearisations)",
-        ),
+        "| RK4 substeps | model | plant trial | linearisation | ILC-QP update from rest "
+        "| ILC-QP update, late | first process (compile) | second process (cache) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for row in arm["rows"]:
+        ms = {k: row[k]["median_s"] * 1e3 for k in ("plant_trial", "linearise")}
+        first, late = (
+            row[k]["median_s"] * 1e3 for k in ("ilc_qp_first_update", "ilc_qp_late_update")
+        )
+        newton = row["newton"]
+        processes = row.get("processes")
+        first_process = second_process = "-"
+        if processes:
+            first_process, second_process = (
+                f"{sum(processes[k].values()):.1f} s"
+                for k in ("first_with_compile", "second_from_cache")
+            )
+        lines.append(
+            _row(
+                f"{row['substeps']}",
+                "compiled" if row["compiled"] else "interpreted",
+                f"{ms['plant_trial']:.1f} ms",
+                f"{ms['linearise']:.1f} ms",
+                f"{first:.0f} ms ({newton['first']['model_newton_steps']:.0f} Newton steps, "
+                f"{newton['first']['model_linearisations']:.0f} linearisations)",
+                f"{late:.0f} ms ({newton['late']['model_newton_steps']:.0f} steps, "
+                f"{newton['late']['model_linearisations']:.0f} linearisations)",
+                first_process,
+                second_process,
+            )
+        )
+    best_late = min(row["ilc_qp_late_update"]["median_s"] * 1e3 for row in arm["rows"])
+    lines += [
         "",
-        f"target: an update below {arm['target_update_s'] * 1e3:.0f} ms "
-        f"({'met' if late <= arm['target_update_s'] * 1e3 else 'not met'})",
+        f"target: a (late) update below {target_ms:.0f} ms "
+        f"({'met' if best_late <= target_ms else 'not met'}: best {best_late:.0f} ms); "
+        "the processes' times are a fresh process's build, first plant trial and first "
+        "linearisation",
         "",
     ]
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
