@@ -65,9 +65,11 @@ MIN_SUBSTEPS = 4
 MAX_SUBSTEPS = 1000
 
 # compiled single steps (module docstring): gcc flags, part of the cache key. -O1 as for
-# the MPC's JIT (nonlinear_mpc.JIT_OPTIONS): no -ffast-math, so gcc keeps CasADi's order
-# of IEEE operations and the compiled step equals the interpreted one to rounding.
-COMPILE_FLAGS = ("-O1", "-fPIC", "-shared")
+# the MPC's JIT (nonlinear_mpc.JIT_OPTIONS; -O2 and -O3 measured no faster on the arm, and
+# slower to compile); no -ffast-math and no contraction into fused multiply-adds (gcc's
+# default where the CPU has them), so gcc keeps CasADi's IEEE operations one by one and
+# the compiled step equals the interpreted one to rounding.
+COMPILE_FLAGS = ("-O1", "-ffp-contract=off", "-fPIC", "-shared")
 NO_COMPILER = (
     "compile: no C compiler (gcc) on this machine to compile the model; remove compile "
     "(the model is then evaluated by CasADi's virtual machine)"
