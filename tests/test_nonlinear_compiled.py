@@ -66,6 +66,7 @@ def test_compiled_simulation_and_linearisation_equal_interpreted(make):
     model = make()
     interpreted = model.discretize(0.03, substeps=7)
     compiled = model.discretize(0.03, substeps=7, compiled=True)
+    assert compiled._numeric("_linearisation_step").is_a("External")  # a loaded library
     rng = np.random.default_rng(7)
     u = rng.normal(0.0, 1.5, (120, model.ninputs))
     x0 = np.array([0.4, -0.2])
@@ -228,4 +229,4 @@ def test_no_compiler_is_one_line_naming_the_field(tmp_path, monkeypatch):
 def test_discrete_ode_default_is_interpreted():
     model = van_der_pol().discretize(0.02, substeps=4)
     assert isinstance(model, DiscreteOde) and not model.compiled
-    assert model._numeric("F") is model.F
+    assert model._numeric("F").is_a("SXFunction")  # CasADi's virtual machine, no library

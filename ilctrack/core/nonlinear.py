@@ -369,13 +369,12 @@ class DiscreteOde:
 
     def _numeric(self, name: str) -> ca.Function:
         """The single-step Function ``name`` (``F``, ``H`` or ``_linearisation_step``) that
-        numbers pass through: itself, or its compiled library when ``compiled``."""
-        function = getattr(self, name)
-        if not self.compiled:
-            return function
-        key = ("compiled", name)
+        numbers pass through: itself with dense outputs (:func:`dense_outputs`), or its
+        compiled library when ``compiled``."""
+        key = ("numeric", name)
         if key not in self._cache:
-            self._cache[key] = compiled_function(function)
+            function = dense_outputs(getattr(self, name))
+            self._cache[key] = compiled_function(function) if self.compiled else function
         return self._cache[key]
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -393,7 +392,9 @@ class DiscreteOde:
         if states.shape[0] == 0:
             return np.zeros((0, self.noutputs))
         H = self._mapped("H", states.shape[0], lambda K: self._numeric("H").map(K))
-        return np.array(H(states.T)).T.reshape(states.shape[0], self.noutputs)
+        y = np.empty((states.shape[0], self.noutputs))
+        evaluate_into(H, [states], [y])
+        return y
 
     def simulate(self, u: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """States ``(N + 1, nstates)`` (``x_0 ... x_N``) and outputs ``(N, noutputs)``
@@ -405,7 +406,7 @@ class DiscreteOde:
         x[0] = x0
         if N:
             run = self._mapped("F", N, lambda K: self._numeric("F").mapaccum("trial", K))
-            x[1:] = np.array(run(np.asarray(x0, float), u.T)).T.reshape(N, self.nstates)
+            evaluate_into(run, [np.asarray(x0, float), u], [x[1:]])
         return x, self.outputs(x[1:])
 
     def linearise(self, u: np.ndarray, x0: np.ndarray) -> LTVModel:
@@ -431,14 +432,59 @@ class DiscreteOde:
         run = self._mapped(
             "linearise", N, lambda K: self._numeric("_linearisation_step").mapaccum(K)
         )
-        states, A, B, C, y = run(np.asarray(x0, float), u.T)
-        x[1:] = np.array(states).T.reshape(N, n)
-        y = np.array(y).T.reshape(N, p)
-        # mapaccum concatenates the N blocks horizontally: (rows, N cols) -> (N, rows, cols)
-        A = np.array(A).reshape(n, N, n).transpose(1, 0, 2)
-        B = np.array(B).reshape(n, N, m).transpose(1, 0, 2)
-        C = np.array(C).reshape(p, N, n).transpose(1, 0, 2)
+        # mapaccum concatenates the N blocks horizontally: a (rows, N cols) block matrix,
+        # column-major, is in memory the C array (N, cols, rows) of the transposed blocks
+        A, B, C = np.empty((N, n, n)), np.empty((N, m, n)), np.empty((N, n, p))
+        y = np.empty((N, p))
+        evaluate_into(run, [np.asarray(x0, float), u], [x[1:], A, B, C, y])
+        A, B, C = (np.ascontiguousarray(M.transpose(0, 2, 1)) for M in (A, B, C))
         return LTVModel(A=A, B=B, C=C, states=x, outputs=y)
+
+
+def dense_outputs(function: ca.Function) -> ca.Function:
+    """``function`` (of SX) with every output dense: structural zeros stored as zeros, so
+    each output's memory is its whole column-major matrix (:func:`evaluate_into`)."""
+    args = [ca.SX.sym(function.name_in(i), function.sparsity_in(i)) for i in range(function.n_in())]
+    return ca.Function(
+        function.name(),
+        args,
+        [ca.densify(out) for out in function.call(args)],
+        function.name_in(),
+        function.name_out(),
+    )
+
+
+def evaluate_into(
+    function: ca.Function, args: Sequence[np.ndarray], results: Sequence[np.ndarray]
+) -> None:
+    """``function(*args)`` written into ``results`` through CasADi's buffer interface (no
+    conversion to and from DM: speed, ~10x less time than the call's own at N = 1000 for
+    small models). Each array is float64 and C-contiguous and holds its (dense) CasADi
+    matrix column-major: a ``(rows, N)`` matrix is a ``(N, rows)`` array, a ``(rows, N
+    cols)`` block row a ``(N, cols, rows)`` array. RuntimeError if the evaluation fails."""
+    args = [np.ascontiguousarray(a, dtype=float) for a in args]
+    for i, a in enumerate(args):
+        if a.size != function.numel_in(i):
+            raise ValueError(
+                f"{function.name()}: input {i} has {a.size} numbers, "
+                f"expected {function.numel_in(i)}"
+            )
+    for i, r in enumerate(results):
+        if not (r.dtype == float and r.flags.c_contiguous and r.size == function.nnz_out(i)):
+            raise ValueError(
+                f"{function.name()}: output {i} is not a dense float64 "
+                f"C-contiguous array of {function.nnz_out(i)} numbers"
+            )
+        if function.nnz_out(i) != function.numel_out(i):
+            raise ValueError(f"{function.name()}: output {i} is sparse (dense_outputs)")
+    buffer, evaluate = function.buffer()
+    for i, a in enumerate(args):
+        buffer.set_arg(i, memoryview(a))
+    for i, r in enumerate(results):
+        buffer.set_res(i, memoryview(r))
+    evaluate()
+    if buffer.ret() != 0:
+        raise RuntimeError(f"{function.name()}: CasADi's evaluation failed")
 
 
 class Named:
