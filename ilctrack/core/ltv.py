@@ -33,10 +33,12 @@ inherits the factorisations of :class:`~ilctrack.core.operators.DenseLifted`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
+import casadi as ca
 import numpy as np
 
+from ilctrack.core.casadi_eval import evaluate_into
 from ilctrack.core.operators import DenseLifted, LiftedOperator, SimulatedLifted
 from ilctrack.core.solve import SolverFailure, SolveStatus
 
@@ -163,36 +165,49 @@ class SimulatedLTVLifted(LiftedOperator):
 
     @cached_property
     def _inverse(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``(D_t^-1, C_t A_t, A_t - B_t D_t^-1 C_t A_t, B_t D_t^-1)`` for every t, each
-        ``(N, ., .)``: the inverse LTV system's matrices (:meth:`solve`)."""
+        """``(D_t^-1, C_t A_t, (A_t - B_t D_t^-1 C_t A_t)^T, B_t D_t^-1)`` for every t,
+        each ``(N, ., .)``: the inverse LTV system's matrices (:meth:`solve`; the closed
+        loop's transposed, as :func:`_affine_recursion` reads them)."""
         invertible(self.model)
         A, B, C = self.model.A, self.model.B, self.model.C
         Dinv = np.linalg.inv(np.matmul(C, B))
         CA = np.matmul(C, A)
         gain = np.matmul(B, Dinv)
-        return Dinv, CA, A - np.matmul(gain, CA), gain
+        closed = A - np.matmul(gain, CA)
+        return Dinv, CA, np.ascontiguousarray(closed.transpose(0, 2, 1)), gain
 
     def solve(self, e: np.ndarray) -> np.ndarray:
         """G^{-1} e by the inverse LTV system from x = 0 (module docstring):
         ``u_t = D_t^-1 (e_t - C_t A_t x_t)``, ``x_{t+1} = A_t x_t + B_t u_t``, that is
         ``x_{t+1} = (A_t - B_t D_t^-1 C_t A_t) x_t + B_t D_t^-1 e_t``: the state recursion
-        is the only sequential part (one matrix-vector product a sample, in the loop),
-        the inputs follow from the states at once (speed: ~5x fewer Python operations
-        than stepping ``u_t`` and ``x_t`` together)."""
-        Dinv, CA, closed, gain = self._inverse
+        is the only sequential part (one CasADi ``mapaccum`` call, :func:`_affine_recursion`:
+        speed, ~10x a numpy loop at N = 1000), the inputs follow from the states at once."""
+        Dinv, CA, closed_T, gain = self._inverse
         e = e.reshape(self.N, self.noutputs)
         drive = np.einsum("tij,tj->ti", gain, e)
-        x = np.zeros((self.N, self.model.nstates))  # x_0 ... x_{N-1}
-        state = x[0]
-        for t in range(self.N - 1):
-            state = closed[t] @ state + drive[t]
-            x[t + 1] = state
+        n = self.model.nstates
+        x = np.zeros((self.N, n))  # x_0 ... x_{N-1}
+        if self.N > 1:
+            recursion = _affine_recursion(n, self.N - 1)
+            evaluate_into(recursion, [np.zeros(n), closed_T[:-1], drive[:-1]], [x[1:]])
         u = np.einsum("tij,tj->ti", Dinv, e - np.einsum("tij,tj->ti", CA, x))
         return u.reshape(-1)
 
     def normal_solve(self, v, *, q: float = 1.0, r: float = 0.0, rtol=1e-10, maxiter=1000):
         """``(q G^T G + r I)^{-1} v`` by conjugate gradients (see SimulatedLifted)."""
         return SimulatedLifted.normal_solve(self, v, q=q, r=r, rtol=rtol, maxiter=maxiter)
+
+
+@lru_cache(maxsize=16)
+def _affine_recursion(nstates: int, steps: int) -> ca.Function:
+    """``x_{t+1} = M_t x_t + d_t`` for t = 0 ... steps - 1 as one ``mapaccum``: inputs
+    ``x_0`` ``(nstates,)``, the ``M_t`` (each column-major, ``(nstates^2, steps)``) and the
+    ``d_t`` ``(nstates, steps)``; output ``x_1 ... x_steps`` ``(nstates, steps)``."""
+    x = ca.SX.sym("x", nstates)
+    M = ca.SX.sym("M", nstates, nstates)
+    d = ca.SX.sym("d", nstates)
+    step = ca.Function("affine_step", [x, ca.vec(M), d], [M @ x + d])
+    return step.mapaccum(steps)
 
 
 class DenseLTVLifted(DenseLifted):
