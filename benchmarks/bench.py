@@ -1804,12 +1804,17 @@ def _arm_lines(arm: dict[str, Any] | None) -> list[str]:
                 second_process,
             )
         )
-    best_late = min(row["ilc_qp_late_update"]["median_s"] * 1e3 for row in arm["rows"])
+    meeting = [
+        f"{'compiled' if row['compiled'] else 'interpreted'} at {row['substeps']} substeps "
+        f"({row['ilc_qp_late_update']['median_s'] * 1e3:.0f} ms)"
+        for row in arm["rows"]
+        if row["ilc_qp_late_update"]["median_s"] * 1e3 <= target_ms
+    ]
     lines += [
         "",
-        f"target: a (late) update below {target_ms:.0f} ms "
-        f"({'met' if best_late <= target_ms else 'not met'}: best {best_late:.0f} ms); "
-        "the processes' times are a fresh process's build, first plant trial and first "
+        f"target: a (late) update below {target_ms:.0f} ms: "
+        + (f"met by {', '.join(meeting)}" if meeting else "not met")
+        + "; the processes' times are a fresh process's build, first plant trial and first "
         "linearisation",
         "",
     ]
