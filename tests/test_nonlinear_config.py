@@ -372,7 +372,8 @@ def test_g_at_is_the_derivative_of_the_nominal_lifted_map():
 @pytest.mark.parametrize(
     "change, fragment",
     [
-        # mpc and init: dc run on a nonlinear model (tests/test_nonlinear_mpc.py, tests/test_nonlinear_collocation.py)
+        # mpc and init: dc run on a nonlinear model
+        # (tests/test_nonlinear_mpc.py, tests/test_nonlinear_collocation.py)
         (
             {"controller": {"kind": "ilc_qp", "init": "zeros", "solver": "osqp"}},
             "controller.solver: ILC-QP on a nonlinear nominal model",

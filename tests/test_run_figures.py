@@ -2,7 +2,6 @@
 fixed title position is where matplotlib's automatic placement puts it (pixel for pixel),
 and the saved PNGs are what the figures render."""
 
-
 import numpy as np
 import pytest
 from matplotlib.backends.backend_agg import FigureCanvasAgg
