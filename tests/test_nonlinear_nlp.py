@@ -192,8 +192,8 @@ def test_a_sweep_runs_ilc_nlp_beside_ilc_qp(tmp_path):
 def test_on_the_arm_two_inputs_two_outputs_ilc_nlp_makes_ilc_qps_trials():
     """The shipped arm (2 torques, 2 angles, nonlinear, under its joint servo): ILC-NLP's
     trials are ILC-QP's (0.12, 0.023, 0.0034, 8.0e-4, ..., measured), a check of the
-    multichannel layout of both NLPs on a nonlinear model. Its plant and masses are the shipped config's; a shorter move
-    (0.12 rad) keeps it new and the run short."""
+    multichannel layout of both NLPs on a nonlinear model. Its plant and masses are the
+    shipped config's; a shorter move (0.12 rad) keeps it new and the run short."""
     overrides = [
         "reference.points=[[-1.5707963267948966, 0.0], [-1.4507963267948966, 0.1], "
         "[-1.4507963267948966, 0.1], [-1.5707963267948966, 0.0]]",

@@ -35,10 +35,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
-import casadi as ca
 import numpy as np
 
-from ilctrack.core.casadi_eval import evaluate_into
 from ilctrack.core.operators import DenseLifted, LiftedOperator, SimulatedLifted
 from ilctrack.core.solve import SolverFailure, SolveStatus
 
@@ -188,6 +186,8 @@ class SimulatedLTVLifted(LiftedOperator):
         n = self.model.nstates
         x = np.zeros((self.N, n))  # x_0 ... x_{N-1}
         if self.N > 1:
+            from ilctrack.core.casadi_eval import evaluate_into
+
             recursion = _affine_recursion(n, self.N - 1)
             evaluate_into(recursion, [np.zeros(n), closed_T[:-1], drive[:-1]], [x[1:]])
         u = np.einsum("tij,tj->ti", Dinv, e - np.einsum("tij,tj->ti", CA, x))
@@ -199,10 +199,13 @@ class SimulatedLTVLifted(LiftedOperator):
 
 
 @lru_cache(maxsize=16)
-def _affine_recursion(nstates: int, steps: int) -> ca.Function:
+def _affine_recursion(nstates: int, steps: int):
     """``x_{t+1} = M_t x_t + d_t`` for t = 0 ... steps - 1 as one ``mapaccum``: inputs
     ``x_0`` ``(nstates,)``, the ``M_t`` (each column-major, ``(nstates^2, steps)``) and the
-    ``d_t`` ``(nstates, steps)``; output ``x_1 ... x_steps`` ``(nstates, steps)``."""
+    ``d_t`` ``(nstates, steps)``; output ``x_1 ... x_steps`` ``(nstates, steps)``. CasADi is
+    imported here: an LTI config's validation never needs it."""
+    import casadi as ca
+
     x = ca.SX.sym("x", nstates)
     M = ca.SX.sym("M", nstates, nstates)
     d = ca.SX.sym("d", nstates)
