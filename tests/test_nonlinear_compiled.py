@@ -226,6 +226,45 @@ def test_no_compiler_is_one_line_naming_the_field(tmp_path, monkeypatch):
         van_der_pol().discretize(0.02, compiled=True)
 
 
+@pytest.mark.parametrize("part", ["nominal", "plant"])
+@pytest.mark.parametrize("command", ["validate", "run"])
+def test_a_compiler_that_fails_is_one_line_naming_the_field_before_any_trial(
+    tmp_path, monkeypatch, part, command
+):
+    """A gcc that fails (here a script that prints an error and exits 1): the libraries are
+    built when the model is, so validate and run both stop in one line naming the model's
+    compile field, exit 2, with gcc's first error line; run writes no result folder."""
+    data = yaml.safe_load(open("configs/pendulum_ilc_qp.yaml"))
+    data[part]["compile"] = True
+    path = tmp_path / "compiled.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    bin_folder = tmp_path / "bin"
+    bin_folder.mkdir()
+    gcc = bin_folder / "gcc"
+    gcc.write_text("#!/bin/sh\necho 'model.c:1:1: error: a broken compiler' >&2\nexit 1\n")
+    gcc.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_folder}:/usr/bin:/bin")
+    monkeypatch.chdir(tmp_path)
+    out = runner.invoke(app, [command, str(path), *(["-q"] if command == "run" else [])])
+    assert out.exit_code == 2, out.output
+    lines = [line for line in out.output.splitlines() if line.strip()]
+    assert len(lines) == 1, out.output
+    assert f"{part}.compile: gcc failed on the model" in lines[0], out.output
+    assert "a broken compiler" in lines[0]
+    assert not (tmp_path / "results").exists() or not any((tmp_path / "results").iterdir())
+
+
+def test_a_cache_folder_others_may_write_is_refused(cache_dir):
+    """Its libraries would run in this process: a group- or world-writable cache is refused
+    (and through a config, one line naming the compile field: build.py)."""
+    cache_dir.mkdir()
+    cache_dir.chmod(0o777)
+    with pytest.raises(RuntimeError, match="may be written by other users"):
+        compiled_function(van_der_pol().discretize(0.02).F)
+    cache_dir.chmod(0o700)
+    compiled_function(van_der_pol().discretize(0.02).F)  # private again: used
+
+
 def test_discrete_ode_default_is_interpreted():
     model = van_der_pol().discretize(0.02, substeps=4)
     assert isinstance(model, DiscreteOde) and not model.compiled

@@ -378,6 +378,15 @@ class DiscreteOde:
             self._cache[key] = compiled_function(function) if self.compiled else function
         return self._cache[key]
 
+    def compile_now(self) -> None:
+        """Build the compiled libraries of every single-step Function (``F``, ``H``,
+        ``_linearisation_step``) now, from the disk cache or by gcc, rather than on their
+        first use inside a run: a compiler that fails says so before any trial.
+        RuntimeError naming gcc's first error line; nothing when not ``compiled``."""
+        if self.compiled:
+            for name in ("F", "H", "_linearisation_step"):
+                self._numeric(name)
+
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One step: ``x_{k+1} = F(x_k, u_k)``, a flat ``(nstates,)`` array."""
         F = self._numeric("F")
@@ -622,6 +631,22 @@ def _load(meta: Path, key: str, function: ca.Function) -> ca.Function | None:
     return compiled if _agrees(compiled, function) else None
 
 
+def _check_private(folder: Path) -> None:
+    """A library in the cache is loaded into this process (its code runs): refuse a cache
+    folder that another user owns or may write to (RuntimeError), as ssh does for its keys."""
+    try:
+        info = folder.stat()
+    except FileNotFoundError:
+        return  # made by this process, with the umask's mode
+    if hasattr(os, "getuid") and info.st_uid != os.getuid():
+        raise RuntimeError(f"the compile cache {folder} belongs to another user")
+    if info.st_mode & 0o022:
+        raise RuntimeError(
+            f"the compile cache {folder} may be written by other users (mode "
+            f"{info.st_mode & 0o777:o}); make it private (chmod go-w) or set ILCTRACK_CACHE_DIR"
+        )
+
+
 def _write_atomically(path: Path, data: bytes) -> None:
     """``data`` into ``path`` by a temporary file in the same folder and a rename, so a
     reader sees the old file or the whole new one, never a half-written one."""
@@ -655,6 +680,7 @@ def compiled_function(function: ca.Function, *, cache_dir: Path | None = None) -
     key = _compile_key(function, compiler)
     stem = f"{function.name()}_{key[:32]}"
     meta = folder / f"{stem}.json"
+    _check_private(folder)
     cached = _load(meta, key, function)
     if cached is not None:
         return cached
@@ -673,7 +699,7 @@ def compiled_function(function: ca.Function, *, cache_dir: Path | None = None) -
         )
         if result.returncode != 0:
             first = next((line for line in result.stderr.splitlines() if line.strip()), "")
-            raise RuntimeError(f"compile: gcc failed on the model {function.name()}: {first}")
+            raise RuntimeError(f"gcc failed on the model {function.name()}: {first}")
         data = built.read_bytes()
     digest = hashlib.sha256(data).hexdigest()
     library = folder / f"{stem}_{digest[:16]}.so"
@@ -690,7 +716,5 @@ def compiled_function(function: ca.Function, *, cache_dir: Path | None = None) -
     _write_atomically(meta, json.dumps(record, indent=1).encode())
     compiled = ca.external(function.name(), str(library))
     if not _agrees(compiled, function):  # a compiler that changes the arithmetic
-        raise RuntimeError(
-            f"compile: the compiled {function.name()} differs from CasADi's evaluation"
-        )
+        raise RuntimeError(f"the compiled {function.name()} differs from CasADi's evaluation")
     return compiled

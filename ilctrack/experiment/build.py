@@ -172,7 +172,12 @@ def ode_discrete_model(
     if ode.is_linear:
         linear = ode.state_space()
         return discretize(linear.A, linear.B, linear.C, dt, field)
-    return ode.discretize(dt, substeps=model.substeps, x0=x0, compiled=model.compile)
+    discrete = ode.discretize(dt, substeps=model.substeps, x0=x0, compiled=model.compile)
+    try:
+        discrete.compile_now()
+    except (RuntimeError, OSError) as exc:  # gcc failed, an unwritable cache folder
+        raise ValueError(f"{field}.compile: {exc}") from None
+    return discrete
 
 
 def discrete_model(model, dt: float, field: str, x0: np.ndarray | None = None):
