@@ -670,3 +670,129 @@ def test_check_contraction_of_mpc_ilc_on_a_nonlinear_model_is_one_line(tmp_path)
     assert out.exit_code == 2, out.output
     assert "check-contraction of mpc_ilc learns on the closed loop" in out.output
     assert len(out.output.strip().splitlines()) == 1, out.output
+
+
+# -- the compiled step (a nominal model built compile: true) ---------------------------------
+# One compiled CasADi Function returns the condensed QP (W, g), the predicted-state matrices
+# and the unconstrained minimiser; it must give the numpy path's numbers (linearisation,
+# ltv_condense, qp_terms, solve_box_qp) to rounding.
+
+needs_gcc = pytest.mark.skipif(jit_compiler() is None, reason="no C compiler (gcc)")
+
+
+@pytest.fixture(scope="module")
+def compile_cache(tmp_path_factory):
+    """One private compile cache for this module's tests (a library is built once)."""
+    return tmp_path_factory.mktemp("compiled")
+
+
+def test_the_compiled_cholesky_solve_is_numpys(compile_cache):
+    """_cholesky_solve written out in SX against numpy's solve on a random positive definite
+    W (seed not in the repository); NaN when W has a negative eigenvalue."""
+    import casadi as ca
+
+    from ilctrack.core.nonlinear_mpc import _cholesky_solve
+
+    rng = np.random.default_rng(7301)
+    size = 7
+    M = rng.normal(size=(size, size))
+    W, g = M @ M.T + 0.1 * np.eye(size), rng.normal(size=size)
+    Ws, gs = ca.SX.sym("W", size, size), ca.SX.sym("g", size)
+    solve = ca.Function("solve", [Ws, gs], [_cholesky_solve(Ws, gs)])
+    got = np.asarray(solve(W, g)).reshape(-1)
+    assert np.abs(got - np.linalg.solve(W, g)).max() < 1e-12 * np.abs(got).max()
+    indefinite = W - 2 * np.linalg.eigvalsh(W).max() * np.outer(M[:, 0], M[:, 0]) / (
+        M[:, 0] @ M[:, 0]
+    )
+    assert np.isnan(np.asarray(solve(indefinite, g))).any()
+
+
+def closed_loop_on_the_model(policy, model, x0, steps, offset=None, target=None):
+    """Inputs ``(steps, m)`` of ``policy.plan`` run on ``model`` itself from ``x0``."""
+    x, inputs = np.asarray(x0, float), []
+    for k in range(steps):
+        U = policy.plan(k, x, input_offset=offset, input_target=target)
+        inputs.append(U[0])
+        x = model.step(x, U[0])
+    return np.array(inputs)
+
+
+@needs_gcc
+@pytest.mark.slow
+@pytest.mark.parametrize("limits", [None, (-0.6, 0.9)])
+def test_the_compiled_step_gives_the_numpy_steps_inputs(limits, compile_cache, monkeypatch):
+    """The three-state, two-input DUFFING model (not in the repository) under the
+    successive-linearisation MPC with a dense Q, 2 passes, an input offset and an input
+    target: the closed-loop inputs with the compiled step equal the numpy path's to 1e-9,
+    without bounds and with bounds that become active (DAQP in both paths)."""
+    monkeypatch.setenv("ILCTRACK_CACHE_DIR", str(compile_cache))
+    H, N = 6, 40
+    rng = np.random.default_rng(4412)
+    reference = np.column_stack(
+        [0.8 * np.sin(np.linspace(0, 3, N)), 0.4 * np.cos(np.linspace(0, 2, N))]
+    )
+    M = rng.normal(size=(2, 2))
+    Q, R = M @ M.T * 10 + np.eye(2), np.diag([0.05, 0.02])
+    x0 = np.array([0.3, -0.2, 0.1])
+    offset, target = np.array([0.05, -0.1]), rng.normal(scale=0.1, size=(H, 2))
+    runs = []
+    for compiled in (False, True):
+        model = DUFFING.discretize(0.1, substeps=3, compiled=compiled)
+        policy = SuccessiveLinearisationMPC(
+            model, reference=reference, x0=x0, horizon=H, Q=Q, R=R, input_limits=limits, passes=2
+        )
+        assert (policy._compiled_step is not None) == compiled
+        inputs = closed_loop_on_the_model(policy, model, x0, N, offset, target)
+        runs.append((inputs, policy.qp_solves, policy.last_prediction))
+    (plain, plain_qps, plain_pred), (fast, fast_qps, fast_pred) = runs
+    assert np.abs(fast - plain).max() < 1e-9 * max(1.0, np.abs(plain).max())
+    assert fast_qps == plain_qps
+    assert (plain_qps > 0) == (limits is not None)  # the bounds are active somewhere
+    for a, b in zip(plain_pred, fast_pred, strict=True):
+        assert np.abs(a - b).max() < 1e-9
+
+
+def compiled_and_not(data: dict, cache, monkeypatch) -> tuple:
+    """``data`` run with the nominal model's ``compile`` off and on: the two results."""
+    monkeypatch.setenv("ILCTRACK_CACHE_DIR", str(cache))
+    results = []
+    for compiled in (False, True):
+        changed = yaml.safe_load(yaml.safe_dump(data))
+        changed["nominal"]["compile"] = compiled
+        results.append(ilctrack.run(validate(changed, "t")))
+    return tuple(results)
+
+
+@needs_gcc
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("config", "limits"),
+    [
+        ("configs/pendulum_mpc.yaml", None),  # its limits, not reached
+        ("configs/pendulum_mpc.yaml", [-2.5, 2.5]),
+        ("configs/arm_mpc.yaml", None),
+        ("configs/arm_mpc.yaml", [-9.0, 9.0]),
+    ],
+)
+def test_the_compiled_step_gives_the_same_run_on_the_shipped_configs(
+    config, limits, compile_cache, monkeypatch
+):
+    """configs/pendulum_mpc.yaml and configs/arm_mpc.yaml (shortened to 0.8 s and one
+    trial) with ``nominal.compile`` off and on: the same closed-loop inputs to 1e-9, with the
+    shipped limits (inactive) and with limits that the MPC holds (active)."""
+    data = yaml.safe_load(open(config).read())
+    data |= {"duration": 0.8}
+    data["reference"]["times"] = [
+        t * 0.8 / data["reference"]["times"][-1] for t in data["reference"]["times"]
+    ]
+    data["controller"]["iterations"] = 1
+    if limits is not None:
+        data["input_limits"] = limits
+    plain, fast = compiled_and_not(data, compile_cache, monkeypatch)
+    horizon = data["controller"]["horizon"]
+    assert list(compile_cache.glob(f"mpc_step_h{horizon}_*.so"))  # the compiled step ran
+    assert plain.status == fast.status == RunStatus.COMPLETED
+    scale = max(1.0, np.abs(plain.inputs[0]).max())
+    assert np.abs(fast.inputs[0] - plain.inputs[0]).max() < 1e-9 * scale
+    if limits is not None:
+        assert np.isclose(np.abs(plain.inputs[0]).max(), limits[1])  # a bound was active

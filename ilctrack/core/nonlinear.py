@@ -387,6 +387,12 @@ class DiscreteOde:
             for name in ("F", "H", "_linearisation_step"):
                 self._numeric(name)
 
+    def compile_function(self, function: ca.Function) -> ca.Function:
+        """``function`` (built from this model's ``F`` and ``H``, e.g. the MPC's condensed
+        step) compiled as this model's single steps are: :func:`compiled_function`, the same
+        flags and disk cache. For modules below this one that must not import it."""
+        return compiled_function(function)
+
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One step: ``x_{k+1} = F(x_k, u_k)``, a flat ``(nstates,)`` array."""
         F = self._numeric("F")

@@ -23,7 +23,11 @@ one mapped CasADi call (``Function.map``). Condensing the LTV model from the mea
 QP of the linear MPC with a Hessian that changes every step,
 ``W = Gamma^T Qbar Gamma + Rbar``, ``g = Gamma^T Qbar (r - y_free)``, solved by
 :func:`ilctrack.core.qp.solve_box_qp` (the unconstrained minimiser when inside the bounds,
-DAQP otherwise). ``passes > 1`` re-linearises along the nonlinear model's own trajectory
+DAQP otherwise). With a nominal model built ``compile: true``
+(:attr:`~ilctrack.core.nonlinear.DiscreteOde.compiled`) the linearisation, the condensing and
+``W``, ``g`` are one CasADi Function (:func:`condensed_step_function`) compiled by gcc and
+cached on disk (:func:`ilctrack.core.nonlinear.compiled_function`): a step is then one
+native call and the QP. ``passes > 1`` re-linearises along the nonlinear model's own trajectory
 under the last solution and solves again (a Gauss-Newton / SQP step each pass); its fixed
 point is a stationary point of the NLP above, so many passes reach the NLP's solution.
 At a trial's first step the linearisation is along the model's trajectory under a zero
@@ -90,6 +94,11 @@ def ltv_condense(
     return Gamma, y_free, Z[:, :, 1:].reshape(-1, H * m), Z[:, :, 0].reshape(-1)
 
 
+def _inside(U: np.ndarray, limits: tuple[float, float]) -> bool:
+    """Whether every entry of ``U`` lies within ``limits`` (False for a NaN)."""
+    return bool(limits[0] <= np.min(U) and np.max(U) <= limits[1])
+
+
 class _Horizon:
     """What both nonlinear MPCs share: the model, the reference windows of a trial (held
     at the last sample past its end) and the weights."""
@@ -140,6 +149,142 @@ def jit_compiler() -> str | None:
     return shutil.which("gcc")
 
 
+def _cholesky_solve(W: ca.SX, g: ca.SX) -> ca.SX:
+    """``W^{-1} g`` by the Cholesky factor ``W = L L^T`` (Golub and Van Loan, alg. 4.2.1,
+    the row-oriented form) and the two triangular solves, written out in SX for a dense
+    ``(s, s)`` ``W`` and ``(s,)`` ``g``. Only the lower triangle of ``W`` is read; a ``W``
+    that is not positive definite gives a NaN (the square root of a negative pivot)."""
+    size = W.shape[0]
+    L = [[None] * size for _ in range(size)]
+    for j in range(size):
+        row_j = ca.vertcat(*L[j][:j]) if j else ca.SX(0, 1)
+        L[j][j] = ca.sqrt(W[j, j] - ca.dot(row_j, row_j))
+        for i in range(j + 1, size):
+            row_i = ca.vertcat(*L[i][:j]) if j else ca.SX(0, 1)
+            L[i][j] = (W[i, j] - ca.dot(row_i, row_j)) / L[j][j]
+    y = []
+    for i in range(size):  # L y = g
+        known = ca.dot(ca.vertcat(*L[i][:i]), ca.vertcat(*y)) if i else 0
+        y.append((g[i] - known) / L[i][i])
+    x = [None] * size
+    for i in reversed(range(size)):  # L^T x = y
+        later = range(i + 1, size)
+        known = (
+            ca.dot(ca.vertcat(*[L[k][i] for k in later]), ca.vertcat(*x[i + 1 :]))
+            if i + 1 < size
+            else 0
+        )
+        x[i] = (y[i] - known) / L[i][i]
+    return ca.vertcat(*x)
+
+
+def condensed_step_function(
+    stage: ca.Function, horizon: int, Q: np.ndarray, R: np.ndarray
+) -> ca.Function:
+    """The successive-linearisation step up to the QP as one CasADi Function, to compile once.
+
+    ``stage``: ``(x, u) -> (x_next, A, B, y, C)`` (:class:`SuccessiveLinearisationMPC`'s);
+    ``Q`` ``(p, p)``, ``R`` ``(m, m)``. Inputs ``x0`` ``(n,)``, ``ub`` ``(m, H)``, ``xb``
+    ``(n, H)`` (the linearisation points, column t the stage t), ``r`` ``(H p,)`` (the
+    reference window, time-major), ``offset`` ``(m,)`` (the stage is ``F(x, u + offset)``),
+    ``target`` ``(H m,)`` (the input target ``U_s`` of the cost ``|u - u_s|_R^2``).
+    Outputs, dense: ``W`` ``(H m, H m)`` and ``g`` ``(H m,)`` of the condensed QP
+    ``1/2 U^T W U - g^T U`` (:meth:`SuccessiveLinearisationMPC.qp_terms`, plus ``Rbar U_s``
+    in ``g``), ``Gamma_x`` ``(H n, H m)`` and ``x_free`` ``(H n,)`` of the predicted states
+    (:func:`ltv_condense`), and the unconstrained minimiser ``W^{-1} g`` ``(H m,)``
+    (:func:`_cholesky_solve`; NaN when ``W`` is not positive definite).
+
+    The H stages are ``stage.map(H)`` (one stage in the generated code, called H times); the
+    condensing is written out in SX from the stage Jacobians, the same recursion as
+    :func:`ltv_condense` (``free_t = A_t free_{t-1} + c_t``, block ``(t, i) = A_t`` block
+    ``(t - 1, i)``, ``B_t`` on the diagonal), its structural zeros (the blocks above the
+    diagonal) never computed. Equal to the numpy path to rounding (tests: 1e-9)."""
+    H = int(horizon)
+    n, m = stage.size1_in(0), stage.size1_in(1)
+    p = stage.size1_out(3)
+    # the condensing, of the stage outputs as plain SX symbols
+    xp = ca.SX.sym("xp", n, H)
+    A_all, B_all = ca.SX.sym("A", n, H * n), ca.SX.sym("B", n, H * m)
+    yp, C_all = ca.SX.sym("yp", p, H), ca.SX.sym("C", p, H * n)
+    x0, ub, xb = ca.SX.sym("x0", n), ca.SX.sym("ub", m, H), ca.SX.sym("xb", n, H)
+    r, target = ca.SX.sym("r", H * p), ca.SX.sym("target", H * m)
+    Qm, Rm = ca.DM(np.asarray(Q, float)), ca.DM(np.asarray(R, float))
+    free, blocks = None, []  # blocks[i]: block (t, i) of Gamma_x at the current t
+    state_rows, free_rows, output_rows, output_free = [], [], [], []
+    for t in range(H):
+        A_t, B_t = A_all[:, t * n : (t + 1) * n], B_all[:, t * m : (t + 1) * m]
+        C_t = C_all[:, t * n : (t + 1) * n]
+        c_t = xp[:, t] - A_t @ xb[:, t] - B_t @ ub[:, t]  # module docstring: c_t, d_t
+        d_t = yp[:, t] - C_t @ xp[:, t]
+        free = (A_t @ x0 if t == 0 else A_t @ free) + c_t
+        blocks = [A_t @ block for block in blocks] + [B_t]
+        above = H - 1 - t  # zero blocks right of the diagonal
+        state_rows.append(ca.horzcat(*blocks, *[ca.SX(n, m)] * above))
+        free_rows.append(free)
+        output_rows.append(ca.horzcat(*[C_t @ b for b in blocks], *[ca.SX(p, m)] * above))
+        output_free.append(C_t @ free + d_t)
+    Gamma_x, x_free = ca.vertcat(*state_rows), ca.vertcat(*free_rows)
+    Gamma, y_free = ca.vertcat(*output_rows), ca.vertcat(*output_free)
+    Rbar = ca.diagcat(*[Rm] * H)
+    QGamma = ca.diagcat(*[Qm] * H) @ Gamma
+    W = Gamma.T @ QGamma + Rbar
+    W = (W + W.T) / 2  # as solve_box_qp symmetrises
+    g = QGamma.T @ (r - y_free) + Rbar @ target
+    W, g = ca.densify(W), ca.densify(g)
+    condense = ca.Function(
+        "mpc_condense",
+        [xp, A_all, B_all, yp, C_all, x0, ub, xb, r, target],
+        [W, g, ca.densify(Gamma_x), ca.densify(x_free), _cholesky_solve(W, g)],
+        {"cse": True},
+    )
+    # the whole step: the mapped stages, then the condensing (MX: the stage appears once)
+    X0, UB, XB = ca.MX.sym("x0", n), ca.MX.sym("ub", m, H), ca.MX.sym("xb", n, H)
+    Rv, offset, Us = ca.MX.sym("r", H * p), ca.MX.sym("offset", m), ca.MX.sym("target", H * m)
+    xp_, A_, B_, yp_, C_ = stage.map(H)(XB, UB + ca.repmat(offset, 1, H))
+    outputs = condense(xp_, A_, B_, yp_, C_, X0, UB, XB, Rv, Us)
+    return ca.Function(
+        f"mpc_step_h{H}",
+        [X0, UB, XB, Rv, offset, Us],
+        list(outputs),
+        ["x0", "ub", "xb", "r", "offset", "target"],
+        ["W", "g", "Gamma_x", "x_free", "U_free"],
+    )
+
+
+class _CompiledStep:
+    """A compiled :func:`condensed_step_function` with its numpy input and output arrays
+    bound once to CasADi's buffer interface (:mod:`ilctrack.core.casadi_eval`; binding
+    them at every call costs about as much as the condensing): a call copies the inputs in,
+    evaluates natively and returns copies of the outputs, ``W`` ``(H m, H m)``, ``g``,
+    ``Gamma_x`` ``(H n, H m)``, ``x_free``, ``U_free``. A column-major ``(a, b)`` matrix is
+    the C array ``(b, a)``: ``ub`` ``(H, m)`` is the ``(m, H)`` input, and the matrix outputs
+    are transposed back."""
+
+    def __init__(self, function: ca.Function, horizon: int, n: int, m: int, p: int) -> None:
+        H = horizon
+        self.function = function
+        self.inputs = [np.zeros(n), np.zeros((H, m)), np.zeros((H, n)), np.zeros(H * p)]
+        self.inputs += [np.zeros(m), np.zeros(H * m)]
+        self.outputs = [np.zeros((H * m, H * m)), np.zeros(H * m), np.zeros((H * m, H * n))]
+        self.outputs += [np.zeros(H * n), np.zeros(H * m)]
+        self._buffer, self._evaluate = function.buffer()
+        for i, a in enumerate(self.inputs):
+            assert a.size == function.numel_in(i)
+            self._buffer.set_arg(i, memoryview(a))
+        for i, out in enumerate(self.outputs):
+            assert out.size == function.nnz_out(i) == function.numel_out(i)
+            self._buffer.set_res(i, memoryview(out))
+
+    def __call__(self, x0, ub, xb, r, offset, target) -> tuple[np.ndarray, ...]:
+        for into, value in zip(self.inputs, (x0, ub, xb, r, offset, target), strict=True):
+            into[...] = value
+        self._evaluate()
+        if self._buffer.ret() != 0:
+            raise RuntimeError(f"{self.function.name()}: CasADi's evaluation failed")
+        W, g, Gamma_x, x_free, U_free = self.outputs
+        return W.T.copy(), g.copy(), Gamma_x.T.copy(), x_free.copy(), U_free.copy()
+
+
 class SuccessiveLinearisationMPC(_Horizon):
     """The successive-linearisation MPC of the module docstring, as a policy
     ``u_k = policy(k, x_k)`` (:class:`ilctrack.core.protocol.Policy`).
@@ -147,7 +292,10 @@ class SuccessiveLinearisationMPC(_Horizon):
     ``model``: the nominal :class:`~ilctrack.core.nonlinear.DiscreteOde` (or a linear
     ``DiscreteStateSpace``); ``reference`` ``(N, p)``; ``Q`` ``(p, p)``, ``R`` ``(m, m)``;
     ``passes``: linearisations (and QPs) per step; ``jit``: compile the stage function
-    (:data:`JIT_OPTIONS`). ``last_prediction`` holds the step's
+    (:data:`JIT_OPTIONS`). A model built ``compile: true`` (``model.compiled``) takes the
+    compiled, disk-cached step of :func:`condensed_step_function` instead (built here, so
+    a compiler that fails says so before the first step; ``jit`` is then not used).
+    ``last_prediction`` holds the step's
     predicted inputs ``(H, m)`` and states ``x_1 ... x_H`` ``(H, n)``."""
 
     def __init__(
@@ -172,7 +320,14 @@ class SuccessiveLinearisationMPC(_Horizon):
         xp = F(x, u)
         yp, Cp = output_jacobian(xp)
         outputs = [xp, ca.jacobian(xp, x), ca.jacobian(xp, u), yp, Cp]
+        compiled = bool(getattr(model, "compiled", False))
+        jit = jit and not compiled
         stage = ca.Function("stage", [x, u], outputs, JIT_OPTIONS if jit else {})
+        self._compiled_step: _CompiledStep | None = None
+        if compiled:  # the stage once more with common subexpressions merged (same values)
+            stage = ca.Function("stage", [x, u], outputs, {"cse": True})
+            function = model.compile_function(condensed_step_function(stage, H, self.Q, self.R))
+            self._compiled_step = _CompiledStep(function, H, n, m, self.p)
         # the H stages in one call (outputs concatenated horizontally, block t in columns t)
         self._stages = stage.map(H)
         self._rollout = F.mapaccum("rollout", H)
@@ -242,6 +397,17 @@ class SuccessiveLinearisationMPC(_Horizon):
             if j > 0:  # re-linearise along the model's own trajectory under the last U
                 ub = U.reshape(H, m)  # noqa: F821 - set by the pass before
                 xb = self.rollout(x0, ub + offset)
+            if self._compiled_step is not None:
+                target = 0.0 if input_target is None else np.ravel(input_target)
+                W, g, Gamma_x, x_free, U = self._compiled_step(x0, ub, xb, r, offset, target)
+                # the compiled minimiser when finite and inside the bounds, as solve_box_qp's
+                # fast exit; otherwise solve_box_qp itself (DAQP, or its error if W is not
+                # positive definite)
+                usable = np.isfinite(U).all() if self.limits is None else _inside(U, self.limits)
+                if not usable:
+                    U, used_daqp = solve_box_qp(W, g, self.limits, f"nonlinear MPC step {k}")
+                    self.qp_solves += used_daqp
+                continue
             A, B, c, C, d = self.linearisation(xb, ub, offset)
             Gamma, y_free, Gamma_x, x_free = ltv_condense(A, B, c, C, d, x0)
             W, g = self.qp_terms(Gamma, y_free, r)
@@ -249,7 +415,10 @@ class SuccessiveLinearisationMPC(_Horizon):
                 g = g + self._Rbar @ np.asarray(input_target, float).reshape(-1)
             U, used_daqp = solve_box_qp(W, g, self.limits, f"nonlinear MPC step {k}")
             self.qp_solves += used_daqp
-        self._last_qp = (A, C, Gamma, W, U)
+        if self._compiled_step is None:
+            self._last_qp = (A, C, Gamma, W, U)
+        else:  # first_move_gain linearises again if it is asked (mpc_ilc's closed loop)
+            self._last_qp = (xb, ub, offset, x0, W, U)
         X = (Gamma_x @ U + x_free).reshape(H, self.n)
         U = U.reshape(H, m)
         self.last_prediction = (U, X)
@@ -263,7 +432,12 @@ class SuccessiveLinearisationMPC(_Horizon):
         ``active_tolerance``) stay there, the others solve ``W_FF dU_F = dg_F``. It ignores
         how the linearisation point (the shifted prediction) moves with the past states:
         the derivative of the step's QP, not of the whole policy, which has memory."""
-        A, C, Gamma, W, U = self._last_qp
+        if len(self._last_qp) == 6:  # the compiled step kept only its inputs and W
+            xb, ub, offset, x0, W, U = self._last_qp
+            A, B, c, C, d = self.linearisation(xb, ub, offset)
+            Gamma = ltv_condense(A, B, c, C, d, x0)[0]
+        else:
+            A, C, Gamma, W, U = self._last_qp
         H, n, m, p = self.horizon, self.n, self.m, self.p
         transition, free = np.eye(n), np.empty((H, p, n))
         for t in range(H):
