@@ -331,9 +331,12 @@ def bench_nonlinear(repeats: int, N: int = 1000) -> dict[str, Any]:
     return out
 
 
-def _arm_mpc_config(substeps: int | None, backend: str, jit: bool = False) -> ExperimentConfig:
+def _arm_mpc_config(
+    substeps: int | None, backend: str, jit: bool = False, compiled: bool = False
+) -> ExperimentConfig:
     """configs/arm_ilc_qp.yaml at dt 5 ms under MPC (horizon 20), the nominal model's RK4
-    substeps ``substeps`` (None: the default rule, 25 here)."""
+    substeps ``substeps`` (None: the default rule, 25 here); ``compiled``: the nominal
+    model built ``compile: true`` (the MPC's compiled step)."""
     import yaml
 
     data = yaml.safe_load(Path("configs/arm_ilc_qp.yaml").read_text())
@@ -344,6 +347,8 @@ def _arm_mpc_config(substeps: int | None, backend: str, jit: bool = False) -> Ex
     data["controller"] |= {"backend": backend, "iterations": 1}
     if jit:
         data["controller"]["jit"] = True
+    if compiled:
+        data["nominal"]["compile"] = True
     return validate(data, "bench:arm_mpc")
 
 
@@ -361,43 +366,62 @@ def _settled(cfg: ExperimentConfig, steps: int):
     return policy, x, built, experiment.problem.nominal.substeps
 
 
+MPC_STEP_GOAL_S = 200e-6  # issue 18: the successive-linearisation step at horizon 20
+
+
 def bench_nonlinear_mpc(repeats: int = 5, settle_steps: int = 60) -> dict[str, Any]:
     """The arm (configs/arm_ilc_qp.yaml) at dt 5 ms, horizon 20: one step of the
     successive-linearisation MPC (and where its time goes: the mapped linearisation of the
     20 stages, the LTV condensing, the QP) beside one step of the NLP backend (IPOPT, warm),
     each taken after ``settle_steps`` closed-loop steps on the plant. With the default RK4
-    substeps (25), with 2, and with 2 and the linearisation compiled (jit)."""
+    substeps (25), with 2, and with 2 and the linearisation compiled (jit); then with the
+    nominal model ``compile: true`` (the whole step up to the QP one compiled call,
+    ``compiled_call``) at 5 substeps (the arm config's 1 ms substeps at dt 5 ms) and at the
+    default rule's. ``met`` says whether the step's median is below 200 us."""
     from ilctrack.core.nonlinear_mpc import jit_compiler, ltv_condense
     from ilctrack.core.qp import solve_box_qp
 
     out: dict[str, Any] = {"dt": 0.005, "horizon": 20, "load_before": list(os.getloadavg())}
     nlp_steps: dict[int | None, Timing] = {}
-    variants = [(None, False), (2, False)] + ([(2, True)] if jit_compiler() else [])
-    for substeps, jit in variants:
-        cfg = _arm_mpc_config(substeps, "condensed", jit)
+    variants = [(None, False, False), (2, False, False)]
+    if jit_compiler():
+        variants += [(2, True, False), (5, False, True), (None, False, True)]
+    for substeps, jit, compiled in variants:
+        cfg = _arm_mpc_config(substeps, "condensed", jit, compiled)
         sl, x, built, row_substeps = _settled(cfg, settle_steps)
-        row: dict[str, Any] = {"substeps": row_substeps, "jit": jit, "build_s": built}
+        row: dict[str, Any] = {
+            "substeps": row_substeps,
+            "jit": jit,
+            "compiled": compiled,
+            "build_s": built,
+        }
         k = settle_steps
         U, X = sl.last_prediction
         xb = np.vstack([x[None, :], X[:-1]])
         ub = np.vstack([U[1:], U[-1:]])
-        parts = sl.linearisation(xb, ub)
-        Gamma, y_free, _, _ = ltv_condense(*parts, x)
         r = sl.window(k).reshape(-1)
+        if compiled:
+            zeros = np.zeros(sl.m)
+            parts = {
+                "compiled_call": lambda sl=sl, x=x, ub=ub, xb=xb, r=r, zeros=zeros: (
+                    sl._compiled_step(x, ub, xb, r, zeros, 0.0)
+                )
+            }
+        else:
+            lin = sl.linearisation(xb, ub)
+            Gamma, y_free, _, _ = ltv_condense(*lin, x)
 
-        def qp(Gamma=Gamma, y_free=y_free, r=r, sl=sl) -> None:
-            solve_box_qp(*sl.qp_terms(Gamma, y_free, r), sl.limits)
+            def qp(Gamma=Gamma, y_free=y_free, r=r, sl=sl) -> None:
+                solve_box_qp(*sl.qp_terms(Gamma, y_free, r), sl.limits)
 
-        fast = measure_many(
-            {
-                "sl_step": lambda sl=sl, x=x, k=k: sl(k, x),
+            parts = {
                 "linearisation": lambda sl=sl, xb=xb, ub=ub: sl.linearisation(xb, ub),
-                "condensing": lambda parts=parts, x=x: ltv_condense(*parts, x),
+                "condensing": lambda lin=lin, x=x: ltv_condense(*lin, x),
                 "qp": qp,
-            },
-            repeats,
-        )
+            }
+        fast = measure_many({"sl_step": lambda sl=sl, x=x, k=k: sl(k, x), **parts}, repeats)
         row |= {name: asdict(t) for name, t in fast.items()}
+        row["met"] = fast["sl_step"].median_s < MPC_STEP_GOAL_S
         if substeps not in nlp_steps:
             nlp, x_nlp, _, _ = _settled(_arm_mpc_config(substeps, "nlp"), settle_steps)
             nlp_steps[substeps] = measure(
@@ -406,7 +430,7 @@ def bench_nonlinear_mpc(repeats: int = 5, settle_steps: int = 60) -> dict[str, A
         row["nlp_step"] = asdict(nlp_steps[substeps])
         row["nlp_over_sl"] = ratio(nlp_steps[substeps], fast["sl_step"])
         name = "default" if substeps is None else f"substeps_{substeps}"
-        out[name + ("_jit" if jit else "")] = row
+        out[name + ("_jit" if jit else "") + ("_compiled" if compiled else "")] = row
     out["load_after"] = list(os.getloadavg())
     return out
 
@@ -1607,10 +1631,19 @@ def _nonlinear_mpc_markdown(nl: dict[str, Any]) -> list[str]:
     def us(timing: dict[str, Any]) -> str:
         return f"{timing['median_s'] * 1e6:.0f} us"
 
+    def how(row: dict[str, Any]) -> str:
+        return " (compile)" if row.get("compiled") else " (jit)" if row["jit"] else ""
+
+    def part(row: dict[str, Any], name: str) -> str:
+        return us(row[name]) if name in row else "-"
+
     rows = [
         _row(
-            f"{row['substeps']}{' (jit)' if row['jit'] else ''}",
-            *(us(row[name]) for name in ("sl_step", "linearisation", "condensing", "qp")),
+            f"{row['substeps']}{how(row)}",
+            us(row["sl_step"]),
+            "met" if row.get("met") else "not met",
+            *(part(row, name) for name in ("linearisation", "condensing", "qp")),
+            part(row, "compiled_call"),
             f"{row['nlp_step']['median_s'] * 1e3:.1f} ms",
             f"{row['nlp_over_sl']['median']:.3g}",
         )
@@ -1624,9 +1657,9 @@ def _nonlinear_mpc_markdown(nl: dict[str, Any]) -> list[str]:
         "Successive linearisation (one step, and its parts) against the NLP backend (IPOPT, "
         "warm); goal: a step below 200 us.",
         "",
-        "| RK4 substeps | SL step | linearisation (mapped) | condensing | QP | NLP step "
-        "| NLP / SL |",
-        "|---|---|---|---|---|---|---|",
+        "| RK4 substeps | SL step | below 200 us | linearisation (mapped) | condensing | QP "
+        "| compiled call | NLP step | NLP / SL |",
+        "|---|---|---|---|---|---|---|---|---|",
         *rows,
         "",
         f"load average before / after: {_load_text(nl['load_before'])} / "

@@ -735,7 +735,7 @@ def test_the_compiled_step_gives_the_numpy_steps_inputs(limits, compile_cache, m
     Q, R = M @ M.T * 10 + np.eye(2), np.diag([0.05, 0.02])
     x0 = np.array([0.3, -0.2, 0.1])
     offset, target = np.array([0.05, -0.1]), rng.normal(scale=0.1, size=(H, 2))
-    runs = []
+    runs, gains = [], []
     for compiled in (False, True):
         model = DUFFING.discretize(0.1, substeps=3, compiled=compiled)
         policy = SuccessiveLinearisationMPC(
@@ -744,7 +744,9 @@ def test_the_compiled_step_gives_the_numpy_steps_inputs(limits, compile_cache, m
         assert (policy._compiled_step is not None) == compiled
         inputs = closed_loop_on_the_model(policy, model, x0, N, offset, target)
         runs.append((inputs, policy.qp_solves, policy.last_prediction))
+        gains.append(policy.first_move_gain())  # mpc_ilc's closed loop asks for it
     (plain, plain_qps, plain_pred), (fast, fast_qps, fast_pred) = runs
+    assert np.abs(gains[1] - gains[0]).max() < 1e-9 * max(1.0, np.abs(gains[0]).max())
     assert np.abs(fast - plain).max() < 1e-9 * max(1.0, np.abs(plain).max())
     assert fast_qps == plain_qps
     assert (plain_qps > 0) == (limits is not None)  # the bounds are active somewhere
