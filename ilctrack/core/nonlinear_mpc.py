@@ -96,7 +96,7 @@ def ltv_condense(
 
 def _inside(U: np.ndarray, limits: tuple[float, float]) -> bool:
     """Whether every entry of ``U`` lies within ``limits`` (False for a NaN)."""
-    return bool(limits[0] <= np.min(U) and np.max(U) <= limits[1])
+    return bool(limits[0] <= np.minimum.reduce(U) and np.maximum.reduce(U) <= limits[1])
 
 
 class _Horizon:
@@ -190,8 +190,9 @@ def condensed_step_function(
     ``target`` ``(H m,)`` (the input target ``U_s`` of the cost ``|u - u_s|_R^2``).
     Outputs, dense: ``W`` ``(H m, H m)`` and ``g`` ``(H m,)`` of the condensed QP
     ``1/2 U^T W U - g^T U`` (:meth:`SuccessiveLinearisationMPC.qp_terms`, plus ``Rbar U_s``
-    in ``g``), ``Gamma_x`` ``(H n, H m)`` and ``x_free`` ``(H n,)`` of the predicted states
-    (:func:`ltv_condense`), and the unconstrained minimiser ``W^{-1} g`` ``(H m,)``
+    in ``g``; ``W`` symmetric to the bit), ``Gamma_x^T`` ``(H m, H n)`` (so that its
+    column-major memory is the C-ordered ``Gamma_x``) and ``x_free`` ``(H n,)`` of the
+    predicted states (:func:`ltv_condense`), and the unconstrained minimiser ``W^{-1} g`` ``(H m,)``
     (:func:`_cholesky_solve`; NaN when ``W`` is not positive definite).
 
     The H stages are ``stage.map(H)`` (one stage in the generated code, called H times); the
@@ -234,7 +235,7 @@ def condensed_step_function(
     condense = ca.Function(
         "mpc_condense",
         [xp, A_all, B_all, yp, C_all, x0, ub, xb, r, target],
-        [W, g, ca.densify(Gamma_x), ca.densify(x_free), _cholesky_solve(W, g)],
+        [W, g, ca.densify(Gamma_x.T), ca.densify(x_free), _cholesky_solve(W, g)],
         {"cse": True},
     )
     # the whole step: the mapped stages, then the condensing (MX: the stage appears once)
@@ -247,7 +248,7 @@ def condensed_step_function(
         [X0, UB, XB, Rv, offset, Us],
         list(outputs),
         ["x0", "ub", "xb", "r", "offset", "target"],
-        ["W", "g", "Gamma_x", "x_free", "U_free"],
+        ["W", "g", "Gamma_x_T", "x_free", "U_free"],
     )
 
 
@@ -255,17 +256,18 @@ class _CompiledStep:
     """A compiled :func:`condensed_step_function` with its numpy input and output arrays
     bound once to CasADi's buffer interface (:mod:`ilctrack.core.casadi_eval`; binding
     them at every call costs about as much as the condensing): a call copies the inputs in,
-    evaluates natively and returns copies of the outputs, ``W`` ``(H m, H m)``, ``g``,
-    ``Gamma_x`` ``(H n, H m)``, ``x_free``, ``U_free``. A column-major ``(a, b)`` matrix is
-    the C array ``(b, a)``: ``ub`` ``(H, m)`` is the ``(m, H)`` input, and the matrix outputs
-    are transposed back."""
+    evaluates natively and returns the output arrays themselves, ``W`` ``(H m, H m)``,
+    ``g``, ``Gamma_x`` ``(H n, H m)``, ``x_free``, ``U_free``, valid until the next call
+    (copy what is kept). A column-major ``(a, b)`` matrix is the C array ``(b, a)``: ``ub``
+    ``(H, m)`` is the ``(m, H)`` input, ``W`` is symmetric and ``Gamma_x`` comes
+    transposed (:func:`condensed_step_function`)."""
 
     def __init__(self, function: ca.Function, horizon: int, n: int, m: int, p: int) -> None:
         H = horizon
         self.function = function
         self.inputs = [np.zeros(n), np.zeros((H, m)), np.zeros((H, n)), np.zeros(H * p)]
         self.inputs += [np.zeros(m), np.zeros(H * m)]
-        self.outputs = [np.zeros((H * m, H * m)), np.zeros(H * m), np.zeros((H * m, H * n))]
+        self.outputs = [np.zeros((H * m, H * m)), np.zeros(H * m), np.zeros((H * n, H * m))]
         self.outputs += [np.zeros(H * n), np.zeros(H * m)]
         self._buffer, self._evaluate = function.buffer()
         for i, a in enumerate(self.inputs):
@@ -281,8 +283,7 @@ class _CompiledStep:
         self._evaluate()
         if self._buffer.ret() != 0:
             raise RuntimeError(f"{self.function.name()}: CasADi's evaluation failed")
-        W, g, Gamma_x, x_free, U_free = self.outputs
-        return W.T.copy(), g.copy(), Gamma_x.T.copy(), x_free.copy(), U_free.copy()
+        return tuple(self.outputs)
 
 
 class SuccessiveLinearisationMPC(_Horizon):
@@ -404,7 +405,9 @@ class SuccessiveLinearisationMPC(_Horizon):
                 # fast exit; otherwise solve_box_qp itself (DAQP, or its error if W is not
                 # positive definite)
                 usable = np.isfinite(U).all() if self.limits is None else _inside(U, self.limits)
-                if not usable:
+                if usable:
+                    U = U.copy()  # the buffer's next call overwrites it
+                else:
                     U, used_daqp = solve_box_qp(W, g, self.limits, f"nonlinear MPC step {k}")
                     self.qp_solves += used_daqp
                 continue
@@ -418,7 +421,7 @@ class SuccessiveLinearisationMPC(_Horizon):
         if self._compiled_step is None:
             self._last_qp = (A, C, Gamma, W, U)
         else:  # first_move_gain linearises again if it is asked (mpc_ilc's closed loop)
-            self._last_qp = (xb, ub, offset, x0, W, U)
+            self._last_qp = (xb, ub, offset, x0, W.copy(), U)
         X = (Gamma_x @ U + x_free).reshape(H, self.n)
         U = U.reshape(H, m)
         self.last_prediction = (U, X)
@@ -456,11 +459,11 @@ class SuccessiveLinearisationMPC(_Horizon):
 
     def __call__(self, k: int, measurement: np.ndarray) -> np.ndarray:
         x0 = np.asarray(measurement, float)
-        if not np.all(np.isfinite(x0)):
+        if not np.isfinite(x0).all():
             return np.full(self.m, np.nan)
         with np.errstate(all="ignore"):
             U = self.plan(k, x0)
-        if not np.all(np.isfinite(U)):
+        if not np.isfinite(U).all():
             self.last_prediction = None
         return U[0]
 
