@@ -335,13 +335,16 @@ def _arm_mpc_config(
     substeps: int | None, backend: str, jit: bool = False, compiled: bool = False
 ) -> ExperimentConfig:
     """configs/arm_ilc_qp.yaml at dt 5 ms under MPC (horizon 20), the nominal model's RK4
-    substeps ``substeps`` (None: the default rule, 25 here); ``compiled``: the nominal
+    substeps ``substeps`` (None: the default rule, 136 here, not the config's 10: the
+    nominal model's ``substeps`` is removed); ``compiled``: the nominal
     model built ``compile: true`` (the MPC's compiled step)."""
     import yaml
 
     data = yaml.safe_load(Path("configs/arm_ilc_qp.yaml").read_text())
     data["dt"] = 0.005
-    if substeps is not None:
+    if substeps is None:
+        data["nominal"].pop("substeps", None)
+    else:
         data["nominal"]["substeps"] = substeps
     data["controller"] = {"kind": "mpc", "horizon": 20, "Q": 100.0, "R": 0.001}
     data["controller"] |= {"backend": backend, "iterations": 1}
@@ -373,11 +376,13 @@ def bench_nonlinear_mpc(repeats: int = 5, settle_steps: int = 60) -> dict[str, A
     """The arm (configs/arm_ilc_qp.yaml) at dt 5 ms, horizon 20: one step of the
     successive-linearisation MPC (and where its time goes: the mapped linearisation of the
     20 stages, the LTV condensing, the QP) beside one step of the NLP backend (IPOPT, warm),
-    each taken after ``settle_steps`` closed-loop steps on the plant. With the default RK4
-    substeps (25), with 2, and with 2 and the linearisation compiled (jit); then with the
-    nominal model ``compile: true`` (the whole step up to the QP one compiled call,
-    ``compiled_call``) at 5 substeps (the arm config's 1 ms substeps at dt 5 ms) and at the
-    default rule's. ``met`` says whether the step's median is below 200 us."""
+    each taken after ``settle_steps`` closed-loop steps on the plant. With the default
+    rule's RK4 substeps (136), with 2, and with 2 and the linearisation compiled (jit); then
+    with the nominal model ``compile: true`` (the whole step up to the QP one compiled call,
+    ``compiled_call``) at 5 substeps (the arm config's 1 ms substeps at dt 5 ms) and at 10
+    (the config's number). Not at the default rule's 136: gcc had not compiled even the
+    model's own linearisation step after 5 minutes. ``met``: the step's median below
+    200 us."""
     from ilctrack.core.nonlinear_mpc import jit_compiler, ltv_condense
     from ilctrack.core.qp import solve_box_qp
 
@@ -385,7 +390,7 @@ def bench_nonlinear_mpc(repeats: int = 5, settle_steps: int = 60) -> dict[str, A
     nlp_steps: dict[int | None, Timing] = {}
     variants = [(None, False, False), (2, False, False)]
     if jit_compiler():
-        variants += [(2, True, False), (5, False, True), (None, False, True)]
+        variants += [(2, True, False), (5, False, True), (10, False, True)]
     for substeps, jit, compiled in variants:
         cfg = _arm_mpc_config(substeps, "condensed", jit, compiled)
         sl, x, built, row_substeps = _settled(cfg, settle_steps)
