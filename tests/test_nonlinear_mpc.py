@@ -798,3 +798,34 @@ def test_the_compiled_step_gives_the_same_run_on_the_shipped_configs(
     assert np.abs(fast.inputs[0] - plain.inputs[0]).max() < 1e-9 * scale
     if limits is not None:
         assert np.isclose(np.abs(plain.inputs[0]).max(), limits[1])  # a bound was active
+
+
+@needs_gcc
+@pytest.mark.parametrize("command", ["validate", "run"])
+def test_a_compiled_step_that_fails_to_build_is_one_line_naming_nominal_compile(
+    tmp_path, monkeypatch, compile_cache, command
+):
+    """The MPC's compiled step is built when the controller is checked, before any trial: a
+    gcc failure there (here forced on that Function alone, the model's own steps
+    compiling) is one line naming nominal.compile, exit 2, and no result folder."""
+    from ilctrack.core.nonlinear import DiscreteOde
+
+    monkeypatch.setenv("ILCTRACK_CACHE_DIR", str(compile_cache))
+    model_compile = DiscreteOde.compile_function
+
+    def failing(self, function):
+        if function.name().startswith("mpc_step"):
+            raise RuntimeError(f"gcc failed on the model {function.name()}: error: broken")
+        return model_compile(self, function)
+
+    monkeypatch.setattr(DiscreteOde, "compile_function", failing)
+    data = pendulum_mpc({"iterations": 1}, duration=1.6)
+    data["nominal"]["compile"] = True
+    path = tmp_path / "compiled.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    monkeypatch.chdir(tmp_path)
+    out = runner.invoke(app, [command, str(path), *(["-q"] if command == "run" else [])])
+    assert out.exit_code == 2, out.output
+    lines = [line for line in out.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and "nominal.compile: gcc failed on the model mpc_step" in lines[0]
+    assert not (tmp_path / "results").exists() or not any((tmp_path / "results").iterdir())

@@ -221,6 +221,11 @@ def check(params: Config, problem: TrackingProblem) -> None:
         extended_kalman(params.observer, problem)
     elif params.observer is not None:
         kalman(params.observer, problem.nominal, "controller.observer")
+    compiled = getattr(problem.nominal, "compiled", False)
+    if compiled and problem.linearised and backend == "condensed" and hasattr(params, "jit"):
+        # compile: true builds its libraries before any trial (as the model's own steps in
+        # experiment/build.py): the MPC's compiled step, from the disk cache or by gcc now
+        nonlinear_policy(params, problem)
 
 
 def kalman(observer: KalmanConfig, model, field: str, W=None) -> np.ndarray:
@@ -389,9 +394,15 @@ def nonlinear_policy(params: Config, problem: TrackingProblem) -> Policy:
     )
     if params.backend == "nlp":
         return nonlinear_mpc.NonlinearProgramMPC(model, **common)
-    return nonlinear_mpc.SuccessiveLinearisationMPC(
-        model, passes=params.passes, jit=params.jit, **common
-    )
+    try:
+        return nonlinear_mpc.SuccessiveLinearisationMPC(
+            model, passes=params.passes, jit=params.jit, **common
+        )
+    except (RuntimeError, OSError) as exc:
+        if not getattr(model, "compiled", False):
+            raise
+        # the compiled step (nominal compile: true) is built here: gcc failed, or the cache
+        raise ValueError(f"nominal.compile: {exc}") from None
 
 
 def no_linear_gain() -> np.ndarray:
