@@ -801,9 +801,10 @@ def test_the_compiled_step_gives_the_same_run_on_the_shipped_configs(
 
 
 @needs_gcc
+@pytest.mark.parametrize("kind", ["mpc", "mpc_offset_free"])
 @pytest.mark.parametrize("command", ["validate", "run"])
 def test_a_compiled_step_that_fails_to_build_is_one_line_naming_nominal_compile(
-    tmp_path, monkeypatch, compile_cache, command
+    tmp_path, monkeypatch, compile_cache, command, kind
 ):
     """The MPC's compiled step is built when the controller is checked, before any trial: a
     gcc failure there (here forced on that Function alone, the model's own steps
@@ -819,7 +820,11 @@ def test_a_compiled_step_that_fails_to_build_is_one_line_naming_nominal_compile(
         return model_compile(self, function)
 
     monkeypatch.setattr(DiscreteOde, "compile_function", failing)
-    data = pendulum_mpc({"iterations": 1}, duration=1.6)
+    data = (
+        pendulum_mpc({"iterations": 1}, duration=1.6)
+        if kind == "mpc"
+        else offset_free_pendulum("mpc_offset_free")
+    )
     data["nominal"]["compile"] = True
     path = tmp_path / "compiled.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))

@@ -216,15 +216,20 @@ def nonlinear_loop(params: Config, problem: TrackingProblem) -> MPCLoop:
     estimator.reset()
     Q = weight_matrix(params.Q, p)
     R = weight_matrix(params.R, m)
-    policy = nonlinear_mpc.SuccessiveLinearisationMPC(
-        model,
-        reference=problem.reference,
-        x0=problem.x0,
-        horizon=params.horizon,
-        Q=Q,
-        R=R,
-        input_limits=problem.input_limits,
-    )
+    try:  # with nominal compile: true its compiled step is built here, before any trial
+        policy = nonlinear_mpc.SuccessiveLinearisationMPC(
+            model,
+            reference=problem.reference,
+            x0=problem.x0,
+            horizon=params.horizon,
+            Q=Q,
+            R=R,
+            input_limits=problem.input_limits,
+        )
+    except (RuntimeError, OSError) as exc:
+        if not getattr(model, "compiled", False):
+            raise
+        raise ValueError(f"nominal.compile: {exc}") from None  # gcc failed, or the cache
     state_policy = nonlinear_mpc.OffsetFreeMPC(policy, steady_inputs)
     return MPCLoop(state_policy, no_linear_gain, estimator, problem.input_limits)
 
