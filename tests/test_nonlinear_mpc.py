@@ -668,7 +668,7 @@ def test_check_contraction_of_mpc_ilc_on_a_nonlinear_model_is_one_line(tmp_path)
     path.write_text(yaml.safe_dump(mpc_ilc_pendulum({"kind": "ilc_norm_optimal"})))
     out = runner.invoke(app, ["check-contraction", str(path)])
     assert out.exit_code == 2, out.output
-    assert "check-contraction of mpc_ilc learns on the closed loop" in out.output
+    assert "check-contraction is not computed for mpc_ilc on a nonlinear model" in out.output
     assert len(out.output.strip().splitlines()) == 1, out.output
 
 

@@ -430,8 +430,9 @@ def _require_local(cfg: ExperimentConfig, experiment) -> None:
     m, p, N = problem.nominal.ninputs, problem.nominal.noutputs, problem.N
     if experiment.spec.learns_on is not None:
         raise ValueError(
-            f"controller.kind: check-contraction of {cfg.controller.kind} learns on the closed "
-            "loop under its MPC, which is not linearised for a nonlinear plant"
+            f"controller.kind: check-contraction is not computed for {cfg.controller.kind} "
+            "on a nonlinear model: it learns on the closed loop under its MPC, which "
+            "check-contraction does not linearise (the run learns on that loop's linearisation)"
         )
     if m != p:
         raise ValueError(
