@@ -487,15 +487,9 @@ def closed_loop_problem(data: dict):
     return mpc_ilc.learned_problem(experiment.problem, loop), experiment.problem
 
 
-def test_closed_loop_linearisation_on_a_linear_model_is_the_linear_closed_loop():
-    """A linear model as a DiscreteOde under the successive-linearisation MPC: its
-    closed loop's LTV model is the LTI closed loop of the MPC's first-move gain
-    (ilctrack.core.closed_loop), whatever the feedforward (no bound active)."""
-    from ilctrack.core.closed_loop import LinearMPC
-    from ilctrack.core.closed_loop import closed_loop as lti_closed_loop
-    from ilctrack.core.nonlinear_mpc import ClosedLoopModel
-    from ilctrack.core.qp import CondensedQP
-
+def linear_ode_and_its_lti():
+    """A linear oscillator as a DiscreteOde (RK4, the nonlinear path) and the LTI model of
+    that very discrete map (its Jacobians, constant): the two paths' common ground."""
     model = OdeModel.from_expressions(
         states=["a", "b"],
         inputs=["u"],
@@ -506,7 +500,19 @@ def test_closed_loop_linearisation_on_a_linear_model_is_the_linear_closed_loop()
     ).discretize(0.05, substeps=4)
     A, B = (np.asarray(M) for M in model._step_jacobians(np.zeros(2), np.zeros(1)))
     C = np.asarray(model._output_jacobian(np.zeros(2)))
-    lti = DiscreteStateSpace(A=A, B=B, C=C, dt=0.05)
+    return model, DiscreteStateSpace(A=A, B=B, C=C, dt=0.05)
+
+
+def test_closed_loop_linearisation_on_a_linear_model_is_the_linear_closed_loop():
+    """A linear model as a DiscreteOde under the successive-linearisation MPC: its
+    closed loop's LTV model is the LTI closed loop of the MPC's first-move gain
+    (ilctrack.core.closed_loop), whatever the feedforward (no bound active)."""
+    from ilctrack.core.closed_loop import LinearMPC
+    from ilctrack.core.closed_loop import closed_loop as lti_closed_loop
+    from ilctrack.core.nonlinear_mpc import ClosedLoopModel
+    from ilctrack.core.qp import CondensedQP
+
+    model, lti = linear_ode_and_its_lti()
     N, H = 40, 10
     Q, R = np.array([[20.0]]), np.array([[0.1]])
     reference = np.sin(np.linspace(0, 3, N))[:, None]
@@ -594,17 +600,7 @@ def test_nonlinear_offset_free_on_a_linear_model_is_the_linear_offset_free_mpc()
     input target), on a plant with a constant input disturbance: the same inputs."""
     from ilctrack.controllers import mpc_offset_free
 
-    model = OdeModel.from_expressions(
-        states=["a", "b"],
-        inputs=["u"],
-        parameters={"k": 2.0},
-        dynamics={"a": "b", "b": "-k*a - 0.3*b + u"},
-        outputs={"y": "a"},
-        field="model",
-    ).discretize(0.05, substeps=4)
-    A, B = (np.asarray(M) for M in model._step_jacobians(np.zeros(2), np.zeros(1)))
-    C = np.asarray(model._output_jacobian(np.zeros(2)))
-    lti = DiscreteStateSpace(A=A, B=B, C=C, dt=0.05)
+    model, lti = linear_ode_and_its_lti()
     N = 60
     reference = np.where(np.arange(N) < 20, 0.2, 0.5)[:, None]
     x0 = np.array([0.1, 0.0])
@@ -617,8 +613,8 @@ def test_nonlinear_offset_free_on_a_linear_model_is_the_linear_offset_free_mpc()
         x, measurement, u = x0.copy(), None, []
         for k in range(N):
             u.append(policy(k, measurement))
-            x = A @ x + B @ (u[-1] + 0.3)  # the plant: a constant input disturbance
-            measurement = C @ x
+            x = lti.A @ x + lti.B @ (u[-1] + 0.3)  # the plant: a constant input disturbance
+            measurement = lti.C @ x
         inputs.append(np.array(u))
     assert np.abs(inputs[0] - inputs[1]).max() < 1e-9
 
