@@ -37,7 +37,7 @@ from functools import cached_property, lru_cache
 
 import numpy as np
 
-from ilctrack.core.operators import DenseLifted, LiftedOperator, SimulatedLifted
+from ilctrack.core.operators import DenseLifted, MatrixFreeLifted
 from ilctrack.core.solve import SolverFailure, SolveStatus
 
 # |D_t^{-1}| |D_t| above this: the inverse LTV system is refused as singular at t
@@ -127,24 +127,15 @@ def invertible(model: LTVModel) -> None:
         raise SolverFailure("G_nominal^-1", SolveStatus.ERROR, str(exc)) from None
 
 
-class SimulatedLTVLifted(LiftedOperator):
+class SimulatedLTVLifted(MatrixFreeLifted):
     """G of the module docstring by LTV recursions, never formed: memory O(N n^2)."""
 
     def __init__(self, model: LTVModel) -> None:
-        SimulatedLifted.check_size(model.N, model.ninputs, model.noutputs)
+        self.check_size(model.N, model.ninputs, model.noutputs)
         self.model = model
         self.N = model.N
         self.ninputs, self.noutputs = model.ninputs, model.noutputs
         self.shape = (self.N * self.noutputs, self.N * self.ninputs)
-
-    check_size = staticmethod(DenseLifted.check_size)
-
-    @property
-    def matrix(self) -> np.ndarray:
-        raise ValueError(
-            f"duration: the lifted G_nominal is not formed for N = {self.N} (representation "
-            "operator); this needs the dense matrix: shorten duration or lengthen dt"
-        )
 
     def matvec(self, u: np.ndarray) -> np.ndarray:
         """G u: the LTV system's output from x = 0 under ``u``."""
@@ -192,10 +183,6 @@ class SimulatedLTVLifted(LiftedOperator):
             evaluate_into(recursion, [np.zeros(n), closed_T[:-1], drive[:-1]], [x[1:]])
         u = np.einsum("tij,tj->ti", Dinv, e - np.einsum("tij,tj->ti", CA, x))
         return u.reshape(-1)
-
-    def normal_solve(self, v, *, q: float = 1.0, r: float = 0.0, rtol=1e-10, maxiter=1000):
-        """``(q G^T G + r I)^{-1} v`` by conjugate gradients (see SimulatedLifted)."""
-        return SimulatedLifted.normal_solve(self, v, q=q, r=r, rtol=rtol, maxiter=maxiter)
 
 
 @lru_cache(maxsize=16)

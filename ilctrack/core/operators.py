@@ -176,7 +176,48 @@ class DenseLifted(LiftedOperator):
             raise SolverFailure("normal equations", SolveStatus.ERROR, str(exc)) from exc
 
 
-class SimulatedLifted(LiftedOperator):
+class MatrixFreeLifted(LiftedOperator):
+    """What a G that is never formed shares, LTI (:class:`SimulatedLifted`) or LTV
+    (:class:`ilctrack.core.ltv.SimulatedLTVLifted`): the size check, the refusal of
+    ``matrix``, and the normal equations solved by conjugate gradients on ``matvec`` and
+    ``rmatvec``."""
+
+    check_size = staticmethod(DenseLifted.check_size)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        raise ValueError(
+            f"duration: the lifted G_nominal is not formed for N = {self.N} (representation "
+            "operator); this needs the dense matrix: shorten duration or lengthen dt"
+        )
+
+    def normal_solve(
+        self,
+        v: np.ndarray,
+        *,
+        q: float = 1.0,
+        r: float = 0.0,
+        rtol: float = 1e-10,
+        maxiter: int = 1000,
+    ) -> np.ndarray:
+        """``(q G^T G + r I)^{-1} v`` by conjugate gradients (two simulations per
+        iteration); SolverFailure (inaccurate) when ``rtol`` is not reached in ``maxiter``
+        iterations. The iterations grow like sqrt(cond) = sqrt(1 + q sigma_max^2 / r)."""
+        import scipy.sparse.linalg as spla
+
+        n = self.shape[1]
+        op = spla.LinearOperator(
+            (n, n), matvec=lambda x: q * self.rmatvec(self.matvec(x)) + r * x, dtype=float
+        )
+        x, info = spla.cg(op, v, rtol=rtol, atol=0.0, maxiter=maxiter)
+        if info != 0:
+            raise SolverFailure(
+                "normal equations (CG)", SolveStatus.INACCURATE, f"no convergence in {maxiter}"
+            )
+        return x
+
+
+class SimulatedLifted(MatrixFreeLifted):
     """G of eq. 17 as simulations of the model (see the module docstring); never formed.
 
     ``solve`` needs G square with an invertible first Markov parameter ``D = C B_d``: then
@@ -192,15 +233,6 @@ class SimulatedLifted(LiftedOperator):
         self.model = model
         self.ninputs, self.noutputs = model.ninputs, model.noutputs
         self.shape = (N * model.noutputs, N * model.ninputs)
-
-    check_size = staticmethod(DenseLifted.check_size)
-
-    @property
-    def matrix(self) -> np.ndarray:
-        raise ValueError(
-            f"duration: the lifted G_nominal is not formed for N = {self.N} (representation "
-            "operator); this needs the dense matrix: shorten duration or lengthen dt"
-        )
 
     def matvec(self, u: np.ndarray) -> np.ndarray:
         """G u: the model's output from x = 0 under ``u``."""
@@ -269,31 +301,6 @@ class SimulatedLifted(LiftedOperator):
         w = w.reshape(self.N, self.noutputs)[::-1]
         s = propagate(Ai.T, Ci.T, w, np.zeros(Ai.shape[0]))
         return (s[:-1] @ Bi + w @ Di)[::-1].reshape(-1)
-
-    def normal_solve(
-        self,
-        v: np.ndarray,
-        *,
-        q: float = 1.0,
-        r: float = 0.0,
-        rtol: float = 1e-10,
-        maxiter: int = 1000,
-    ) -> np.ndarray:
-        """``(q G^T G + r I)^{-1} v`` by conjugate gradients (two simulations per
-        iteration); SolverFailure (inaccurate) when ``rtol`` is not reached in ``maxiter``
-        iterations. The iterations grow like sqrt(cond) = sqrt(1 + q sigma_max^2 / r)."""
-        import scipy.sparse.linalg as spla
-
-        n = self.shape[1]
-        op = spla.LinearOperator(
-            (n, n), matvec=lambda x: q * self.rmatvec(self.matvec(x)) + r * x, dtype=float
-        )
-        x, info = spla.cg(op, v, rtol=rtol, atol=0.0, maxiter=maxiter)
-        if info != 0:
-            raise SolverFailure(
-                "normal equations (CG)", SolveStatus.INACCURATE, f"no convergence in {maxiter}"
-            )
-        return x
 
 
 # representation: auto, by what a law does with G: the dense G while N max(ninputs,
